@@ -1,0 +1,182 @@
+"""The state-filter role: SRCKF (fixed noise) and ASRCKF (adaptive Q and R, Eq. 20-22) on the vehicle
+model of Eq. 16-18.
+
+Timing (Table 2): processing sample k predicts from k-1 with u(k-1) and Q(k-1), then updates with
+z(k), u(k) and R(k). The adaptive Q(k-1) uses |a_X|, |a_Y|, |r| measured at k-1, R(k) those measured
+at k; mu_max in Eq. 21 is the mean of the four wheels' latest estimates (the paper has one mu_max).
+Q and R are clipped to [min, max] per diagonal entry: the bounds of Eq. 35 that keep both positive
+definite and bounded (Sec. 3.3).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Mapping
+
+import numpy as np
+
+from vdse.params import WHEELS, VehicleConfig, load_vehicle
+from vdse.vehicle import vertical_loads
+
+from . import srckf
+from .model import ModelInputs, VehicleModel
+
+_W = WHEELS
+_pos = {"lo": 0.0, "lo_open": True}
+
+
+@dataclass(frozen=True)
+class StateFilterConfig:
+    """TOML section ``[state_filter]``. Q, R entries in (m/s)^2, (m/s)^2, (rad/s)^2 per step and
+    (m/s^2)^2, (m/s^2)^2, (rad/s)^2."""
+
+    # Fixed-noise SRCKF baseline (Sec. 5.1): Q = diag(1e-4, 1e-4, 1e-6), R = diag(1e-4, 1e-4, 1e-6)
+    q_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
+    r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
+    # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
+    c_q: tuple[float, ...] = (2e-5, 2e-5, 1e-4,
+                              2e-5, 5e-5, 2e-4,
+                              1e-7, 2e-7, 2e-6)
+    d_q: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
+    kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
+    c_r1: float = field(default=1e-5, metadata={"lo": 0.0})
+    d_r1: float = field(default=10.0, metadata={"lo": 0.0})
+    c_r21: float = field(default=5e-6, metadata={"lo": 0.0})
+    d_r21: float = field(default=10.0, metadata={"lo": 0.0})
+    c_r22: float = field(default=5e-5, metadata={"lo": 0.0})
+    d_r22: float = field(default=1.0, metadata={"lo": 0.0})
+    c_r3: float = field(default=1e-6, metadata={"lo": 0.0})
+    d_r3: float = field(default=1.0, metadata={"lo": 0.0})
+    # Eq. 35 bounds
+    q_min: tuple[float, float, float] = (1e-7, 1e-7, 1e-9)
+    q_max: tuple[float, float, float] = (1e-2, 1e-2, 1e-3)
+    r_min: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
+    r_max: tuple[float, float, float] = (1.0, 1.0, 1e-2)
+    adaptive: bool = True                    # False: the ASRCKF uses q_fixed / r_fixed (= SRCKF)
+    initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
+    initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
+    mu_min: float = field(default=0.05, metadata=_pos)
+    mu_max: float = field(default=1.5, metadata=_pos)
+
+
+def adaptive_noise(cfg: StateFilterConfig, z_q: np.ndarray, z_r: np.ndarray, mu_max: float):
+    """Eq. 20-22 with the Eq. 35 bounds. ``z_q`` = |measurement| for Q, ``z_r`` for R; returns (Q, R) diagonals."""
+    a = np.abs(np.asarray(z_q, dtype=float))
+    cq = np.asarray(cfg.c_q).reshape(3, 3)
+    Q = (cq @ a + np.asarray(cfg.d_q)) / (np.asarray(cfg.kappa) * mu_max + np.asarray(cfg.rho))
+    ax, ay, r = np.abs(np.asarray(z_r, dtype=float))
+    R = np.array([cfg.c_r1 * (cfg.d_r1 - ax),
+                  cfg.c_r21 * (cfg.d_r21 - ay) + cfg.c_r22 * (cfg.d_r22 - r),
+                  cfg.c_r3 * (cfg.d_r3 - r)])
+    return (np.clip(Q, cfg.q_min, cfg.q_max), np.clip(R, cfg.r_min, cfg.r_max))
+
+
+@dataclass(frozen=True)
+class StateFilterState:
+    x: np.ndarray | None          # [v_X, v_Y, r]
+    S: np.ndarray | None          # lower-triangular square root of P
+    u_prev: ModelInputs | None
+    z_prev: np.ndarray | None
+    t_prev: float | None
+
+
+def _wheel(inputs: Mapping[str, float], prefix: str) -> np.ndarray:
+    return np.array([float(inputs[f"{prefix}_{w}"]) for w in _W])
+
+
+class SRCKFStateFilter:
+    """Square-root CKF with the fixed Q and R of the paper's baseline."""
+
+    name = "srckf"
+
+    def __init__(self, vehicle: VehicleConfig | None = None, config: StateFilterConfig | None = None):
+        self.vehicle = vehicle or load_vehicle()
+        self.config = config or StateFilterConfig()
+        self.model = VehicleModel(self.vehicle)
+        self.xi = srckf.unit_cubature_points(3)
+
+    # --- noise model (overridden by the adaptive variant) ---
+    def noise(self, z_q, z_r, mu_max):
+        return np.asarray(self.config.q_fixed, dtype=float), np.asarray(self.config.r_fixed, dtype=float)
+
+    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> StateFilterState:
+        if from_outputs is not None and all(k in from_outputs for k in ("vx", "vy", "yaw_rate")):
+            x = np.array([float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")])
+            cov = from_outputs.get("cov")
+            if cov is not None and len(cov) == 9:
+                P = np.asarray(cov, dtype=float).reshape(3, 3)
+                P = 0.5 * (P + P.T) + 1e-12 * np.eye(3)
+                S = np.linalg.cholesky(P)
+            else:
+                S = np.diag(self.config.initial_std)
+            return StateFilterState(x=x, S=S, u_prev=None, z_prev=None, t_prev=float(from_outputs.get("t", np.nan)))
+        return StateFilterState(x=None, S=None, u_prev=None, z_prev=None, t_prev=None)
+
+    def inputs_of(self, inputs: Mapping[str, float], dt: float) -> tuple[ModelInputs, np.ndarray]:
+        c = self.config
+        ax, ay = float(inputs["ax"]), float(inputs["ay"])
+        if all(f"mu_{w}" in inputs for w in _W):
+            mu = np.clip(_wheel(inputs, "mu"), c.mu_min, c.mu_max)
+        else:
+            mu = np.full(4, c.initial_mu)
+        u = ModelInputs(dt=dt, steer=float(inputs["steer"]), omega=_wheel(inputs, "omega"),
+                        fx=_wheel(inputs, "fx"), fz=vertical_loads(ax, ay, self.vehicle.vehicle), mu=mu)
+        z = np.array([ax, ay, float(inputs["yaw_rate"])])
+        return u, z
+
+    def step(self, state: StateFilterState, inputs: Mapping[str, float]) -> tuple[StateFilterState, dict]:
+        t = float(inputs["t"])
+        u, z = self.inputs_of(inputs, 0.0)
+        mu_max = float(np.mean(u.mu))
+        if state.x is None:
+            # first sample: v_X from the mean wheel speed, v_Y = 0, r measured; update only
+            x = np.array([float(np.mean(u.omega)) * self.vehicle.vehicle.wheel_radius, 0.0, z[2]])
+            S = np.diag(self.config.initial_std)
+        elif state.u_prev is None:          # re-initialised from outputs on the bus: no u(k-1)
+            x, S = state.x, state.S
+        else:
+            u_prev = replace(state.u_prev, dt=t - state.t_prev)
+            Q, _ = self.noise(state.z_prev, z, float(np.mean(state.u_prev.mu)))
+            x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
+        _, R = self.noise(state.z_prev if state.z_prev is not None else z, z, mu_max)
+        x, S, _, _, _ = srckf.update(x, S, z, self.model.h, np.diag(np.sqrt(R)), u, self.xi)
+        new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t)
+        return new, self.outputs(t, x, S, u)
+
+    def outputs(self, t, x, S, u: ModelInputs) -> dict:
+        lam, alpha = self.model.wheel_kinematics(x, u)
+        _, fy = self.model.tire_forces(x, u)
+        out = {"t": t, "vx": float(x[0]), "vy": float(x[1]), "yaw_rate": float(x[2]),
+               "beta": float(np.arctan2(x[1], max(abs(x[0]), 1e-3)))}
+        for i, w in enumerate(_W):
+            out[f"fx_{w}"] = float(u.fx[i])
+            out[f"fy_{w}"] = float(fy[i])
+            out[f"fz_{w}"] = float(u.fz[i])
+            out[f"slip_{w}"] = float(lam[i])
+            out[f"alpha_{w}"] = float(alpha[i])
+        out["cov"] = [float(v) for v in (S @ S.T).ravel()]
+        return out
+
+
+class ASRCKFStateFilter(SRCKFStateFilter):
+    """SRCKF whose Q and R adapt to |a_X|, |a_Y|, |r| and mu_max (Eq. 20-22), bounded (Eq. 35)."""
+
+    name = "asrckf"
+
+    def noise(self, z_q, z_r, mu_max):
+        if not self.config.adaptive:
+            return super().noise(z_q, z_r, mu_max)
+        return adaptive_noise(self.config, z_q, z_r, mu_max)
+
+
+STATE_FILTERS = {"asrckf": ASRCKFStateFilter, "srckf": SRCKFStateFilter}
+
+
+def make_state_filter(kind: str = "asrckf", vehicle: VehicleConfig | None = None,
+                      config: StateFilterConfig | None = None) -> SRCKFStateFilter:
+    try:
+        cls = STATE_FILTERS[kind]
+    except KeyError:
+        raise ValueError(f"unknown state filter {kind!r} (choose from {', '.join(STATE_FILTERS)})") from None
+    return cls(vehicle, config)

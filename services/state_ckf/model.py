@@ -1,0 +1,65 @@
+"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r], Z = [a_X, a_Y, r].
+
+The longitudinal tire forces come from the RLS stage (inputs); the lateral forces are computed at
+each cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip angles
+of Eq. 7 and slip ratios of Eq. 5 at that point, the vertical loads of Eq. 8 and the latest mu_max
+of each wheel (Eq. 17-18: "Fy from the lateral MF with the latest mu_max").
+All functions are vectorised over a leading axis of points.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vdse.params import VehicleConfig
+from vdse.tire import MagicFormulaTire
+from vdse.vehicle import body_forces, slip_angles, slip_ratio, wheel_velocities, yaw_moment
+
+
+@dataclass(frozen=True)
+class ModelInputs:
+    """u(k): everything the models need besides the state, for one sample."""
+
+    dt: float
+    steer: float
+    omega: np.ndarray   # (4,) measured wheel speeds [rad/s]
+    fx: np.ndarray      # (4,) RLS longitudinal forces [N]
+    fz: np.ndarray      # (4,) vertical loads, Eq. 8 [N]
+    mu: np.ndarray      # (4,) latest peak friction per wheel [-]
+
+
+class VehicleModel:
+    def __init__(self, vehicle: VehicleConfig):
+        self.p = vehicle.vehicle
+        self.tire = MagicFormulaTire(vehicle.tire)
+
+    def wheel_kinematics(self, X: np.ndarray, u: ModelInputs):
+        """Slip ratio (Eq. 5), slip angle (Eq. 7) and wheel-frame velocities (Eq. 6) at states X (..., 3)."""
+        v_xw, v_yw = wheel_velocities(X[..., 0], X[..., 1], X[..., 2], u.steer, self.p)
+        return slip_ratio(u.omega, v_xw, self.p.wheel_radius), slip_angles(v_xw, v_yw)
+
+    def tire_forces(self, X: np.ndarray, u: ModelInputs):
+        """(F_x, F_y) per wheel at states X: F_x from the RLS, F_y from the combined lateral MF."""
+        lam, alpha = self.wheel_kinematics(X, u)
+        fy = self.tire.lateral_force(lam, alpha, u.fz, u.mu)
+        fx = np.broadcast_to(u.fx, fy.shape)
+        return fx, fy
+
+    def accelerations(self, X: np.ndarray, u: ModelInputs):
+        """(a_X, a_Y, r') of Eq. 18 and the yaw line of Eq. 17."""
+        fx, fy = self.tire_forces(X, u)
+        FX, FY, _, _ = body_forces(fx, fy, u.steer)
+        return FX / self.p.mass, FY / self.p.mass, yaw_moment(fx, fy, u.steer, self.p) / self.p.yaw_inertia
+
+    def f(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
+        """Eq. 17 (explicit Euler over T = dt): X(k+1) = X(k) + T [r v_Y + a_X, -r v_X + a_Y, M_z/I_z]."""
+        ax, ay, rdot = self.accelerations(X, u)
+        vx, vy, r = X[..., 0], X[..., 1], X[..., 2]
+        T = u.dt
+        return np.stack([vx + T * (r * vy + ax), vy + T * (-r * vx + ay), r + T * rdot], axis=-1)
+
+    def h(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
+        """Eq. 18: Z = [a_X, a_Y, r]."""
+        ax, ay, _ = self.accelerations(X, u)
+        return np.stack([ax, ay, X[..., 2]], axis=-1)

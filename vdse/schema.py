@@ -1,0 +1,271 @@
+"""The wire schema of the pipeline, defined once (documented in docs/pipeline.md).
+
+Every message is a msgpack map (encoding ``application/msgpack``) published on
+``vdse/<vehicle-id>/<topic>``. Field names are the log format's column names (:mod:`vdse.logformat`):
+measured names on ``sensors``, ``true_*`` on ``truth``, estimate names on the stage outputs. Every
+message also carries the envelope fields
+
+===========  ======  ==========================================================================
+``seq``      int     sample index (>= 0), the join key between topics
+``t``        float   sample time [s]
+``schema``   int     :data:`SCHEMA_VERSION`
+``stage``    str     producing stage (``sensor_sim``, ``tire_force_rls``, ``state_ckf``, ``mu_sp``)
+``run``      str     optional: id of the run (chosen by the source, copied downstream)
+``impl``     str     optional: implementation of the producing stage (e.g. ``mu_sp:ss``)
+===========  ======  ==========================================================================
+
+A message that does not fit is rejected with :class:`SchemaError`; its ``reason`` is one of
+:data:`REASONS` and is what the stages count (``rejected`` counters). Unknown extra fields are allowed
+and ignored. Decoding never raises anything but :class:`SchemaError`.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import msgpack
+
+from .logformat import MEASURED, TRUTH, per_wheel
+
+SCHEMA_VERSION = 1
+ENCODING = "application/msgpack"
+
+#: Reasons a message is rejected (the keys of the ``rejected`` counters).
+REASONS = ("malformed", "not_a_map", "bad_version", "missing_field", "wrong_type", "not_finite",
+           "out_of_range")
+
+TOPICS = ("sensors", "truth", "tire_force", "state", "mu")
+
+#: Envelope fields other than ``t`` (``t`` is listed in every topic's fields).
+ENVELOPE = ("seq", "schema", "stage", "run", "impl")
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    kind: str = "float"          # "float" | "floats9" (list of 9 floats) | "int" | "str"
+    lo: float | None = None
+    hi: float | None = None
+    required: bool = True
+    unit: str = ""
+    doc: str = ""
+
+
+def _f(name, lo=None, hi=None, unit="", doc=""):
+    return Field(name, "float", lo, hi, True, unit, doc)
+
+
+_BIG = 1e6  # generous sanity bound for estimates that have no physical limit worth checking
+
+_SENSOR_RANGES = {
+    "t": (None, None, "s", "sample time"),
+    "steer": (-1.0, 1.0, "rad", "front road-wheel angle"),
+    "ax": (-50.0, 50.0, "m/s^2", "longitudinal acceleration"),
+    "ay": (-50.0, 50.0, "m/s^2", "lateral acceleration"),
+    "yaw_rate": (-5.0, 5.0, "rad/s", "yaw rate"),
+}
+for _w in per_wheel("omega"):
+    _SENSOR_RANGES[_w] = (-5.0, 1000.0, "rad/s", "wheel spin rate")
+for _w in per_wheel("torque"):
+    _SENSOR_RANGES[_w] = (-5000.0, 5000.0, "N m", "wheel torque (drive - brake)")
+
+SENSORS = tuple(_f(n, *_SENSOR_RANGES[n]) for n in MEASURED)
+
+TRUTH_FIELDS = (_f("t", unit="s"),) + tuple(_f(n, doc="simulator truth") for n in TRUTH)
+
+TIRE_FORCE = (_f("t", unit="s"),
+              *(_f(n, -_BIG, _BIG, "N", "longitudinal tire force (RLS)") for n in per_wheel("fx")),
+              *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")))
+
+STATE = (_f("t", unit="s"),
+         _f("vx", -150.0, 150.0, "m/s", "longitudinal velocity"),
+         _f("vy", -150.0, 150.0, "m/s", "lateral velocity"),
+         _f("yaw_rate", -10.0, 10.0, "rad/s", "yaw rate (filtered)"),
+         _f("beta", -math.pi, math.pi, "rad", "sideslip angle"),
+         *(_f(n, -_BIG, _BIG, "N", "longitudinal tire force") for n in per_wheel("fx")),
+         *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")),
+         *(_f(n, -_BIG, _BIG, "-", "slip ratio") for n in per_wheel("slip")),
+         *(_f(n, -_BIG, _BIG, "rad", "slip angle") for n in per_wheel("alpha")),
+         Field("cov", "floats9", -_BIG, _BIG, True, "", "row-major 3x3 covariance of [vx, vy, r]"))
+
+MU = (_f("t", unit="s"),
+      *(_f(n, 0.0, 5.0, "-", "peak friction coefficient") for n in per_wheel("mu")),
+      *(_f(n, 0.0, 1.0, "-", "1.0 when the mu estimate is valid, else 0.0") for n in per_wheel("mu_valid")))
+
+ENVELOPE_FIELDS = (Field("seq", "int", 0, None, True, "", "sample index"),
+                   Field("schema", "int", None, None, True, "", "schema version"),
+                   Field("stage", "str", required=True, doc="producing stage"),
+                   Field("run", "str", required=False, doc="run id"),
+                   Field("impl", "str", required=False, doc="implementation of the producing stage"))
+
+#: topic -> payload fields (envelope fields are added to all)
+FIELDS: dict[str, tuple[Field, ...]] = {
+    "sensors": SENSORS, "truth": TRUTH_FIELDS, "tire_force": TIRE_FORCE, "state": STATE, "mu": MU,
+}
+
+#: topic -> producing stage
+PRODUCER = {"sensors": "sensor_sim", "truth": "sensor_sim", "tire_force": "tire_force_rls",
+            "state": "state_ckf", "mu": "mu_sp"}
+
+STAGES = ("sensor_sim", "tire_force_rls", "state_ckf", "mu_sp")
+
+
+def key(vehicle_id: str, topic: str) -> str:
+    return f"vdse/{vehicle_id}/{topic}"
+
+
+def alive_key(vehicle_id: str, stage: str) -> str:
+    return f"vdse/{vehicle_id}/alive/{stage}"
+
+
+def stats_key(vehicle_id: str, stage: str) -> str:
+    return f"vdse/{vehicle_id}/stats/{stage}"
+
+
+def vehicle_of(key_expr: str) -> str:
+    """``vdse/<id>/...`` -> ``<id>``."""
+    parts = str(key_expr).split("/")
+    return parts[1] if len(parts) > 2 and parts[0] == "vdse" else ""
+
+
+class SchemaError(ValueError):
+    def __init__(self, reason: str, detail: str = "", field: str | None = None):
+        assert reason in REASONS, reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.field = field
+        self.detail = detail
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_field(f: Field, v: Any) -> Any:
+    if f.kind == "str":
+        if not isinstance(v, str):
+            raise SchemaError("wrong_type", f"field '{f.name}' must be a string, got {type(v).__name__}", f.name)
+        return v
+    if f.kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise SchemaError("wrong_type", f"field '{f.name}' must be an integer, got {type(v).__name__}", f.name)
+        if f.lo is not None and v < f.lo:
+            raise SchemaError("out_of_range", f"field '{f.name}' = {v} < {f.lo}", f.name)
+        return v
+    if f.kind == "floats9":
+        if not isinstance(v, (list, tuple)) or len(v) != 9:
+            raise SchemaError("wrong_type", f"field '{f.name}' must be a list of 9 numbers", f.name)
+        out = [_check_float(f, x) for x in v]
+        return out
+    return _check_float(f, v)
+
+
+def _check_float(f: Field, v: Any) -> float:
+    if not _is_number(v):
+        raise SchemaError("wrong_type", f"field '{f.name}' must be a number, got {type(v).__name__}", f.name)
+    x = float(v)
+    if not math.isfinite(x):
+        raise SchemaError("not_finite", f"field '{f.name}' = {x}", f.name)
+    if (f.lo is not None and x < f.lo) or (f.hi is not None and x > f.hi):
+        raise SchemaError("out_of_range", f"field '{f.name}' = {x} outside [{f.lo}, {f.hi}]", f.name)
+    return x
+
+
+def validate(topic: str, msg: Any) -> dict:
+    """Check a decoded message against the schema of ``topic``; returns a clean copy (floats as float)."""
+    if not isinstance(msg, Mapping):
+        raise SchemaError("not_a_map", f"payload is a {type(msg).__name__}, not a map")
+    if "schema" not in msg:
+        raise SchemaError("missing_field", "field 'schema' is missing", "schema")
+    if isinstance(msg["schema"], bool) or msg["schema"] != SCHEMA_VERSION:
+        raise SchemaError("bad_version", f"schema {msg['schema']!r}, expected {SCHEMA_VERSION}", "schema")
+    out = dict(msg)
+    for f in ENVELOPE_FIELDS + FIELDS[topic]:
+        if f.name not in msg:
+            if f.required:
+                raise SchemaError("missing_field", f"field '{f.name}' is missing", f.name)
+            continue
+        out[f.name] = _check_field(f, msg[f.name])
+    return out
+
+
+def decode(topic: str, payload: bytes) -> dict:
+    """Decode and validate a payload; raises only :class:`SchemaError`."""
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # noqa: BLE001 - any decoding problem is 'malformed'
+        raise SchemaError("malformed", f"not msgpack: {type(e).__name__}: {e}") from None
+    return validate(topic, msg)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, str) or v is None:
+        return v
+    if isinstance(v, (list, tuple)):
+        return [float(x) for x in v]
+    if hasattr(v, "tolist") and getattr(v, "ndim", 0) > 0:
+        return [float(x) for x in v.tolist()]
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, int) and not hasattr(v, "dtype"):
+        return v
+    return float(v)
+
+
+def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
+                 run: str | None = None, impl: str | None = None) -> dict:
+    """Build a message dict of ``topic`` from ``fields`` (extra fields are dropped)."""
+    msg: dict[str, Any] = {}
+    for f in FIELDS[topic]:
+        v = fields[f.name]
+        msg[f.name] = [float(x) for x in v] if f.kind == "floats9" else float(v)
+    msg["seq"] = int(seq)
+    msg["schema"] = SCHEMA_VERSION
+    msg["stage"] = stage
+    if run is not None:
+        msg["run"] = str(run)
+    if impl is not None:
+        msg["impl"] = str(impl)
+    return msg
+
+
+def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
+           run: str | None = None, impl: str | None = None) -> bytes:
+    """Encode a message of ``topic`` (float64 for every float: exact round trip)."""
+    msg = make_message(topic, fields, seq=seq, stage=stage, run=run, impl=impl)
+    return msgpack.packb(msg, use_bin_type=True, use_single_float=False)
+
+
+def payload_fields(msg: Mapping[str, Any]) -> dict:
+    """A message without its envelope (what a core gets)."""
+    return {k: v for k, v in msg.items() if k not in ENVELOPE}
+
+
+class Validator:
+    """Decode + validate, counting rejections by reason (``counts``) and acceptances."""
+
+    def __init__(self):
+        self.rejected: Counter[str] = Counter()
+        self.last_error: str = ""
+
+    def decode(self, topic: str, payload: bytes) -> dict | None:
+        try:
+            return decode(topic, payload)
+        except SchemaError as e:
+            self.rejected[e.reason] += 1
+            self.last_error = f"{topic}: {e}"
+            return None
+
+
+def schema_table_markdown() -> str:
+    """The schema as a markdown table (docs/pipeline.md is generated from / checked against this)."""
+    lines = ["| topic | field | type | range | unit |", "|---|---|---|---|---|"]
+    for topic, flds in FIELDS.items():
+        for f in flds:
+            rng = "" if f.lo is None and f.hi is None else f"[{'' if f.lo is None else f.lo}, {'' if f.hi is None else f.hi}]"
+            lines.append(f"| {topic} | `{f.name}` | {f.kind} | {rng} | {f.unit} |")
+    for f in ENVELOPE_FIELDS:
+        lines.append(f"| (all) | `{f.name}` | {f.kind}{'' if f.required else ' (optional)'} | | |")
+    return "\n".join(lines)
