@@ -26,7 +26,7 @@ import numpy as np
 from vdse.params import WHEELS, VehicleConfig, load_vehicle
 from vdse.tire import MagicFormulaTire
 
-from .similarity import (SimilarityBaseline, block3_curve_mu, derive_baseline, ray_intersection_block1,
+from .similarity import (RayTable, SimilarityBaseline, block3_curve_mu, derive_baseline, ray_intersection_block1,
                          ray_intersection_block2)
 
 _W = WHEELS
@@ -49,6 +49,7 @@ class FrictionConfig:
     # slip-slope baseline
     ss_forgetting: float = field(default=0.98, metadata={"lo": 0.5, "hi": 1.0})
     ss_slip_min: float = field(default=0.005, metadata={"lo": 0.0})
+    ss_slip_max: float = field(default=0.03, metadata={"lo": 0.0})
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ class _FrictionEstimator:
         self.config = config or FrictionConfig()
         self.tire = MagicFormulaTire(self.vehicle.tire)
         self.baseline: SimilarityBaseline = derive_baseline(self.tire)
+        self.rays = RayTable(self.tire)
         b = self.baseline
         u_exc = self.config.excitation * b.p_slip
         self.k_excitation = float(self.tire.mu_x0(u_exc)) / u_exc if u_exc > 0 else np.inf
@@ -121,12 +123,12 @@ class SimilarityPrincipleFriction(_FrictionEstimator):
         k = mu_util / np.maximum(lam_eq, 1e-9)                                    # Eq. 48
         block = np.where(k >= b.k_lambda1, 1, np.where(k > b.k_lambda2, 2, 3))
         block = np.where(k >= b.initial_slope, 0, block)
-        _, mu_a = ray_intersection_block1(self.tire, b, np.clip(k, b.k_lambda1, b.initial_slope))
+        _, mu_a = ray_intersection_block1(self.tire, b, np.clip(k, b.k_lambda1, b.initial_slope), self.rays)
         _, mu_b = ray_intersection_block2(b, np.clip(k, b.k_lambda2, b.k_lambda1))
         if self.config.block3_rule == "paper":
             mu_c = b.k_mu * mu_util
         else:
-            mu_c = block3_curve_mu(self.tire, lam_eq, mu_util)
+            mu_c = block3_curve_mu(self.tire, k, mu_util, self.rays)
         mu = np.where(block == 1, mu_util / mu_a, np.where(block == 2, mu_util / mu_b, mu_c))   # Eq. 50
         return np.where(block == 0, np.nan, mu), block
 
@@ -148,14 +150,14 @@ class SimilarityPrincipleFriction(_FrictionEstimator):
 
 class SlipSlopeFriction(_FrictionEstimator):
     """Slip-slope baseline: mu'_utilize = K lambda in the low-slip region, mu_max = K / K_0, with K by a
-    per-wheel RLS (forgetting ``ss_forgetting``) and K_0 the baseline curve's slope fitted on
-    [0, excitation x lambda'_P]. Longitudinal only (the paper: "SS only considers the longitudinal slip")."""
+    per-wheel RLS (forgetting ``ss_forgetting``) over samples with ``ss_slip_min`` <= |lambda| <=
+    ``ss_slip_max`` and K_0 the baseline curve's slope fitted on [0, ss_slip_max]. Longitudinal only (the paper: "SS only considers the longitudinal slip")."""
 
     name = "ss"
 
     def __init__(self, vehicle=None, config=None):
         super().__init__(vehicle, config)
-        u = np.linspace(0.0, max(self.config.excitation, 1e-3) * self.baseline.p_slip, 200)
+        u = np.linspace(0.0, self.config.ss_slip_max, 200)
         self.k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))
 
     def _initial_aux(self):
@@ -166,7 +168,7 @@ class SlipSlopeFriction(_FrictionEstimator):
         lam = np.abs(_wheel(msg, "slip"))
         util = np.abs(_wheel(msg, "fx")) / np.maximum(_wheel(msg, "fz"), 1.0)       # Eq. 37
         K, P = state.aux
-        excited = lam >= c.ss_slip_min
+        excited = (lam >= c.ss_slip_min) & (lam <= c.ss_slip_max)
         lf = c.ss_forgetting
         gain = P * lam / (lf + lam * P * lam)
         K_new = np.where(excited, K + gain * (util - lam * K), K)

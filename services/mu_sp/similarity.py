@@ -32,7 +32,6 @@ from scipy.optimize import brentq, minimize_scalar
 
 from vdse.tire import MagicFormulaTire
 
-_BISECT_ITERS = 60
 
 
 @dataclass(frozen=True)
@@ -70,27 +69,32 @@ def derive_baseline(tire: MagicFormulaTire, n_fit: int = 2001) -> SimilarityBase
                               initial_slope=float(f(h)) / h)
 
 
-def _bisect(fun, lo, hi, iters=_BISECT_ITERS):
-    """Vectorised bisection for a root of ``fun`` that is >0 at lo and <0 at hi (element-wise)."""
-    lo = np.array(lo, dtype=float)
-    hi = np.array(hi, dtype=float)
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        pos = fun(mid) > 0
-        lo = np.where(pos, mid, lo)
-        hi = np.where(pos, hi, mid)
-    return 0.5 * (lo + hi)
+class RayTable:
+    """Inverse of the ray slope k(u) = mu'_0(u)/u along the whole baseline curve.
 
-
-def ray_intersection_block1(tire: MagicFormulaTire, base: SimilarityBaseline, k):
-    """Intersection A of the ray mu' = k lambda' (Eq. 49) with the baseline curve in block I (Eq. 44).
-
-    mu'_0(u)/u decreases on the rising branch, so for k in [k_lambda1, initial_slope) the root is unique.
-    Returns (lambda'_A, mu'_A).
+    k(u) decreases strictly in u > 0 (concave rising branch, then a falling branch), so the ray
+    mu' = k lambda' (Eq. 49) meets the curve exactly once. The inverse is tabulated once at start-up
+    on a log-spaced grid (relative interpolation error < 1e-8) so each sample costs one binary search.
     """
-    k = np.asarray(k, dtype=float)
-    u = _bisect(lambda x: tire.mu_x0(x) - k * x, np.full(k.shape, 1e-9), np.full(k.shape, base.p_slip))
-    return u, k * u
+
+    def __init__(self, tire: MagicFormulaTire, u_min: float = 1e-6, u_max: float = 50.0, n: int = 200_001):
+        u = np.geomspace(u_min, u_max, n)
+        k = tire.mu_x0(u) / u
+        if not np.all(np.diff(k) < 0):
+            raise ValueError("baseline curve: mu'_0(u)/u is not strictly decreasing; the similarity rays are ambiguous")
+        self._k = k[::-1].copy()
+        self._logu = np.log(u)[::-1].copy()
+
+    def slip(self, k):
+        """u with mu'_0(u)/u = k (clipped to the table's range)."""
+        return np.exp(np.interp(k, self._k, self._logu))
+
+
+def ray_intersection_block1(tire: MagicFormulaTire, base: SimilarityBaseline, k, table: RayTable):
+    """Intersection A of the ray mu' = k lambda' (Eq. 49) with the baseline curve in block I (Eq. 44).
+    Returns (lambda'_A, mu'_A)."""
+    u = np.minimum(table.slip(k), base.p_slip)
+    return u, np.asarray(k) * u
 
 
 def ray_intersection_block2(base: SimilarityBaseline, k):
@@ -99,15 +103,8 @@ def ray_intersection_block2(base: SimilarityBaseline, k):
     return u, k * u
 
 
-def block3_curve_mu(tire: MagicFormulaTire, lam_eq, mu_util, mu_hi=2.0):
-    """Block III by the similarity relation itself: solve mu mu'_0(lambda'/mu) = mu'_util with lambda'/mu >= 1.
-
-    g(mu) = mu mu'_0(lambda'/mu) increases with mu on that branch (mu'_0 decreasing beyond the peak).
-    The search is over mu in [mu_lo, lambda'] (u = lambda'/mu in [1, lambda'/mu_lo]).
-    """
-    lam_eq = np.asarray(lam_eq, dtype=float)
-    mu_util = np.asarray(mu_util, dtype=float)
-    mu_lo = np.full(lam_eq.shape, 1e-3)
-    mu_top = np.maximum(lam_eq, 2e-3)
-    # root of mu_util - g(mu): positive at mu_lo (g small), negative at mu_top (g = lam_eq f(1) >= mu_util in block III)
-    return _bisect(lambda m: mu_util - m * tire.mu_x0(lam_eq / m), mu_lo, mu_top)
+def block3_curve_mu(tire: MagicFormulaTire, k, mu_util, table: RayTable):
+    """Block III by the similarity relation itself: mu mu'_0(lambda'/mu) = mu'_util means the ray of slope
+    k = mu'_util/lambda' meets the baseline curve at u = lambda'/mu (>= 1 in block III); mu = mu'_util / mu'_0(u)."""
+    u = table.slip(k)
+    return np.asarray(mu_util) / tire.mu_x0(u)

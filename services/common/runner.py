@@ -1,0 +1,195 @@
+"""The generic stage runner: owns the Zenoh session, feeds a pure core through :mod:`.sequencer`.
+
+One process may serve many vehicles: the subscriptions use ``vdse/<vehicle-id>/<topic>`` where the id may
+be ``*``; each vehicle found in a key gets its own core state (:class:`VehicleSequencer`), its own
+publisher, liveliness token ``vdse/<id>/alive/<stage>`` and counters. The counters are served by a
+queryable on ``vdse/<id>/stats/<stage>`` (msgpack map) for `vdse status`.
+
+Zenoh callbacks only copy the payload into a queue; all decoding, core steps and publishing happen in the
+calling thread, so a core never runs concurrently with itself. SIGINT/SIGTERM stop the loop; everything
+is undeclared and the session closed (``with zenoh.open``) before returning.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import msgpack
+import zenoh
+
+from vdse import schema
+from .sequencer import VehicleSequencer
+
+
+@dataclass
+class StageSpec:
+    name: str                                   # stage name (liveliness / stats key)
+    impl: str                                   # implementation, e.g. "mu_sp:ss"
+    primaries: tuple[str, ...]                  # topics joined by seq
+    output: str                                 # published topic
+    make_core: Callable[[str], Any]             # vehicle id -> core (initial_state / step)
+    feedback: str | None = None                 # latest-value input (state_ckf: mu)
+    feedback_fields: tuple[str, ...] | None = None  # fields of the feedback given to the core
+    extra: dict = field(default_factory=dict)   # shown in stats
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    def handler(signum, frame):
+        stop.set()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, handler)
+
+
+def data_publisher(session: zenoh.Session, key_expr: str):
+    """A publisher for lockstep-safe data: msgpack encoding, reliable, blocking on congestion."""
+    return session.declare_publisher(key_expr, encoding=zenoh.Encoding(schema.ENCODING),
+                                     congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+class StageRunner:
+    def __init__(self, spec: StageSpec, vehicle_id: str = "ego", realtime: bool = False,
+                 log: Callable[[str], None] | None = None):
+        self.spec = spec
+        self.vehicle_id = vehicle_id
+        self.realtime = realtime
+        self.vehicles: dict[str, VehicleSequencer] = {}
+        self.rejected: dict[str, Counter] = {}
+        self.published: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self.last_error = ""
+        self.started = time.time()
+        self.log = log or (lambda s: print(f"[{spec.name}] {s}", file=sys.stderr, flush=True))
+        self._lock = threading.Lock()
+
+    # -- stats -------------------------------------------------------------------------------------
+    def stats(self, vid: str) -> dict:
+        with self._lock:
+            seqr = self.vehicles.get(vid)
+            d = {"vehicle": vid, "stage": self.spec.name, "impl": self.spec.impl, "pid": os.getpid(),
+                 "mode": "realtime" if self.realtime else "lockstep", "uptime": time.time() - self.started,
+                 "received": dict(seqr.received) if seqr else {},
+                 "processed": seqr.counters.get("processed", 0) if seqr else 0,
+                 "published": self.published.get(vid, 0),
+                 "rejected": dict(self.rejected.get(vid, {})),
+                 "counters": dict(seqr.counters) if seqr else {},
+                 "errors": self.errors.get(vid, 0),
+                 "last_error": self.last_error}
+            if seqr:
+                d.update(seqr.pending())
+        return d
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            ke = zenoh.KeyExpr(str(query.key_expr))
+            vids = list(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            for vid in vids:
+                k = schema.stats_key(vid, self.spec.name)
+                if ke.intersects(zenoh.KeyExpr(k)):
+                    query.reply(k, msgpack.packb(self.stats(vid), use_bin_type=True),
+                                encoding=zenoh.Encoding(schema.ENCODING))
+        except Exception as e:  # noqa: BLE001 - a stats query must never kill the stage
+            self.log(f"stats query failed: {e}")
+
+    # -- main loop ---------------------------------------------------------------------------------
+    def run(self, conf: zenoh.Config, stop: threading.Event | None = None) -> int:
+        stop = stop or threading.Event()
+        q: queue.Queue = queue.Queue()
+        spec = self.spec
+        topics = list(spec.primaries) + ([spec.feedback] if spec.feedback else [])
+
+        def make_cb(topic):
+            def cb(sample: zenoh.Sample):
+                q.put((topic, str(sample.key_expr), sample.payload.to_bytes()))
+            return cb
+
+        with zenoh.open(conf) as session:
+            subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), make_cb(t)) for t in topics]
+            qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
+            pubs: dict[str, Any] = {}
+            tokens: dict[str, Any] = {}
+            if "*" not in self.vehicle_id:
+                tokens[self.vehicle_id] = session.liveliness().declare_token(
+                    schema.alive_key(self.vehicle_id, spec.name))
+            self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
+                     f"({'realtime' if self.realtime else 'lockstep'})")
+            try:
+                while not stop.is_set():
+                    try:
+                        topic, ke, payload = q.get(timeout=0.05)
+                    except queue.Empty:
+                        continue
+                    self._handle(session, pubs, tokens, topic, ke, payload)
+            finally:
+                for obj in list(tokens.values()) + subs + [qbl] + list(pubs.values()):
+                    try:
+                        obj.undeclare()
+                    except Exception:  # noqa: BLE001
+                        pass
+        self.log("stopped")
+        return 0
+
+    def _handle(self, session, pubs, tokens, topic, ke, payload):
+        vid = schema.vehicle_of(ke)
+        if not vid:
+            return
+        try:
+            msg = schema.decode(topic, payload)
+        except schema.SchemaError as e:
+            with self._lock:
+                self.rejected.setdefault(vid, Counter())[e.reason] += 1
+                self.last_error = f"{topic}: {e}"
+            return
+        with self._lock:
+            seqr = self.vehicles.get(vid)
+            if seqr is None:
+                seqr = self.vehicles[vid] = VehicleSequencer(
+                    lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
+                    self.spec.feedback_fields)
+        if vid not in tokens:
+            tokens[vid] = session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
+        try:
+            with self._lock:
+                results = seqr.feed(topic, msg)
+        except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
+            with self._lock:
+                self.errors[vid] += 1
+                self.last_error = f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}"
+            self.log(self.last_error)
+            return
+        for seq, out, env, republished in results:
+            pub = pubs.get(vid)
+            if pub is None:
+                pub = pubs[vid] = data_publisher(session, schema.key(vid, self.spec.output))
+            try:
+                data = schema.encode(self.spec.output, out, seq=seq, stage=self.spec.name,
+                                     run=env.get("run"), impl=self.spec.impl)
+            except (KeyError, TypeError, ValueError) as e:
+                with self._lock:
+                    self.errors[vid] += 1
+                    self.last_error = f"cannot encode output seq {seq}: {e}"
+                self.log(self.last_error)
+                continue
+            pub.put(data)
+            with self._lock:
+                self.published[vid] += 1
+                if republished:
+                    seqr.counters["republished"] += 1
+
+
+def add_stage_arguments(parser) -> None:
+    """Flags common to every stage: vehicle id, vehicle file, realtime."""
+    parser.add_argument("--vehicle-id", default="ego",
+                        help="vehicle id in the keys vdse/<id>/...; '*' serves every vehicle (default: ego)")
+    parser.add_argument("--vehicle", metavar="FILE", default=None,
+                        help="vehicle TOML file (overrides the shipped paper car; may hold stage sections)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="real-time mode: use the latest inputs, count lost/late samples "
+                             "(default: lockstep, process every sample in seq order)")

@@ -1,0 +1,1 @@
+"""vdse stage state_ckf (pure core in core.py, Zenoh wrapper in service.py)."""

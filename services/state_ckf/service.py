@@ -1,0 +1,43 @@
+"""`vdse-state-ckf`: ASRCKF/SRCKF vehicle state, sensors + tire_force (+ latest mu) -> vdse/<id>/state."""
+from __future__ import annotations
+
+import argparse
+import threading
+
+import zenoh
+
+from vdse.params import WHEELS
+from services.common.runner import StageRunner, StageSpec
+from services.common.stagecli import load_factory, stage_main
+
+STAGE = "state_ckf"
+
+
+def add_own(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--filter", choices=["asrckf", "srckf"], default="asrckf",
+                        help="state filter: adaptive (paper) or fixed-noise square-root CKF (default: asrckf)")
+
+
+def build_spec(args: argparse.Namespace) -> StageSpec:
+    from vdse.params import load_stage_config, load_vehicle
+    veh = load_vehicle(args.vehicle)
+    kind = getattr(args, "filter", "asrckf")
+    if args.core:
+        factory = load_factory(args.core)
+        make = lambda vid: factory(veh, args)  # noqa: E731
+        impl = f"{STAGE}:{args.core}"
+    else:
+        from .core import StateFilterConfig, make_state_filter
+        cfg = load_stage_config(StateFilterConfig, "state_filter", args.vehicle)
+        make = lambda vid: make_state_filter(kind, veh, cfg)  # noqa: E731
+        impl = f"{STAGE}:{kind}"
+    return StageSpec(STAGE, impl, ("sensors", "tire_force"), "state", make, feedback="mu",
+                     feedback_fields=tuple(f"mu_{w}" for w in WHEELS))
+
+
+def main(conf: zenoh.Config, args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    return StageRunner(build_spec(args), args.vehicle_id, args.realtime).run(conf, stop)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return stage_main("vdse-state-ckf", __doc__.splitlines()[0], build_spec, add_own, argv=argv)

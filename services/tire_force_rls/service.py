@@ -1,0 +1,35 @@
+"""`vdse-tire-force-rls`: per-wheel RLS longitudinal tire force, vdse/<id>/sensors -> vdse/<id>/tire_force."""
+from __future__ import annotations
+
+import argparse
+import threading
+
+import zenoh
+
+from services.common.runner import StageRunner, StageSpec
+from services.common.stagecli import load_factory, stage_main
+
+STAGE = "tire_force_rls"
+
+
+def build_spec(args: argparse.Namespace) -> StageSpec:
+    from vdse.params import load_stage_config, load_vehicle
+    veh = load_vehicle(args.vehicle)
+    if args.core:
+        factory = load_factory(args.core)
+        make = lambda vid: factory(veh, args)  # noqa: E731
+        impl = f"{STAGE}:{args.core}"
+    else:
+        from .core import RLSConfig, TireForceRLS
+        cfg = load_stage_config(RLSConfig, "rls", args.vehicle)
+        make = lambda vid: TireForceRLS(veh, cfg)  # noqa: E731
+        impl = f"{STAGE}:rls"
+    return StageSpec(STAGE, impl, ("sensors",), "tire_force", make)
+
+
+def main(conf: zenoh.Config, args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    return StageRunner(build_spec(args), args.vehicle_id, args.realtime).run(conf, stop)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return stage_main("vdse-tire-force-rls", __doc__.splitlines()[0], build_spec, argv=argv)

@@ -1,0 +1,61 @@
+"""Tire-force RLS (Eq. 10-15) on data made by the wheel-spin equation (Eq. 2)."""
+import numpy as np
+
+from services.tire_force_rls.core import RLSConfig, TireForceRLS, rls_update
+from vdse.params import load_vehicle
+from vdse.vehicle import rolling_resistance_force, vertical_loads
+
+
+def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
+    """Integrate one wheel-speed trace per wheel under force fx_true(t) and feed the RLS."""
+    veh = load_vehicle()
+    p = veh.vehicle
+    rng = np.random.default_rng(seed)
+    rls = TireForceRLS(veh, RLSConfig())
+    st = rls.initial_state()
+    omega = np.full(4, 40.0)
+    fz = vertical_loads(0.0, 0.0, p)
+    est, true = [], []
+    for k in range(n):
+        t = k * dt
+        fx = fx_true_of_t(t)
+        torque = fx * p.wheel_radius + np.array([20.0, 25.0, 15.0, 10.0])  # wheel spins up gently
+        # exact integration of a constant-torque wheel over one step (forces held)
+        omega = omega + dt * (torque - (fx + rolling_resistance_force(omega, fz, p)) * p.wheel_radius) / p.wheel_inertia
+        meas = {"t": t, "ax": 0.0, "ay": 0.0, "steer": 0.0, "yaw_rate": 0.0}
+        for i, w in enumerate(("fl", "fr", "rl", "rr")):
+            meas[f"omega_{w}"] = omega[i] + noise * rng.normal()
+            meas[f"torque_{w}"] = torque[i]
+        st, out = rls.step(st, meas)
+        est.append([out[f"fx_{w}"] for w in ("fl", "fr", "rl", "rr")])
+        true.append(fx)
+    return np.array(est), np.array(true)
+
+
+def test_rls_update_scalar_algebra():
+    # with psi = R and no forgetting, one update from P -> inf jumps to y/psi
+    theta, P, K, e = rls_update(np.zeros(2), np.full(2, 1e12), np.array([29.0, -58.0]), 0.29, 1.0)
+    np.testing.assert_allclose(theta, [100.0, -200.0], rtol=1e-9)
+
+
+def test_rls_converges_to_constant_force_within_1_percent():
+    fx = np.array([250.0, -300.0, 180.0, 120.0])
+    est, true = _run(lambda t: fx)
+    err = np.abs(est[-100:] - fx) / np.abs(fx)
+    assert err.max() < 0.01, err.max()
+
+
+def test_rls_follows_a_step():
+    fx0, fx1 = np.array([200.0, 200.0, 100.0, 100.0]), np.array([-400.0, -350.0, -300.0, -250.0])
+    est, true = _run(lambda t: fx0 if t < 3.0 else fx1)
+    k_step = 300
+    # tracks within 1 % 0.5 s after the step and moves most of the way within 0.1 s
+    assert np.all(np.abs(est[k_step + 50:] - fx1) / np.abs(fx1) < 0.01)
+    frac = (est[k_step + 10] - fx0) / (fx1 - fx0)
+    assert np.all(frac > 0.5), frac
+
+
+def test_rls_filters_wheel_speed_noise():
+    fx = np.array([250.0, 250.0, 250.0, 250.0])
+    est, _ = _run(lambda t: fx, noise=0.05, seed=5)
+    assert np.abs(est[-200:] - fx).mean() < 25.0

@@ -1,0 +1,164 @@
+"""The SRCKF of Table 2 against exact references: a linear Kalman filter and a dense-covariance CKF."""
+import numpy as np
+import pytest
+
+from services.state_ckf import srckf
+from services.state_ckf.core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
+from services.state_ckf.model import ModelInputs, VehicleModel
+from vdse.params import load_vehicle
+
+
+def test_cubature_points_eq19():
+    xi = srckf.unit_cubature_points(3)
+    assert xi.shape == (6, 3)
+    np.testing.assert_array_equal(xi[:3], np.sqrt(3) * np.eye(3))
+    np.testing.assert_array_equal(xi[3:], -np.sqrt(3) * np.eye(3))
+    # the rule reproduces the first two moments of N(0, I)
+    np.testing.assert_allclose(xi.mean(axis=0), 0.0)
+    np.testing.assert_allclose(xi.T @ xi / 6, np.eye(3))
+
+
+def test_tria_is_lower_triangular_square_root():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(3, 7))
+    C = srckf.tria(A)
+    assert np.allclose(np.triu(C, 1), 0.0)
+    assert np.all(np.diag(C) >= 0)
+    np.testing.assert_allclose(C @ C.T, A @ A.T, rtol=1e-13, atol=1e-13)
+
+
+def test_srckf_equals_exact_kalman_filter_on_linear_model():
+    rng = np.random.default_rng(42)
+    n, m, dt = 3, 2, 0.01
+    F = np.array([[1.0, dt, 0.5 * dt**2], [0.0, 1.0, dt], [0.0, 0.0, 0.98]])
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    Q = np.diag([1e-6, 1e-4, 1e-3])
+    R = np.diag([1e-2, 4e-2])
+    f = lambda X, u: X @ F.T
+    h = lambda X, u: X @ H.T
+    x_kf = np.array([1.0, -0.5, 0.2])
+    P_kf = np.diag([0.5, 0.3, 0.1])
+    x_ck, S_ck = x_kf.copy(), np.linalg.cholesky(P_kf)
+    truth = x_kf.copy()
+    worst_x = worst_P = 0.0
+    for _ in range(1000):
+        truth = F @ truth + rng.multivariate_normal(np.zeros(n), Q)
+        z = H @ truth + rng.multivariate_normal(np.zeros(m), R)
+        # exact KF
+        x_kf = F @ x_kf
+        P_kf = F @ P_kf @ F.T + Q
+        Sz = H @ P_kf @ H.T + R
+        K = P_kf @ H.T @ np.linalg.inv(Sz)
+        x_kf = x_kf + K @ (z - H @ x_kf)
+        P_kf = (np.eye(n) - K @ H) @ P_kf
+        # SRCKF
+        x_ck, S_ck = srckf.predict(x_ck, S_ck, f, np.linalg.cholesky(Q))
+        x_ck, S_ck, *_ = srckf.update(x_ck, S_ck, z, h, np.linalg.cholesky(R))
+        worst_x = max(worst_x, np.abs(x_ck - x_kf).max())
+        worst_P = max(worst_P, np.abs(S_ck @ S_ck.T - P_kf).max())
+    assert worst_x < 1e-9 and worst_P < 1e-9, (worst_x, worst_P)
+
+
+def test_shapes_are_validated():
+    with pytest.raises(ValueError, match="S must be"):
+        srckf.predict(np.zeros(3), np.eye(2), lambda X, u: X, np.eye(3))
+    with pytest.raises(ValueError, match="S_R must be"):
+        srckf.update(np.zeros(3), np.eye(3), np.zeros(2), lambda X, u: X[:, :2], np.eye(3))
+    with pytest.raises(ValueError, match="f must return"):
+        srckf.predict(np.zeros(3), np.eye(3), lambda X, u: X[:, :2], np.eye(3))
+
+
+def _vehicle_inputs(k, rng):
+    """A cornering, accelerating car's inputs for the vehicle model."""
+    t = 0.01 * k
+    return ModelInputs(dt=0.01, steer=0.04 * np.sin(0.7 * t), omega=np.full(4, 15.0 / 0.29) * (1 + 0.03 * np.sin(t)),
+                       fx=np.array([150.0, 160.0, 140.0, 155.0]) + rng.normal(0, 5, 4),
+                       fz=np.array([2100.0, 2050.0, 1900.0, 1850.0]), mu=np.array([0.9, 0.5, 0.9, 0.5]))
+
+
+def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
+    """On the nonlinear vehicle model, S stays lower triangular and S S^T equals a dense CKF's P."""
+    rng = np.random.default_rng(7)
+    model = VehicleModel(load_vehicle())
+    xi = srckf.unit_cubature_points(3)
+    Q = np.diag([1e-4, 1e-4, 1e-6])
+    R = np.diag([1e-2, 1e-2, 1e-5])
+    x_s = np.array([15.0, 0.1, 0.05])
+    S = np.diag([0.5, 0.2, 0.02])
+    x_d, P = x_s.copy(), S @ S.T
+    worst = 0.0
+    for k in range(300):
+        u = _vehicle_inputs(k, rng)
+        z = np.array([0.7, 1.5 * np.sin(0.01 * k), 0.1]) + rng.normal(0, [0.1, 0.1, 0.003])
+        x_s, S = srckf.predict(x_s, S, model.f, np.sqrt(Q), u, xi)
+        x_s, S, *_ = srckf.update(x_s, S, z, model.h, np.sqrt(R), u, xi)
+        assert np.allclose(np.triu(S, 1), 0.0)
+        # dense-covariance CKF (Arasaratnam & Haykin 2009, Sec. III)
+        X = x_d + xi @ np.linalg.cholesky(P).T
+        Xp = model.f(X, u)
+        x_d = Xp.mean(axis=0)
+        P = (Xp - x_d).T @ (Xp - x_d) / 6 + Q
+        X = x_d + xi @ np.linalg.cholesky(P).T
+        Z = model.h(X, u)
+        zm = Z.mean(axis=0)
+        Pzz = (Z - zm).T @ (Z - zm) / 6 + R
+        Pxz = (X - x_d).T @ (Z - zm) / 6
+        K = Pxz @ np.linalg.inv(Pzz)
+        x_d = x_d + K @ (z - zm)
+        P = P - K @ Pzz @ K.T
+        worst = max(worst, np.abs(S @ S.T - P).max(), np.abs(x_s - x_d).max())
+    assert worst < 1e-9, worst
+
+
+def _sensor_rows(n=400):
+    rng = np.random.default_rng(3)
+    rows = []
+    for k in range(n):
+        t = 0.01 * k
+        row = {"t": t, "steer": 0.05 * np.sin(t), "ax": 0.5 + rng.normal(0, 0.05), "ay": 2.0 * np.sin(t),
+               "yaw_rate": 0.2 * np.sin(t)}
+        for i, w in enumerate(("fl", "fr", "rl", "rr")):
+            row[f"omega_{w}"] = (12.0 + 0.5 * t) / 0.29 * (1.01 + 0.001 * i)
+            row[f"torque_{w}"] = 40.0
+            row[f"fx_{w}"] = 120.0 + 3 * i
+            row[f"mu_{w}"] = 0.85
+        rows.append(row)
+    return rows
+
+
+def test_asrckf_without_adaptation_equals_srckf_exactly():
+    veh = load_vehicle()
+    a = ASRCKFStateFilter(veh, StateFilterConfig(adaptive=False))
+    s = SRCKFStateFilter(veh, StateFilterConfig())
+    sa, ss = a.initial_state(), s.initial_state()
+    for row in _sensor_rows():
+        sa, oa = a.step(sa, row)
+        ss, os_ = s.step(ss, row)
+        assert oa == os_          # bit for bit
+
+
+def test_asrckf_adapts_and_differs_from_srckf():
+    veh = load_vehicle()
+    a, s = ASRCKFStateFilter(veh), SRCKFStateFilter(veh)
+    sa, ss = a.initial_state(), s.initial_state()
+    for row in _sensor_rows():
+        sa, oa = a.step(sa, row)
+        ss, os_ = s.step(ss, row)
+    assert oa["vy"] != os_["vy"]
+    P = np.array(oa["cov"]).reshape(3, 3)
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_adaptive_noise_bounded_positive_definite():
+    from services.state_ckf.core import adaptive_noise
+    cfg = StateFilterConfig()
+    for z in ([0, 0, 0], [60.0, 60.0, 6.0], [-3, 4, 0.5]):
+        for mu in (0.05, 0.5, 1.5):
+            Q, R = adaptive_noise(cfg, z, z, mu)
+            assert np.all(Q >= np.array(cfg.q_min)) and np.all(Q <= np.array(cfg.q_max))
+            assert np.all(R >= np.array(cfg.r_min)) and np.all(R <= np.array(cfg.r_max))
+    # Eq. 21-22 directions: Q grows with excitation and falls with mu; R falls with excitation
+    Q0, R0 = adaptive_noise(cfg, [0, 0, 0], [0, 0, 0], 1.0)
+    Q1, R1 = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 1.0)
+    Q2, _ = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 0.3)
+    assert np.all(Q1 > Q0) and np.all(R1 < R0) and np.all(Q2 > Q1)
