@@ -49,10 +49,12 @@ def test_rls_follows_a_step():
     fx0, fx1 = np.array([200.0, 200.0, 100.0, 100.0]), np.array([-400.0, -350.0, -300.0, -250.0])
     est, true = _run(lambda t: fx0 if t < 3.0 else fx1)
     k_step = 300
-    # tracks within 1 % 0.5 s after the step and moves most of the way within 0.1 s
-    assert np.all(np.abs(est[k_step + 50:] - fx1) / np.abs(fx1) < 0.01)
+    # forgetting 0.95 gives a steady gain K psi = 1 - 0.95: the error shrinks by 0.95 per sample
+    # (time constant 20 samples = 0.2 s at 100 Hz): within 1 % after 100 samples, 40 % there after 10
+    assert np.all(np.abs(est[k_step + 100:] - fx1) / np.abs(fx1) < 0.01)
     frac = (est[k_step + 10] - fx0) / (fx1 - fx0)
-    assert np.all(frac > 0.5), frac
+    assert np.all(frac > 0.35), frac
+    assert np.all(frac < 0.65), frac
 
 
 def test_rls_filters_wheel_speed_noise():
