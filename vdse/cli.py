@@ -1,4 +1,6 @@
-"""`vdse` command line: one sub-command per module, each module offering ``add_arguments(parser)`` and
+"""vdse: vehicle-dynamics state estimation (RLS + ASRCKF + similarity-principle mu) over Zenoh.
+
+One sub-command per module, each module offering ``add_arguments(parser)`` and
 ``run(args) -> int``. Modules are imported lazily so that `vdse replay` never imports Zenoh."""
 from __future__ import annotations
 
