@@ -85,6 +85,7 @@ STATE = (_f("t", unit="s"),
          _f("yaw_rate", -10.0, 10.0, "rad/s", "yaw rate (filtered)"),
          _f("beta", -math.pi, math.pi, "rad", "sideslip angle"),
          *(_f(n, -_BIG, _BIG, "N", "longitudinal tire force") for n in per_wheel("fx")),
+         *(_f(n, -_BIG, _BIG, "N", "lateral tire force (model, not a log column)") for n in per_wheel("fy")),
          *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")),
          *(_f(n, -_BIG, _BIG, "-", "slip ratio") for n in per_wheel("slip")),
          *(_f(n, -_BIG, _BIG, "rad", "slip angle") for n in per_wheel("alpha")),
@@ -216,11 +217,17 @@ def _plain(v: Any) -> Any:
 
 def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
                  run: str | None = None, impl: str | None = None) -> dict:
-    """Build a message dict of ``topic`` from ``fields`` (extra fields are dropped)."""
+    """Build a message dict of ``topic`` from ``fields``.
+
+    Schema fields are required (KeyError otherwise); extra numeric fields a core outputs are passed
+    through unchecked (a downstream core may use them), other extras are dropped."""
     msg: dict[str, Any] = {}
     for f in FIELDS[topic]:
         v = fields[f.name]
         msg[f.name] = [float(x) for x in v] if f.kind == "floats9" else float(v)
+    for k, v in fields.items():
+        if k not in msg and k not in ENVELOPE and isinstance(v, (int, float)) and not isinstance(v, bool):
+            msg[k] = float(v)
     msg["seq"] = int(seq)
     msg["schema"] = SCHEMA_VERSION
     msg["stage"] = stage

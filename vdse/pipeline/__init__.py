@@ -1,0 +1,1 @@
+"""The distributed pipeline: process supervision, the recorder, `vdse run` and `vdse status`."""

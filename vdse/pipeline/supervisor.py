@@ -1,0 +1,95 @@
+"""Start the stages as separate processes (subprocess: never fork after zenoh.open) and stop them cleanly."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: stage -> python module
+MODULES = {"sensor_sim": "services.sensor_sim", "tire_force_rls": "services.tire_force_rls",
+           "state_ckf": "services.state_ckf", "mu_sp": "services.mu_sp"}
+
+ESTIMATOR_STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path | None = None
+    argv: list[str] = field(default_factory=list)
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def tail(self, n: int = 20) -> str:
+        if self.log_path and self.log_path.exists():
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        return ""
+
+
+def start(name: str, args: list[str], log_dir: Path | None = None, module: str | None = None,
+          env: dict | None = None) -> Proc:
+    """Start stage ``name`` as ``python -m services.<name> ARGS``, output to ``log_dir/<name>.log``."""
+    argv = [sys.executable, "-m", module or MODULES[name], *args]
+    penv = dict(os.environ if env is None else env)
+    penv.setdefault("PYTHONUNBUFFERED", "1")
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        path = log_dir / f"{name}.log"
+        fh = open(path, "ab")
+        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=penv)
+        fh.close()
+    else:
+        path = None
+        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=penv)
+    return Proc(name, p, path, argv)
+
+
+def stop(proc: Proc, timeout: float = 2.0) -> int:
+    """SIGINT, then SIGTERM, then SIGKILL, each after ``timeout`` s; returns the exit code."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if proc.popen.poll() is not None:
+            return proc.popen.returncode
+        try:
+            proc.popen.send_signal(sig)
+        except ProcessLookupError:
+            break
+        try:
+            return proc.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+    if proc.popen.poll() is None:
+        print(f"vdse: {proc.name} (pid {proc.popen.pid}) did not stop: SIGKILL", file=sys.stderr)
+        proc.popen.kill()
+    return proc.popen.wait(timeout)
+
+
+def stop_all(procs: list[Proc], timeout: float = 2.0) -> dict[str, int]:
+    """Stop all: signal every process at once, then escalate for those still running."""
+    codes: dict[str, int] = {}
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [p for p in procs if p.popen.poll() is None]
+        if not running:
+            break
+        if sig == signal.SIGKILL:
+            for p in running:
+                print(f"vdse: {p.name} (pid {p.popen.pid}) did not stop: SIGKILL", file=sys.stderr)
+        for p in running:
+            try:
+                p.popen.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + timeout
+        for p in running:
+            try:
+                p.popen.wait(max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    for p in procs:
+        codes[p.name] = p.popen.wait(timeout)
+    return codes
