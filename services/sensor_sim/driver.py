@@ -41,6 +41,7 @@ class DriverParams:
     lookahead_time: float = field(default=0.9, metadata=_rng(0.0, 10.0))    # [s]
     steer_rate_max: float = field(default=10.0, metadata=_rng(0.1, 100.0))  # steering wheel [rad/s]
     steer_lag: float = field(default=0.08, metadata=_rng(0.0, 2.0))         # [s]
+    tcs_slip: float = field(default=0.3, metadata=_rng(0.0, 1.0))           # traction control threshold (0: off)
 
 
 class ReferencePath:
@@ -113,8 +114,13 @@ class Driver:
         return (self.veh.rolling_resistance * self.veh.mass * 9.81 * math.tanh(v / 0.5)
                 + 0.5 * self.pp.air_density * self.pp.drag_area * v * abs(v))
 
-    def torques(self, t, v, odo, dt):
-        """Per-wheel torque command [N m] (fl, fr, rl, rr) at time t, forward speed v, odometer odo."""
+    def torques(self, t, v, odo, dt, slip=None):
+        """Per-wheel torque command [N m] (fl, fr, rl, rr) at time t, forward speed v, odometer odo.
+
+        ``slip``: the wheels' slip ratios (the ECU's view); a simple traction control scales a wheel's
+        *drive* torque down linearly from 1 at ``tcs_slip`` to 0.2 at ``tcs_slip`` + 0.1. Braking has no ABS,
+        so the torque overrides can lock a wheel.
+        """
         p, sc, veh = self.p, self.sc, self.veh
         sp = sc.speed
         x = t if sp.by == "time" else odo
@@ -142,6 +148,9 @@ class Driver:
             tq = (1.0 - w) * tq + w * ov
             if w >= 1.0:
                 self.integral = 0.0
+        if slip is not None and p.tcs_slip > 0:
+            f = np.clip(1.0 - (np.asarray(slip) - p.tcs_slip) / 0.1, 0.2, 1.0)
+            tq = np.where(tq > 0, tq * f, tq)
         return tq
 
     def steering_wheel(self, t, X, Y, psi, v, dt):

@@ -51,7 +51,7 @@ Equations (ISO axes, x forward, y left, z up; wheels fl, fr, rl, rr; front wheel
   a locked wheel does not spin backwards.
 * Actuator: T' = (T_cmd - T) / tau_m (in-wheel motor + brake torque build-up, tau_m = 15 ms).
 
-Integration: classical RK4 at ``substep_hz`` (default 1 kHz), inputs (torque command, steer) and road
+Integration: classical RK4 at ``substep_hz`` (default 500 Hz), inputs (torque command, steer) and road
 mu under each patch held over a sub-step. The wheel-tire torsional mode (~28 Hz, zeta ~0.4) and the
 friction-brake stiction term are the fastest dynamics; see docs/sensor_sim.md for the convergence check.
 """
@@ -89,10 +89,10 @@ class PlantParams:
     carcass_damping_x: float = field(default=0.0045, metadata=_rng(0.0, 0.1))  # tau_x [s]
     carcass_damping_y: float = field(default=0.003, metadata=_rng(0.0, 0.1))   # tau_y [s]
     motor_lag: float = field(default=0.015, metadata=_rng(1e-4, 1.0))        # tau_m [s]
-    brake_omega: float = field(default=2.0, metadata=_rng(0.05, 50.0))       # omega_b [rad/s]
+    brake_omega: float = field(default=3.0, metadata=_rng(0.05, 50.0))       # omega_b [rad/s]
     drag_area: float = field(default=0.6, metadata=_rng(0.0, 10.0))          # C_d A [m^2]
     air_density: float = field(default=1.2, metadata=_rng(0.0, 2.0))         # rho [kg/m^3]
-    substep_hz: float = field(default=1000.0, metadata=_rng(100.0, 100000.0))
+    substep_hz: float = field(default=500.0, metadata=_rng(100.0, 100000.0))
 
 
 #: state layout
@@ -135,6 +135,17 @@ class Plant:
         self.k_ax = -sx * (self.ms * p.pitch_centre_height + self.mu_ * v.wheel_radius) / (2.0 * L)
         self.cosd = np.ones(4)
         self.sind = np.zeros(4)
+        # Python-float copies for the scalar hot loop
+        self._R = float(v.wheel_radius)
+        self._inv_sk, self._inv_sa = 1.0 / p.relax_long, 1.0 / p.relax_lat
+        self._xi, self._yi = self.xi.tolist(), self.yi.tolist()
+        self._fzs, self._kroll, self._kay = self.fz_static.tolist(), self.k_roll.tolist(), self.k_ay.tolist()
+        self._kpitch, self._kax = self.k_pitch.tolist(), self.k_ax.tolist()
+        self._froll, self._iw, self._inv_m = float(v.rolling_resistance), float(v.wheel_inertia), 1.0 / v.mass
+        self._kaero = 0.5 * p.air_density * p.drag_area
+        self._mshr, self._mshp = self.ms * self.hr, self.ms * self.hp
+        self._inv_tm = 1.0 / p.motor_lag
+        self._cd, self._sd = [1.0] * 4, [0.0] * 4
         # held accelerations (previous sub-step) for load transfer
         self.ax_hold = 0.0
         self.ay_hold = 0.0
@@ -146,77 +157,87 @@ class Plant:
         return x
 
     def set_steer(self, delta: float):
-        self.cosd = np.where(FRONT > 0, math.cos(delta), 1.0)
-        self.sind = np.where(FRONT > 0, math.sin(delta), 0.0)
+        c, s = math.cos(delta), math.sin(delta)
+        self.cosd = np.array([c, c, 1.0, 1.0])
+        self.sind = np.array([s, s, 0.0, 0.0])
+        self._cd, self._sd = [c, c, 1.0, 1.0], [s, s, 0.0, 0.0]
 
     def deriv(self, x, tcmd, mu, out=None):
         """dx/dt at state x for torque command tcmd (4,), road mu (4,) and the current steer.
 
-        If ``out`` is a dict, the truth quantities of this evaluation are stored in it.
+        Scalar Python per wheel (faster than numpy on 4-element arrays in the sub-step loop). If ``out``
+        is a dict, the truth quantities of this evaluation are stored in it (as arrays).
         """
-        v, p = self.v, self.p
-        vx, vy, r = x[3], x[4], x[5]
-        phi, phid, th, thd = x[6], x[7], x[8], x[9]
-        om = x[OMEGA]; ud = x[DEFL_X]; yd = x[DEFL_Y]; tq = x[TORQUE]
-        R = v.wheel_radius
-        c, s = self.cosd, self.sind
-        # wheel-centre velocities in the wheel frames
-        ux = vx - r * self.yi
-        uy = vy + r * self.xi
-        vxw = ux * c + uy * s
-        vyw = -ux * s + uy * c
-        av = np.abs(vxw)
-        # loads
+        p = self.p
+        (X, Y, psi, vx, vy, r, phi, phid, th, thd, om0, om1, om2, om3, u0, u1, u2, u3,
+         y0, y1, y2, y3, t0, t1, t2, t3, _odo) = x.tolist() if isinstance(x, np.ndarray) else x
+        oms = (om0, om1, om2, om3); uds = (u0, u1, u2, u3); yds = (y0, y1, y2, y3); tqs = (t0, t1, t2, t3)
+        tc = tcmd.tolist() if isinstance(tcmd, np.ndarray) else tcmd
+        mus = mu.tolist() if isinstance(mu, np.ndarray) else mu
+        R = self._R
+        inv_sk, inv_sa, taux, tauy = self._inv_sk, self._inv_sa, p.carcass_damping_x, p.carcass_damping_y
+        axh, ayh = self.ax_hold, self.ay_hold
         mroll = p.roll_stiffness * phi + p.roll_damping * phid
         mpitch = p.pitch_stiffness * th + p.pitch_damping * thd
-        fz = (self.fz_static + self.k_roll * mroll + self.k_ay * self.ay_hold
-              + self.k_pitch * mpitch + self.k_ax * self.ax_hold)
-        fz = np.maximum(fz, 0.0)
-        # transient slip
-        dud = (om * R - vxw) - av * ud / p.relax_long
-        dyd = vyw - av * yd / p.relax_lat
-        ks = (ud + p.carcass_damping_x * dud) / p.relax_long
-        kap = np.where(ks > 0.0, ks / (1.0 + ks), np.maximum(ks, -1.0))
-        alpha = np.arctan((yd + p.carcass_damping_y * dyd) / p.relax_lat)
-        fx, fy = self.tire.forces(kap, alpha, fz, mu)
-        # body
-        fxb = fx * c - fy * s
-        fyb = fx * s + fy * c
-        faero = 0.5 * p.air_density * p.drag_area * vx * abs(vx)
-        ax = (fxb.sum() - faero) / v.mass
-        ay = fyb.sum() / v.mass
-        rd = (self.xi * fyb - self.yi * fxb).sum() / v.yaw_inertia
-        # wheels
-        tapp = np.where(tq >= 0.0, tq, tq * np.tanh(om / p.brake_omega))
-        frr = v.rolling_resistance * fz * np.tanh(om / 0.5)
-        omd = (tapp - (fx + frr) * R) / v.wheel_inertia
-        # sprung mass
-        phidd = (self.ms * self.hr * (self.ay_hold + GRAVITY * math.sin(phi)) - mroll) / p.roll_inertia
-        thdd = (self.ms * self.hp * (-self.ax_hold + GRAVITY * math.sin(th)) - mpitch) / p.pitch_inertia
-        psi = x[2]
-        cp, sp = math.cos(psi), math.sin(psi)
-        dx = np.empty(NSTATE)
-        dx[0] = vx * cp - vy * sp
-        dx[1] = vx * sp + vy * cp
-        dx[2] = r
-        dx[3] = ax + r * vy
-        dx[4] = ay - r * vx
-        dx[5] = rd
-        dx[6] = phid
-        dx[7] = phidd
-        dx[8] = thd
-        dx[9] = thdd
-        dx[OMEGA] = omd
-        dx[DEFL_X] = dud
-        dx[DEFL_Y] = dyd
-        dx[TORQUE] = (tcmd - tq) / p.motor_lag
-        dx[ODO] = vx
+        forces = self.tire.forces_scalar
+        cd, sd = self._cd, self._sd
+        xi, yi = self._xi, self._yi
+        fzs, kroll, kay, kpitch, kax = self._fzs, self._kroll, self._kay, self._kpitch, self._kax
+        f_roll, bo, iw = self._froll, p.brake_omega, self._iw
+        sfx = sfy = mz = 0.0
+        domega = [0.0] * 4; dud = [0.0] * 4; dyd = [0.0] * 4
         if out is not None:
-            out.update(fx=fx, fy=fy, fz=fz, ax=ax, ay=ay, vxw=vxw, vyw=vyw, t_applied=tapp, frr=frr,
-                       omega_dot=omd, kappa_tire=kap, alpha_tire=alpha, f_aero=faero)
-        else:
-            self._last_a = (ax, ay)
-        return dx
+            rec = {k: np.empty(4) for k in ("fx", "fy", "fz", "vxw", "vyw", "t_applied", "frr",
+                                             "omega_dot", "kappa_tire", "alpha_tire")}
+        for i in range(4):
+            c = cd[i]; s = sd[i]
+            ux = vx - r * yi[i]
+            uy = vy + r * xi[i]
+            vxw = ux * c + uy * s
+            vyw = -ux * s + uy * c
+            av = vxw if vxw >= 0.0 else -vxw
+            fz = fzs[i] + kroll[i] * mroll + kay[i] * ayh + kpitch[i] * mpitch + kax[i] * axh
+            if fz < 0.0:
+                fz = 0.0
+            om = oms[i]
+            du = om * R - vxw - av * uds[i] * inv_sk
+            dy = vyw - av * yds[i] * inv_sa
+            ks = (uds[i] + taux * du) * inv_sk
+            kap = ks / (1.0 + ks) if ks > 0.0 else (ks if ks > -1.0 else -1.0)
+            alpha = math.atan((yds[i] + tauy * dy) * inv_sa)
+            fx, fy = forces(kap, alpha, fz, mus[i])
+            fxb = fx * c - fy * s
+            fyb = fx * s + fy * c
+            sfx += fxb
+            sfy += fyb
+            mz += xi[i] * fyb - yi[i] * fxb
+            tq = tqs[i]
+            tapp = tq if tq >= 0.0 else tq * math.tanh(om / bo)
+            frr = f_roll * fz * math.tanh(om * 2.0)
+            domega[i] = (tapp - (fx + frr) * R) / iw
+            dud[i] = du
+            dyd[i] = dy
+            if out is not None:
+                for k, val in (("fx", fx), ("fy", fy), ("fz", fz), ("vxw", vxw), ("vyw", vyw),
+                               ("t_applied", tapp), ("frr", frr), ("omega_dot", domega[i]),
+                               ("kappa_tire", kap), ("alpha_tire", alpha)):
+                    rec[k][i] = val
+        faero = self._kaero * vx * abs(vx)
+        ax = (sfx - faero) * self._inv_m
+        ay = sfy * self._inv_m
+        rd = mz / self.v.yaw_inertia
+        phidd = (self._mshr * (ayh + GRAVITY * math.sin(phi)) - mroll) / p.roll_inertia
+        thdd = (self._mshp * (-axh + GRAVITY * math.sin(th)) - mpitch) / p.pitch_inertia
+        cp, sp = math.cos(psi), math.sin(psi)
+        inv_tm = self._inv_tm
+        dx = [vx * cp - vy * sp, vx * sp + vy * cp, r, ax + r * vy, ay - r * vx, rd, phid, phidd, thd, thdd,
+              *domega, *dud, *dyd,
+              (tc[0] - t0) * inv_tm, (tc[1] - t1) * inv_tm, (tc[2] - t2) * inv_tm, (tc[3] - t3) * inv_tm, vx]
+        self._last_a = (ax, ay)
+        if out is not None:
+            out.update(rec)
+            out.update(ax=ax, ay=ay, f_aero=faero)
+        return np.array(dx)
 
     def step(self, x, tcmd, mu, h):
         """One classical RK4 step of length h; updates the held accelerations from the first stage."""

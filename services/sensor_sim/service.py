@@ -157,7 +157,7 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
                 lost = n - len(mu_seen)
                 if not quiet:
                     print(f"{STAGE}: published {n} samples in real time at {rate} Hz, mu back for "
-                          f"{len(mu_seen)} ({lost} lost)", file=sys.stderr)
+                          f"{len(mu_seen)} within 1 s of the end ({lost} not (yet) back)", file=sys.stderr)
             elif rc == 0 and not quiet:
                 print(f"{STAGE}: published {n} samples in lockstep ({counters['resent']} re-sent)",
                       file=sys.stderr)

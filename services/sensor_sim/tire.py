@@ -27,6 +27,7 @@ Decisions
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,4 +92,29 @@ class PlantTire:
         gxa = np.cos(e.r_cx1 * np.arctan(bxa * an))
         byk = e.r_by1 * np.cos(np.arctan(e.r_by2 * an))
         gyk = np.cos(e.r_cy1 * np.arctan(byk * kn))
+        return mu * fx0 * gxa, mu * fy0 * gyk
+
+    def forces_scalar(self, kappa: float, alpha: float, fz: float, mu: float):
+        """:meth:`forces` for one wheel with Python floats (the plant's hot loop; ~5x faster than numpy
+        on 4-element arrays). Must agree with :meth:`forces` (tests/test_sensor_sim.py)."""
+        e = self.extra
+        if mu < e.min_mu:
+            mu = e.min_mu
+        if fz < 0.0:
+            fz = 0.0
+        kn = kappa / mu
+        an = alpha / mu
+        dx = fz * self.mux_nom * (1.0 + e.p_dx1 * (fz - self.fz0) / self.fz0)
+        bx = self.bx * kn
+        fx0 = dx * math.sin(self.cx * math.atan(bx - self.ex * (bx - math.atan(bx))))
+        b0, b1, b2, b3, b4, b5, b6 = self._b
+        fzk = (fz if fz > 1.0 else 1.0) * 1e-3
+        dy = (b1 * fzk + b2) * fzk
+        by = b3 * math.sin(2.0 * math.atan(fzk / b4)) / (b0 * dy) * an
+        ey = b5 * fzk + b6
+        fy0 = -dy * math.sin(b0 * math.atan(by - ey * (by - math.atan(by))))
+        bxa = e.r_bx1 * math.cos(math.atan(e.r_bx2 * kn))
+        gxa = math.cos(e.r_cx1 * math.atan(bxa * an))
+        byk = e.r_by1 * math.cos(math.atan(e.r_by2 * an))
+        gyk = math.cos(e.r_cy1 * math.atan(byk * kn))
         return mu * fx0 * gxa, mu * fy0 * gyk
