@@ -72,6 +72,22 @@ def wait_alive(session, vehicle_id: str, stages, procs, timeout: float) -> None:
     raise StageDied(f"stages not alive after {timeout} s: {sorted(set(stages) - seen)}")
 
 
+def wait_drained(rec, n: int, idle: float, limit: float) -> bool:
+    """Wait until state and mu of every seq < n are in, or no new one came for ``idle`` s."""
+    end = time.monotonic() + limit
+    last, last_change = -1, time.monotonic()
+    while time.monotonic() < end:
+        got = min(rec.count("state"), rec.count("mu"))
+        if got >= n and not rec.gaps(n):
+            return True
+        if got != last:
+            last, last_change = got, time.monotonic()
+        elif time.monotonic() - last_change > idle:
+            return False
+        time.sleep(0.05)
+    return False
+
+
 def run(args) -> int:
     import zenoh
 
@@ -94,6 +110,7 @@ def run(args) -> int:
     own = {"tire_force_rls": [], "state_ckf": ["--filter", args.filter], "mu_sp": ["--method", args.method]}
     procs = []
     rc = 0
+    t_start = time.monotonic()
     zenoh.init_log_from_env_or("error")
     try:
         for s in STAGES:
@@ -125,7 +142,7 @@ def run(args) -> int:
                 n = rec.max_seq("sensors") + 1
                 if n <= 0:
                     return _fail("no sample was published")
-                rec.wait_complete(n, 10.0 if not args.realtime else 2.0)
+                wait_drained(rec, n, idle=3.0, limit=max(10.0, args.timeout - (time.monotonic() - t_start)))
                 gaps = rec.gaps(n)
                 rc = write_outputs(out, rec, n, gaps, args)
             finally:

@@ -38,6 +38,8 @@ def start(name: str, args: list[str], log_dir: Path | None = None, module: str |
     argv = [sys.executable, "-m", module or MODULES[name], *args]
     penv = dict(os.environ if env is None else env)
     penv.setdefault("PYTHONUNBUFFERED", "1")
+    for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        penv.setdefault(v, "1")   # tiny matrices: threaded BLAS only spins (see services/state_ckf/__init__)
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
         path = log_dir / f"{name}.log"

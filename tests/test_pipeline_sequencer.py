@@ -1,0 +1,63 @@
+"""services/common/sequencer.py without Zenoh: seq ordering, joins, feedback, duplicates, realtime counts."""
+from services.common.sequencer import VehicleSequencer
+
+
+class EchoCore:
+    """Fake core: the output is the inputs plus a step counter."""
+
+    def initial_state(self, from_outputs=None):
+        return 0
+
+    def step(self, state, inputs):
+        return state + 1, {**inputs, "n": state + 1}
+
+
+def m(seq, run="r", **f):
+    return {"seq": seq, "schema": 1, "stage": "x", "run": run, "t": seq * 0.01, **f}
+
+
+def test_single_input_in_order_with_buffering():
+    s = VehicleSequencer(EchoCore, ("sensors",))
+    assert [o[0] for o in s.feed("sensors", m(5))] == [5]          # first seen is the start
+    assert s.feed("sensors", m(7)) == []                            # buffered
+    outs = s.feed("sensors", m(6))
+    assert [o[0] for o in outs] == [6, 7] and [o[1]["n"] for o in outs] == [2, 3]
+    assert s.feed("sensors", m(4)) == [] and s.counters["stale"] == 1
+
+
+def test_duplicate_republishes_cached_output():
+    s = VehicleSequencer(EchoCore, ("sensors",))
+    s.feed("sensors", m(0))
+    (seq, out, env, rep), = s.feed("sensors", m(0))
+    assert seq == 0 and rep and out["n"] == 1 and env["run"] == "r"
+    assert s.counters["processed"] == 1 and s.counters["duplicates"] == 1
+
+
+def test_join_and_feedback_lockstep():
+    s = VehicleSequencer(EchoCore, ("sensors", "tire_force"), feedback="mu", feedback_fields=("mu_fl",))
+    s.feed("sensors", m(0, a=1.0))
+    (o,) = s.feed("tire_force", m(0, fx=2.0))
+    assert o[1]["a"] == 1.0 and o[1]["fx"] == 2.0 and "mu_fl" not in o[1]      # start: no mu yet
+    s.feed("sensors", m(1))
+    assert s.feed("tire_force", m(1)) == []                                    # waits for mu(0)
+    (o,) = s.feed("mu", m(0, mu_fl=0.7, mu_valid_fl=1.0))
+    assert o[0] == 1 and o[1]["mu_fl"] == 0.7 and "mu_valid_fl" not in o[1]
+    assert o[1]["t"] == 0.01                                                   # t of the sample, not of mu
+
+
+def test_new_run_resets():
+    s = VehicleSequencer(EchoCore, ("sensors",))
+    s.feed("sensors", m(0, run="a"))
+    s.feed("sensors", m(1, run="a"))
+    (o,) = s.feed("sensors", m(0, run="b"))
+    assert o[1]["n"] == 1 and s.counters["resets"] == 1
+
+
+def test_realtime_counts_lost_and_late_and_uses_latest_feedback():
+    s = VehicleSequencer(EchoCore, ("sensors",), feedback="state", realtime=True)
+    s.feed("sensors", m(0))
+    s.feed("state", m(0, mu=0.3))
+    s.feed("state", m(1, mu=0.4))
+    (o,) = s.feed("sensors", m(3))
+    assert o[1]["mu"] == 0.4 and s.counters["lost"] == 2
+    assert s.feed("sensors", m(2)) == [] and s.counters["late"] == 1

@@ -1,0 +1,145 @@
+"""vdse/schema.py: every malformed / wrong / non-finite / out-of-range message is rejected with its reason."""
+import math
+
+import msgpack
+import pytest
+
+from vdse import schema
+from vdse.logformat import ESTIMATES, MEASURED
+
+
+def sensors(**over):
+    s = {c: 0.0 for c in MEASURED}
+    s.update({"t": 0.01, "omega_fl": 30.0, "omega_fr": 30.0, "omega_rl": 30.0, "omega_rr": 30.0})
+    s.update(over)
+    return s
+
+
+def packed(msg):
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def good_msg(**over):
+    m = schema.make_message("sensors", sensors(), seq=3, stage="sensor_sim", run="r1")
+    m.update(over)
+    return m
+
+
+def reason(topic, payload):
+    with pytest.raises(schema.SchemaError) as ei:
+        schema.decode(topic, payload)
+    return ei.value.reason, ei.value.field
+
+
+def test_round_trip_is_exact():
+    s = sensors(ax=0.1 + 0.2, steer=1 / 3)
+    m = schema.decode("sensors", schema.encode("sensors", s, seq=7, stage="sensor_sim", impl="x"))
+    assert m["seq"] == 7 and m["stage"] == "sensor_sim" and m["schema"] == schema.SCHEMA_VERSION
+    assert m["impl"] == "x" and "run" not in m
+    for c in MEASURED:
+        assert m[c] == s[c] and type(m[c]) is float
+
+
+def test_state_and_mu_round_trip():
+    st = {c: 0.5 for c in ESTIMATES if not c.startswith("mu")}
+    st.update({f"fy_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")})
+    st["cov"] = [1e-3] * 9
+    m = schema.decode("state", schema.encode("state", st, seq=0, stage="state_ckf"))
+    assert m["cov"] == [1e-3] * 9 and m["fy_fl"] == 1.0
+    mu = {"t": 0.0, **{f"mu_{w}": 0.85 for w in "fl fr rl rr".split()},
+          **{f"mu_valid_{w}": 1.0 for w in "fl fr rl rr".split()}}
+    assert schema.decode("mu", schema.encode("mu", mu, seq=0, stage="mu_sp"))["mu_rr"] == 0.85
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x92\x01", b"\x81\x01\x02", b"\xdd\x00"])
+def test_malformed(payload):
+    r, _ = reason("sensors", payload)
+    assert r in ("malformed", "not_a_map")
+
+
+def test_not_a_map():
+    assert reason("sensors", packed([1, 2, 3])) == ("not_a_map", None)
+    assert reason("sensors", packed(1.5))[0] == "not_a_map"
+
+
+def test_bad_version_and_missing():
+    assert reason("sensors", packed(good_msg(schema=99)))[0] == "bad_version"
+    m = good_msg()
+    del m["schema"]
+    assert reason("sensors", packed(m)) == ("missing_field", "schema")
+    for f in ("seq", "stage", "ax", "torque_rr", "t"):
+        m = good_msg()
+        del m[f]
+        assert reason("sensors", packed(m)) == ("missing_field", f)
+
+
+@pytest.mark.parametrize("field,value", [("ax", "1.0"), ("ax", None), ("ax", True), ("seq", 1.0),
+                                         ("seq", "3"), ("stage", 3), ("run", 5), ("omega_fl", [1.0])])
+def test_wrong_type(field, value):
+    assert reason("sensors", packed(good_msg(**{field: value}))) == ("wrong_type", field)
+
+
+def test_ints_accepted_as_floats():
+    m = schema.decode("sensors", packed(good_msg(ax=1)))
+    assert m["ax"] == 1.0 and type(m["ax"]) is float
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_not_finite(value):
+    assert reason("sensors", packed(good_msg(yaw_rate=value))) == ("not_finite", "yaw_rate")
+
+
+@pytest.mark.parametrize("field,value", [("ax", 50.5), ("ay", -51.0), ("steer", 1.2), ("yaw_rate", -5.5),
+                                         ("omega_rl", -6.0), ("torque_fl", 5001.0), ("seq", -1)])
+def test_out_of_range(field, value):
+    assert reason("sensors", packed(good_msg(**{field: value}))) == ("out_of_range", field)
+
+
+def test_limits_inclusive():
+    schema.decode("sensors", packed(good_msg(ax=50.0, ay=-50.0, steer=1.0, yaw_rate=-5.0, omega_fl=-5.0,
+                                             torque_rr=-5000.0)))
+
+
+def test_state_cov_checks():
+    st = {c: 0.5 for c in ESTIMATES if not c.startswith("mu")}
+    st.update({f"fy_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")}, cov=[0.0] * 9)
+    m = schema.make_message("state", st, seq=0, stage="state_ckf")
+    m["cov"] = [0.0] * 8
+    assert reason("state", packed(m)) == ("wrong_type", "cov")
+    m["cov"] = [0.0] * 8 + [math.nan]
+    assert reason("state", packed(m)) == ("not_finite", "cov")
+    m["cov"] = [0.0] * 9
+    m["mu_fl"] = "x"   # extra fields are ignored
+    schema.decode("state", packed(m))
+
+
+def test_mu_range():
+    mu = {"t": 0.0, **{f"mu_{w}": 0.85 for w in "fl fr rl rr".split()},
+          **{f"mu_valid_{w}": 1.0 for w in "fl fr rl rr".split()}}
+    m = schema.make_message("mu", mu, seq=0, stage="mu_sp")
+    m["mu_valid_fl"] = 2.0
+    assert reason("mu", packed(m)) == ("out_of_range", "mu_valid_fl")
+
+
+def test_validator_counts_by_reason():
+    v = schema.Validator()
+    assert v.decode("sensors", b"\xc1") is None
+    assert v.decode("sensors", packed(good_msg(ax=math.nan))) is None
+    assert v.decode("sensors", packed(good_msg(ax=math.nan))) is None
+    assert v.decode("sensors", packed(good_msg(steer=2.0))) is None
+    assert v.decode("sensors", packed(good_msg())) is not None
+    assert dict(v.rejected) == {"malformed": 1, "not_finite": 2, "out_of_range": 1}
+
+
+def test_keys():
+    assert schema.key("ego", "sensors") == "vdse/ego/sensors"
+    assert schema.alive_key("car7", "mu_sp") == "vdse/car7/alive/mu_sp"
+    assert schema.stats_key("car7", "mu_sp") == "vdse/car7/stats/mu_sp"
+    assert schema.vehicle_of("vdse/car7/state") == "car7" and schema.vehicle_of("other/x") == ""
+
+
+def test_schema_table_lists_every_field():
+    table = schema.schema_table_markdown()
+    for topic, fields in schema.FIELDS.items():
+        for f in fields:
+            assert f"| {topic} | `{f.name}` |" in table
