@@ -6,6 +6,16 @@ z(k), u(k) and R(k). The adaptive Q(k-1) uses |a_X|, |a_Y|, |r| measured at k-1,
 at k; mu_max in Eq. 21 is the mean of the four wheels' latest estimates (the paper has one mu_max).
 Q and R are clipped to [min, max] per diagonal entry: the bounds of Eq. 35 that keep both positive
 definite and bounded (Sec. 3.3).
+
+Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
+nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
+integrated open loop and drifts with any force bias (drag, rolling resistance, torque gain error). We
+add z_4 = the mean of the two middle values of omega_i R / (1 + lambda_i) (the two extremes dropped, so
+one spinning or locked wheel does not enter), lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio with
+C_0 the tire's initial slip stiffness, and h_4(X) = the mean of those wheels' v_X,w (Eq. 6). Its
+standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_slip_std_gain`` v max|lambda_i|
++ the spread of the two wheels, so under hard traction or braking the filter falls back on Eq. 17.
+``wheel_speed_measurement = false`` gives the paper's filter exactly.
 """
 from __future__ import annotations
 
@@ -56,6 +66,9 @@ class StateFilterConfig:
     adaptive: bool = True                    # False: the ASRCKF uses q_fixed / r_fixed (= SRCKF)
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
+    wheel_speed_measurement: bool = True
+    wheel_speed_std: float = field(default=0.03, metadata=_pos)          # [m/s]
+    wheel_slip_std_gain: float = field(default=5.0, metadata={"lo": 0.0})
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
 
@@ -95,6 +108,8 @@ class SRCKFStateFilter:
         self.config = config or StateFilterConfig()
         self.model = VehicleModel(self.vehicle)
         self.xi = srckf.unit_cubature_points(3)
+        h = 1e-6
+        self.slip_stiffness = float(self.model.tire.mu_x0(h)) / h          # C_0 [1/unit slip]
 
     # --- noise model (overridden by the adaptive variant) ---
     def noise(self, z_q, z_r, mu_max):
@@ -120,14 +135,36 @@ class SRCKFStateFilter:
             mu = np.clip(_wheel(inputs, "mu"), c.mu_min, c.mu_max)
         else:
             mu = np.full(4, c.initial_mu)
-        u = ModelInputs(dt=dt, steer=float(inputs["steer"]), omega=_wheel(inputs, "omega"),
-                        fx=_wheel(inputs, "fx"), fz=vertical_loads(ax, ay, self.vehicle.vehicle), mu=mu)
-        z = np.array([ax, ay, float(inputs["yaw_rate"])])
-        return u, z
+        omega, fx = _wheel(inputs, "omega"), _wheel(inputs, "fx")
+        fz = vertical_loads(ax, ay, self.vehicle.vehicle)
+        z = [ax, ay, float(inputs["yaw_rate"])]
+        wheels, r4 = (), None
+        if c.wheel_speed_measurement:
+            lam = np.clip(fx / (self.slip_stiffness * np.maximum(fz, 1.0)), -0.05, 0.05)
+            v = self._to_cg(omega * self.vehicle.vehicle.wheel_radius / (1.0 + lam), float(inputs["steer"]), z[2])
+            order = np.argsort(v, kind="stable")
+            wheels = (int(order[1]), int(order[2]))
+            v4 = 0.5 * (v[order[1]] + v[order[2]])
+            sd = c.wheel_speed_std + c.wheel_slip_std_gain * abs(v4) * float(np.max(np.abs(lam))) + (v[order[2]] - v[order[1]])
+            z.append(v4)
+            r4 = sd * sd
+        u = ModelInputs(dt=dt, steer=float(inputs["steer"]), omega=omega, fx=fx, fz=fz, mu=mu, speed_wheels=wheels,
+                        to_cg=self._to_cg, yaw_rate_meas=z[2])
+        return u, np.array(z), r4
+
+    def _to_cg(self, v_xw, steer, r):
+        """Map wheel-frame longitudinal speeds to the CG's v_X by Eq. 6 with the measured yaw rate
+        (v_Y sin(delta) neglected): the affine map applied to both z_4 and h_4."""
+        p = self.vehicle.vehicle
+        side = np.array([1.0, -1.0, 1.0, -1.0]) * 0.5 * p.track * r
+        c, s = np.cos(steer), np.sin(steer)
+        front = (v_xw[..., :2] - r * p.lf * s) / c + side[:2]
+        rear = v_xw[..., 2:] + side[2:]
+        return np.concatenate([front, rear], axis=-1)
 
     def step(self, state: StateFilterState, inputs: Mapping[str, float]) -> tuple[StateFilterState, dict]:
         t = float(inputs["t"])
-        u, z = self.inputs_of(inputs, 0.0)
+        u, z, r4 = self.inputs_of(inputs, 0.0)
         mu_max = float(np.mean(u.mu))
         if state.x is None:
             # first sample: v_X from the mean wheel speed, v_Y = 0, r measured; update only
@@ -137,9 +174,11 @@ class SRCKFStateFilter:
             x, S = state.x, state.S
         else:
             u_prev = replace(state.u_prev, dt=t - state.t_prev)
-            Q, _ = self.noise(state.z_prev, z, float(np.mean(state.u_prev.mu)))
+            Q, _ = self.noise(state.z_prev[:3], z[:3], float(np.mean(state.u_prev.mu)))
             x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
-        _, R = self.noise(state.z_prev if state.z_prev is not None else z, z, mu_max)
+        _, R = self.noise(state.z_prev[:3] if state.z_prev is not None else z[:3], z[:3], mu_max)
+        if r4 is not None:
+            R = np.append(R, r4)
         x, S, _, _, _ = srckf.update(x, S, z, self.model.h, np.diag(np.sqrt(R)), u, self.xi)
         new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t)
         return new, self.outputs(t, x, S, u)

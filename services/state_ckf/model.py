@@ -27,6 +27,9 @@ class ModelInputs:
     fx: np.ndarray      # (4,) RLS longitudinal forces [N]
     fz: np.ndarray      # (4,) vertical loads, Eq. 8 [N]
     mu: np.ndarray      # (4,) latest peak friction per wheel [-]
+    speed_wheels: tuple = ()   # wheels whose speeds form the v_X measurement (empty: Eq. 18 only)
+    to_cg: object = None       # affine map of wheel speeds to the CG (see state_ckf.core)
+    yaw_rate_meas: float = 0.0
 
 
 class VehicleModel:
@@ -48,18 +51,29 @@ class VehicleModel:
 
     def accelerations(self, X: np.ndarray, u: ModelInputs):
         """(a_X, a_Y, r') of Eq. 18 and the yaw line of Eq. 17."""
-        fx, fy = self.tire_forces(X, u)
+        return self._accelerations(X, u)[:3]
+
+    def _accelerations(self, X, u):
+        v_xw, v_yw = wheel_velocities(X[..., 0], X[..., 1], X[..., 2], u.steer, self.p)
+        lam, alpha = slip_ratio(u.omega, v_xw, self.p.wheel_radius), slip_angles(v_xw, v_yw)
+        fy = self.tire.lateral_force(lam, alpha, u.fz, u.mu)
+        fx = np.broadcast_to(u.fx, fy.shape)
         FX, FY, _, _ = body_forces(fx, fy, u.steer)
-        return FX / self.p.mass, FY / self.p.mass, yaw_moment(fx, fy, u.steer, self.p) / self.p.yaw_inertia
+        return FX / self.p.mass, FY / self.p.mass, yaw_moment(fx, fy, u.steer, self.p) / self.p.yaw_inertia, v_xw
 
     def f(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
         """Eq. 17 (explicit Euler over T = dt): X(k+1) = X(k) + T [r v_Y + a_X, -r v_X + a_Y, M_z/I_z]."""
-        ax, ay, rdot = self.accelerations(X, u)
+        ax, ay, rdot, _ = self._accelerations(X, u)
         vx, vy, r = X[..., 0], X[..., 1], X[..., 2]
         T = u.dt
         return np.stack([vx + T * (r * vy + ax), vy + T * (-r * vx + ay), r + T * rdot], axis=-1)
 
     def h(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
-        """Eq. 18: Z = [a_X, a_Y, r]."""
-        ax, ay, _ = self.accelerations(X, u)
-        return np.stack([ax, ay, X[..., 2]], axis=-1)
+        """Eq. 18: Z = [a_X, a_Y, r], and with ``u.speed_wheels`` a fourth row: the mean longitudinal
+        velocity (Eq. 6) of those wheels (our extension, see core.py)."""
+        ax, ay, _, v_xw = self._accelerations(X, u)
+        rows = [ax, ay, X[..., 2]]
+        if u.speed_wheels:
+            v = u.to_cg(v_xw, u.steer, u.yaw_rate_meas)
+            rows.append(v[..., list(u.speed_wheels)].mean(axis=-1))
+        return np.stack(rows, axis=-1)
