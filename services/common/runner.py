@@ -115,9 +115,10 @@ class StageRunner:
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
             pubs: dict[str, Any] = {}
             tokens: dict[str, Any] = {}
-            if "*" not in self.vehicle_id:
-                tokens[self.vehicle_id] = session.liveliness().declare_token(
-                    schema.alive_key(self.vehicle_id, spec.name))
+            # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
+            # vdse/<id>/alive/<stage> for each vehicle it has seen
+            tokens[self.vehicle_id] = session.liveliness().declare_token(
+                schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
                      f"({'realtime' if self.realtime else 'lockstep'})")
             try:

@@ -66,7 +66,10 @@ class VehicleSequencer:
                 return []
             if self.latest_fb is None or seq >= int(self.latest_fb["seq"]):
                 self.latest_fb = dict(msg)
-            self.fb[seq] = dict(msg)
+            if seq in self.fb:          # a second mu for the same sample (e.g. during a swap):
+                self.counters["duplicates"] += 1   # keep the first, as the simulator does
+            else:
+                self.fb[seq] = dict(msg)
             self._prune(self.fb)
             return [] if self.realtime else self._advance()
         if run is not None and run != self.run:

@@ -21,6 +21,8 @@ class Recorder:
 
     def __init__(self, session: zenoh.Session, vehicle_id: str = "ego", token: bool = True):
         self.vehicle_id = vehicle_id
+        #: run id -> topic -> seq -> message; ``data`` is the run of the first sensors message seen
+        self.by_run: dict[str | None, dict[str, dict[int, dict]]] = {}
         self.data: dict[str, dict[int, dict]] = {t: {} for t in TOPICS}
         self.rejected: Counter[str] = Counter()
         self.duplicates: Counter[str] = Counter()
@@ -41,10 +43,9 @@ class Recorder:
                 run = msg.get("run")
                 if topic == "sensors" and self.run_id is None:
                     self.run_id = run
-                if run is not None and self.run_id is not None and run != self.run_id:
-                    return
+                    self.data = self.by_run.setdefault(run, {t: {} for t in TOPICS})
                 seq = int(msg["seq"])
-                d = self.data[topic]
+                d = self.by_run.setdefault(run, {t: {} for t in TOPICS})[topic]
                 if seq in d:
                     self.duplicates[topic] += 1
                 else:

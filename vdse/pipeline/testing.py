@@ -29,3 +29,33 @@ def replay_columns(log: dict, state_filter: str = "asrckf", mu_method: str = "sp
 
 def max_abs_diff(a: dict, b: dict, columns=ESTIMATES) -> dict[str, float]:
     return {c: float(np.max(np.abs(np.asarray(a[c]) - np.asarray(b[c])))) for c in columns}
+
+
+class Mesh:
+    """Free loopback ports for named processes; each listens on its own and connects to all others."""
+
+    def __init__(self, names):
+        from services.common.zconfig import free_ports
+        self.port = dict(zip(names, free_ports(len(names))))
+
+    def args(self, name) -> list[str]:
+        from services.common.zconfig import loopback_args
+        return loopback_args(self.port[name], [p for n, p in self.port.items() if n != name])
+
+    def config(self, name):
+        from services.common.zconfig import loopback_config
+        return loopback_config(self.port[name], [p for n, p in self.port.items() if n != name])
+
+
+def wait_alive(session, vehicle_id: str, stages, timeout: float = 30.0) -> bool:
+    import time
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        seen = set()
+        for r in session.liveliness().get(f"vdse/{vehicle_id}/alive/*", timeout=0.5):
+            if r.ok is not None:
+                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        if set(stages) <= seen:
+            return True
+        time.sleep(0.1)
+    return False

@@ -1,0 +1,252 @@
+"""The distributed pipeline as real processes over loopback Zenoh (no mocks). Every wait has a timeout."""
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from vdse import schema
+from vdse.logformat import ESTIMATES, MEASURED, read_log
+from vdse.pipeline import supervisor
+from vdse.pipeline.recorder import Recorder
+from vdse.pipeline.testing import Mesh, max_abs_diff, replay_columns, short_log, wait_alive
+
+TOL = 1e-9
+STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
+
+
+@pytest.fixture(scope="module")
+def log2s(tmp_path_factory):
+    return short_log(tmp_path_factory.mktemp("logs") / "serp2s.csv", "serpentine", duration=2.0)
+
+
+def vdse(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "vdse.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_lockstep_run_matches_replay(log2s, tmp_path):
+    out = tmp_path / "run"
+    r = vdse("run", "--log", str(log2s), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    est = read_log(out / "estimates.csv", ESTIMATES)
+    log = read_log(out / "log.csv")
+    src = read_log(log2s)
+    assert all(np.array_equal(log[c], src[c]) for c in MEASURED)        # published log == input log
+    ref = replay_columns(log)
+    assert len(est["t"]) == len(src["t"])
+    diff = max_abs_diff(est, ref)
+    assert max(diff.values()) <= TOL, {k: v for k, v in diff.items() if v > TOL}
+    run = json.loads((out / "run.json").read_text())
+    assert run["gaps"] == [] and run["estimated"] == len(src["t"])
+    assert (out / "metrics.json").exists()
+    # the CLI replay gives the same file, bit for bit
+    r = vdse("replay", "--input", str(out / "log.csv"), "--out", str(tmp_path / "replay"))
+    assert r.returncode == 0, r.stderr
+    rep = read_log(tmp_path / "replay" / "estimates.csv", ESTIMATES)
+    assert max(max_abs_diff(est, rep).values()) <= TOL
+
+
+def test_lockstep_srckf_ss_options(log2s, tmp_path):
+    out = tmp_path / "run"
+    r = vdse("run", "--log", str(log2s), "--out", str(out), "--filter", "srckf", "--method", "ss",
+             "--max-samples", "80")
+    assert r.returncode == 0, r.stderr
+    est = read_log(out / "estimates.csv", ESTIMATES)
+    log = read_log(out / "log.csv")
+    assert len(log["t"]) == 80
+    diff = max_abs_diff(est, replay_columns(log, "srckf", "ss"))
+    assert max(diff.values()) <= TOL
+    prov = (out / "provenance.csv").read_text()
+    assert "state_ckf:srckf" in prov and "mu_sp:ss" in prov
+
+
+def test_realtime_500hz_10s_loses_no_sample(tmp_path):
+    log = short_log(tmp_path / "rt.csv", "serpentine", duration=10.0, rate_hz=500.0)
+    out = tmp_path / "run"
+    r = vdse("run", "--log", str(log), "--out", str(out), "--realtime", "--rate", "500", timeout=400)
+    assert r.returncode == 0, r.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["mode"] == "realtime" and run["samples"] == 5001
+    assert run["gaps"] == [], f"lost samples: {run['gaps'][:20]}"
+    assert run["estimated"] == 5001
+
+
+def _start_chain(mesh, log_dir, mu_method="sp", names=("tire_force_rls", "state_ckf", "mu_sp")):
+    own = {"tire_force_rls": [], "state_ckf": [], "mu_sp": ["--method", mu_method]}
+    return [supervisor.start(n, mesh.args(n) + own[n], log_dir) for n in names]
+
+
+def _wait(pred, timeout, procs=()):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        for p in procs:
+            assert p.alive(), f"{p.name} died:\n{p.tail()}"
+        time.sleep(0.05)
+    return False
+
+
+def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
+    from services.mu_sp.core import make_friction_estimator
+    from services.state_ckf.core import make_state_filter
+    from services.tire_force_rls.core import TireForceRLS
+    from vdse.estimator import MU_KEYS
+    from vdse.params import load_vehicle
+
+    mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp", "mu_ss", "sensor_sim"])
+    logs = tmp_path / "logs"
+    procs = _start_chain(mesh, logs)
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            rec = Recorder(session)
+            try:
+                assert wait_alive(session, "ego", STAGES, 30)
+                sim = supervisor.start("sensor_sim", mesh.args("sensor_sim") + [
+                    "--log", str(log2s), "--resend-timeout", "0.3",
+                    "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
+                procs.append(sim)
+                assert _wait(lambda: rec.count("mu") >= 60, 60, procs[:3])
+                old = procs[2]
+                assert supervisor.stop(old) == 0
+                procs.append(supervisor.start("mu_sp", mesh.args("mu_ss") + ["--method", "ss"], logs / "ss"))
+                assert _wait(lambda: not sim.alive(), 120, [procs[0], procs[1], procs[4]]), "run did not finish"
+                assert sim.popen.returncode == 0, sim.tail()
+                n = len(read_log(log2s)["t"])
+                assert rec.wait_complete(n, 10), f"gaps: {rec.gaps(n)}"
+                prov = rec.provenance()
+                est = rec.estimates()
+                log = rec.log_columns()
+            finally:
+                rec.close()
+    finally:
+        supervisor.stop_all(procs)
+    impls = [p["mu_impl"] for p in prov]
+    s = impls.index("mu_sp:ss")
+    assert s >= 60 and set(impls[:s]) == {"mu_sp:sp"} and set(impls[s:]) == {"mu_sp:ss"}
+    assert [p["seq"] for p in prov] == list(range(n))
+    # reference: the cores chained in-process, SP until sample s, a fresh SS estimator from sample s on
+    veh = load_vehicle()
+    rls, ckf = TireForceRLS(veh), make_state_filter("asrckf", veh)
+    sp, ss = make_friction_estimator("sp", veh), make_friction_estimator("ss", veh)
+    rs, cs, ms = rls.initial_state(), ckf.initial_state(), sp.initial_state()
+    last = None
+    ref = {c: [] for c in ESTIMATES}
+    for k in range(n):
+        sensors = {c: float(log[c][k]) for c in MEASURED}
+        rs, f = rls.step(rs, sensors)
+        cin = {**sensors, **f, **({m: last[m] for m in MU_KEYS} if last else {})}
+        cs, st = ckf.step(cs, cin)
+        if k == s:
+            ms = ss.initial_state()
+        ms, mu = (sp if k < s else ss).step(ms, st)
+        last = mu
+        for c in ESTIMATES:
+            ref[c].append({**st, **mu}[c])
+    diff = max_abs_diff(est, {c: np.array(v) for c, v in ref.items()})
+    first = int(np.argmax(np.abs(est["vx"] - np.array(ref["vx"])) > TOL))
+    assert max(diff.values()) <= TOL, (s, first, {k: v for k, v in diff.items() if v > TOL})
+
+
+def test_external_source_drives_the_estimator_stages(log2s, tmp_path):
+    """A source written here with plain zenoh + msgpack, vehicle id 'car7', waits for each mu (lockstep).
+    Bad messages injected between the good ones are rejected and counted and change nothing."""
+    mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp"])
+    procs = [supervisor.start(n, mesh.args(n) + ["--vehicle-id", "*"], tmp_path / "logs") for n in STAGES]
+    log = read_log(log2s)
+    n = 60
+    mus = {}
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            got = []
+            sub = session.declare_subscriber("vdse/car7/mu", lambda s: got.append(s.payload.to_bytes()))
+            pub = session.declare_publisher("vdse/car7/sensors", encoding=zenoh.Encoding("application/msgpack"),
+                                            congestion_control=zenoh.CongestionControl.BLOCK,
+                                            reliability=zenoh.Reliability.RELIABLE)
+            assert wait_alive(session, "car7", STAGES, 30)   # matches the tokens vdse/*/alive/<stage>
+            time.sleep(0.3)
+            for k in range(n):
+                msg = {c: float(log[c][k]) for c in MEASURED}
+                msg.update(seq=k, schema=1, stage="external")
+                if k % 10 == 5:   # invalid variants of the same sample first
+                    pub.put(b"\xc1garbage")
+                    pub.put(msgpack.packb({**msg, "ax": float("nan")}))
+                    pub.put(msgpack.packb({**msg, "steer": 3.0}))
+                    pub.put(msgpack.packb({**msg, "yaw_rate": "fast"}))
+                pub.put(msgpack.packb(msg))
+                end, resend = time.monotonic() + 20, time.monotonic() + 1.0
+                while k not in mus:
+                    assert time.monotonic() < end, f"no mu for sample {k}"
+                    if time.monotonic() > resend:    # lockstep source: re-send the pending sample
+                        pub.put(msgpack.packb(msg))
+                        resend = time.monotonic() + 1.0
+                    while got:
+                        m = msgpack.unpackb(got.pop(0))
+                        mus[m["seq"]] = m
+                    time.sleep(0.002)
+            from vdse.pipeline.status import collect
+            st = collect(session, "*", 2.0)
+            sub.undeclare()
+            pub.undeclare()
+    finally:
+        codes = supervisor.stop_all(procs)
+    assert sorted(mus) == list(range(n))
+    assert all(m["stage"] == "mu_sp" and m["impl"] == "mu_sp:sp" for m in mus.values())
+    ref = replay_columns({c: log[c][:n] for c in log})
+    for c in [c for c in ESTIMATES if c.startswith("mu")]:
+        assert np.max(np.abs(np.array([mus[k][c] for k in range(n)]) - ref[c])) <= TOL
+    rls = st["car7"]["tire_force_rls"]
+    assert rls["rejected"] == {"malformed": 6, "not_finite": 6, "out_of_range": 6, "wrong_type": 6}
+    assert rls["processed"] == n and rls["published"] >= n
+    assert set(st["car7"]) >= set(STAGES) and st["car7"]["mu_sp"]["processed"] == n
+    assert all(c == 0 for c in codes.values()), codes
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_every_process_exits_when_asked(sig, log2s, tmp_path):
+    mesh = Mesh(["test", *STAGES, "sensor_sim"])
+    procs = [supervisor.start(n, mesh.args(n), tmp_path / "logs") for n in STAGES]
+    # the simulator alone in lockstep, waiting forever for a mu that never comes (mu_sp not started yet)
+    procs.append(supervisor.start("sensor_sim", mesh.args("sensor_sim") + ["--log", str(log2s)], tmp_path / "logs"))
+    with zenoh.open(mesh.config("test")) as session:
+        assert wait_alive(session, "ego", STAGES + ("sensor_sim",), 30)
+    time.sleep(0.5)   # let samples flow (the chain runs, the sim waits/re-sends)
+    for p in procs:
+        t0 = time.monotonic()
+        p.popen.send_signal(sig)
+        try:
+            rc = p.popen.wait(2.0)
+        except subprocess.TimeoutExpired:
+            p.popen.kill()
+            p.popen.wait(5)
+            pytest.fail(f"{p.name} did not exit within 2 s of {sig.name}")
+        assert time.monotonic() - t0 <= 2.0
+        assert rc in (0, 130), (p.name, rc, p.tail())
+
+
+def test_status_lists_stages(log2s, tmp_path):
+    mesh = Mesh(["test", "mu_sp", "status"])
+    procs = [supervisor.start("mu_sp", mesh.args("mu_sp") + ["--vehicle-id", "v1", "--method", "ss"], tmp_path)]
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            assert wait_alive(session, "v1", ["mu_sp"], 30)
+        r = vdse("status", "--connect", f"tcp/127.0.0.1:{mesh.port['mu_sp']}", timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert "vehicle v1" in r.stdout and "mu_sp:ss" in r.stdout
+    finally:
+        supervisor.stop_all(procs)
+
+
+def test_stage_reports_bad_vehicle_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle]\nmass = -1\n")
+    r = subprocess.run([sys.executable, "-m", "services.tire_force_rls", "--vehicle", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "vehicle.mass" in r.stderr
