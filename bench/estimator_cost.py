@@ -3,7 +3,7 @@
     /tmp/venv/bin/python bench/estimator_cost.py [--runs 7] [--samples N] [--scenario serpentine]
                                                  [--cpu 0] [--synthetic] [--no-cache]
 
-What is timed (wall clock, ``time.perf_counter``, one process, pinned to one core, BLAS threads = 1):
+What is timed (process CPU time by default, see timed(); one process pinned to one core, BLAS threads = 1):
 
 * full   - ``vdse.estimator.Estimator(state_filter="asrckf", mu_method="sp").step(sensors)`` over the
            whole log, after ``reset()``; sensors are prebuilt dicts of Python floats (dict building is
@@ -94,13 +94,24 @@ def sensor_rows(cols: dict[str, np.ndarray], n: int | None) -> list[dict[str, fl
 
 # ---------------------------------------------------------------- timing helpers
 def timed(fn, runs: int) -> list[float]:
+    """Seconds per pass. CPU time of this process (``time.process_time``) by default: the machine is shared,
+    and wall time then also counts the time the scheduler gives to other processes. ``VDSE_BENCH_CLOCK=wall``
+    switches to ``time.perf_counter``; both are recorded in WALL / CPU for the report."""
     out = []
     for _ in range(runs):
         gc.collect()
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         fn()
-        out.append(time.perf_counter() - t0)
+        w, c = time.perf_counter() - w0, time.process_time() - c0
+        WALL.append(w)
+        CPU.append(c)
+        out.append(w if CLOCK == "wall" else c)
     return out
+
+
+WALL: list[float] = []
+CPU: list[float] = []
+CLOCK = os.environ.get("VDSE_BENCH_CLOCK", "cpu")
 
 
 def git_state() -> str:
@@ -212,6 +223,8 @@ def main(argv=None):
     print(machine())
     print(git_state())
     print(f"inputs: {src}, {n} samples/pass, {runs} passes per bench, median reported")
+    print(f"clock: {'wall (perf_counter)' if CLOCK == 'wall' else 'process CPU time (process_time)'}; "
+          f"load average at start {os.getloadavg()[0]:.2f}")
 
     est = Estimator(state_filter="asrckf", mu_method="sp")
 
@@ -296,6 +309,8 @@ def main(argv=None):
     sps = 1e6 / us_full
     print(f"full estimator throughput    = {sps:,.0f} samples/s   (target >= {TARGET_SPS:,.0f})  "
           f"{'MET' if sps >= TARGET_SPS else f'NOT MET, needs {sps and TARGET_SPS / sps:.1f}x'}")
+    if WALL:
+        print(f"wall/cpu time of all timed passes: {sum(WALL) / sum(CPU):.2f} (1.00 = the core was not shared)")
     print(f"sanity: RMS(vx_UKF - vx_ASRCKF) = {dvx:.3g} m/s over {n} samples")
     return 0
 
