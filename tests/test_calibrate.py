@@ -1,0 +1,62 @@
+"""`vdse calibrate`: a tiny budget improves a deliberately bad start on a truncated calibration scenario."""
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import numpy as np
+
+from services.state_ckf.core import StateFilterConfig
+from vdse.cli import main
+from vdse.commands.calibrate import from_theta, to_theta, vehicle_toml
+from vdse.params import load_stage_config, load_vehicle
+
+
+def bad_start() -> StateFilterConfig:
+    """Process noise 1000x too small: the filter trusts the model far too much."""
+    cfg = StateFilterConfig()
+    return dataclasses.replace(cfg, c_q=tuple(v * 1e-3 for v in cfg.c_q), d_q=tuple(v * 1e-3 for v in cfg.d_q))
+
+
+def test_tiny_budget_improves_bad_start(tmp_path, capsys):
+    start = tmp_path / "bad.toml"
+    start.write_text(vehicle_toml(bad_start()))
+    out = tmp_path / "cal.toml"
+    rc = main(["calibrate", "--out", str(out), "--budget", "8", "--seed", "0", "--start", str(start),
+               "--scenarios", "lane_change", "--eval-scenarios", "serpentine", "--duration", "4",
+               "--cache-dir", str(tmp_path / "cache")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    m = re.search(r"calibration set: J ([0-9.]+) -> ([0-9.]+)", text)
+    assert m, text
+    j0, j1 = float(m.group(1)), float(m.group(2))
+    assert j1 < 0.95 * j0, (j0, j1)
+    assert "evaluation scenarios, before" in text and "evaluation scenarios, after" in text
+    cfg = load_stage_config(StateFilterConfig, "state_filter", out)
+    assert cfg != bad_start()
+    # the Eq. 35 bounds are kept
+    assert (cfg.q_min, cfg.q_max, cfg.r_min, cfg.r_max) == (bad_start().q_min, bad_start().q_max,
+                                                            bad_start().r_min, bad_start().r_max)
+    load_vehicle(out)   # a valid vehicle file
+
+
+def test_parametrisations_round_trip():
+    cfg = StateFilterConfig()
+    for mode in ("grouped", "full"):
+        back = from_theta(to_theta(cfg, mode), cfg, mode)
+        for f in ("c_q", "d_q", "kappa", "rho", "c_r1", "d_r1", "c_r21", "d_r21", "c_r22", "d_r22", "c_r3", "d_r3"):
+            np.testing.assert_allclose(getattr(back, f), getattr(cfg, f), rtol=1e-12)
+    th = to_theta(cfg, "grouped")
+    th[0] += np.log(10.0)
+    scaled = from_theta(th, cfg, "grouped")
+    np.testing.assert_allclose(scaled.c_q[:3], np.array(cfg.c_q[:3]) * 10)
+    np.testing.assert_allclose(scaled.c_q[3:], cfg.c_q[3:])
+    np.testing.assert_allclose(scaled.d_q[0], cfg.d_q[0] * 10)
+
+
+def test_written_file_loads_with_base_sections(tmp_path):
+    base = {"vehicle": {"mass": 900.0}, "rls": {}}
+    p = tmp_path / "v.toml"
+    p.write_text(vehicle_toml(StateFilterConfig(), base, "comment"))
+    assert load_vehicle(p).vehicle.mass == 900.0
+    assert load_stage_config(StateFilterConfig, "state_filter", p) == StateFilterConfig()
