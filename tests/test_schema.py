@@ -143,3 +143,16 @@ def test_schema_table_lists_every_field():
     for topic, fields in schema.FIELDS.items():
         for f in fields:
             assert f"| {topic} | `{f.name}` |" in table
+
+
+def test_docs_describe_the_schema():
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "pipeline.md").read_text()
+    for topic in schema.TOPICS:
+        assert f"vdse/<id>/{topic}" in doc
+    for r in schema.REASONS:
+        assert f"`{r}`" in doc
+    for f in schema.ENVELOPE_FIELDS:
+        assert f"`{f.name}`" in doc
+    for text in ("\\|steer\\| <= 1", "-5 <= omega", "\\|torque\\| <= 5000", "\\|a\\| <= 50", "\\|yaw_rate\\| <= 5"):
+        assert text in doc
