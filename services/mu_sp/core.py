@@ -10,7 +10,8 @@ Validity and hold (the paper is silent; our rule). A wheel's sample is *valid* w
     (Eq. 47 divides |F_X| by cos eta; at small cos eta noise in F_X is amplified);
  4. the excitation leaves the linear region, where the similarity curves of all mu coincide and mu is
     unobservable: the ray slope k = mu'/lambda' must be <= the slope of the baseline's secant at
-    ``excitation`` x lambda'_P (block I), and mu'_utilize >= ``util_min``;
+    ``excitation`` x lambda'_P (block I), mu'_utilize >= ``util_min`` and lambda' >= ``slip_min`` (well
+    above the slip error that a v_X error of a few cm/s makes);
  5. the raw estimate lies in [mu_lo, mu_hi].
 A valid raw estimate enters a first-order low-pass filter (time constant ``tau``; the first valid sample
 of a wheel initialises it). When a sample is not valid, the wheel's last good value is held and its
@@ -41,6 +42,7 @@ class FrictionConfig:
     cos_eta_min: float = field(default=0.5, metadata={"lo": 0.0, "hi": 1.0})
     excitation: float = field(default=0.5, metadata={"lo": 0.0, "hi": 1.0})
     util_min: float = field(default=0.05, metadata={"lo": 0.0})
+    slip_min: float = field(default=0.01, metadata={"lo": 0.0})
     mu_lo: float = field(default=0.05, metadata={"lo": 0.0})
     mu_hi: float = field(default=1.5, metadata={"lo": 0.0})
     tau: float = field(default=0.05, metadata={"lo": 0.0})
@@ -142,7 +144,8 @@ class SimilarityPrincipleFriction(_FrictionEstimator):
         mu_util = np.abs(fx) / (np.maximum(cos_eta, 1e-6) * np.maximum(fz, 1.0))  # Eq. 47
         mu, block = self.mu_from_point(lam_eq, mu_util)
         k = mu_util / np.maximum(lam_eq, 1e-9)
-        valid = (cos_eta >= c.cos_eta_min) & (k <= self.k_excitation) & (mu_util >= c.util_min) & (block > 0)
+        valid = ((cos_eta >= c.cos_eta_min) & (k <= self.k_excitation) & (mu_util >= c.util_min)
+                 & (lam_eq >= c.slip_min) & (block > 0))
         # the force must act in the direction of the slip (driving force with driving slip)
         valid &= (np.sign(fx) == np.sign(lam))
         return mu, valid, ()

@@ -14,8 +14,14 @@ add z_4 = the mean of the two middle values of omega_i R / (1 + lambda_i) (the t
 one spinning or locked wheel does not enter), lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio with
 C_0 the tire's initial slip stiffness, and h_4(X) = the mean of those wheels' v_X,w (Eq. 6). Its
 standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_slip_std_gain`` v max|lambda_i|
-+ the spread of the two wheels, so under hard traction or braking the filter falls back on Eq. 17.
++ the spread of the two wheels, and is ``wheel_gate_std`` (measurement off in effect) when a wheel uses
+more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x mu), where the small-slip correction
+fails; so under hard traction or braking the filter falls back on Eq. 17.
 ``wheel_speed_measurement = false`` gives the paper's filter exactly.
+
+Safeguard on the mu input: the road under the car must carry at least the measured acceleration, so the
+mu used for F_y is at least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g. Without it one wrong low mu from
+the friction stage saturates the modelled F_y below the measured a_Y and the filter diverges.
 """
 from __future__ import annotations
 
@@ -24,7 +30,7 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import WHEELS, VehicleConfig, load_vehicle
+from vdse.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from vdse.vehicle import vertical_loads
 
 from . import srckf
@@ -68,7 +74,10 @@ class StateFilterConfig:
     initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
     wheel_speed_measurement: bool = True
     wheel_speed_std: float = field(default=0.03, metadata=_pos)          # [m/s]
-    wheel_slip_std_gain: float = field(default=5.0, metadata={"lo": 0.0})
+    wheel_slip_std_gain: float = field(default=1.0, metadata={"lo": 0.0})
+    wheel_gate_util: float = field(default=0.5, metadata={"lo": 0.0})
+    wheel_gate_std: float = field(default=5.0, metadata=_pos)             # [m/s]
+    mu_floor_margin: float = field(default=1.2, metadata={"lo": 0.0})
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
 
@@ -135,6 +144,7 @@ class SRCKFStateFilter:
             mu = np.clip(_wheel(inputs, "mu"), c.mu_min, c.mu_max)
         else:
             mu = np.full(4, c.initial_mu)
+        mu = np.maximum(mu, c.mu_floor_margin * np.hypot(ax, ay) / GRAVITY)
         omega, fx = _wheel(inputs, "omega"), _wheel(inputs, "fx")
         fz = vertical_loads(ax, ay, self.vehicle.vehicle)
         z = [ax, ay, float(inputs["yaw_rate"])]
@@ -146,6 +156,9 @@ class SRCKFStateFilter:
             wheels = (int(order[1]), int(order[2]))
             v4 = 0.5 * (v[order[1]] + v[order[2]])
             sd = c.wheel_speed_std + c.wheel_slip_std_gain * abs(v4) * float(np.max(np.abs(lam))) + (v[order[2]] - v[order[1]])
+            util = np.abs(fx) / (np.maximum(fz, 1.0) * mu)
+            if max(util[order[1]], util[order[2]]) > c.wheel_gate_util:
+                sd = max(sd, c.wheel_gate_std)
             z.append(v4)
             r4 = sd * sd
         u = ModelInputs(dt=dt, steer=float(inputs["steer"]), omega=omega, fx=fx, fz=fz, mu=mu, speed_wheels=wheels,
