@@ -250,3 +250,31 @@ def test_stage_reports_bad_vehicle_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.tire_force_rls", "--vehicle", str(bad)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "vehicle.mass" in r.stderr
+
+
+def test_run_scenario_through_the_simulator_service(tmp_path):
+    out = tmp_path / "run"
+    r = vdse("run", "--scenario", "split_accel_brake", "--max-samples", "150", "--seed", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    log = read_log(out / "log.csv")
+    assert len(log["t"]) == 150 and "true_vx" in log
+    est = read_log(out / "estimates.csv", ESTIMATES)
+    assert max(max_abs_diff(est, replay_columns(log)).values()) <= TOL
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "state" in metrics and metrics["state"]["vx_rmse"] >= 0
+    assert "vx_rmse" in r.stdout
+
+
+def test_run_fails_loudly_naming_a_dead_stage(log2s, tmp_path):
+    veh = tmp_path / "veh.toml"
+    veh.write_text("[rls]\nforgetting = 5.0\n")     # only tire_force_rls reads [rls]: it exits at start
+    r = vdse("run", "--log", str(log2s), "--out", str(tmp_path / "run"), "--vehicle", str(veh), timeout=120)
+    assert r.returncode == 1
+    assert "stage tire_force_rls died (exit code 2)" in r.stderr and "rls.forgetting" in r.stderr
+
+
+def test_run_rejects_bad_vehicle_file_upfront(log2s, tmp_path):
+    veh = tmp_path / "veh.toml"
+    veh.write_text("[vehicle]\nmass = -3\n")
+    r = vdse("run", "--log", str(log2s), "--out", str(tmp_path / "run"), "--vehicle", str(veh), timeout=60)
+    assert r.returncode == 2 and "vehicle.mass" in r.stderr

@@ -94,6 +94,8 @@ def run(args) -> int:
     from services.common.zconfig import free_ports, loopback_args, loopback_config
     from .recorder import Recorder
 
+    from vdse.params import load_vehicle
+    load_vehicle(args.vehicle)          # a bad vehicle file is reported here (ConfigError), not per stage
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
@@ -144,7 +146,16 @@ def run(args) -> int:
                     return _fail("no sample was published")
                 wait_drained(rec, n, idle=3.0, limit=max(10.0, args.timeout - (time.monotonic() - t_start)))
                 gaps = rec.gaps(n)
+                from .status import collect
+                stats = collect(session, vid, 2.0).get(vid, {})
+                (out / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
                 rc = write_outputs(out, rec, n, gaps, args)
+                if args.realtime:
+                    for st in STAGES:
+                        c = stats.get(st, {}).get("counters", {})
+                        print(f"vdse run: {st}: processed {stats.get(st, {}).get('processed', '?')}, "
+                              f"lost {c.get('lost', 0)}, late {c.get('late', 0)}, "
+                              f"rejected {stats.get(st, {}).get('rejected', {})}")
             finally:
                 rec.close()
     except StageDied as e:
