@@ -165,7 +165,7 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
             break
         for j in range(nsub):
             x = plant.step(x, tcmd, mu, h)
-            if j == nsub - 1:
+            if j == nsub - 1 or j % 10 == 9:      # exact projection at each output and every 10 sub-steps
                 reproject(x)
             mu, s_w, d_w = road_mu(x)
         if not np.all(np.isfinite(x)):

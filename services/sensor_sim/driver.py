@@ -73,13 +73,13 @@ class ReferencePath:
         self.ds = ds
         self.length = float(sum(seg.length for seg in segments))
 
-    def project(self, px, py, hint):
+    def project(self, px, py, hint, reach: float = 2.0):
         """(s, d, index) of points (px, py) near table index ``hint`` (arrays of equal shape).
 
-        Searches +-2 m around the hint (enough for one step of any vehicle at 1 kHz or 100 Hz), then
-        refines along the local tangent. Points before the start are extended straight (s < 0).
+        Searches +-``reach`` m around the hint (callers pass at least the distance travelled since the
+        hint), then refines along the local tangent. Points before the start are extended straight (s < 0).
         """
-        w = 40
+        w = max(2, int(math.ceil(reach / self.ds)))
         base = np.clip(np.asarray(hint) - w, 0, len(self.s) - 2 * w - 1)
         idx = base[..., None] + np.arange(2 * w + 1)
         dx = px[..., None] - self.x[idx]
@@ -160,7 +160,7 @@ class Driver:
         if st.mode != "path":
             return steering_wheel_profile(st, t)
         p = self.p
-        s, _, i = self.path.project(np.array(X), np.array(Y), self.path_hint)
+        s, _, i = self.path.project(np.array(X), np.array(Y), self.path_hint, reach=2.0 + abs(v) * dt)
         self.path_hint = i
         ld = max(p.lookahead_min, p.lookahead_time * v)
         tx, ty = self.path.point_at(float(s) + ld)

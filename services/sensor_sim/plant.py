@@ -179,7 +179,13 @@ class Plant:
         axh, ayh = self.ax_hold, self.ay_hold
         mroll = p.roll_stiffness * phi + p.roll_damping * phid
         mpitch = p.pitch_stiffness * th + p.pitch_damping * thd
-        forces = self.tire.forces_scalar
+        # plant-tire constants as locals (the tire is inlined below: same arithmetic as PlantTire.forces_scalar)
+        tr = self.tire; te = tr.extra
+        mu_min, fz0, mux_nom, pdx = te.min_mu, tr.fz0, tr.mux_nom, te.p_dx1
+        tbx, tcx, tex = tr.bx, tr.cx, tr.ex
+        b0, b1, b2, b3, b4, b5, b6 = tr._b
+        rbx1, rbx2, rcx1, rby1, rby2, rcy1 = te.r_bx1, te.r_bx2, te.r_cx1, te.r_by1, te.r_by2, te.r_cy1
+        atan, sin, cos, tanh = math.atan, math.sin, math.cos, math.tanh
         cd, sd = self._cd, self._sd
         xi, yi = self._xi, self._yi
         fzs, kroll, kay, kpitch, kax = self._fzs, self._kroll, self._kay, self._kpitch, self._kax
@@ -204,16 +210,33 @@ class Plant:
             dy = vyw - av * yds[i] * inv_sa
             ks = (uds[i] + taux * du) * inv_sk
             kap = ks / (1.0 + ks) if ks > 0.0 else (ks if ks > -1.0 else -1.0)
-            alpha = math.atan((yds[i] + tauy * dy) * inv_sa)
-            fx, fy = forces(kap, alpha, fz, mus[i])
+            alpha = atan((yds[i] + tauy * dy) * inv_sa)
+            # --- plant tire (tire.PlantTire.forces_scalar, inlined) ---
+            mu_i = mus[i]
+            if mu_i < mu_min:
+                mu_i = mu_min
+            kn = kap / mu_i
+            an = alpha / mu_i
+            dxf = fz * mux_nom * (1.0 + pdx * (fz - fz0) / fz0)
+            bx = tbx * kn
+            fx0 = dxf * sin(tcx * atan(bx - tex * (bx - atan(bx))))
+            fzk = (fz if fz > 1.0 else 1.0) * 1e-3
+            dyf = (b1 * fzk + b2) * fzk
+            by = b3 * sin(2.0 * atan(fzk / b4)) / (b0 * dyf) * an
+            ey = b5 * fzk + b6
+            fy0 = -dyf * sin(b0 * atan(by - ey * (by - atan(by))))
+            bxa = rbx1 * cos(atan(rbx2 * kn))
+            byk = rby1 * cos(atan(rby2 * an))
+            fx = mu_i * fx0 * cos(rcx1 * atan(bxa * an))
+            fy = mu_i * fy0 * cos(rcy1 * atan(byk * kn))
             fxb = fx * c - fy * s
             fyb = fx * s + fy * c
             sfx += fxb
             sfy += fyb
             mz += xi[i] * fyb - yi[i] * fxb
             tq = tqs[i]
-            tapp = tq if tq >= 0.0 else tq * math.tanh(om / bo)
-            frr = f_roll * fz * math.tanh(om * 2.0)
+            tapp = tq if tq >= 0.0 else tq * tanh(om / bo)
+            frr = f_roll * fz * tanh(om * 2.0)
             domega[i] = (tapp - (fx + frr) * R) / iw
             dud[i] = du
             dyd[i] = dy
