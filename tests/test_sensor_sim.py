@@ -265,6 +265,15 @@ def test_cli_bad_scenario_exit_2(tmp_path, capsys):
     assert main(["simulate", "--scenario", "no_such_scenario", "--out", str(tmp_path / "o.csv")]) == 2
 
 
+def test_cli_scenarios_lists_all(capsys):
+    from vdse.cli import main
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for s in list_scenarios():
+        assert s.name in out
+    assert "evaluation" in out and "calibration" in out
+
+
 def test_cli_simulate_writes_log(tmp_path):
     from vdse.cli import main
     p = tmp_path / "s.toml"

@@ -84,7 +84,11 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     path = ReferencePath(sc.path)
     driver = Driver(sc, veh, pp, path)
     dt = 1.0 / rate_hz
-    nsub = max(1, int(math.ceil((substep_hz or pp.substep_hz) * dt - 1e-9)))
+    # sub-step: the requested rate, refined if the friction-brake stiction term would make RK4 unstable
+    # (its eigenvalue is T_brake / (I_w omega_b); keep |lambda h| <= 2, RK4's real-axis limit is 2.78)
+    t_brake = max([sc.driver.max_brake_torque] + [abs(min(0.0, *o.torque)) for o in sc.overrides])
+    h_max = min(1.0 / (substep_hz or pp.substep_hz), 2.0 * veh.wheel_inertia * pp.brake_omega / max(t_brake, 1e-9))
+    nsub = max(1, int(math.ceil(dt / h_max - 1e-9)))
     h = dt / nsub
     n = int(math.floor(sc.duration * rate_hz + 1e-9)) + 1
     x = plant.initial_state(sc.initial_speed)
