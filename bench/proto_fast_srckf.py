@@ -10,6 +10,7 @@ It monkeypatches, inside this process only:
   pure-Python modified Gram-Schmidt on the n (= 3 or 4) rows of the compound matrix (the same lower
   factor as the sign-fixed R of QR(A^T), without np.linalg.qr/triu/where), and the gain by scalar
   forward/back substitution instead of two scipy ``solve_triangular`` calls;
+* ``model``: ``VehicleModel._accelerations`` by :func:`lean_accelerations` (see its docstring);
 * optionally (``vdse.tire.lateral_coefficients``) a one-entry memo keyed on the bytes of F_z: the state
   filter evaluates the lateral MF coefficients three times per sample for the same F_z(k) / F_z(k-1).
 
@@ -137,7 +138,70 @@ def memo_lateral_coefficients(b, fz_newton):
     return c
 
 
+from services.state_ckf.model import VehicleModel  # noqa: E402
+from vdse.vehicle import V_MIN  # noqa: E402
+
+_FRONT4 = np.array([True, True, False, False])
+_SIDE4 = np.array([1.0, -1.0, 1.0, -1.0])
+_cache_u = {}
+
+
+def _per_input(self, u):
+    """Everything of _accelerations that depends on u only (steer, F_z, mu), once per ModelInputs."""
+    key = id(u)
+    hit = _cache_u.get(key)
+    if hit is not None and hit[0] is u:
+        return hit[1]
+    p, tire = self.p, self.tire
+    d = np.where(_FRONT4, u.steer, 0.0)
+    c, s = np.cos(d), np.sin(d)
+    fz = np.maximum(np.asarray(u.fz, dtype=float), 0.0)
+    mu = np.maximum(u.mu, 1e-3)
+    lc = _orig_latcoef(tire.params.b, fz)
+    fx = u.fx
+    const = (c, s, mu, lc.B, lc.C, lc.D, lc.E, fx * c, fx * s, np.asarray(u.omega) * p.wheel_radius)
+    if len(_cache_u) > 8:
+        _cache_u.clear()
+    _cache_u[key] = (u, const)
+    return const
+
+
+def lean_accelerations(self, X, u):
+    """Same operations in the same order as VehicleModel._accelerations (wheel_velocities, slip_ratio,
+    slip_angles, MagicFormulaTire.lateral_force, body_forces, yaw_moment), minus: per-u constants computed
+    once (cos/sin of the steer, F_z clamp, lateral MF coefficients, fx c, fx s, omega R), the unused
+    lambda'/cos(eta) of theoretical_slip, np.broadcast_to, np.asarray/np.where on constants, and the
+    second evaluation of the body-frame tire forces in yaw_moment."""
+    p, tire = self.p, self.tire
+    c, s, mu, B, C, D, E, fxc, fxs, wr = _per_input(self, u)
+    vx = X[..., 0][..., None]
+    vy = X[..., 1][..., None]
+    r = X[..., 2][..., None]
+    half = 0.5 * p.track
+    xi = np.where(_FRONT4, p.lf, -p.lr)
+    ux = vx - r * _SIDE4 * half
+    uy = vy + r * xi
+    v_xw, v_yw = ux * c + uy * s, -ux * s + uy * c
+    den = np.maximum(np.maximum(wr, v_xw), V_MIN)
+    slip = (wr - v_xw) / den
+    alpha = np.arctan(v_yw / np.maximum(np.abs(v_xw), V_MIN))
+    lam = np.abs(slip)
+    ty = tire.theta * np.abs(np.tan(alpha))
+    sv = np.sqrt(lam**2 + ty**2)
+    alpha_eq = np.arctan(sv / ((1.0 + lam) * tire.theta))
+    pos = sv > 1e-9
+    sin_eta = np.where(pos, ty / np.where(pos, sv, 1.0), 0.0)
+    bx = B * (alpha_eq / mu)
+    fy = -np.sign(alpha) * (mu * (D * np.sin(C * np.arctan(bx - E * (bx - np.arctan(bx)))))) * sin_eta
+    fbx = fxc - fy * s
+    fby = fxs + fy * c
+    yi = _SIDE4 * 0.5 * p.track
+    mz = (xi * fby - yi * fbx).sum(axis=-1)
+    return fbx.sum(axis=-1) / p.mass, fby.sum(axis=-1) / p.mass, mz / p.yaw_inertia, v_xw
+
+
 PATCHES = {
+    "model": [(VehicleModel, "_accelerations", lean_accelerations)],
     "srckf": [(srckf, "predict", fast_predict), (srckf, "update", fast_update)],
     "latcoef": [(vtire, "lateral_coefficients", memo_lateral_coefficients)],
 }
@@ -182,7 +246,7 @@ def main(argv=None):
 
     print(f"== prototype patches, {n} samples, median of {max(a.runs, 5)} passes ==")
     base = None
-    for combo in ([], ["srckf"], ["latcoef"], ["srckf", "latcoef"]):
+    for combo in ([], ["srckf"], ["latcoef"], ["model"], ["srckf", "model"]):
         saved = apply(combo)
         try:
             out = run(rows)
