@@ -20,6 +20,7 @@ import argparse
 import cProfile
 import pstats
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -52,6 +53,7 @@ def main(argv=None):
     ap.add_argument("--sort", default="tottime")
     ap.add_argument("--synthetic", action="store_true")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
     a = ap.parse_args(argv)
     cols = synthetic_log() if a.synthetic else simulated_log("serpentine")
     rows = sensor_rows(cols, a.samples)
@@ -60,7 +62,9 @@ def main(argv=None):
     for s in rows[:50]:
         est.step(s)
     est.reset()
-    pr = cProfile.Profile()
+    # CPU-time timer: on a shared machine the default (wall) timer charges other processes' time slices
+    # to whatever function happened to be running
+    pr = cProfile.Profile(time.process_time) if a.clock == "cpu" else cProfile.Profile()
     pr.enable()
     for s in rows:
         est.step(s)
@@ -72,7 +76,7 @@ def main(argv=None):
     st = pstats.Stats(pr)
     total = st.total_tt
     n = len(rows)
-    print(f"== cProfile of Estimator.step, {n} samples: {total / n * 1e6:.0f} us/sample under the profiler, "
+    print(f"== cProfile ({a.clock} clock) of Estimator.step, {n} samples: {total / n * 1e6:.0f} us/sample under the profiler, "
           f"{st.total_calls / n:.0f} function calls/sample ==")
     entries = []
     for (fn, line, func), (cc, nc, tt, ct, _) in st.stats.items():
