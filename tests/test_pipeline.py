@@ -278,3 +278,49 @@ def test_run_rejects_bad_vehicle_file_upfront(log2s, tmp_path):
     veh.write_text("[vehicle]\nmass = -3\n")
     r = vdse("run", "--log", str(log2s), "--out", str(tmp_path / "run"), "--vehicle", str(veh), timeout=60)
     assert r.returncode == 2 and "vehicle.mass" in r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_vdse_run_stops_its_stages_when_asked(sig, tmp_path):
+    import os
+    log = short_log(tmp_path / "long.csv", duration=20.0)
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "vdse.cli", "run", "--log", str(log), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            pids = json.loads((out / "pids.json").read_text()) if (out / "pids.json").exists() else {}
+            if "sensor_sim" in pids:
+                break
+            time.sleep(0.1)
+        assert "sensor_sim" in pids, "the run did not start"
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        p.send_signal(sig)
+        p.wait(10)
+        assert time.monotonic() - t0 <= 4.0        # each stage is asked with SIGINT and stops within 2 s
+        assert p.returncode == 130
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    for name, pid in pids.items():
+        try:
+            os.kill(pid, 0)
+            alive = not open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            alive = False
+        assert not alive, f"{name} (pid {pid}) still running after vdse run stopped"
+
+
+@pytest.mark.parametrize("script,opt", [("vdse-sensor-sim", "--scenario"), ("vdse-tire-force-rls", "--vehicle-id"),
+                                        ("vdse-state-ckf", "--filter"), ("vdse-mu-sp", "--method")])
+def test_console_scripts(script, opt):
+    exe = Path(sys.executable).parent / script
+    if not exe.exists():
+        pytest.skip(f"{script} not installed next to {sys.executable}")
+    r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    for flag in ("--mode", "--connect", "--listen", "--config", "--vehicle-id", "--vehicle", opt):
+        assert flag in r.stdout

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -113,10 +114,15 @@ def run(args) -> int:
     procs = []
     rc = 0
     t_start = time.monotonic()
+
+    def on_term(signum, frame):     # SIGTERM: stop the stages like on Ctrl-C, never orphan them
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_term)
     zenoh.init_log_from_env_or("error")
     try:
         for s in STAGES:
             procs.append(supervisor.start(s, zargs(s) + common + own[s], logs))
+        (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in procs}) + "\n")
         with zenoh.open(loopback_config(port["recorder"], [p for n, p in port.items() if n != "recorder"])) as session:
             rec = Recorder(session, vid)
             try:
@@ -129,6 +135,7 @@ def run(args) -> int:
                     sim_args += ["--max-samples", str(args.max_samples)]
                 sim = supervisor.start("sensor_sim", sim_args, logs)
                 procs.append(sim)
+                (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in procs}) + "\n")
                 print(f"vdse run: {', '.join(STAGES)} alive; simulating "
                       f"{args.log or args.scenario} ({'realtime' if args.realtime else 'lockstep'})",
                       file=sys.stderr)
