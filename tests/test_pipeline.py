@@ -324,3 +324,63 @@ def test_console_scripts(script, opt):
     assert r.returncode == 0
     for flag in ("--mode", "--connect", "--listen", "--config", "--vehicle-id", "--vehicle", opt):
         assert flag in r.stdout
+
+
+def test_one_process_per_stage_serves_two_vehicles(log2s, tmp_path):
+    """Wildcard stages ('*') keep one core state per vehicle; two simulators drive car1 and car2 at once
+    (car2 with another seed's log); each vehicle's estimates equal its own replay."""
+    log_b = short_log(tmp_path / "b.csv", "lane_change", duration=1.0, seed=5)
+    mesh = Mesh(["test", *STAGES, "sim1", "sim2"])
+    logs = tmp_path / "logs"
+    procs = [supervisor.start(n, mesh.args(n) + ["--vehicle-id", "*"], logs) for n in STAGES]
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            recs = {v: Recorder(session, v) for v in ("car1", "car2")}
+            try:
+                assert wait_alive(session, "car1", STAGES, 30)
+                for v, name, lg in (("car1", "sim1", log2s), ("car2", "sim2", log_b)):
+                    procs.append(supervisor.start("sensor_sim", mesh.args(name) + [
+                        "--vehicle-id", v, "--log", str(lg), "--resend-timeout", "0.5",
+                        "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs / v))
+                for p in procs[3:]:
+                    assert p.popen.wait(120) == 0, p.tail()
+                for v, lg in (("car1", log2s), ("car2", log_b)):
+                    n = len(read_log(lg)["t"])
+                    assert recs[v].wait_complete(n, 10), recs[v].gaps(n)
+                    est = recs[v].estimates()
+                    assert max(max_abs_diff(est, replay_columns(recs[v].log_columns())).values()) <= TOL, v
+                from vdse.pipeline.status import collect
+                st = collect(session, "*", 2.0)
+            finally:
+                for r in recs.values():
+                    r.close()
+    finally:
+        supervisor.stop_all(procs)
+    assert {"car1", "car2"} <= set(st)
+    assert st["car2"]["state_ckf"]["processed"] == len(read_log(log_b)["t"])
+
+
+def test_core_plugin_option(log2s, tmp_path):
+    mesh = Mesh(["test", *STAGES, "sensor_sim"])
+    logs = tmp_path / "logs"
+    procs = [supervisor.start(n, mesh.args(n), logs) for n in STAGES[:2]]
+    procs.append(supervisor.start("mu_sp", mesh.args("mu_sp") + ["--core", "vdse.pipeline.testing:constant_mu_core"],
+                                  logs))
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            rec = Recorder(session)
+            try:
+                assert wait_alive(session, "ego", STAGES, 30)
+                sim = supervisor.start("sensor_sim", mesh.args("sensor_sim") + [
+                    "--log", str(log2s), "--max-samples", "30",
+                    "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
+                procs.append(sim)
+                assert sim.popen.wait(60) == 0, sim.tail()
+                assert rec.wait_complete(30, 10)
+                est, prov = rec.estimates(), rec.provenance()
+            finally:
+                rec.close()
+    finally:
+        supervisor.stop_all(procs)
+    assert np.all(est["mu_fl"] == 0.5) and np.all(est["mu_valid_rr"] == 1.0)
+    assert prov[0]["mu_impl"] == "mu_sp:sp:vdse.pipeline.testing:constant_mu_core"

@@ -59,3 +59,22 @@ def wait_alive(session, vehicle_id: str, stages, timeout: float = 30.0) -> bool:
             return True
         time.sleep(0.1)
     return False
+
+
+class ConstantMuCore:
+    """A stand-in friction core (for `--core vdse.pipeline.testing:constant_mu_core`): mu = 0.5, valid."""
+
+    def initial_state(self, from_outputs=None):
+        return None
+
+    def step(self, state, inputs):
+        from vdse.params import WHEELS
+        out = {"t": float(inputs["t"])}
+        for w in WHEELS:
+            out[f"mu_{w}"] = 0.5
+            out[f"mu_valid_{w}"] = 1.0
+        return state, out
+
+
+def constant_mu_core(vehicle_cfg, args):
+    return ConstantMuCore()
