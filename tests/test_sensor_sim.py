@@ -106,9 +106,9 @@ def test_body_accelerations_are_tire_forces_over_mass(serp_run):
     dt = log["t"][1] - log["t"][0]
     ax_fd = (vx[2:] - vx[:-2]) / (2 * dt) - r[1:-1] * vy[1:-1]
     ay_fd = (vy[2:] - vy[:-2]) / (2 * dt) + r[1:-1] * vx[1:-1]
-    settled = slice(50, None)      # skip the first 0.5 s (tire deflections settle from zero)
-    assert np.abs(ax_fd - log["ax"][1:-1])[settled].max() < 0.03
-    assert np.abs(ay_fd - log["ay"][1:-1])[settled].max() < 0.03
+    assert np.abs(ax_fd - log["ax"][1:-1]).max() < 0.03
+    assert np.abs(ay_fd - log["ay"][1:-1]).max() < 0.03
+    assert np.abs(log["ax"][:50]).max() < 1e-3     # starts in equilibrium (no settling transient)
     # loads sum to the weight (load transfer only redistributes)
     np.testing.assert_allclose(_w(log, "true_fz").sum(axis=1), VEH.mass * 9.81, rtol=1e-9)
 

@@ -91,8 +91,12 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     nsub = max(1, int(math.ceil(dt / h_max - 1e-9)))
     h = dt / nsub
     n = int(math.floor(sc.duration * rate_hz + 1e-9)) + 1
-    x = plant.initial_state(sc.initial_speed)
-    x[TORQUE] = 0.0
+    v0 = sc.initial_speed
+    tq0 = np.full(4, driver._resistance(v0) * veh.wheel_radius / 4.0) if v0 > 0.5 else np.zeros(4)
+    ov0, w0 = sc.override_torque(0.0)
+    if ov0 is not None:
+        tq0 = (1.0 - w0) * tq0 + w0 * ov0
+    x = plant.initial_state(v0, tq0)
     hint = np.zeros(4, dtype=int)
 
     rec = {k: np.empty(n) for k in ("vx", "vy", "r", "steer", "ax", "ay", "X", "Y", "psi", "phi", "theta", "odo")}

@@ -150,10 +150,25 @@ class Plant:
         self.ax_hold = 0.0
         self.ay_hold = 0.0
 
-    def initial_state(self, speed: float) -> np.ndarray:
+    def initial_state(self, speed: float, torque=None) -> np.ndarray:
+        """Straight running at ``speed`` with actuator torques ``torque`` (4,), near equilibrium: the
+        longitudinal deflections carry F_x = T/R - f_roll F_z (linear slip stiffness at the static load)
+        and the wheel speeds match that slip, so the log starts without a settling transient."""
+        v = self.v
         x = np.zeros(NSTATE)
         x[IDX["vx"]] = speed
-        x[OMEGA] = speed / self.v.wheel_radius
+        tq = np.zeros(4) if torque is None else np.asarray(torque, dtype=float)
+        x[TORQUE] = tq
+        if speed > 0.5:
+            fz = self.fz_static
+            t = self.tire
+            c_kappa = fz * t.mux_nom * t.bx * t.cx * (1.0 + t.extra.p_dx1 * (fz - t.fz0) / t.fz0)
+            fx = tq / v.wheel_radius - v.rolling_resistance * fz
+            kappa = fx / c_kappa                       # small: SAE and project slip coincide
+            x[DEFL_X] = kappa * self.p.relax_long
+            x[OMEGA] = speed * (1.0 + kappa) / v.wheel_radius
+        else:
+            x[OMEGA] = speed / v.wheel_radius
         return x
 
     def set_steer(self, delta: float):
