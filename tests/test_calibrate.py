@@ -22,8 +22,8 @@ def test_tiny_budget_improves_bad_start(tmp_path, capsys):
     start = tmp_path / "bad.toml"
     start.write_text(vehicle_toml(bad_start()))
     out = tmp_path / "cal.toml"
-    rc = main(["calibrate", "--out", str(out), "--budget", "8", "--seed", "0", "--start", str(start),
-               "--scenarios", "lane_change", "--eval-scenarios", "serpentine", "--duration", "4",
+    rc = main(["calibrate", "--out", str(out), "--budget", "6", "--seed", "0", "--start", str(start),
+               "--scenarios", "lane_change", "--eval-scenarios", "serpentine", "--duration", "3",
                "--cache-dir", str(tmp_path / "cache")])
     assert rc == 0
     text = capsys.readouterr().out

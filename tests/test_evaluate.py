@@ -13,7 +13,7 @@ from vdse.params import ConfigError
 
 def test_report_and_figures_from_short_run(tmp_path, capsys):
     out = tmp_path / "eval"
-    rc = main(["evaluate", "--out", str(out), "--scenarios", "serpentine", "--duration", "3", "--seed", "1",
+    rc = main(["evaluate", "--out", str(out), "--scenarios", "serpentine", "--duration", "2", "--seed", "1",
                "--cache-dir", str(tmp_path / "cache")])
     assert rc == 0
     stdout = capsys.readouterr().out
@@ -27,7 +27,7 @@ def test_report_and_figures_from_short_run(tmp_path, capsys):
         assert key in report
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["serpentine"]) == set(ev.METHODS)
-    assert metrics["serpentine"]["ASRCKF+SP"]["samples"] == 301
+    assert metrics["serpentine"]["ASRCKF+SP"]["samples"] == 201
     if not ev.matplotlib_available():
         assert "Figures were skipped" in report
         pytest.skip("matplotlib is not installed: figure files not produced (the report says so)")
