@@ -123,6 +123,16 @@ def test_load_transfer_and_roll(serp_run):
     assert 2.0 < grad < 4.5
 
 
+def test_road_map_lookup_matches_sections():
+    road = load_scenario("clothoid_split_mu").road
+    s = np.linspace(-20, 1200, 12201)
+    for d, side in ((0.7, "left"), (-0.7, "right")):
+        want = np.full_like(s, road.mu)
+        for sec in road.sections:
+            want[(s >= sec.start) & (s < sec.end)] = getattr(sec, side)
+        np.testing.assert_array_equal(road.mu_at(s, np.full_like(s, d)), want)
+
+
 def _mu_brute(sc, it):
     """Road mu at each wheel from an independent, global nearest-point projection."""
     v = VEH
