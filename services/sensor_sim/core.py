@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vdse.logformat import MEASURED, TRUTH, per_wheel
+from vdse.logformat import MEASURED, TRUTH
 from vdse.vehicle import slip_angles, slip_ratio
 from vdse.params import WHEELS, ConfigError, VehicleConfig, VehicleParams, load_vehicle
 
 from .driver import Driver, ReferencePath
-from .plant import DEFL_X, DEFL_Y, IDX, ODO, OMEGA, TORQUE, Plant
+from .plant import ODO, OMEGA, TORQUE, Plant
 from .scenario import Scenario, read_scenario
 from .sensors import SensorParams, measure
 from .tire import PlantTire

@@ -1,4 +1,4 @@
-"""The vehicle PLANT: a 14-state-group model richer than the estimator's 7-DOF model (vdse/vehicle.py).
+"""The vehicle PLANT: a 27-state model richer than the estimator's 7-DOF model (vdse/vehicle.py).
 
 States (vector ``x``, see :data:`IDX`): world pose X, Y, psi; body velocities v_x, v_y, yaw rate r;
 sprung-mass roll phi, phi' and pitch theta, theta'; four wheel spins omega_i; four longitudinal and four
