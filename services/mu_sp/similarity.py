@@ -18,8 +18,8 @@ With the paper's numbers these relations hold exactly (0.9815/0.14 = 7.0107, -0.
 1/0.8608 = 1.1617), which is how we read the garbled text.
 
 Block III. The paper's rule mu_max = k_mu mu'_utilize assumes the baseline is flat beyond lambda' = 1.
-For the Table 1 tire it is not (mu'_0(2) = 0.76 vs mu'_0(1) = 0.86), and the rule misestimates mu by up to
-~12 % at mu = 0.5 (tests/test_mu_sp.py prints it). ``block3_rule = "curve"`` (default) inverts the
+For the Table 1 tire it is not (mu'_0(2) = 0.76 vs mu'_0(1) = 0.86), and the rule misestimates mu by 26 % at
+mu = 0.2 and 10 % at mu = 0.5 at lambda = 0.9 (tests/test_mu_sp.py prints it). ``block3_rule = "curve"`` (default) inverts the
 similarity relation mu'_utilize = mu mu'_0(lambda'/mu) on the baseline's descending branch beyond
 lambda'/mu = 1, which is the same principle applied to the curve itself; ``"paper"`` keeps Eq. 50.
 """
