@@ -8,10 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from services.sensor_sim import core
 from services.sensor_sim.core import list_scenarios, load_scenario, run_plant, simulate
 from services.sensor_sim.driver import ReferencePath
-from services.sensor_sim.plant import PlantParams
 from services.sensor_sim.sensors import measure
 from services.sensor_sim.tire import PlantTire
 from vdse.logformat import MEASURED, TRUTH, read_log, write_csv
