@@ -1,0 +1,623 @@
+"""Numba-compiled SRCKF / ASRCKF step: the numerics of :mod:`services.state_ckf.core` (``inputs_of`` with the
+wheel-speed measurement z_4, ``_to_cg``, the mu floor, ``adaptive_noise``, ``outputs``), of
+:mod:`services.state_ckf.model` (f, h), :mod:`services.state_ckf.srckf` (predict, update, tria),
+:mod:`vdse.vehicle` and the lateral Magic Formula of :mod:`vdse.tire`, written as scalar loops.
+
+Same results as the numpy reference up to rounding (transcendental functions, summation order, Tria by
+modified Gram-Schmidt instead of Householder QR: the same unique lower factor with a non-negative
+diagonal). One deliberate rounding-only shortcut: the model uses tan(alpha) = v_yw / max(|v_xw|, V_MIN)
+exactly instead of tan(arctan(.)), and sign(alpha) = sign of that quotient.
+
+``njit(cache=True, fastmath=False)``; without numba the same kernels run as (slow) Python.
+
+Layouts (flat float64 arrays, so one kernel also serves a batch of vehicles, see :mod:`vdse.batch`):
+
+* parameters ``par`` (NPAR): :func:`pack_params`;
+* state ``st`` (NSTATE): flags, t_prev, x, S (row-major), u(k-1) (steer, omega, fx, fz, mu), z(k-1)[:3];
+* inputs ``inp`` (NIN): t, ax, ay, yaw_rate, steer, omega[4], fx[4], mu[4], has_mu;
+* outputs ``out`` (NOUT): t, vx, vy, yaw_rate, beta, per wheel (fx, fy, fz, slip, alpha), cov[9].
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+from vdse.params import GRAVITY, WHEELS, VehicleConfig
+
+from .core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
+
+try:
+    import numba as _numba
+
+    def njit(fn=None, **kw):
+        kw.setdefault("cache", True)
+        kw.setdefault("fastmath", False)
+        if fn is None:
+            return lambda f: _numba.njit(**kw)(f)
+        return _numba.njit(**kw)(fn)
+except ImportError:  # pragma: no cover - exercised only without numba
+    _numba = None
+
+    def njit(fn=None, **kw):
+        return (lambda f: f) if fn is None else fn
+
+
+def numba_available() -> bool:
+    """True when the kernels are compiled by numba (else they run as plain Python)."""
+    return _numba is not None
+
+
+V_MIN = 0.5
+G = GRAVITY
+
+# ---------------------------------------------------------------- parameter layout
+P_MASS, P_WMASS, P_LF, P_LR, P_TRACK, P_IZ, P_IW, P_H, P_RW, P_FROLL = range(10)
+P_B = 10            # b0..b6
+P_THETA = 17
+P_C0 = 18
+P_QFIX = 19
+P_RFIX = 22
+P_CQ = 25           # 9, row-major 3x3
+P_DQ = 34
+P_KAPPA = 37
+P_RHO = 40
+P_CR1, P_DR1, P_CR21, P_DR21, P_CR22, P_DR22, P_CR3, P_DR3 = range(43, 51)
+P_QMIN = 51
+P_QMAX = 54
+P_RMIN = 57
+P_RMAX = 60
+P_ADAPT = 63
+P_MU0 = 64
+P_STD0 = 65
+P_WSM = 68
+P_WSTD, P_WGAIN, P_WGATE_U, P_WGATE_STD, P_MUFLOOR, P_MUMIN, P_MUMAX = range(69, 76)
+NPAR = 76
+
+# state layout
+S_HASX, S_HASU, S_HASZ, S_TPREV = 0, 1, 2, 3
+S_X = 4
+S_S = 7
+S_USTEER = 16
+S_UOMEGA = 17
+S_UFX = 21
+S_UFZ = 25
+S_UMU = 29
+S_Z = 33
+NSTATE = 36
+
+# inputs layout
+I_T, I_AX, I_AY, I_R, I_STEER = range(5)
+I_OMEGA = 5
+I_FX = 9
+I_MU = 13
+I_HASMU = 17
+NIN = 18
+
+NOUT = 5 + 20 + 9
+
+_IN_KEYS = ("t", "ax", "ay", "yaw_rate", "steer", *(f"omega_{w}" for w in WHEELS), *(f"fx_{w}" for w in WHEELS))
+_IN_KEYS_MU = _IN_KEYS + tuple(f"mu_{w}" for w in WHEELS)
+_NO_MU = [1.0, 1.0, 1.0, 1.0, 0.0]
+OUT_KEYS = ("t", "vx", "vy", "yaw_rate", "beta",
+            *(f"{q}_{w}" for w in WHEELS for q in ("fx", "fy", "fz", "slip", "alpha")))
+
+
+def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: bool, slip_stiffness: float) -> np.ndarray:
+    """The float parameter vector of the kernel. ``adaptive``: Eq. 20-22 noise (ASRCKF with config.adaptive)."""
+    p, t, c = vehicle.vehicle, vehicle.tire, config
+    par = np.zeros(NPAR)
+    par[:10] = (p.mass, p.wheel_mass, p.lf, p.lr, p.track, p.yaw_inertia, p.wheel_inertia, p.cg_height,
+                p.wheel_radius, p.rolling_resistance)
+    par[P_B:P_B + 7] = t.b
+    par[P_THETA] = t.theta_x / t.theta_y
+    par[P_C0] = slip_stiffness
+    par[P_QFIX:P_QFIX + 3] = c.q_fixed
+    par[P_RFIX:P_RFIX + 3] = c.r_fixed
+    par[P_CQ:P_CQ + 9] = c.c_q
+    par[P_DQ:P_DQ + 3] = c.d_q
+    par[P_KAPPA:P_KAPPA + 3] = c.kappa
+    par[P_RHO:P_RHO + 3] = c.rho
+    par[P_CR1:P_DR3 + 1] = (c.c_r1, c.d_r1, c.c_r21, c.d_r21, c.c_r22, c.d_r22, c.c_r3, c.d_r3)
+    par[P_QMIN:P_QMIN + 3] = c.q_min
+    par[P_QMAX:P_QMAX + 3] = c.q_max
+    par[P_RMIN:P_RMIN + 3] = c.r_min
+    par[P_RMAX:P_RMAX + 3] = c.r_max
+    par[P_ADAPT] = 1.0 if adaptive else 0.0
+    par[P_MU0] = c.initial_mu
+    par[P_STD0:P_STD0 + 3] = c.initial_std
+    par[P_WSM] = 1.0 if c.wheel_speed_measurement else 0.0
+    par[P_WSTD:P_MUMAX + 1] = (c.wheel_speed_std, c.wheel_slip_std_gain, c.wheel_gate_util, c.wheel_gate_std,
+                               c.mu_floor_margin, c.mu_min, c.mu_max)
+    return par
+
+
+# ---------------------------------------------------------------- vehicle and tire (scalar)
+@njit
+def vertical_loads(par, ax, ay, fz):
+    """Eq. 8 (vdse.vehicle.vertical_loads), same operation order."""
+    L = par[P_LF] + par[P_LR]
+    ms = par[P_MASS] - 4.0 * par[P_WMASS]
+    h = par[P_H]
+    for i in range(4):
+        front = i < 2
+        l_other = par[P_LR] if front else par[P_LF]
+        sign_x = -1.0 if front else 1.0
+        side = 1.0 if i % 2 == 0 else -1.0
+        static = par[P_WMASS] * G + ms * G * l_other / (2.0 * L)
+        long_t = sign_x * ms * ax * h / (2.0 * L)
+        lat_t = -side * ms * ay * h * l_other / (par[P_TRACK] * L)
+        fz[i] = static + long_t + lat_t
+
+
+@njit
+def lateral_coefficients(par, fz, coef):
+    """Per wheel (B, C, D, E) of the lateral MF at max(fz, 0) (tire.lateral_force -> fy0_mag), coef (4, 4)."""
+    b0 = par[P_B]
+    for i in range(4):
+        f = max(max(fz[i], 0.0), 1.0) / 1000.0
+        D = par[P_B + 1] * (f * f) + par[P_B + 2] * f
+        bcd = par[P_B + 3] * math.sin(2.0 * math.atan(f / par[P_B + 4]))
+        coef[i, 0] = bcd / (b0 * D)
+        coef[i, 1] = b0
+        coef[i, 2] = D
+        coef[i, 3] = par[P_B + 5] * f + par[P_B + 6]
+
+
+@njit
+def _sign(x):
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    return x  # 0.0 (and nan) as np.sign
+
+
+@njit
+def lateral_force_q(theta, slip, q, coef, i, mu_s):
+    """tire.lateral_force for one wheel with tan(alpha) = q (alpha = arctan q); mu_s = max(mu, 1e-3)."""
+    lam = abs(slip)
+    ty = theta * abs(q)
+    s = math.sqrt(lam * lam + ty * ty)
+    alpha_eq = math.atan(s / ((1.0 + lam) * theta))
+    sin_eta = ty / s if s > 1e-9 else 0.0
+    bx = coef[i, 0] * (alpha_eq / mu_s)
+    y0 = coef[i, 2] * math.sin(coef[i, 1] * math.atan(bx - coef[i, 3] * (bx - math.atan(bx))))
+    return -_sign(q) * (mu_s * y0) * sin_eta
+
+
+@njit
+def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out):
+    """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``."""
+    half = 0.5 * par[P_TRACK]
+    Rw = par[P_RW]
+    theta = par[P_THETA]
+    FX = 0.0
+    FY = 0.0
+    MZ = 0.0
+    for i in range(4):
+        front = i < 2
+        side = 1.0 if i % 2 == 0 else -1.0
+        xi = par[P_LF] if front else -par[P_LR]
+        ux = vx - r * side * half
+        uy = vy + r * xi
+        if front:
+            c, s = cs, sn
+            v_xw = ux * c + uy * s
+            v_yw = -ux * s + uy * c
+        else:
+            c, s = 1.0, 0.0
+            v_xw = ux
+            v_yw = uy
+        vxw[i] = v_xw
+        wr = omega[i] * Rw
+        den = max(max(wr, v_xw), V_MIN)
+        slip = (wr - v_xw) / den
+        q = v_yw / max(abs(v_xw), V_MIN)
+        if wants_kin:
+            slip_out[i] = slip
+            q_out[i] = q
+        fy = lateral_force_q(theta, slip, q, coef, i, mu_s[i])
+        if front:
+            fbx = fx[i] * c - fy * s
+            fby = fx[i] * s + fy * c
+        else:
+            fbx = fx[i]
+            fby = fy
+        FX += fbx
+        FY += fby
+        MZ += xi * fby - side * half * fbx
+    return FX / par[P_MASS], FY / par[P_MASS], MZ / par[P_IZ]
+
+
+@njit
+def to_cg(par, v, steer, r, out):
+    """core._to_cg for one point (front: (v - r lf s)/c + side, rear: v + side)."""
+    c = math.cos(steer)
+    s = math.sin(steer)
+    for i in range(4):
+        side = (1.0 if i % 2 == 0 else -1.0) * 0.5 * par[P_TRACK] * r
+        if i < 2:
+            out[i] = (v[i] - r * par[P_LF] * s) / c + side
+        else:
+            out[i] = v[i] + side
+
+
+# ---------------------------------------------------------------- square-root filter pieces
+@njit
+def tria(A, n, k, L):
+    """L (n x n, lower, non-negative diagonal) with L L^T = A[:n, :k] A[:n, :k]^T, by modified Gram-Schmidt on
+    the rows of A. A is overwritten (its rows become the orthonormal basis)."""
+    for i in range(n):
+        for j in range(i):
+            c = 0.0
+            for m in range(k):
+                c += A[i, m] * A[j, m]
+            L[i, j] = c
+            for m in range(k):
+                A[i, m] -= c * A[j, m]
+        nrm = 0.0
+        for m in range(k):
+            nrm += A[i, m] * A[i, m]
+        nrm = math.sqrt(nrm)
+        L[i, i] = nrm
+        for j in range(i + 1, n):
+            L[i, j] = 0.0
+        if nrm > 0.0:
+            for m in range(k):
+                A[i, m] /= nrm
+        else:
+            for m in range(k):
+                A[i, m] = 0.0
+
+
+@njit
+def noise_q(par, zq, mu_max, Q):
+    if par[P_ADAPT] == 0.0:
+        for i in range(3):
+            Q[i] = par[P_QFIX + i]
+        return
+    a0, a1, a2 = abs(zq[0]), abs(zq[1]), abs(zq[2])
+    for i in range(3):
+        v = par[P_CQ + 3 * i] * a0 + par[P_CQ + 3 * i + 1] * a1 + par[P_CQ + 3 * i + 2] * a2
+        v = (v + par[P_DQ + i]) / (par[P_KAPPA + i] * mu_max + par[P_RHO + i])
+        Q[i] = min(max(v, par[P_QMIN + i]), par[P_QMAX + i])
+
+
+@njit
+def noise_r(par, zr, R):
+    if par[P_ADAPT] == 0.0:
+        for i in range(3):
+            R[i] = par[P_RFIX + i]
+        return
+    ax, ay, r = abs(zr[0]), abs(zr[1]), abs(zr[2])
+    R[0] = par[P_CR1] * (par[P_DR1] - ax)
+    R[1] = par[P_CR21] * (par[P_DR21] - ay) + par[P_CR22] * (par[P_DR22] - r)
+    R[2] = par[P_CR3] * (par[P_DR3] - r)
+    for i in range(3):
+        R[i] = min(max(R[i], par[P_RMIN + i]), par[P_RMAX + i])
+
+
+@njit
+def ckf_step(par, st, inp, new, out):
+    """One SRCKFStateFilter/ASRCKFStateFilter.step: state ``st`` -> ``new`` (may not alias), outputs -> ``out``."""
+    SQ6 = math.sqrt(6.0)
+    C3 = math.sqrt(3.0)
+    t = inp[I_T]
+    ax = inp[I_AX]
+    ay = inp[I_AY]
+    yr = inp[I_R]
+    steer = inp[I_STEER]
+    Rw = par[P_RW]
+    omega = inp[I_OMEGA:I_OMEGA + 4]
+    fx = inp[I_FX:I_FX + 4]
+    # ---- inputs_of
+    mu = np.empty(4)
+    floor = par[P_MUFLOOR] * math.hypot(ax, ay) / G
+    for i in range(4):
+        m = min(max(inp[I_MU + i], par[P_MUMIN]), par[P_MUMAX]) if inp[I_HASMU] != 0.0 else par[P_MU0]
+        mu[i] = max(m, floor)
+    fz = np.empty(4)
+    vertical_loads(par, ax, ay, fz)
+    z = np.empty(4)
+    z[0] = ax
+    z[1] = ay
+    z[2] = yr
+    m_z = 3
+    w1 = -1
+    w2 = -1
+    r4 = 0.0
+    if par[P_WSM] != 0.0:
+        lam = np.empty(4)
+        vw = np.empty(4)
+        lam_max = 0.0
+        for i in range(4):
+            lam[i] = min(max(fx[i] / (par[P_C0] * max(fz[i], 1.0)), -0.05), 0.05)
+            vw[i] = omega[i] * Rw / (1.0 + lam[i])
+            lam_max = max(lam_max, abs(lam[i])) if i > 0 else abs(lam[i])
+        v = np.empty(4)
+        to_cg(par, vw, steer, yr, v)
+        order = np.empty(4, dtype=np.int64)
+        for i in range(4):          # stable insertion sort (np.argsort kind="stable")
+            j = i
+            while j > 0 and v[order[j - 1]] > v[i]:
+                order[j] = order[j - 1]
+                j -= 1
+            order[j] = i
+        w1 = order[1]
+        w2 = order[2]
+        v4 = 0.5 * (v[w1] + v[w2])
+        sd = par[P_WSTD] + par[P_WGAIN] * abs(v4) * lam_max + (v[w2] - v[w1])
+        u1 = abs(fx[w1]) / (max(fz[w1], 1.0) * mu[w1])
+        u2 = abs(fx[w2]) / (max(fz[w2], 1.0) * mu[w2])
+        if max(u1, u2) > par[P_WGATE_U]:
+            sd = max(sd, par[P_WGATE_STD])
+        z[3] = v4
+        m_z = 4
+        r4 = sd * sd
+    coef = np.empty((4, 4))
+    lateral_coefficients(par, fz, coef)
+    mu_s = np.empty(4)
+    for i in range(4):
+        mu_s[i] = max(mu[i], 1e-3)
+    cs = math.cos(steer)
+    sn = math.sin(steer)
+
+    x = np.empty(3)
+    S = np.empty((3, 3))
+    vxw = np.empty(4)
+    kin1 = np.empty(4)
+    kin2 = np.empty(4)
+    X = np.empty((6, 3))
+    if st[S_HASX] == 0.0:
+        x[0] = (omega[0] + omega[1] + omega[2] + omega[3]) / 4.0 * Rw
+        x[1] = 0.0
+        x[2] = yr
+        for i in range(3):
+            for j in range(3):
+                S[i, j] = par[P_STD0 + i] if i == j else 0.0
+    elif st[S_HASU] == 0.0:
+        for i in range(3):
+            x[i] = st[S_X + i]
+            for j in range(3):
+                S[i, j] = st[S_S + 3 * i + j]
+    else:
+        # ---- predict with u(k-1), dt = t - t_prev, Q(k-1)
+        dt = t - st[S_TPREV]
+        pmu = st[S_UMU:S_UMU + 4]
+        Q = np.empty(3)
+        noise_q(par, st[S_Z:S_Z + 3], (pmu[0] + pmu[1] + pmu[2] + pmu[3]) / 4.0, Q)
+        pcoef = np.empty((4, 4))
+        lateral_coefficients(par, st[S_UFZ:S_UFZ + 4], pcoef)
+        pmu_s = np.empty(4)
+        for i in range(4):
+            pmu_s[i] = max(pmu[i], 1e-3)
+        psteer = st[S_USTEER]
+        pcs = math.cos(psteer)
+        psn = math.sin(psteer)
+        pomega = st[S_UOMEGA:S_UOMEGA + 4]
+        pfx = st[S_UFX:S_UFX + 4]
+        xs = st[S_X:S_X + 3]
+        for i in range(3):
+            for j in range(3):
+                cS = C3 * st[S_S + 3 * j + i]
+                X[i, j] = xs[j] + cS
+                X[3 + i, j] = xs[j] - cS
+        Xp = np.empty((6, 3))
+        for p in range(6):
+            vx, vy, r = X[p, 0], X[p, 1], X[p, 2]
+            a_x, a_y, rdot = accelerations(par, vx, vy, r, pcs, psn, pomega, pfx, pcoef, pmu_s, vxw, False, kin1, kin2)
+            Xp[p, 0] = vx + dt * (r * vy + a_x)
+            Xp[p, 1] = vy + dt * (-r * vx + a_y)
+            Xp[p, 2] = r + dt * rdot
+        for j in range(3):
+            acc = 0.0
+            for p in range(6):
+                acc += Xp[p, j]
+            x[j] = acc / 6.0
+        A = np.zeros((3, 9))
+        for j in range(3):
+            for p in range(6):
+                A[j, p] = (Xp[p, j] - x[j]) / SQ6
+            A[j, 6 + j] = math.sqrt(Q[j])
+        tria(A, 3, 9, S)
+
+    # ---- update with z(k), u(k), R(k)
+    Rn = np.empty(4)
+    noise_r(par, z, Rn)
+    Rn[3] = r4
+    for i in range(3):
+        for j in range(3):
+            cS = C3 * S[j, i]
+            X[i, j] = x[j] + cS
+            X[3 + i, j] = x[j] - cS
+    Z = np.empty((6, 4))
+    vcg = np.empty(4)
+    for p in range(6):
+        a_x, a_y, _ = accelerations(par, X[p, 0], X[p, 1], X[p, 2], cs, sn, omega, fx, coef, mu_s, vxw, False, kin1, kin2)
+        Z[p, 0] = a_x
+        Z[p, 1] = a_y
+        Z[p, 2] = X[p, 2]
+        if m_z == 4:
+            to_cg(par, vxw, steer, yr, vcg)
+            Z[p, 3] = (vcg[w1] + vcg[w2]) / 2.0
+    zp = np.empty(4)
+    for j in range(m_z):
+        acc = 0.0
+        for p in range(6):
+            acc += Z[p, j]
+        zp[j] = acc / 6.0
+    k = 6 + m_z
+    A = np.zeros((4, 10))
+    zeta = np.empty((4, 6))
+    for j in range(m_z):
+        for p in range(6):
+            zeta[j, p] = (Z[p, j] - zp[j]) / SQ6
+            A[j, p] = zeta[j, p]
+        A[j, 6 + j] = math.sqrt(Rn[j])
+    SZ = np.empty((4, 4))
+    tria(A, m_z, k, SZ)
+    chi = np.empty((3, 6))
+    for j in range(3):
+        for p in range(6):
+            chi[j, p] = (X[p, j] - x[j]) / SQ6
+    Pxz = np.empty((3, 4))
+    for i in range(3):
+        for j in range(m_z):
+            acc = 0.0
+            for p in range(6):
+                acc += chi[i, p] * zeta[j, p]
+            Pxz[i, j] = acc
+    # K S_Z S_Z^T = P_xz: S_Z W = P_xz^T (forward), S_Z^T K^T = W (back)
+    W = np.empty((4, 3))
+    for i in range(m_z):
+        for c in range(3):
+            acc = Pxz[c, i]
+            for j in range(i):
+                acc -= SZ[i, j] * W[j, c]
+            W[i, c] = acc / SZ[i, i]
+    KT = np.empty((4, 3))
+    for i in range(m_z - 1, -1, -1):
+        for c in range(3):
+            acc = W[i, c]
+            for j in range(i + 1, m_z):
+                acc -= SZ[j, i] * KT[j, c]
+            KT[i, c] = acc / SZ[i, i]
+    innov = np.empty(4)
+    for j in range(m_z):
+        innov[j] = z[j] - zp[j]
+    xn = np.empty(3)
+    for i in range(3):
+        acc = 0.0
+        for j in range(m_z):
+            acc += KT[j, i] * innov[j]
+        xn[i] = x[i] + acc
+    A2 = np.zeros((3, 10))
+    for i in range(3):
+        for p in range(6):
+            acc = 0.0
+            for j in range(m_z):
+                acc += KT[j, i] * zeta[j, p]
+            A2[i, p] = chi[i, p] - acc
+        for j in range(m_z):
+            A2[i, 6 + j] = KT[j, i] * math.sqrt(Rn[j])
+    Sn = np.empty((3, 3))
+    tria(A2, 3, k, Sn)
+
+    # ---- new state
+    new[S_HASX] = 1.0
+    new[S_HASU] = 1.0
+    new[S_HASZ] = 1.0
+    new[S_TPREV] = t
+    for i in range(3):
+        new[S_X + i] = xn[i]
+        for j in range(3):
+            new[S_S + 3 * i + j] = Sn[i, j]
+        new[S_Z + i] = z[i]
+    new[S_USTEER] = steer
+    for i in range(4):
+        new[S_UOMEGA + i] = omega[i]
+        new[S_UFX + i] = fx[i]
+        new[S_UFZ + i] = fz[i]
+        new[S_UMU + i] = mu[i]
+
+    # ---- outputs
+    accelerations(par, xn[0], xn[1], xn[2], cs, sn, omega, fx, coef, mu_s, vxw, True, kin1, kin2)
+    out[0] = t
+    out[1] = xn[0]
+    out[2] = xn[1]
+    out[3] = xn[2]
+    out[4] = math.atan2(xn[1], max(abs(xn[0]), 1e-3))
+    theta = par[P_THETA]
+    for i in range(4):
+        o = 5 + 5 * i
+        out[o] = fx[i]
+        out[o + 1] = lateral_force_q(theta, kin1[i], kin2[i], coef, i, mu_s[i])
+        out[o + 2] = fz[i]
+        out[o + 3] = kin1[i]
+        out[o + 4] = math.atan(kin2[i])
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += Sn[i, m] * Sn[j, m]
+            out[25 + 3 * i + j] = acc
+
+
+# ---------------------------------------------------------------- Python interface
+class FastCKFState:
+    """The kernel's flat state; read-only views ``x``, ``S``, ``t_prev`` like StateFilterState."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self, buf: np.ndarray):
+        self.buf = buf
+
+    @property
+    def x(self):
+        return self.buf[S_X:S_X + 3].copy() if self.buf[S_HASX] else None
+
+    @property
+    def S(self):
+        return self.buf[S_S:S_S + 9].reshape(3, 3).copy() if self.buf[S_HASX] else None
+
+    @property
+    def t_prev(self):
+        return None if not self.buf[S_HASX] else float(self.buf[S_TPREV])
+
+
+def state_buffer_from(ref_filter: SRCKFStateFilter, from_outputs: Mapping[str, float] | None) -> np.ndarray:
+    """Kernel state equal to ``ref_filter.initial_state(from_outputs)``."""
+    buf = np.zeros(NSTATE)
+    s = SRCKFStateFilter.initial_state(ref_filter, from_outputs)
+    if s.x is not None:
+        buf[S_HASX] = 1.0
+        buf[S_X:S_X + 3] = s.x
+        buf[S_S:S_S + 9] = np.asarray(s.S, dtype=float).ravel()
+        buf[S_TPREV] = s.t_prev
+    return buf
+
+
+class _NumbaMixin:
+    def _setup(self):
+        adaptive = isinstance(self, ASRCKFStateFilter) and self.config.adaptive
+        self._par = pack_params(self.vehicle, self.config, adaptive, self.slip_stiffness)
+
+    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> FastCKFState:
+        return FastCKFState(state_buffer_from(self, from_outputs))
+
+    def step(self, state: FastCKFState, inputs: Mapping[str, float]):
+        try:
+            vals = [inputs[k] for k in _IN_KEYS_MU]
+            vals.append(1.0)
+        except KeyError:
+            vals = [inputs[k] for k in _IN_KEYS]
+            vals += _NO_MU
+        inp = np.array(vals, dtype=float)
+        new = np.empty(NSTATE)
+        out = np.empty(NOUT)
+        ckf_step(self._par, state.buf, inp, new, out)
+        v = out.tolist()
+        d = dict(zip(OUT_KEYS, v))
+        d["cov"] = v[25:]
+        return FastCKFState(new), d
+
+
+class NumbaSRCKFStateFilter(_NumbaMixin, SRCKFStateFilter):
+    """SRCKFStateFilter with the numba kernel (same constructor, initial_state/step/outputs interface)."""
+
+    def __init__(self, vehicle=None, config=None):
+        SRCKFStateFilter.__init__(self, vehicle, config)
+        self._setup()
+
+
+class NumbaASRCKFStateFilter(_NumbaMixin, ASRCKFStateFilter):
+    """ASRCKFStateFilter with the numba kernel (same constructor, initial_state/step/outputs interface)."""
+
+    def __init__(self, vehicle=None, config=None):
+        ASRCKFStateFilter.__init__(self, vehicle, config)
+        self._setup()
+
+
+NUMBA_STATE_FILTERS = {"asrckf": NumbaASRCKFStateFilter, "srckf": NumbaSRCKFStateFilter}
