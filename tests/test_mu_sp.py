@@ -98,13 +98,17 @@ def _msg(tire, lam, alpha, mu, t, vx=15.0, fz=2100.0):
 def test_validity_flag_and_hold():
     sp = SimilarityPrincipleFriction(load_vehicle())
     st = sp.initial_state()
-    st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.5, 0.0))
+    out = {}
+    persist = int(sp.config.persist)
+    for k in range(persist):
+        assert k == 0 or out["mu_valid_fl"] == 0.0     # not valid before `persist` samples in a row
+        st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.5, 0.01 * k))
     assert out["mu_valid_fl"] == 1.0 and abs(out["mu_fl"] - 0.5) < 0.005
     # linear region (tiny slip): unobservable -> flag 0, value held
-    st, out = sp.step(st, _msg(sp.tire, 0.002, 0.0, 0.9, 0.01))
+    st, out = sp.step(st, _msg(sp.tire, 0.002, 0.0, 0.9, 0.1))
     assert out["mu_valid_fl"] == 0.0 and out["mu_fl"] == pytest.approx(0.5, abs=0.005)
     # standstill: not valid
-    st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.9, 0.02, vx=0.5))
+    st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.9, 0.2, vx=0.5))
     assert out["mu_valid_fl"] == 0.0
 
 

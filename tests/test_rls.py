@@ -11,7 +11,7 @@ def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
     veh = load_vehicle()
     p = veh.vehicle
     rng = np.random.default_rng(seed)
-    rls = TireForceRLS(veh, RLSConfig())
+    rls = TireForceRLS(veh, RLSConfig(torque_lag=0.0))   # this test wheel has no motor lag
     st = rls.initial_state()
     omega = np.full(4, 40.0)
     fz = vertical_loads(0.0, 0.0, p)
@@ -19,7 +19,7 @@ def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
     for k in range(n):
         t = k * dt
         fx = fx_true_of_t(t)
-        torque = fx * p.wheel_radius + np.array([20.0, 25.0, 15.0, 10.0])  # wheel spins up gently
+        torque = fx * p.wheel_radius + np.array([20.0, 22.0, 18.0, 21.0])  # all wheels spin up gently
         # exact integration of a constant-torque wheel over one step (forces held)
         omega = omega + dt * (torque - (fx + rolling_resistance_force(omega, fz, p)) * p.wheel_radius) / p.wheel_inertia
         meas = {"t": t, "ax": 0.0, "ay": 0.0, "steer": 0.0, "yaw_rate": 0.0}
@@ -49,12 +49,13 @@ def test_rls_follows_a_step():
     fx0, fx1 = np.array([200.0, 200.0, 100.0, 100.0]), np.array([-400.0, -350.0, -300.0, -250.0])
     est, true = _run(lambda t: fx0 if t < 3.0 else fx1)
     k_step = 300
-    # forgetting 0.95 gives a steady gain K psi = 1 - 0.95: the error shrinks by 0.95 per sample
-    # (time constant 20 samples = 0.2 s at 100 Hz): within 1 % after 100 samples, 40 % there after 10
-    assert np.all(np.abs(est[k_step + 100:] - fx1) / np.abs(fx1) < 0.01)
-    frac = (est[k_step + 10] - fx0) / (fx1 - fx0)
-    assert np.all(frac > 0.35), frac
-    assert np.all(frac < 0.65), frac
+    # lambda = 0.95 per 1 ms = 0.95**10 per 10 ms sample: the steady gain is K psi = 1 - lambda, so the
+    # error shrinks by lambda per sample: within 1 % 10 samples (0.1 s) after the step, and one sample
+    # after it the estimate has moved (1 - lambda) of the way, up to the differentiator's lag
+    lam = 0.95 ** 10
+    assert np.all(np.abs(est[k_step + 10:] - fx1) / np.abs(fx1) < 0.01)
+    frac = (est[k_step] - fx0) / (fx1 - fx0)
+    assert np.all(np.abs(frac - (1 - lam)) < 0.1), frac
 
 
 def test_rls_filters_wheel_speed_noise():

@@ -12,7 +12,10 @@ Validity and hold (the paper is silent; our rule). A wheel's sample is *valid* w
     unobservable: the ray slope k = mu'/lambda' must be <= the slope of the baseline's secant at
     ``excitation`` x lambda'_P (block I), mu'_utilize >= ``util_min`` and lambda' >= ``slip_min`` (well
     above the slip error that a v_X error of a few cm/s makes);
- 5. the raw estimate lies in [mu_lo, mu_hi].
+ 5. the raw estimate lies in [mu_lo, mu_hi];
+ 6. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
+    change, and a lagging force read against the current slip gives a wrong mu);
+ 7. conditions 1-6 have held for ``persist`` consecutive samples (force and slip transients are shorter).
 A valid raw estimate enters a first-order low-pass filter (time constant ``tau``; the first valid sample
 of a wheel initialises it). When a sample is not valid, the wheel's last good value is held and its
 flag is 0. Until a wheel has had a valid sample it reports ``initial_mu`` with flag 0.
@@ -46,6 +49,8 @@ class FrictionConfig:
     mu_lo: float = field(default=0.05, metadata={"lo": 0.0})
     mu_hi: float = field(default=1.5, metadata={"lo": 0.0})
     tau: float = field(default=0.05, metadata={"lo": 0.0})
+    max_force_rate: float = field(default=1.0, metadata={"lo": 0.0})     # [F_z per s]
+    persist: float = field(default=5.0, metadata={"lo": 1.0, "hi": 1000.0})
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     block3_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
     # slip-slope baseline
@@ -60,6 +65,8 @@ class FrictionState:
     seen: np.ndarray       # (4,) bool: had a valid sample
     t_prev: float | None
     aux: tuple = ()        # variant-specific (slip-slope RLS state)
+    run: np.ndarray | None = None   # (4,) consecutive samples meeting the conditions
+    fx_prev: np.ndarray | None = None
 
 
 def _wheel(msg: Mapping[str, float], prefix: str) -> np.ndarray:
@@ -100,10 +107,15 @@ class _FrictionEstimator:
         valid &= (float(msg["vx"]) >= c.v_min) & (_wheel(msg, "fz") >= c.fz_min)
         valid &= np.isfinite(raw) & (raw >= c.mu_lo) & (raw <= c.mu_hi)
         dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
+        fx = _wheel(msg, "fx")
+        if state.fx_prev is not None and dt > 0.0:
+            valid &= np.abs(fx - state.fx_prev) <= c.max_force_rate * _wheel(msg, "fz") * dt
+        run = np.where(valid, (state.run if state.run is not None else np.zeros(4)) + 1.0, 0.0)
+        valid &= run >= c.persist
         a = dt / (c.tau + dt) if c.tau > 0 else 1.0
         filtered = np.where(state.seen, state.mu + a * (np.where(valid, raw, state.mu) - state.mu), raw)
         mu = np.where(valid, filtered, state.mu)
-        new = FrictionState(mu=mu, seen=state.seen | valid, t_prev=t, aux=aux)
+        new = FrictionState(mu=mu, seen=state.seen | valid, t_prev=t, aux=aux, run=run, fx_prev=fx)
         out = {"t": t}
         for i, w in enumerate(_W):
             out[f"mu_{w}"] = float(mu[i])

@@ -49,10 +49,12 @@ class StateFilterConfig:
     q_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
-    c_q: tuple[float, ...] = (2e-5, 2e-5, 1e-4,
+    # (hand-tuned on clothoid_split_mu: a larger v_X process noise lets the a_Y innovation drag v_X through
+    # the combined-slip F_y when the front wheels slide, e.g. v_X RMSE 0.98 m/s with row 1 = 10x these)
+    c_q: tuple[float, ...] = (2e-6, 2e-6, 1e-5,
                               2e-5, 5e-5, 2e-4,
                               1e-7, 2e-7, 2e-6)
-    d_q: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
+    d_q: tuple[float, float, float] = (1e-5, 1e-4, 1e-6)
     kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
     rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
     # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
