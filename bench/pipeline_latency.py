@@ -3,6 +3,7 @@
     /tmp/venv/bin/python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
                                                    [--drain-timeout 10] [--filter asrckf] [--method sp]
                                                    [--no-relay] [--relay-queue] [--no-cache]
+                                                   [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 Processes (all on 127.0.0.1, each a Zenoh peer listening on its own free port and connected to every
 other one, multicast scouting off, as `vdse run` and tests/test_pipeline.py):
@@ -319,6 +320,23 @@ def start_relay(name, mesh, kin, kout, size, vid, logs, use_queue):
     return supervisor.Proc(name, pop, logs / f"{name}.log", argv)
 
 
+def parse_stage_args(items) -> dict[str, list[str]]:
+    """``--stage-arg STAGE:ARGS`` (repeatable) -> {stage: [args]}, e.g. 'state_ckf:--core mod:factory'."""
+    import shlex
+    out: dict[str, list[str]] = {}
+    for it in items or []:
+        stage, _, rest = it.partition(":")
+        if stage not in STAGES:
+            raise SystemExit(f"--stage-arg {it!r}: stage must be one of {', '.join(STAGES)}")
+        out.setdefault(stage, []).extend(shlex.split(rest))
+    return out
+
+
+def add_stage_arg_option(ap) -> None:
+    ap.add_argument("--stage-arg", action="append", default=[], metavar="STAGE:ARGS",
+                    help="extra flags for one stage, e.g. 'state_ckf:--core MODULE:CALLABLE' (repeatable)")
+
+
 def start_stages(mesh, vid: str, logs: Path, extra: dict[str, list[str]] | None = None):
     from vdse.pipeline import supervisor
     procs = []
@@ -342,7 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--relay-queue", action="store_true", help="relays hand samples to a thread (as stages)")
     ap.add_argument("--no-cache", action="store_true", help="re-simulate the source log")
     ap.add_argument("--vehicle-id", default="bench")
+    add_stage_arg_option(ap)
     args = ap.parse_args(argv)
+    extra = parse_stage_args(args.stage_arg)
 
     import zenoh
     from vdse.pipeline import supervisor
@@ -370,8 +390,11 @@ def main(argv: list[str] | None = None) -> int:
     names = ("bench",) + STAGES + (("relay_a", "relay_b", "relay_c") if not args.no_relay else ())
     mesh = Mesh(names)
     zenoh.init_log_from_env_or("error")
-    procs = start_stages(mesh, vid, logs, {"state_ckf": ["--filter", args.filter],
-                                           "mu_sp": ["--method", args.method]})
+    extra.setdefault("state_ckf", []).extend(["--filter", args.filter])
+    extra.setdefault("mu_sp", []).extend(["--method", args.method])
+    if args.stage_arg:
+        print(f"stage flags: {extra}")
+    procs = start_stages(mesh, vid, logs, extra)
     relays = []
     watches: list[ProcWatch] = [ProcWatch(p.name, p.popen.pid) for p in procs]
     me = ProcWatch("bench (source)", os.getpid())

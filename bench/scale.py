@@ -1,7 +1,8 @@
 """How many vehicles one process per stage serves live: N vehicles at 100 Hz each, stages on `--vehicle-id '*'`.
 
     /tmp/venv/bin/python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
-                                        [--p99-limit 100] [--drain-timeout 10] [--keep-going]
+                                        [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect]
+                                        [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
 --vehicle-id '*' --realtime`` (one process each, loopback peers, multicast scouting off, as
@@ -17,7 +18,8 @@ figures. Then a drain (every mu back, or none for 3 s, or ``--drain-timeout``).
 
 N passes when every seq of every vehicle came out (lost 0) and the latency p99 <= ``--p99-limit`` ms
 (default 100) and the source kept its pace (published within 10 % of the planned time). The ladder stops
-at the first failure (``--keep-going`` runs them all). Printed: machine and load, then one row per N:
+at the first failure and bisects between the last passing and the first failing N (``--no-bisect``:
+not; ``--keep-going`` runs the whole ladder, no bisection). Printed: machine and load, then one row per N:
 offered msgs/s, mu back, lost, latency p50 / p99 / max, CPU of the three stages during publishing (cores,
 total and per stage), peak memory (VmHWM) per stage, the source's own CPU, pass/fail; then the largest
 N that passed (target >= 50 on the 2-core development machine).
@@ -42,7 +44,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pipeline_latency import (STAGES, Arrivals, ProcWatch, cpu_times, data_publisher, drain,  # noqa: E402
                               loadavg, machine, machine_share, paced_publish, pct_ms, sensor_payloads,
-                              source_log, start_stages, wait_alive)
+                              source_log, start_stages, wait_alive,
+                              add_stage_arg_option, parse_stage_args)
 
 from vdse import schema  # noqa: E402
 
@@ -65,7 +68,7 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     payloads = [sensor_payloads(cols, n, run_of[i], first=(i * 97) % max(1, m - n)) for i in range(N)]
     logs = logs_root / f"n{N}"
     mesh = Mesh(("bench",) + STAGES)
-    procs = start_stages(mesh, "*", logs)
+    procs = start_stages(mesh, "*", logs, parse_stage_args(args.stage_arg))
     watches = [ProcWatch(p.name, p.popen.pid) for p in procs]
     me = ProcWatch("bench", os.getpid())
     res = {"N": N, "offered": N * rate, "published": N * n, "error": ""}
@@ -143,7 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drain-timeout", type=float, default=10.0)
     ap.add_argument("--scenario", default="serpentine")
     ap.add_argument("--keep-going", action="store_true", help="do not stop at the first failing N")
+    ap.add_argument("--no-bisect", action="store_true",
+                    help="do not bisect between the last passing and the first failing N")
+    add_stage_arg_option(ap)
     args = ap.parse_args(argv)
+    parse_stage_args(args.stage_arg)
     ns = [int(x) for x in args.ns.split(",") if x.strip()]
     import zenoh
     zenoh.init_log_from_env_or("error")
@@ -156,15 +163,32 @@ def main(argv: list[str] | None = None) -> int:
     logs_root = Path(tempfile.mkdtemp(prefix="scale_", dir=tempfile.gettempdir()))
     print(HEADER, flush=True)
     results = []
-    for N in ns:
+
+    def run_one(N):
         r = trial(N, args, cols, logs_root)
         results.append(r)
         print(row(r), flush=True)
         if not r["error"]:
             print(f"       {r['machine']}; load {r['load']}; mu back by end of publishing "
                   f"{r['back_at_end']}, drain {r['waited']:.1f} s", flush=True)
-        if not r.get("pass") and not args.keep_going:
-            break
+        return bool(r.get("pass"))
+
+    last_pass, first_fail = 0, None
+    for N in ns:
+        if run_one(N):
+            last_pass = max(last_pass, N)
+        else:
+            first_fail = N if first_fail is None else first_fail
+            if not args.keep_going:
+                break
+    if first_fail is not None and not args.no_bisect and not args.keep_going:
+        lo, hi = last_pass, first_fail          # bisect between the last pass and the first failure
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if run_one(mid):
+                lo = mid
+            else:
+                hi = mid
     ok = [r["N"] for r in results if r.get("pass")]
     best = max(ok) if ok else 0
     print(f"largest N live without loss (p99 <= {args.p99_limit:g} ms): {best} "
