@@ -5,6 +5,16 @@ be ``*``; each vehicle found in a key gets its own core state (:class:`VehicleSe
 publisher, liveliness token ``vdse/<id>/alive/<stage>`` and counters. The counters are served by a
 queryable on ``vdse/<id>/stats/<stage>`` (msgpack map) for `vdse status`.
 
+Resume after a crash: every stage keeps the last valid message of each topic it subscribes to and of its
+own output (a last-value cache per vehicle) and answers queries on those data keys
+(``vdse/<id>/<topic>``) with it. At start, a stage queries its own output key (and state_ckf its
+feedback ``mu``); the newest reply produced by the same ``impl`` seeds its core
+(``initial_state(from_outputs=...)``, see :mod:`.sequencer`). A restarted stage so continues from the
+latest estimates on the bus instead of from zero; a different implementation (a swap) starts fresh.
+
+Real time: an input that waited longer than ``BEHIND_S`` in the queue is counted ``behind`` and logged
+(at most once a second): the stage cannot keep up.
+
 Zenoh callbacks only copy the payload into a queue; all decoding, core steps and publishing happen in the
 calling thread, so a core never runs concurrently with itself. SIGINT/SIGTERM stop the loop; everything
 is undeclared and the session closed (``with zenoh.open``) before returning.
@@ -26,6 +36,10 @@ import zenoh
 
 from vdse import schema
 from .sequencer import VehicleSequencer
+
+BEHIND_S = 0.2          # real time: an input older than this when dequeued means the stage falls behind
+SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
+SEED_ATTEMPTS = 2
 
 
 @dataclass
@@ -68,6 +82,9 @@ class StageRunner:
         self.started = time.time()
         self.log = log or (lambda s: print(f"[{spec.name}] {s}", file=sys.stderr, flush=True))
         self._lock = threading.Lock()
+        self.latest: dict[tuple[str, str], tuple] = {}   # (vid, topic) -> (seq, payload, run)
+        self.seeds: dict[str, dict[str, dict]] = {}                  # vid -> topic -> message
+        self._behind_logged = 0.0
 
     # -- stats -------------------------------------------------------------------------------------
     def stats(self, vid: str) -> dict:
@@ -84,7 +101,62 @@ class StageRunner:
                  "last_error": self.last_error}
             if seqr:
                 d.update(seqr.pending())
+                d["resumed_from"] = dict(seqr.resumed_from)
         return d
+
+    # -- last-value cache (resume after a restart) -------------------------------------------------
+    def _remember(self, vid: str, topic: str, seq: int, run, payload: bytes) -> None:
+        with self._lock:
+            old = self.latest.get((vid, topic))
+            if old is None or seq >= old[0] or run != old[2]:
+                self.latest[(vid, topic)] = (seq, payload, run)
+
+    def _on_latest_query(self, topic: str):
+        def handler(query: zenoh.Query) -> None:
+            try:
+                ke = zenoh.KeyExpr(str(query.key_expr))
+                with self._lock:
+                    items = [(vid, v[1]) for (vid, t), v in self.latest.items() if t == topic]
+                for vid, payload in items:
+                    k = schema.key(vid, topic)
+                    if ke.intersects(zenoh.KeyExpr(k)):
+                        query.reply(k, payload, encoding=zenoh.Encoding(schema.ENCODING))
+            except Exception as e:  # noqa: BLE001
+                self.log(f"latest-value query on {topic} failed: {e}")
+        return handler
+
+    def _fetch_seeds(self, session: zenoh.Session) -> None:
+        """The newest message of the own output (same impl) and of the feedback topic on the bus."""
+        wanted = [self.spec.output] + ([self.spec.feedback] if self.spec.feedback else [])
+        for attempt in range(SEED_ATTEMPTS):
+            if attempt:
+                time.sleep(0.25)    # the other sessions' queryables may not be routed to us yet
+            got = 0
+            for topic in wanted:
+                try:
+                    replies = list(session.get(schema.key(self.vehicle_id, topic), timeout=SEED_TIMEOUT))
+                except Exception as e:  # noqa: BLE001
+                    self.log(f"cannot query the latest {topic}: {e}")
+                    continue
+                for r in replies:
+                    if r.ok is None:
+                        continue
+                    got += 1
+                    try:
+                        msg = schema.decode(topic, r.ok.payload.to_bytes())
+                    except schema.SchemaError:
+                        continue
+                    if topic == self.spec.output and msg.get("impl") != self.spec.impl:
+                        continue       # another implementation (a swap): start fresh
+                    vid = schema.vehicle_of(str(r.ok.key_expr))
+                    cur = self.seeds.setdefault(vid, {}).get(topic)
+                    if cur is None or msg["seq"] > cur["seq"]:
+                        self.seeds[vid][topic] = msg
+            if got:
+                break
+        for vid, d in self.seeds.items():
+            self.log(f"resuming vehicle {vid} from the bus: " + ", ".join(
+                f"{t} seq {m['seq']}" for t, m in d.items()))
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
@@ -107,7 +179,7 @@ class StageRunner:
 
         def make_cb(topic):
             def cb(sample: zenoh.Sample):
-                q.put((topic, str(sample.key_expr), sample.payload.to_bytes()))
+                q.put((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
             return cb
 
         with zenoh.open(conf) as session:
@@ -115,27 +187,46 @@ class StageRunner:
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
             pubs: dict[str, Any] = {}
             tokens: dict[str, Any] = {}
+            self._fetch_seeds(session)      # before our own last-value queryables and token exist
             # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
             # vdse/<id>/alive/<stage> for each vehicle it has seen
             tokens[self.vehicle_id] = session.liveliness().declare_token(
                 schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
                      f"({'realtime' if self.realtime else 'lockstep'})")
+            lvq = [session.declare_queryable(schema.key(self.vehicle_id, t), self._on_latest_query(t))
+                   for t in dict.fromkeys(topics + [spec.output])]
             try:
                 while not stop.is_set():
                     try:
-                        topic, ke, payload = q.get(timeout=0.05)
+                        topic, ke, payload, t_in = q.get(timeout=0.05)
                     except queue.Empty:
                         continue
+                    if self.realtime:
+                        self._check_behind(ke, t_in, q.qsize())
                     self._handle(session, pubs, tokens, topic, ke, payload)
             finally:
-                for obj in list(tokens.values()) + subs + [qbl] + list(pubs.values()):
+                for obj in list(tokens.values()) + subs + [qbl] + lvq + list(pubs.values()):
                     try:
                         obj.undeclare()
                     except Exception:  # noqa: BLE001
                         pass
         self.log("stopped")
         return 0
+
+    def _check_behind(self, ke: str, t_in: float, backlog: int) -> None:
+        age = time.monotonic() - t_in
+        if age <= BEHIND_S:
+            return
+        vid = schema.vehicle_of(ke)
+        with self._lock:
+            seqr = self.vehicles.get(vid)
+            if seqr is not None:
+                seqr.counters["behind"] += 1
+        now = time.monotonic()
+        if now - self._behind_logged >= 1.0:
+            self._behind_logged = now
+            self.log(f"falling behind: input waited {age * 1e3:.0f} ms, {backlog} queued (vehicle {vid})")
 
     def _handle(self, session, pubs, tokens, topic, ke, payload):
         vid = schema.vehicle_of(ke)
@@ -148,12 +239,13 @@ class StageRunner:
                 self.rejected.setdefault(vid, Counter())[e.reason] += 1
                 self.last_error = f"{topic}: {e}"
             return
+        self._remember(vid, topic, int(msg["seq"]), msg.get("run"), payload)
         with self._lock:
             seqr = self.vehicles.get(vid)
             if seqr is None:
                 seqr = self.vehicles[vid] = VehicleSequencer(
                     lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
-                    self.spec.feedback_fields)
+                    self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
         if vid not in tokens:
             tokens[vid] = session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         try:
@@ -179,6 +271,8 @@ class StageRunner:
                 self.log(self.last_error)
                 continue
             pub.put(data)
+            if not republished:
+                self._remember(vid, self.spec.output, seq, env.get("run"), data)
             with self._lock:
                 self.published[vid] += 1
                 if republished:

@@ -14,6 +14,12 @@ Lockstep (default)
     cached output is re-published (this is how a re-sent sample flows down a running chain to a newly
     started stage, e.g. after a swap). A new ``run`` id resets the vehicle's core state.
 
+Resume (``seed``)
+    A (re)started stage may be given the latest messages seen on the bus: ``seed[output]`` (its own last
+    output, e.g. from a crashed predecessor) becomes ``core.initial_state(from_outputs=...)`` and
+    ``seed[feedback]`` a known feedback for the start sample -- only before the first sample is processed
+    and only for the run id the seed belongs to.
+
 Real time (``realtime=True``)
     The newest complete sample is processed at once with the latest feedback; older incomplete ones are
     dropped and counted ``lost``; arrivals older than the last processed sample are counted ``late``.
@@ -31,8 +37,12 @@ CACHE = 64
 
 class VehicleSequencer:
     def __init__(self, make_core: Callable[[], Any], primaries: tuple[str, ...], feedback: str | None = None,
-                 realtime: bool = False, feedback_fields: tuple[str, ...] | None = None):
+                 realtime: bool = False, feedback_fields: tuple[str, ...] | None = None,
+                 seed: dict[str, Mapping[str, Any]] | None = None, output: str | None = None):
         self.make_core = make_core
+        self.seed = dict(seed or {})
+        self.output = output
+        self.resumed_from: dict[str, int] = {}
         self.feedback_fields = feedback_fields
         self.primaries = tuple(primaries)
         self.feedback = feedback
@@ -44,11 +54,22 @@ class VehicleSequencer:
     # -- state ---------------------------------------------------------------------------------
     def _reset(self, run):
         self.core = self.make_core()
-        self.state = self.core.initial_state()
         self.run = run
         self.buf: dict[str, dict[int, dict]] = {p: {} for p in self.primaries}
         self.fb: dict[int, dict] = {}
         self.latest_fb: dict | None = None
+        self.resumed_from = {}
+        own = self.seed.get(self.output) if self.output else None
+        if self.counters["processed"] == 0 and own is not None and own.get("run") == run:
+            self.state = self.core.initial_state(from_outputs=payload_fields(own))
+            self.resumed_from[self.output] = int(own["seq"])
+        else:
+            self.state = self.core.initial_state()
+        fb = self.seed.get(self.feedback) if self.feedback else None
+        if self.counters["processed"] == 0 and fb is not None and fb.get("run") == run:
+            self.fb[int(fb["seq"])] = dict(fb)
+            self.latest_fb = dict(fb)
+            self.resumed_from[self.feedback] = int(fb["seq"])
         self.start: int | None = None
         self.next: int | None = None     # lockstep: next seq to process
         self.last: int | None = None     # last processed seq
