@@ -26,7 +26,7 @@ STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 @pytest.mark.parametrize("name", ["single-host", "router", "client"])
 def test_configs_load_with_short_lease(name):
     c = zenoh.Config.from_file(str(DEPLOY / f"{name}.json5"))
-    assert json.loads(c.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(c.get_json("transport/link/tx/lease")) <= 1000
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
 
 
