@@ -1,6 +1,7 @@
 """Accuracy metrics of an estimates table against a log's truth columns (written to metrics.json).
 
-* state: RMSE over all samples of vx, vy [m/s], yaw rate [rad/s] and sideslip beta [deg];
+* state: RMSE over all samples of vx, vy [m/s] and yaw rate [rad/s]; sideslip beta [deg] over the samples
+  where the car moves (true vx >= ``BETA_MIN_SPEED`` = 1 m/s: beta = atan(vy/vx) is undefined at standstill);
 * mu, per wheel: relative errors |mu_est - mu_true| / mu_true over the samples flagged valid that lie
   more than ``settle`` (0.5 s) after the last change of the true mu under that wheel: max, 95th
   percentile and mean; coverage = fraction of *all* samples flagged valid. With no counted sample the
@@ -16,10 +17,18 @@ import numpy as np
 from .params import WHEELS
 
 SETTLE_S = 0.5
+BETA_MIN_SPEED = 1.0
 
 
 def _rmse(a, b) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+def _beta_rmse_deg(e, g) -> float:
+    moving = np.abs(g["true_vx"]) >= BETA_MIN_SPEED
+    if not moving.any():
+        return float("nan")
+    return float(np.degrees(_rmse(e["beta"][moving], g["true_beta"][moving])))
 
 
 def settled_mask(t: np.ndarray, mu_true: np.ndarray, settle: float = SETTLE_S) -> np.ndarray:
@@ -41,7 +50,7 @@ def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]
         "vx_rmse": _rmse(e["vx"], g["true_vx"]),
         "vy_rmse": _rmse(e["vy"], g["true_vy"]),
         "yaw_rate_rmse": _rmse(e["yaw_rate"], g["true_yaw_rate"]),
-        "beta_rmse_deg": float(np.degrees(_rmse(e["beta"], g["true_beta"]))),
+        "beta_rmse_deg": _beta_rmse_deg(e, g),
     }, "mu": {}, "fx": {}}
     t = g["t"]
     for w in WHEELS:
