@@ -3,7 +3,7 @@
     /tmp/venv/bin/python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
                                                    [--drain-timeout 10] [--filter asrckf] [--method sp]
                                                    [--no-relay] [--relay-queue] [--no-cache]
-                                                   [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                                   [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 Processes (all on 127.0.0.1, each a Zenoh peer listening on its own free port and connected to every
 other one, multicast scouting off, as `vdse run` and tests/test_pipeline.py):
@@ -337,12 +337,57 @@ def add_stage_arg_option(ap) -> None:
                     help="extra flags for one stage, e.g. 'state_ckf:--core MODULE:CALLABLE' (repeatable)")
 
 
+# ---------------------------------------------------------------- --numba: the numba kernels as --core factories
+# (the services do not select services/<stage>/fast.py themselves yet; these factories, loaded by the stage
+# processes as `--core bench.pipeline_latency:numba_*_core`, build the same cores the services build, with
+# the numba classes, from the same vehicle file and stage sections)
+def numba_rls_core(veh, args):
+    from services.tire_force_rls.core import RLSConfig
+    from services.tire_force_rls.fast import NumbaTireForceRLS
+    from vdse.params import load_stage_config
+    return NumbaTireForceRLS(veh, load_stage_config(RLSConfig, "rls", args.vehicle))
+
+
+def numba_ckf_core(veh, args):
+    from services.state_ckf.core import StateFilterConfig
+    from services.state_ckf.fast import NUMBA_STATE_FILTERS
+    from vdse.params import load_stage_config
+    cfg = load_stage_config(StateFilterConfig, "state_filter", args.vehicle)
+    return NUMBA_STATE_FILTERS[getattr(args, "filter", "asrckf")](veh, cfg)
+
+
+def numba_mu_core(veh, args):
+    from services.mu_sp.core import FrictionConfig
+    from services.mu_sp.fast import NUMBA_FRICTION_ESTIMATORS
+    from vdse.params import load_stage_config
+    cfg = load_stage_config(FrictionConfig, "friction", args.vehicle)
+    return NUMBA_FRICTION_ESTIMATORS[getattr(args, "method", "sp")](veh, cfg)
+
+
+NUMBA_CORES = {"tire_force_rls": "numba_rls_core", "state_ckf": "numba_ckf_core", "mu_sp": "numba_mu_core"}
+
+
+def numba_args(extra: dict[str, list[str]]) -> dict[str, list[str]]:
+    """Add ``--core bench.pipeline_latency:numba_*_core`` to every stage (numba must be installed)."""
+    import numba  # noqa: F401 - fail here, not in three stage processes
+    for st, fn in NUMBA_CORES.items():
+        extra.setdefault(st, []).extend(["--core", f"bench.pipeline_latency:{fn}"])
+    return extra
+
+
+def add_numba_option(ap) -> None:
+    ap.add_argument("--numba", action="store_true",
+                    help="run the stages with the numba kernels (services/<stage>/fast.py) via --core")
+
+
 def start_stages(mesh, vid: str, logs: Path, extra: dict[str, list[str]] | None = None):
     from vdse.pipeline import supervisor
+    env = dict(os.environ)     # `bench.pipeline_latency` importable by the stages (for --numba)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     procs = []
     for s in STAGES:
         procs.append(supervisor.start(s, mesh.args(s) + ["--vehicle-id", vid, "--realtime"]
-                                      + (extra or {}).get(s, []), logs))
+                                      + (extra or {}).get(s, []), logs, env=env))
     return procs
 
 
@@ -361,8 +406,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-cache", action="store_true", help="re-simulate the source log")
     ap.add_argument("--vehicle-id", default="bench")
     add_stage_arg_option(ap)
+    add_numba_option(ap)
     args = ap.parse_args(argv)
     extra = parse_stage_args(args.stage_arg)
+    if args.numba:
+        numba_args(extra)
 
     import zenoh
     from vdse.pipeline import supervisor
@@ -392,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     zenoh.init_log_from_env_or("error")
     extra.setdefault("state_ckf", []).extend(["--filter", args.filter])
     extra.setdefault("mu_sp", []).extend(["--method", args.method])
-    if args.stage_arg:
+    if args.stage_arg or args.numba:
         print(f"stage flags: {extra}")
     procs = start_stages(mesh, vid, logs, extra)
     relays = []

@@ -2,7 +2,7 @@
 
     /tmp/venv/bin/python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
                                         [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect]
-                                        [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                        [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
 --vehicle-id '*' --realtime`` (one process each, loopback peers, multicast scouting off, as
@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pipeline_latency import (STAGES, Arrivals, ProcWatch, cpu_times, data_publisher, drain,  # noqa: E402
                               loadavg, machine, machine_share, paced_publish, pct_ms, sensor_payloads,
                               source_log, start_stages, wait_alive,
-                              add_stage_arg_option, parse_stage_args)
+                              add_stage_arg_option, parse_stage_args, add_numba_option, numba_args)
 
 from vdse import schema  # noqa: E402
 
@@ -68,7 +68,10 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     payloads = [sensor_payloads(cols, n, run_of[i], first=(i * 97) % max(1, m - n)) for i in range(N)]
     logs = logs_root / f"n{N}"
     mesh = Mesh(("bench",) + STAGES)
-    procs = start_stages(mesh, "*", logs, parse_stage_args(args.stage_arg))
+    extra = parse_stage_args(args.stage_arg)
+    if args.numba:
+        numba_args(extra)
+    procs = start_stages(mesh, "*", logs, extra)
     watches = [ProcWatch(p.name, p.popen.pid) for p in procs]
     me = ProcWatch("bench", os.getpid())
     res = {"N": N, "offered": N * rate, "published": N * n, "error": ""}
@@ -149,8 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-bisect", action="store_true",
                     help="do not bisect between the last passing and the first failing N")
     add_stage_arg_option(ap)
+    add_numba_option(ap)
     args = ap.parse_args(argv)
     parse_stage_args(args.stage_arg)
+    if args.numba:
+        print(f"stage flags: {numba_args({})}")
     ns = [int(x) for x in args.ns.split(",") if x.strip()]
     import zenoh
     zenoh.init_log_from_env_or("error")
