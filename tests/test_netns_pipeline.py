@@ -119,7 +119,11 @@ def test_pipeline_across_network_namespaces(tmp_path):
                 assert sim.popen.wait(180) == 0, sim.tail()
                 assert rec.wait_complete(n, 15), f"gaps: {rec.gaps(n)}"
                 est, ref = rec.estimates(), replay_columns(rec.log_columns())
-                st = collect(session, "ego", 2.0)["ego"]
+                end = time.monotonic() + 20
+                while True:      # a stats reply can miss one query's timeout on a loaded host: retry
+                    st = collect(session, "ego", 2.0).get("ego", {})
+                    if all("processed" in st.get(s, {}) for s in STAGES) or time.monotonic() > end:
+                        break
                 where = {p.name: _ip("netns", "identify", str(p.popen.pid)).stdout.strip()
                          for p in procs if p.alive()}
             finally:

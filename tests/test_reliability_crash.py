@@ -50,6 +50,15 @@ def _alive_stages(session, vid="ego", timeout=0.5):
             for r in session.liveliness().get(f"vdse/{vid}/alive/*", timeout=timeout) if r.ok is not None}
 
 
+def _stats(session, stage, vid="ego", timeout=20.0):
+    """The stage's stats, retrying (a reply can miss one query's timeout on a loaded host)."""
+    end = time.monotonic() + timeout
+    while True:
+        st = collect(session, vid, 2.0).get(vid, {}).get(stage, {})
+        if "processed" in st or time.monotonic() > end:
+            return st
+
+
 class OutputWatch:
     """Arrival times of every message on vdse/ego/<topic> (valid ones), by seq."""
 
@@ -120,7 +129,7 @@ def test_sigkill_restart_resumes_from_bus(victim, tmp_path):
                 t_first, first = watch.msgs[OUTPUT[victim]][n_before]
                 print(f"outputs back {t_first - t_alive:.3f} s after alive")
                 assert t_first - t_alive <= DEADLINE, f"outputs back {t_first - t_alive:.2f} s after the stage was alive"
-                st = collect(session, "ego", 2.0)["ego"][victim]
+                st = _stats(session, victim)
                 assert st["pid"] == new.popen.pid
                 # re-initialised from the latest estimate on the bus, not from zero
                 assert st["resumed_from"].get(OUTPUT[victim]) == last_out["seq"], (st["resumed_from"], last_out["seq"])

@@ -76,7 +76,11 @@ def test_realtime_drops_and_reorders_are_counted_and_bounded(tmp_path):
                 last = order[-1]
                 assert rec.wait_for(lambda: last in rec.data["mu"], 30), "the last sample never came out"
                 time.sleep(0.5)
-                st = collect(session, vid, 2.0)[vid]
+                end = time.monotonic() + 20
+                while True:      # a stats reply can miss one query's timeout on a loaded host: retry
+                    st = collect(session, vid, 2.0).get(vid, {})
+                    if all("processed" in st.get(s, {}) for s in STAGES) or time.monotonic() > end:
+                        break
                 gaps = rec.gaps(n)
                 est = rec.estimates()
                 pub.undeclare()

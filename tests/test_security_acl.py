@@ -1,0 +1,156 @@
+"""Access: the multi-host config with authentication and access control (deploy/secure/).
+
+Credentials (random passwords) and, for the mTLS variant, a CA and certificates (``openssl`` CLI) are made
+by ``deploy/secure/make_credentials.py`` in a temporary folder. The router (deploy/router.py with the
+generated router.json5: usrpwd dictionary + access_control, default deny) serves the stages, each
+authenticated as its own user. Shown, with real processes over loopback:
+
+* the lockstep pipeline runs through it (every seq, same numbers as the replay);
+* puts by authenticated but unauthorised sessions (the monitor user on every key, mu_sp on sensors,
+  tire_force_rls on mu, ...) reach no stage: every counter of every stage is unchanged, and a third session
+  subscribed to vdse/** sees none of them; the same put by the sensor source does reach the stages;
+* a session without credentials, with a wrong password, or (mTLS) without a client certificate cannot
+  connect.
+"""
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from services.common.zconfig import free_ports
+from vdse import schema
+from vdse.logformat import MEASURED, read_log
+from vdse.pipeline import supervisor
+from vdse.pipeline.recorder import Recorder
+from vdse.pipeline.status import collect
+from vdse.pipeline.testing import max_abs_diff, replay_columns, short_log, wait_alive
+
+ROOT = Path(__file__).resolve().parents[1]
+SECURE = ROOT / "deploy" / "secure"
+sys.path.insert(0, str(SECURE))
+import make_credentials  # noqa: E402
+
+STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
+
+
+def _conf(path, **over):
+    c = zenoh.Config.from_file(str(path))
+    c.insert_json5("connect/timeout_ms", "3000")
+    c.insert_json5("connect/exit_on_failure", "true")
+    for k, v in over.items():
+        c.insert_json5(k.replace("__", "/"), json.dumps(v))
+    return c
+
+
+def _cannot_connect(conf) -> bool:
+    try:
+        s = zenoh.open(conf)
+    except Exception:  # noqa: BLE001 - zenoh.ZError: unable to connect
+        return True
+    s.close()
+    return False
+
+
+def _snapshot(session):
+    end = time.monotonic() + 20      # a stats reply can miss one query's timeout on a loaded host: retry
+    while True:
+        st = collect(session, "ego", 2.0).get("ego", {})
+        if all("processed" in st.get(s, {}) for s in STAGES) or time.monotonic() > end:
+            break
+    return {s: {k: st[s].get(k) for k in ("received", "processed", "published", "rejected", "counters")}
+            for s in STAGES}
+
+
+@pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "usrpwd+mtls"])
+def test_secured_router_auth_and_acl(tls, tmp_path):
+    if tls and shutil.which("openssl") is None:
+        pytest.skip("openssl CLI not installed: cannot make the test certificates")
+    (port,) = free_ports(1)
+    proto = "tls" if tls else "tcp"
+    cfg = make_credentials.make(tmp_path / "secure", f"tcp/127.0.0.1:{port}", tls=tls, router_host="127.0.0.1")
+    rlog = open(tmp_path / "router.log", "wb")
+    router = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "router.py"), "--config", str(cfg["router"]),
+                               "--listen", f"{proto}/127.0.0.1:{port}"], stdout=rlog, stderr=subprocess.STDOUT)
+    log = short_log(tmp_path / "log.csv", duration=0.8)
+    n = len(read_log(log)["t"])
+    logs = tmp_path / "logs"
+    procs = []
+    try:
+        procs = [supervisor.start(s, ["--config", str(cfg[s])], logs) for s in STAGES]
+        with zenoh.open(_conf(cfg["monitor"])) as session, zenoh.open(_conf(cfg["monitor"])) as watcher:
+            seen = []
+            wsub = watcher.declare_subscriber("vdse/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+            rec = Recorder(session)
+            try:
+                assert wait_alive(session, "ego", STAGES, 60), [p.tail() for p in procs]
+                sim = supervisor.start("sensor_sim", ["--config", str(cfg["sensor_source"]), "--log", str(log),
+                                                      "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
+                procs.append(sim)
+                assert sim.popen.wait(120) == 0, sim.tail()
+                assert rec.wait_complete(n, 15), f"gaps: {rec.gaps(n)}"
+                assert max(max_abs_diff(rec.estimates(), replay_columns(rec.log_columns())).values()) <= 1e-9
+                time.sleep(0.5)
+                before = _snapshot(session)
+                assert any(k == "vdse/ego/state" for k, _ in seen), "the watcher saw nothing"
+                seen.clear()
+                # -- unauthorised puts ---------------------------------------------------------------
+                row = {c: float(read_log(log)[c][0]) for c in MEASURED}
+                evil_sensors = msgpack.packb({**row, "seq": 0, "schema": 1, "stage": "intruder", "run": "evil"})
+                intruders = {"monitor": ["sensors", "tire_force", "state", "mu", "truth"],
+                             "mu_sp": ["sensors", "tire_force", "state"],
+                             "tire_force_rls": ["sensors", "state", "mu"],
+                             "state_ckf": ["sensors", "tire_force", "mu"]}
+                for user, topics in intruders.items():
+                    with zenoh.open(_conf(cfg[user])) as s:
+                        time.sleep(0.3)          # declarations routed
+                        for t in topics:
+                            for payload in (evil_sensors, b"\xc1garbage", msgpack.packb([1, 2])):
+                                s.put(f"vdse/ego/{t}", payload)
+                        time.sleep(0.3)
+                time.sleep(1.0)
+                after = _snapshot(session)
+                assert after == before, {s: (before[s], after[s]) for s in STAGES if before[s] != after[s]}
+                assert seen == [], seen[:5]
+                # -- control: the sensor source may put sensors, and it reaches the stages ------------
+                with zenoh.open(_conf(cfg["sensor_source"])) as s:
+                    time.sleep(0.3)
+                    s.put("vdse/ego/sensors", evil_sensors)
+                    time.sleep(0.3)
+                ok = lambda: _snapshot(session)["tire_force_rls"]["received"].get("sensors", 0) \
+                    == before["tire_force_rls"]["received"]["sensors"] + 1  # noqa: E731
+                end = time.monotonic() + 10
+                while not ok() and time.monotonic() < end:
+                    time.sleep(0.2)
+                assert ok(), "the sensor source's put did not reach tire_force_rls"
+            finally:
+                rec.close()
+                wsub.undeclare()
+        # -- unauthenticated sessions cannot connect -------------------------------------------------
+        no_auth = _conf(cfg["monitor"], transport__auth__usrpwd__user=None, transport__auth__usrpwd__password=None)
+        assert _cannot_connect(no_auth), "a session without credentials connected"
+        assert _cannot_connect(_conf(cfg["monitor"], transport__auth__usrpwd__password="wrong")), "wrong password"
+        assert _cannot_connect(_conf(cfg["monitor"], transport__auth__usrpwd__user="nobody",
+                                     transport__auth__usrpwd__password="x")), "unknown user connected"
+        if tls:
+            no_cert = _conf(cfg["monitor"], transport__link__tls__connect_private_key=None,
+                            transport__link__tls__connect_certificate=None)
+            assert _cannot_connect(no_cert), "a session without a client certificate connected"
+            plain = _conf(cfg["monitor"], connect__endpoints=[f"tcp/127.0.0.1:{port}"])
+            assert _cannot_connect(plain), "a plain-TCP session connected to the TLS router"
+        # and a legitimate one still can
+        assert not _cannot_connect(_conf(cfg["monitor"]))
+    finally:
+        supervisor.stop_all(procs)
+        router.terminate()
+        try:
+            router.wait(5)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait(5)
+        rlog.close()
