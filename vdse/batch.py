@@ -65,24 +65,38 @@ assert ESTIMATES == ("t", "vx", "vy", "yaw_rate", "beta", *(f"{q}_{w}" for q in 
                                                           for w in ("fl", "fr", "rl", "rr")))
 
 
+O_RIN = 0
+O_RNEW = O_RIN + frls.NIN
+O_ROUT = O_RNEW + frls.NSTATE
+O_CIN = O_ROUT + frls.NOUT
+O_CNEW = O_CIN + fckf.NIN
+O_COUT = O_CNEW + fckf.NSTATE
+O_FIN = O_COUT + fckf.NOUT
+O_FNEW = O_FIN + fmu.NIN
+O_FOUT = O_FNEW + fmu.NSTATE
+O_CWK = O_FOUT + fmu.NOUT
+NSCRATCH = O_CWK + fckf.NWORK
+
+
 @njit
 def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu, has_mu,
-                 sens, est):
-    """The whole estimator for vehicle i: sens[:, i] (MEASURED order) -> est[:, i] (ESTIMATES order)."""
+                 sens, est, sc):
+    """The whole estimator for vehicle i: sens[:, i] (MEASURED order) -> est[:, i] (ESTIMATES order);
+    ``sc``: scratch of NSCRATCH floats."""
     # ---- RLS
-    rin = np.empty(frls.NIN)
+    rin = sc[O_RIN:O_RIN + frls.NIN]
     rin[frls.I_T] = sens[M_T, i]
     rin[frls.I_AX] = sens[M_AX, i]
     rin[frls.I_AY] = sens[M_AY, i]
     for w in range(4):
         rin[frls.I_OMEGA + w] = sens[M_OMEGA + w, i]
         rin[frls.I_TORQUE + w] = sens[M_TORQUE + w, i]
-    rnew = np.empty(frls.NSTATE)
-    rout = np.empty(frls.NOUT)
+    rnew = sc[O_RNEW:O_RNEW + frls.NSTATE]
+    rout = sc[O_ROUT:O_ROUT + frls.NOUT]
     frls.rls_step(rls_par[i], rls_st[i], rin, rnew, rout)
     rls_st[i, :] = rnew
     # ---- state filter (mu of the previous sample)
-    cin = np.empty(fckf.NIN)
+    cin = sc[O_CIN:O_CIN + fckf.NIN]
     cin[fckf.I_T] = sens[M_T, i]
     cin[fckf.I_AX] = sens[M_AX, i]
     cin[fckf.I_AY] = sens[M_AY, i]
@@ -93,12 +107,12 @@ def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, c
         cin[fckf.I_FX + w] = rout[1 + w]
         cin[fckf.I_MU + w] = last_mu[i, w]
     cin[fckf.I_HASMU] = has_mu[i]
-    cnew = np.empty(fckf.NSTATE)
-    cout = np.empty(fckf.NOUT)
-    fckf.ckf_step(ckf_par[i], ckf_st[i], cin, cnew, cout)
+    cnew = sc[O_CNEW:O_CNEW + fckf.NSTATE]
+    cout = sc[O_COUT:O_COUT + fckf.NOUT]
+    fckf.ckf_step_wk(ckf_par[i], ckf_st[i], cin, cnew, cout, sc[O_CWK:O_CWK + fckf.NWORK])
     ckf_st[i, :] = cnew
     # ---- friction
-    fin = np.empty(fmu.NIN)
+    fin = sc[O_FIN:O_FIN + fmu.NIN]
     fin[fmu.I_T] = cout[0]
     fin[fmu.I_VX] = cout[1]
     for w in range(4):
@@ -107,8 +121,8 @@ def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, c
         fin[fmu.I_ALPHA + w] = cout[o + 4]
         fin[fmu.I_FX + w] = cout[o]
         fin[fmu.I_FZ + w] = cout[o + 2]
-    fnew = np.empty(fmu.NSTATE)
-    fout = np.empty(fmu.NOUT)
+    fnew = sc[O_FNEW:O_FNEW + fmu.NSTATE]
+    fout = sc[O_FOUT:O_FOUT + fmu.NOUT]
     j = tab_idx[i]
     fmu.friction_step(fr_par[i], tabs_k[j], tabs_l[j], fr_st[i], fin, fnew, fout)
     fr_st[i, :] = fnew
@@ -130,9 +144,10 @@ def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, c
 
 @njit
 def batch_step(rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu, has_mu, sens, est):
+    sc = np.empty(NSCRATCH)
     for i in range(sens.shape[1]):
         vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu, has_mu,
-                     sens, est)
+                     sens, est, sc)
 
 
 if _numba is not None:
@@ -141,7 +156,7 @@ if _numba is not None:
                             has_mu, sens, est):
         for i in prange(sens.shape[1]):
             vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu,
-                         has_mu, sens, est)
+                         has_mu, sens, est, np.empty(NSCRATCH))
 else:  # pragma: no cover
     batch_step_parallel = batch_step
 

@@ -85,7 +85,9 @@ S_UFX = 21
 S_UFZ = 25
 S_UMU = 29
 S_Z = 33
-NSTATE = 36
+S_UCOEF = 36        # lateral MF (B, C, D, E) per wheel of u(k-1), 16
+S_UCS = 52          # cos, sin of u(k-1).steer
+NSTATE = 54
 
 # inputs layout
 I_T, I_AX, I_AY, I_R, I_STEER = range(5)
@@ -188,8 +190,9 @@ def lateral_force_q(theta, slip, q, coef, i, mu_s):
 
 
 @njit
-def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out):
-    """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``."""
+def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out, fy_out):
+    """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``; with
+    ``wants_kin`` also slip ratio, tan(alpha) and F_y per wheel."""
     half = 0.5 * par[P_TRACK]
     Rw = par[P_RW]
     theta = par[P_THETA]
@@ -215,10 +218,11 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
         den = max(max(wr, v_xw), V_MIN)
         slip = (wr - v_xw) / den
         q = v_yw / max(abs(v_xw), V_MIN)
+        fy = lateral_force_q(theta, slip, q, coef, i, mu_s[i])
         if wants_kin:
             slip_out[i] = slip
             q_out[i] = q
-        fy = lateral_force_q(theta, slip, q, coef, i, mu_s[i])
+            fy_out[i] = fy
         if front:
             fbx = fx[i] * c - fy * s
             fby = fx[i] * s + fy * c
@@ -234,8 +238,12 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
 @njit
 def to_cg(par, v, steer, r, out):
     """core._to_cg for one point (front: (v - r lf s)/c + side, rear: v + side)."""
-    c = math.cos(steer)
-    s = math.sin(steer)
+    to_cg_cs(par, v, math.cos(steer), math.sin(steer), r, out)
+
+
+@njit
+def to_cg_cs(par, v, c, s, r, out):
+    """to_cg with c, s = cos, sin of the steer angle given."""
     for i in range(4):
         side = (1.0 if i % 2 == 0 else -1.0) * 0.5 * par[P_TRACK] * r
         if i < 2:
@@ -299,9 +307,32 @@ def noise_r(par, zr, R):
         R[i] = min(max(R[i], par[P_RMIN + i]), par[P_RMAX + i])
 
 
+# work buffer layout of ckf_step_wk (views carved out of one float array)
+_W_SIZES = (("mu", 4), ("fz", 4), ("z", 4), ("lam", 4), ("vw", 4), ("v", 4), ("coef", 16), ("mu_s", 4),
+            ("x", 3), ("S", 9), ("vxw", 4), ("kin1", 4), ("kin2", 4), ("kin3", 4), ("X", 18), ("Q", 3),
+            ("pmu_s", 4), ("Xp", 18), ("A", 30), ("Rn", 4), ("Z", 24), ("vcg", 4), ("zp", 4), ("Au", 40),
+            ("zeta", 24), ("SZ", 16), ("chi", 18), ("Pxz", 12), ("W", 12), ("KT", 12), ("innov", 4), ("xn", 3),
+            ("A2", 30), ("Sn", 9))
+_off = 0
+W_OFF = {}
+for _name, _n in _W_SIZES:
+    W_OFF[_name] = _off
+    _off += _n
+NWORK = _off
+(W_MU, W_FZ, W_Z, W_LAM, W_VW, W_V, W_COEF, W_MUS, W_X, W_S, W_VXW, W_K1, W_K2, W_K3, W_XX, W_Q, W_PMUS, W_XP,
+ W_A, W_RN, W_ZZ, W_VCG, W_ZP, W_AU, W_ZETA, W_SZ, W_CHI, W_PXZ, W_WW, W_KT, W_INNOV, W_XN, W_A2, W_SN) = (
+    W_OFF[k] for k, _ in _W_SIZES)
+
+
 @njit
 def ckf_step(par, st, inp, new, out):
     """One SRCKFStateFilter/ASRCKFStateFilter.step: state ``st`` -> ``new`` (may not alias), outputs -> ``out``."""
+    ckf_step_wk(par, st, inp, new, out, np.empty(NWORK))
+
+
+@njit
+def ckf_step_wk(par, st, inp, new, out, wk):
+    """ckf_step with a caller-provided work buffer ``wk`` (NWORK floats, contents irrelevant)."""
     SQ6 = math.sqrt(6.0)
     C3 = math.sqrt(3.0)
     t = inp[I_T]
@@ -313,14 +344,16 @@ def ckf_step(par, st, inp, new, out):
     omega = inp[I_OMEGA:I_OMEGA + 4]
     fx = inp[I_FX:I_FX + 4]
     # ---- inputs_of
-    mu = np.empty(4)
+    mu = wk[W_MU:W_MU + 4]
     floor = par[P_MUFLOOR] * math.hypot(ax, ay) / G
     for i in range(4):
         m = min(max(inp[I_MU + i], par[P_MUMIN]), par[P_MUMAX]) if inp[I_HASMU] != 0.0 else par[P_MU0]
         mu[i] = max(m, floor)
-    fz = np.empty(4)
+    fz = wk[W_FZ:W_FZ + 4]
     vertical_loads(par, ax, ay, fz)
-    z = np.empty(4)
+    cs = math.cos(steer)
+    sn = math.sin(steer)
+    z = wk[W_Z:W_Z + 4]
     z[0] = ax
     z[1] = ay
     z[2] = yr
@@ -329,24 +362,24 @@ def ckf_step(par, st, inp, new, out):
     w2 = -1
     r4 = 0.0
     if par[P_WSM] != 0.0:
-        lam = np.empty(4)
-        vw = np.empty(4)
+        lam = wk[W_LAM:W_LAM + 4]
+        vw = wk[W_VW:W_VW + 4]
         lam_max = 0.0
         for i in range(4):
             lam[i] = min(max(fx[i] / (par[P_C0] * max(fz[i], 1.0)), -0.05), 0.05)
             vw[i] = omega[i] * Rw / (1.0 + lam[i])
             lam_max = max(lam_max, abs(lam[i])) if i > 0 else abs(lam[i])
-        v = np.empty(4)
-        to_cg(par, vw, steer, yr, v)
-        order = np.empty(4, dtype=np.int64)
-        for i in range(4):          # stable insertion sort (np.argsort kind="stable")
-            j = i
-            while j > 0 and v[order[j - 1]] > v[i]:
-                order[j] = order[j - 1]
-                j -= 1
-            order[j] = i
-        w1 = order[1]
-        w2 = order[2]
+        v = wk[W_V:W_V + 4]
+        to_cg_cs(par, vw, cs, sn, yr, v)
+        for i in range(4):          # the wheels of rank 1 and 2 of np.argsort(v, kind="stable")
+            rank = 0
+            for j in range(4):
+                if v[j] < v[i] or (v[j] == v[i] and j < i):
+                    rank += 1
+            if rank == 1:
+                w1 = i
+            elif rank == 2:
+                w2 = i
         v4 = 0.5 * (v[w1] + v[w2])
         sd = par[P_WSTD] + par[P_WGAIN] * abs(v4) * lam_max + (v[w2] - v[w1])
         u1 = abs(fx[w1]) / (max(fz[w1], 1.0) * mu[w1])
@@ -356,20 +389,19 @@ def ckf_step(par, st, inp, new, out):
         z[3] = v4
         m_z = 4
         r4 = sd * sd
-    coef = np.empty((4, 4))
+    coef = wk[W_COEF:W_COEF + 16].reshape((4, 4))
     lateral_coefficients(par, fz, coef)
-    mu_s = np.empty(4)
+    mu_s = wk[W_MUS:W_MUS + 4]
     for i in range(4):
         mu_s[i] = max(mu[i], 1e-3)
-    cs = math.cos(steer)
-    sn = math.sin(steer)
 
-    x = np.empty(3)
-    S = np.empty((3, 3))
-    vxw = np.empty(4)
-    kin1 = np.empty(4)
-    kin2 = np.empty(4)
-    X = np.empty((6, 3))
+    x = wk[W_X:W_X + 3]
+    S = wk[W_S:W_S + 9].reshape((3, 3))
+    vxw = wk[W_VXW:W_VXW + 4]
+    kin1 = wk[W_K1:W_K1 + 4]
+    kin2 = wk[W_K2:W_K2 + 4]
+    kin3 = wk[W_K3:W_K3 + 4]
+    X = wk[W_XX:W_XX + 18].reshape((6, 3))
     if st[S_HASX] == 0.0:
         x[0] = (omega[0] + omega[1] + omega[2] + omega[3]) / 4.0 * Rw
         x[1] = 0.0
@@ -386,16 +418,14 @@ def ckf_step(par, st, inp, new, out):
         # ---- predict with u(k-1), dt = t - t_prev, Q(k-1)
         dt = t - st[S_TPREV]
         pmu = st[S_UMU:S_UMU + 4]
-        Q = np.empty(3)
+        Q = wk[W_Q:W_Q + 3]
         noise_q(par, st[S_Z:S_Z + 3], (pmu[0] + pmu[1] + pmu[2] + pmu[3]) / 4.0, Q)
-        pcoef = np.empty((4, 4))
-        lateral_coefficients(par, st[S_UFZ:S_UFZ + 4], pcoef)
-        pmu_s = np.empty(4)
+        pcoef = st[S_UCOEF:S_UCOEF + 16].reshape((4, 4))
+        pmu_s = wk[W_PMUS:W_PMUS + 4]
         for i in range(4):
             pmu_s[i] = max(pmu[i], 1e-3)
-        psteer = st[S_USTEER]
-        pcs = math.cos(psteer)
-        psn = math.sin(psteer)
+        pcs = st[S_UCS]
+        psn = st[S_UCS + 1]
         pomega = st[S_UOMEGA:S_UOMEGA + 4]
         pfx = st[S_UFX:S_UFX + 4]
         xs = st[S_X:S_X + 3]
@@ -404,10 +434,11 @@ def ckf_step(par, st, inp, new, out):
                 cS = C3 * st[S_S + 3 * j + i]
                 X[i, j] = xs[j] + cS
                 X[3 + i, j] = xs[j] - cS
-        Xp = np.empty((6, 3))
+        Xp = wk[W_XP:W_XP + 18].reshape((6, 3))
         for p in range(6):
             vx, vy, r = X[p, 0], X[p, 1], X[p, 2]
-            a_x, a_y, rdot = accelerations(par, vx, vy, r, pcs, psn, pomega, pfx, pcoef, pmu_s, vxw, False, kin1, kin2)
+            a_x, a_y, rdot = accelerations(par, vx, vy, r, pcs, psn, pomega, pfx, pcoef, pmu_s, vxw, False,
+                                           kin1, kin2, kin3)
             Xp[p, 0] = vx + dt * (r * vy + a_x)
             Xp[p, 1] = vy + dt * (-r * vx + a_y)
             Xp[p, 2] = r + dt * rdot
@@ -416,15 +447,16 @@ def ckf_step(par, st, inp, new, out):
             for p in range(6):
                 acc += Xp[p, j]
             x[j] = acc / 6.0
-        A = np.zeros((3, 9))
+        A = wk[W_A:W_A + 27].reshape((3, 9))
         for j in range(3):
             for p in range(6):
                 A[j, p] = (Xp[p, j] - x[j]) / SQ6
-            A[j, 6 + j] = math.sqrt(Q[j])
+            for q in range(3):
+                A[j, 6 + q] = math.sqrt(Q[j]) if q == j else 0.0
         tria(A, 3, 9, S)
 
     # ---- update with z(k), u(k), R(k)
-    Rn = np.empty(4)
+    Rn = wk[W_RN:W_RN + 4]
     noise_r(par, z, Rn)
     Rn[3] = r4
     for i in range(3):
@@ -432,37 +464,42 @@ def ckf_step(par, st, inp, new, out):
             cS = C3 * S[j, i]
             X[i, j] = x[j] + cS
             X[3 + i, j] = x[j] - cS
-    Z = np.empty((6, 4))
-    vcg = np.empty(4)
+    Z = wk[W_ZZ:W_ZZ + 24].reshape((6, 4))
+    vcg = wk[W_VCG:W_VCG + 4]
     for p in range(6):
-        a_x, a_y, _ = accelerations(par, X[p, 0], X[p, 1], X[p, 2], cs, sn, omega, fx, coef, mu_s, vxw, False, kin1, kin2)
+        a_x, a_y, _ = accelerations(par, X[p, 0], X[p, 1], X[p, 2], cs, sn, omega, fx, coef, mu_s, vxw, False,
+                                    kin1, kin2, kin3)
         Z[p, 0] = a_x
         Z[p, 1] = a_y
         Z[p, 2] = X[p, 2]
         if m_z == 4:
-            to_cg(par, vxw, steer, yr, vcg)
+            to_cg_cs(par, vxw, cs, sn, yr, vcg)
             Z[p, 3] = (vcg[w1] + vcg[w2]) / 2.0
-    zp = np.empty(4)
+    zp = wk[W_ZP:W_ZP + 4]
     for j in range(m_z):
         acc = 0.0
         for p in range(6):
             acc += Z[p, j]
         zp[j] = acc / 6.0
     k = 6 + m_z
-    A = np.zeros((4, 10))
-    zeta = np.empty((4, 6))
+    A = wk[W_AU:W_AU + 4 * k].reshape((4, k))
+    zeta = wk[W_ZETA:W_ZETA + 24].reshape((4, 6))
+    sqR = wk[W_INNOV:W_INNOV + 4]
+    for j in range(m_z):
+        sqR[j] = math.sqrt(Rn[j])
     for j in range(m_z):
         for p in range(6):
             zeta[j, p] = (Z[p, j] - zp[j]) / SQ6
             A[j, p] = zeta[j, p]
-        A[j, 6 + j] = math.sqrt(Rn[j])
-    SZ = np.empty((4, 4))
+        for q in range(m_z):
+            A[j, 6 + q] = sqR[j] if q == j else 0.0
+    SZ = wk[W_SZ:W_SZ + 16].reshape((4, 4))
     tria(A, m_z, k, SZ)
-    chi = np.empty((3, 6))
+    chi = wk[W_CHI:W_CHI + 18].reshape((3, 6))
     for j in range(3):
         for p in range(6):
             chi[j, p] = (X[p, j] - x[j]) / SQ6
-    Pxz = np.empty((3, 4))
+    Pxz = wk[W_PXZ:W_PXZ + 12].reshape((3, 4))
     for i in range(3):
         for j in range(m_z):
             acc = 0.0
@@ -470,30 +507,27 @@ def ckf_step(par, st, inp, new, out):
                 acc += chi[i, p] * zeta[j, p]
             Pxz[i, j] = acc
     # K S_Z S_Z^T = P_xz: S_Z W = P_xz^T (forward), S_Z^T K^T = W (back)
-    W = np.empty((4, 3))
+    W = wk[W_WW:W_WW + 12].reshape((4, 3))
     for i in range(m_z):
         for c in range(3):
             acc = Pxz[c, i]
             for j in range(i):
                 acc -= SZ[i, j] * W[j, c]
             W[i, c] = acc / SZ[i, i]
-    KT = np.empty((4, 3))
+    KT = wk[W_KT:W_KT + 12].reshape((4, 3))
     for i in range(m_z - 1, -1, -1):
         for c in range(3):
             acc = W[i, c]
             for j in range(i + 1, m_z):
                 acc -= SZ[j, i] * KT[j, c]
             KT[i, c] = acc / SZ[i, i]
-    innov = np.empty(4)
-    for j in range(m_z):
-        innov[j] = z[j] - zp[j]
-    xn = np.empty(3)
+    xn = wk[W_XN:W_XN + 3]
     for i in range(3):
         acc = 0.0
         for j in range(m_z):
-            acc += KT[j, i] * innov[j]
+            acc += KT[j, i] * (z[j] - zp[j])
         xn[i] = x[i] + acc
-    A2 = np.zeros((3, 10))
+    A2 = wk[W_A2:W_A2 + 3 * k].reshape((3, k))
     for i in range(3):
         for p in range(6):
             acc = 0.0
@@ -501,8 +535,8 @@ def ckf_step(par, st, inp, new, out):
                 acc += KT[j, i] * zeta[j, p]
             A2[i, p] = chi[i, p] - acc
         for j in range(m_z):
-            A2[i, 6 + j] = KT[j, i] * math.sqrt(Rn[j])
-    Sn = np.empty((3, 3))
+            A2[i, 6 + j] = KT[j, i] * sqR[j]
+    Sn = wk[W_SN:W_SN + 9].reshape((3, 3))
     tria(A2, 3, k, Sn)
 
     # ---- new state
@@ -516,24 +550,27 @@ def ckf_step(par, st, inp, new, out):
             new[S_S + 3 * i + j] = Sn[i, j]
         new[S_Z + i] = z[i]
     new[S_USTEER] = steer
+    new[S_UCS] = cs
+    new[S_UCS + 1] = sn
     for i in range(4):
         new[S_UOMEGA + i] = omega[i]
         new[S_UFX + i] = fx[i]
         new[S_UFZ + i] = fz[i]
         new[S_UMU + i] = mu[i]
+        for j in range(4):
+            new[S_UCOEF + 4 * i + j] = coef[i, j]
 
     # ---- outputs
-    accelerations(par, xn[0], xn[1], xn[2], cs, sn, omega, fx, coef, mu_s, vxw, True, kin1, kin2)
+    accelerations(par, xn[0], xn[1], xn[2], cs, sn, omega, fx, coef, mu_s, vxw, True, kin1, kin2, kin3)
     out[0] = t
     out[1] = xn[0]
     out[2] = xn[1]
     out[3] = xn[2]
     out[4] = math.atan2(xn[1], max(abs(xn[0]), 1e-3))
-    theta = par[P_THETA]
     for i in range(4):
         o = 5 + 5 * i
         out[o] = fx[i]
-        out[o + 1] = lateral_force_q(theta, kin1[i], kin2[i], coef, i, mu_s[i])
+        out[o + 1] = kin3[i]
         out[o + 2] = fz[i]
         out[o + 3] = kin1[i]
         out[o + 4] = math.atan(kin2[i])

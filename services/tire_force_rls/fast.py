@@ -82,8 +82,8 @@ def rls_step(par, st, inp, new, out):
     else:
         lf = par[P_LAMBDA] ** ((t - st[S_TPREV]) / par[P_LDT])
     lag = st[S_HASTACT] != 0.0 and par[P_TLAG] > 0.0
-    fzs = np.empty(4)
-    th = np.empty(4)
+    fzs = out[5:9]         # F_z and theta are built in place in the output row (no allocation)
+    th = out[1:5]
     out[0] = t
     for i in range(4):
         # Eq. 8 (vdse.vehicle.vertical_loads, same operation order)
@@ -126,28 +126,26 @@ def rls_step(par, st, inp, new, out):
         for i in range(1, 4):
             v_ref = max(v_ref, inp[I_OMEGA + i] * Rw)
         n_locked = 0
-        locked = np.zeros(4, dtype=np.bool_)
+        lmask = 0
         for i in range(4):
-            locked[i] = ((inp[I_OMEGA + i] * Rw < par[P_LOCK_RATIO] * v_ref) and (inp[I_TORQUE + i] < 0.0)
-                         and (v_ref > par[P_LOCK_SPEED]))
-            if locked[i]:
+            if ((inp[I_OMEGA + i] * Rw < par[P_LOCK_RATIO] * v_ref) and (inp[I_TORQUE + i] < 0.0)
+                    and (v_ref > par[P_LOCK_SPEED])):
                 n_locked += 1
+                lmask |= 1 << i
         if 0 < n_locked < 4:
             rest_sum = 0.0
             fz_sum = 0.0
             for i in range(4):
-                if locked[i]:
+                if lmask & (1 << i):
                     fz_sum += fzs[i]
                 else:
                     rest_sum += th[i]
             rest = min(par[P_MASS] * ax - rest_sum, 0.0)
             for i in range(4):
-                if locked[i]:
+                if lmask & (1 << i):
                     th[i] = rest * (fzs[i] / fz_sum)
     for i in range(4):
         new[S_THETA + i] = th[i]
-        out[1 + i] = th[i]
-        out[5 + i] = fzs[i]
     new[S_HASTACT] = 1.0
     new[S_HAST] = 1.0
     new[S_TPREV] = t
