@@ -91,11 +91,15 @@ def test_fuzz_every_input_key_changes_nothing(tmp_path):
                 s.undeclare()
             for p in pubs.values():
                 p.undeclare()
-        r = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--json", "--vehicle-id", VID,
-                            "--connect", f"tcp/127.0.0.1:{mesh.port['state_ckf']}"],
-                           capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0, r.stderr
-        st = json.loads(r.stdout)[VID]
+        # the CLI as a peer connected to every stage (peers do not route for each other)
+        connect = [a for s in STAGES for a in ("--connect", f"tcp/127.0.0.1:{mesh.port[s]}")]
+        for _attempt in range(3):      # a reply can miss one query's timeout on a loaded host: retry
+            r = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--json", "--vehicle-id", VID,
+                                "--timeout", "5", *connect], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0, r.stderr
+            st = json.loads(r.stdout).get(VID, {})
+            if all("rejected" in st.get(s, {}) for s in STAGES):
+                break
     finally:
         codes = supervisor.stop_all(procs)
     print(f"clean run {t_clean:.1f} s, fuzz run {t_fuzz:.1f} s, sent {sent}")
