@@ -51,7 +51,7 @@ def njit(fn=None, **kw):
     if _numba is None:  # pragma: no cover
         return fn
     fn.__qualname__ = f"{fn.__name__}_{_DEPS}"
-    return _numba.njit(cache=True, fastmath=False, **kw)(fn)
+    return _numba.njit(cache=True, fastmath=False, error_model="numpy", **kw)(fn)
 
 NMEAS = len(MEASURED)
 NEST = len(ESTIMATES)

@@ -8,7 +8,8 @@ modified Gram-Schmidt instead of Householder QR: the same unique lower factor wi
 diagonal). One deliberate rounding-only shortcut: the model uses tan(alpha) = v_yw / max(|v_xw|, V_MIN)
 exactly instead of tan(arctan(.)), and sign(alpha) = sign of that quotient.
 
-``njit(cache=True, fastmath=False)``; without numba the same kernels run as (slow) Python.
+``njit(cache=True, fastmath=False, error_model="numpy")`` (IEEE arithmetic; a division by zero gives inf/nan
+as in numpy instead of raising); without numba the same kernels run as (slow) Python.
 
 Layouts (flat float64 arrays, so one kernel also serves a batch of vehicles, see :mod:`vdse.batch`):
 
@@ -34,6 +35,7 @@ try:
     def njit(fn=None, **kw):
         kw.setdefault("cache", True)
         kw.setdefault("fastmath", False)
+        kw.setdefault("error_model", "numpy")   # x/0 gives inf/nan as in numpy (and no zero-division branches)
         if fn is None:
             return lambda f: _numba.njit(**kw)(f)
         return _numba.njit(**kw)(fn)
@@ -176,7 +178,7 @@ def _sign(x):
     return x  # 0.0 (and nan) as np.sign
 
 
-@njit
+@njit(inline="always")
 def lateral_force_q(theta, slip, q, coef, i, mu_s):
     """tire.lateral_force for one wheel with tan(alpha) = q (alpha = arctan q); mu_s = max(mu, 1e-3)."""
     lam = abs(slip)
@@ -189,7 +191,7 @@ def lateral_force_q(theta, slip, q, coef, i, mu_s):
     return -_sign(q) * (mu_s * y0) * sin_eta
 
 
-@njit
+@njit(inline="always")
 def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out, fy_out):
     """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``; with
     ``wants_kin`` also slip ratio, tan(alpha) and F_y per wheel."""

@@ -24,7 +24,7 @@ try:
     import numba as _numba
 
     def njit(fn):
-        return _numba.njit(cache=True, fastmath=False)(fn)
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy")(fn)
 except ImportError:  # pragma: no cover
     _numba = None
 
