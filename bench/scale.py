@@ -12,9 +12,10 @@ its own start offset in the log) at ``--rate`` Hz, paced by the wall clock, the 
 evenly within the period (so the stages see an even N x rate stream, not bursts of N). The bench
 subscribes ``vdse/*/mu`` and times every (vehicle, seq) from its put to its mu with one clock.
 
-A trial is ``--warmup`` + ``--duration`` s of samples; the warm-up samples (each stage creates a core,
-a publisher and a liveliness token per new vehicle) must come out too but are not in the latency
-figures. Then a drain (every mu back, or none for 3 s, or ``--drain-timeout``).
+A trial starts with a join: seq 0 of every vehicle, unpaced, and a wait (<= 120 s) for all N mu, so that
+each stage has created its per-vehicle core, publisher and liveliness token (with ``--numba``: loaded the
+kernels) before the clock runs. Then ``--warmup`` + ``--duration`` s of paced samples; the warm-up ones
+must come out too (loss counts every seq) but are not in the latency figures. Then a drain (every mu back, or none for 3 s, or ``--drain-timeout``).
 
 N passes when every seq of every vehicle came out (lost 0) and the latency p99 <= ``--p99-limit`` ms
 (default 100) and the source kept its pace (published within 10 % of the planned time). The ladder stops
@@ -59,7 +60,7 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
 
     rate = args.rate
     n_warm = int(round(args.warmup * rate))
-    n = n_warm + int(round(args.duration * rate))
+    n = 1 + n_warm + int(round(args.duration * rate))
     m = len(cols["t"])
     vids = [f"v{i:03d}" for i in range(N)]
     tag = uuid.uuid4().hex[:6]
@@ -82,11 +83,20 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
             sub = session.declare_subscriber("vdse/*/mu", mu)
             wait_alive(session, "vdse/*/alive/*", STAGES, 60.0, procs)
             time.sleep(0.2)
-            items = [(pubs[i], payloads[i][k]) for k in range(n) for i in range(N)]
+            # join: seq 0 of every vehicle, unpaced, and wait for its mu, so that each stage has created
+            # its per-vehicle core/publisher/token (and, with --numba, loaded the kernels) before the clock runs
+            t_pub = np.empty(N * n)
+            for i in range(N):
+                t_pub[i] = time.perf_counter()
+                pubs[i].put(payloads[i][0])
+            drain(lambda: len(mu), N, 10.0, 120.0)
+            if len(mu) < N:
+                raise RuntimeError(f"join: only {len(mu)} of {N} vehicles got their first mu within 120 s")
+            items = [(pubs[i], payloads[i][k]) for k in range(1, n) for i in range(N)]
             for w in watches + [me]:
                 w.mark("start")
             ct0 = cpu_times()
-            t_pub, t0, t_end = paced_publish(items, N * rate)
+            _, t0, t_end = paced_publish(items, N * rate, t_pub[N:])
             for w in watches + [me]:
                 w.mark("published")
             pub_wall = t_end - t0
@@ -109,15 +119,15 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
         if i is not None and 0 <= k < n and np.isnan(t_mu[i, k]):
             t_mu[i, k] = t
     t_pub = t_pub.reshape(n, N).T
-    lat = (t_mu - t_pub)[:, n_warm:].ravel()
+    lat = (t_mu - t_pub)[:, 1 + n_warm:].ravel()
     lp = pct_ms(lat)
     lost = int(np.sum(np.isnan(t_mu)))
     cores = {w.name: w.between("start", "published") / pub_wall for w in watches + [me]}
     res.update(back=int(np.sum(~np.isnan(t_mu))), back_at_end=back_at_end, lost=lost, lat=lp,
-               pub_wall=pub_wall, planned=n / rate, waited=waited, cores=cores,
+               pub_wall=pub_wall, planned=(n - 1) / rate, waited=waited, cores=cores,
                hwm={w.name: w.hwm_mib for w in watches}, machine=machine_share(ct0, ct1, pub_wall + waited),
                load=loadavg())
-    res["paced"] = pub_wall <= 1.1 * (n / rate)
+    res["paced"] = pub_wall <= 1.1 * ((n - 1) / rate)
     res["pass"] = lost == 0 and lp["p99"] <= args.p99_limit and res["paced"]
     return res
 
