@@ -61,8 +61,11 @@ class VehicleSequencer:
         self.resumed_from = {}
         own = self.seed.get(self.output) if self.output else None
         if self.counters["processed"] == 0 and own is not None and own.get("run") == run:
-            self.state = self.core.initial_state(from_outputs=payload_fields(own))
-            self.resumed_from[self.output] = int(own["seq"])
+            try:
+                self.state = self.core.initial_state(from_outputs=payload_fields(own))
+                self.resumed_from[self.output] = int(own["seq"])
+            except TypeError:       # a --core plugin without from_outputs: start from its initial state
+                self.state = self.core.initial_state()
         else:
             self.state = self.core.initial_state()
         fb = self.seed.get(self.feedback) if self.feedback else None
