@@ -53,9 +53,16 @@ def get_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return conf
 
 
+#: Lease and keep-alive of the embedded loopback mesh, as in deploy/*.json5: a hung peer is noticed in < 1 s.
+LOOPBACK_LEASE_MS = 600
+LOOPBACK_KEEP_ALIVE = 4
+
+
 def loopback_args(listen_port: int, connect_ports: list[int], mode: str = "peer") -> list[str]:
     """Command-line flags for a peer on 127.0.0.1 (used by `vdse run` and the tests)."""
-    out = ["--mode", mode, "--listen", f"tcp/127.0.0.1:{listen_port}", "--no-multicast-scouting"]
+    out = ["--mode", mode, "--listen", f"tcp/127.0.0.1:{listen_port}", "--no-multicast-scouting",
+           "--cfg", f"transport/link/tx/lease:{LOOPBACK_LEASE_MS}",
+           "--cfg", f"transport/link/tx/keep_alive:{LOOPBACK_KEEP_ALIVE}"]
     for p in connect_ports:
         out += ["--connect", f"tcp/127.0.0.1:{p}"]
     return out
@@ -65,6 +72,8 @@ def loopback_config(listen_port: int | None, connect_ports: list[int], mode: str
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", str(LOOPBACK_LEASE_MS))
+    conf.insert_json5("transport/link/tx/keep_alive", str(LOOPBACK_KEEP_ALIVE))
     if listen_port is not None:
         conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"]))
     conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in connect_ports]))
