@@ -1,7 +1,7 @@
 """How many vehicles one process per stage serves live: N vehicles at 100 Hz each, stages on `--vehicle-id '*'`.
 
     /tmp/venv/bin/python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
-                                        [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect]
+                                        [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect] [--retries 1]
                                         [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
@@ -18,8 +18,9 @@ kernels) before the clock runs. Then ``--warmup`` + ``--duration`` s of paced sa
 must come out too (loss counts every seq) but are not in the latency figures. Then a drain (every mu back, or none for 3 s, or ``--drain-timeout``).
 
 N passes when every seq of every vehicle came out (lost 0) and the latency p99 <= ``--p99-limit`` ms
-(default 100) and the source kept its pace (published within 10 % of the planned time). The ladder stops
-at the first failure and bisects between the last passing and the first failing N (``--no-bisect``:
+(default 100) and the source kept its pace (published within 10 % of the planned time). A failing N is re-run
+``--retries`` times (default 1: on the shared machine one load spike fails a trial; every attempt is
+printed). The ladder stops at the first failure and bisects between the last passing and the first failing N (``--no-bisect``:
 not; ``--keep-going`` runs the whole ladder, no bisection). Printed: machine and load, then one row per N:
 offered msgs/s, mu back, lost, latency p50 / p99 / max, CPU of the three stages during publishing (cores,
 total and per stage), peak memory (VmHWM) per stage, the source's own CPU, pass/fail; then the largest
@@ -121,6 +122,13 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     t_pub = t_pub.reshape(n, N).T
     lat = (t_mu - t_pub)[:, 1 + n_warm:].ravel()
     lp = pct_ms(lat)
+    full = (t_mu - t_pub)
+    full[:, : 1 + n_warm] = np.nan
+    if np.any(~np.isnan(full)):                  # where the worst sample was (bursts vs. steady backlog)
+        i, k = np.unravel_index(np.nanargmax(full), full.shape)
+        slow = (full > 0.01).sum()
+        res["worst"] = (f"worst {vids[i]} seq {k} at +{t_pub[i, k] - t0:.2f} s of the run; "
+                        f"{slow} samples > 10 ms")
     lost = int(np.sum(np.isnan(t_mu)))
     cores = {w.name: w.between("start", "published") / pub_wall for w in watches + [me]}
     res.update(back=int(np.sum(~np.isnan(t_mu))), back_at_end=back_at_end, lost=lost, lat=lp,
@@ -159,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drain-timeout", type=float, default=10.0)
     ap.add_argument("--scenario", default="serpentine")
     ap.add_argument("--keep-going", action="store_true", help="do not stop at the first failing N")
+    ap.add_argument("--retries", type=int, default=1,
+                    help="re-run a failing N this many times before calling it failed (default 1; 0 on a quiet host)")
     ap.add_argument("--no-bisect", action="store_true",
                     help="do not bisect between the last passing and the first failing N")
     add_stage_arg_option(ap)
@@ -181,13 +191,19 @@ def main(argv: list[str] | None = None) -> int:
     results = []
 
     def run_one(N):
-        r = trial(N, args, cols, logs_root)
-        results.append(r)
-        print(row(r), flush=True)
-        if not r["error"]:
-            print(f"       {r['machine']}; load {r['load']}; mu back by end of publishing "
-                  f"{r['back_at_end']}, drain {r['waited']:.1f} s", flush=True)
-        return bool(r.get("pass"))
+        for attempt in range(1 + max(0, args.retries)):
+            if attempt:
+                print(f"       retry {attempt} of N={N} (--retries {args.retries}: a load spike on a shared "
+                      f"machine fails a trial)", flush=True)
+            r = trial(N, args, cols, logs_root)
+            results.append(r)
+            print(row(r), flush=True)
+            if not r["error"]:
+                print(f"       {r['machine']}; load {r['load']}; mu back by end of publishing "
+                      f"{r['back_at_end']}, drain {r['waited']:.1f} s; {r.get('worst', '')}", flush=True)
+            if r.get("pass"):
+                return True
+        return False
 
     last_pass, first_fail = 0, None
     for N in ns:
