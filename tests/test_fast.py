@@ -195,13 +195,16 @@ def test_batch_of_copies_and_of_different_logs_and_configs():
             assert_close(o[c], np.full(n, rec["est"][t, j]), f"copies t={t} {c}")
 
 
-def test_parallel_kernel_equals_serial():
+def test_parallel_and_whole_log_kernels_equal_per_sample_serial():
     rec = reference("asrckf-sp-split")
     n, T = 5, 350
     rng = np.random.default_rng(0)
-    cols = {k: np.array([[rec["rows"][t][k] for _ in range(n)] for t in range(T)]) for k in MEASURED}
-    cols["steer"] = cols["steer"] + rng.normal(scale=1e-3, size=(T, n))      # the vehicles differ
-    a = BatchEstimator(n).run(cols)
-    b = BatchEstimator(n, parallel=True).run(cols)
-    for c in ESTIMATES:
-        np.testing.assert_array_equal(a[c], b[c], err_msg=c)
+    sens = np.array([[[rec["rows"][t][k]] * n for k in MEASURED] for t in range(T)])
+    sens[:, MEASURED.index("steer"), :] += rng.normal(scale=1e-3, size=(T, n))      # the vehicles differ
+    ser = BatchEstimator(n)
+    a = np.array([ser.step_array(sens[t]) for t in range(T)])                      # per sample, serial
+    for parallel in (False, True):
+        np.testing.assert_array_equal(BatchEstimator(n, parallel=parallel).run_array(sens), a)   # whole log
+    par = BatchEstimator(n, parallel=True)
+    b = np.array([par.step_array(sens[t]) for t in range(20)])                     # per sample, prange
+    np.testing.assert_array_equal(b, a[:20])

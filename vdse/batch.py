@@ -161,6 +161,31 @@ else:  # pragma: no cover
     batch_step_parallel = batch_step
 
 
+@njit
+def batch_run(rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu, has_mu, sens, est):
+    """T samples of N vehicles in one call: sens (T, NMEAS, N) -> est (T, NEST, N); vehicle-major loop."""
+    sc = np.empty(NSCRATCH)
+    for i in range(sens.shape[2]):
+        for t in range(sens.shape[0]):
+            vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu,
+                         has_mu, sens[t], est[t], sc)
+
+
+if _numba is not None:
+    @njit(parallel=True)
+    def batch_run_parallel(rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu,
+                           has_mu, sens, est):
+        """batch_run with the vehicles spread over threads (each thread runs its vehicles through all T samples:
+        no synchronisation per sample)."""
+        for i in prange(sens.shape[2]):
+            sc = np.empty(NSCRATCH)
+            for t in range(sens.shape[0]):
+                vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, ckf_st, fr_st, last_mu,
+                             has_mu, sens[t], est[t], sc)
+else:  # pragma: no cover
+    batch_run_parallel = batch_run
+
+
 def _per_vehicle(value, n: int, name: str) -> list:
     if isinstance(value, (list, tuple)):
         if len(value) != n:
@@ -263,6 +288,20 @@ class BatchEstimator:
         out = self.step_array(sens)
         return {k: out[j] for j, k in enumerate(ESTIMATES)}
 
+    def run_array(self, sens: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """T samples at once: sens (T, len(MEASURED), N) -> estimates (T, len(ESTIMATES), N), in one kernel call
+        (with ``parallel``, each thread takes whole vehicles through all T samples). Same results as T calls of
+        :meth:`step_array`; the state continues from (and is left at) the last sample."""
+        sens = np.ascontiguousarray(sens, dtype=float)
+        if sens.ndim != 3 or sens.shape[1:] != (NMEAS, self.n):
+            raise ValueError(f"sensor array must have shape (T, {NMEAS}, {self.n}), got {sens.shape}")
+        if out is None:
+            out = np.empty((sens.shape[0], NEST, self.n))
+        kern = batch_run_parallel if self.parallel else batch_run
+        kern(self.rls_par, self.ckf_par, self.fr_par, self.tabs_k, self.tabs_l, self.tab_idx, self.rls_st,
+             self.ckf_st, self.fr_st, self.last_mu, self.has_mu, sens, out)
+        return out
+
     def run(self, logs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A whole log per vehicle: {MEASURED name: (T, N) or (T,) array} -> {ESTIMATES name: (T, N)}."""
         T = len(np.asarray(logs["t"]))
@@ -270,9 +309,7 @@ class BatchEstimator:
         for j, k in enumerate(MEASURED):
             a = np.asarray(logs[k], dtype=float)
             sens[:, j, :] = a if a.ndim == 2 else a[:, None]
-        out = np.empty((T, NEST, self.n))
-        for t in range(T):
-            self.step_array(sens[t], out[t])
+        out = self.run_array(sens)
         return {k: out[:, j, :] for j, k in enumerate(ESTIMATES)}
 
 
