@@ -7,9 +7,9 @@ reference estimator and FilterPy's UKF, all measured in this run.
 Each of the N vehicles replays the simulated log (bench/estimator_cost.py, 100 Hz, seed 0) with its steer
 input perturbed by N(0, 1e-3 rad) noise, so the vehicles differ. One pass = T samples of all N vehicles,
 T = min(log length, vehicle-samples / N) (so every pass is about the same amount of work); median of
->= 5 passes. ``step_array`` is timed on prebuilt (T, len(MEASURED), N) arrays; ``step`` (dict of (N,) arrays
-in and out) as well. Clock: process CPU time (the sum over threads, so a ``prange`` kernel shows its total
-work, not its wall time); ``--parallel`` adds the prange kernel and reports its wall time too (on this
+>= 5 passes. Modes: ``step_array`` (one kernel call per sample on prebuilt (len(MEASURED), N) arrays),
+``step`` (dict of (N,) arrays in and out), ``run_array`` (all T samples in one kernel call). Clock: process CPU time (the sum over threads, so a ``prange`` kernel shows its total
+work, not its wall time); ``--parallel`` adds the prange kernels and reports their wall time too (on this
 shared 2-core machine that depends on the other load). The numpy reference and the UKF step are per single
 vehicle (they have no batch mode): us per vehicle-sample.
 """
@@ -117,18 +117,22 @@ def main(argv=None):
         sens = np.ascontiguousarray(np.repeat(base[:T, :, None], N, axis=2))
         sens[:, i_steer, :] += rng.normal(scale=1e-3, size=(T, N))
         dicts = [{k: sens[t, j] for j, k in enumerate(MEASURED)} for t in range(T)]
-        modes = [("step_array serial", False, "array"), ("step dict serial", False, "dict")]
+        modes = [("step_array serial", False, "array"), ("step dict serial", False, "dict"),
+                 ("run_array serial", False, "run")]
         if a.parallel:
-            modes.append(("step_array prange", True, "array"))
+            modes += [("step_array prange", True, "array"), ("run_array prange", True, "run")]
         for label, par, kind in modes:
             be = BatchEstimator(N, parallel=par)
             out = np.empty((len(ESTIMATES), N))
+            outs = np.empty((T, len(ESTIMATES), N))
 
             def run():
                 be.reset()
                 if kind == "array":
                     for t in range(T):
                         be.step_array(sens[t], out)
+                elif kind == "run":
+                    be.run_array(sens, outs)
                 else:
                     for t in range(T):
                         be.step(dicts[t])
