@@ -7,7 +7,7 @@ from typing import Mapping
 
 from services.mu_sp.core import FrictionConfig, make_friction_estimator
 from services.state_ckf.core import StateFilterConfig, make_state_filter
-from services.tire_force_rls.core import RLSConfig, TireForceRLS
+from services.tire_force_rls.core import RLSConfig, make_tire_force_estimator
 
 from .logformat import ESTIMATES
 from .params import WHEELS, VehicleConfig, load_stage_config, load_vehicle
@@ -25,11 +25,13 @@ class Estimator:
     """RLS -> state filter -> friction, sample by sample (``step(sensors) -> estimate row``)."""
 
     def __init__(self, vehicle: VehicleConfig | None = None, state_filter: str = "asrckf", mu_method: str = "sp",
-                 vehicle_file: str | Path | None = None):
+                 vehicle_file: str | Path | None = None, backend: str = "numpy"):
         self.vehicle = vehicle or load_vehicle(vehicle_file)
-        self.rls = TireForceRLS(self.vehicle, load_stage_config(RLSConfig, "rls", vehicle_file))
-        self.ckf = make_state_filter(state_filter, self.vehicle, load_stage_config(StateFilterConfig, "state_filter", vehicle_file))
-        self.friction = make_friction_estimator(mu_method, self.vehicle, load_stage_config(FrictionConfig, "friction", vehicle_file))
+        self.rls = make_tire_force_estimator(self.vehicle, load_stage_config(RLSConfig, "rls", vehicle_file), backend)
+        self.ckf = make_state_filter(state_filter, self.vehicle,
+                                     load_stage_config(StateFilterConfig, "state_filter", vehicle_file), backend)
+        self.friction = make_friction_estimator(mu_method, self.vehicle,
+                                                load_stage_config(FrictionConfig, "friction", vehicle_file), backend)
         self.reset()
 
     def reset(self):

@@ -29,6 +29,8 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
     add_stage_arguments(parser)
     if add_own:
         add_own(parser)
+    parser.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
+                        help="implementation of the core: numpy (reference) or numba (same numerics, ~40x faster)")
     parser.add_argument("--core", metavar="MODULE:CALLABLE", default=None,
                         help="use another core implementation: CALLABLE(vehicle_cfg, args) -> core")
     args = parser.parse_args(argv)

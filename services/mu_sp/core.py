@@ -195,9 +195,14 @@ FRICTION_ESTIMATORS = {"sp": SimilarityPrincipleFriction, "ss": SlipSlopeFrictio
 
 
 def make_friction_estimator(kind: str = "sp", vehicle: VehicleConfig | None = None,
-                            config: FrictionConfig | None = None) -> _FrictionEstimator:
+                            config: FrictionConfig | None = None, backend: str = "numpy") -> _FrictionEstimator:
+    from services.state_ckf.core import _check_backend
+    _check_backend(backend)
     try:
         cls = FRICTION_ESTIMATORS[kind]
+        if backend == "numba":
+            from .fast import NUMBA_FRICTION_ESTIMATORS
+            cls = NUMBA_FRICTION_ESTIMATORS[kind]
     except KeyError:
         raise ValueError(f"unknown friction method {kind!r} (choose from {', '.join(FRICTION_ESTIMATORS)})") from None
     return cls(vehicle, config)

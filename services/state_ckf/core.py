@@ -227,10 +227,23 @@ class ASRCKFStateFilter(SRCKFStateFilter):
 STATE_FILTERS = {"asrckf": ASRCKFStateFilter, "srckf": SRCKFStateFilter}
 
 
+#: Implementations of the same numerics: "numpy" (this module, the reference) and "numba" (fast.py).
+BACKENDS = ("numpy", "numba")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
+
+
 def make_state_filter(kind: str = "asrckf", vehicle: VehicleConfig | None = None,
-                      config: StateFilterConfig | None = None) -> SRCKFStateFilter:
+                      config: StateFilterConfig | None = None, backend: str = "numpy") -> SRCKFStateFilter:
+    _check_backend(backend)
     try:
         cls = STATE_FILTERS[kind]
+        if backend == "numba":
+            from .fast import NUMBA_STATE_FILTERS
+            cls = NUMBA_STATE_FILTERS[kind]
     except KeyError:
         raise ValueError(f"unknown state filter {kind!r} (choose from {', '.join(STATE_FILTERS)})") from None
     return cls(vehicle, config)

@@ -147,3 +147,14 @@ class TireForceRLS:
         out.update({k: float(v) for k, v in zip(FX_KEYS, theta)})
         out.update({k: float(v) for k, v in zip(FZ_KEYS, fz)})
         return new, out
+
+
+def make_tire_force_estimator(vehicle: VehicleConfig | None = None, config: RLSConfig | None = None,
+                              backend: str = "numpy") -> TireForceRLS:
+    """The RLS in the chosen implementation ("numpy": this module; "numba": fast.py, same numerics)."""
+    from services.state_ckf.core import _check_backend
+    _check_backend(backend)
+    if backend == "numba":
+        from .fast import NumbaTireForceRLS
+        return NumbaTireForceRLS(vehicle, config)
+    return TireForceRLS(vehicle, config)

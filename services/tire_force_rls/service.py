@@ -20,9 +20,10 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
         make = lambda vid: factory(veh, args)  # noqa: E731
         impl = f"{STAGE}:{args.core}"
     else:
-        from .core import RLSConfig, TireForceRLS
+        from .core import RLSConfig, make_tire_force_estimator
         cfg = load_stage_config(RLSConfig, "rls", args.vehicle)
-        make = lambda vid: TireForceRLS(veh, cfg)  # noqa: E731
+        backend = getattr(args, "backend", "numpy")
+        make = lambda vid: make_tire_force_estimator(veh, cfg, backend)  # noqa: E731
         impl = f"{STAGE}:rls"
     return StageSpec(STAGE, impl, ("sensors",), "tire_force", make)
 

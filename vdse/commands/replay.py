@@ -18,6 +18,8 @@ def add_arguments(p):
     p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the paper's car)")
     p.add_argument("--state-filter", choices=("asrckf", "srckf"), default="asrckf")
     p.add_argument("--mu-method", choices=("sp", "ss"), default="sp")
+    p.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
+                   help="numpy: the reference implementation; numba: the same numerics compiled (pip install -e '.[fast]')")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                    help="progress bar on stderr (auto: only when attached to a terminal)")
 
@@ -41,9 +43,10 @@ class Progress:
             sys.stderr.flush()
 
 
-def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="sp", progress=None) -> dict:
+def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="sp", progress=None,
+               backend="numpy") -> dict:
     """Run the estimator over every row of ``log``; returns the estimate columns."""
-    est = Estimator(state_filter=state_filter, mu_method=mu_method, vehicle_file=vehicle_file)
+    est = Estimator(state_filter=state_filter, mu_method=mu_method, vehicle_file=vehicle_file, backend=backend)
     n = len(log["t"])
     cols = {c: np.empty(n) for c in ESTIMATES}
     for k in range(n):
@@ -58,7 +61,8 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
 def run(args) -> int:
     log = read_log(args.input)
     enabled = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
-    cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, Progress(len(log["t"]), enabled))
+    cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, Progress(len(log["t"]), enabled),
+                      args.backend)
     out = Path(args.out)
     write_csv(out / "estimates.csv", cols, ESTIMATES)
     if has_truth(log):

@@ -33,6 +33,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rate", type=float, default=100.0, help="sample rate [Hz] (pacing in --realtime)")
     p.add_argument("--filter", choices=("asrckf", "srckf"), default="asrckf", help="state filter")
     p.add_argument("--method", choices=("sp", "ss"), default="sp", help="friction estimator")
+    p.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
+                   help="core implementation of the estimator stages (numba: pip install -e '.[fast]')")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the paper's car)")
     p.add_argument("--vehicle-id", default="ego", help="vehicle id in the keys (default: ego)")
@@ -110,7 +112,8 @@ def run(args) -> int:
 
     common = ["--vehicle-id", vid] + (["--vehicle", args.vehicle] if args.vehicle else []) \
         + (["--realtime"] if args.realtime else [])
-    own = {"tire_force_rls": [], "state_ckf": ["--filter", args.filter], "mu_sp": ["--method", args.method]}
+    be = ["--backend", getattr(args, "backend", "numpy")]
+    own = {"tire_force_rls": be, "state_ckf": ["--filter", args.filter, *be], "mu_sp": ["--method", args.method, *be]}
     procs = []
     rc = 0
     t_start = time.monotonic()
