@@ -125,11 +125,17 @@ def truncate_log(log: Mapping[str, np.ndarray], duration: float | None) -> dict[
 
 
 # ------------------------------------------------------------------------------------------ running
-def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None) -> dict[str, np.ndarray]:
+def default_backend() -> str:
+    """numba when it is installed (same numerics as numpy to ~1e-12, ~40x faster), else numpy."""
+    from services.state_ckf.fast import numba_available
+    return "numba" if numba_available() else "numpy"
+
+
+def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None, backend: str | None = None) -> dict[str, np.ndarray]:
     from .commands.replay import replay_log
 
     sf, mu = METHODS[method]
-    return replay_log(log, vehicle_file, sf, mu)
+    return replay_log(log, vehicle_file, sf, mu, backend=backend or default_backend())
 
 
 @dataclass
