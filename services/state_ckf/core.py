@@ -49,23 +49,25 @@ class StateFilterConfig:
     q_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
-    # (hand-tuned on clothoid_split_mu: a larger v_X process noise lets the a_Y innovation drag v_X through
-    # the combined-slip F_y when the front wheels slide, e.g. v_X RMSE 0.98 m/s with row 1 = 10x these)
-    c_q: tuple[float, ...] = (2e-6, 2e-6, 1e-5,
-                              2e-5, 5e-5, 2e-4,
-                              1e-7, 2e-7, 2e-6)
-    d_q: tuple[float, float, float] = (1e-5, 1e-4, 1e-6)
+    # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
+    # The defaults come from `vdse calibrate --budget 80 --jobs 2` (grouped parameters, Nelder-Mead, seed 0)
+    # on the calibration set, started from hand-set values: J 30.749 -> 20.922 there; on the evaluation set
+    # clothoid_split_mu and serpentine improved, split_accel_brake got worse (J 18.88 -> 21.33 in all); see
+    # the closing note of the evaluation issue and docs/evaluation.md.
+    c_q: tuple[float, ...] = (3.810921435926494e-06, 3.810921435926494e-06, 1.9054607179632474e-05,
+                              3.810921435926495e-05, 9.527303589816237e-05, 0.00038109214359264947,
+                              1.9054607179632472e-07, 3.8109214359264944e-07, 3.810921435926494e-06)
+    d_q: tuple[float, float, float] = (1.9054607179632474e-05, 0.00019054607179632473, 1.905460717963247e-06)
     kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
     rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
-    c_r1: float = field(default=1e-5, metadata={"lo": 0.0})
-    d_r1: float = field(default=10.0, metadata={"lo": 0.0})
-    c_r21: float = field(default=5e-6, metadata={"lo": 0.0})
-    d_r21: float = field(default=10.0, metadata={"lo": 0.0})
-    c_r22: float = field(default=5e-5, metadata={"lo": 0.0})
-    d_r22: float = field(default=1.0, metadata={"lo": 0.0})
-    c_r3: float = field(default=1e-6, metadata={"lo": 0.0})
-    d_r3: float = field(default=1.0, metadata={"lo": 0.0})
+    c_r1: float = field(default=1.9054607179632474e-05, metadata={"lo": 0.0})
+    d_r1: float = field(default=19.05460717963251, metadata={"lo": 0.0})
+    c_r21: float = field(default=3.154786722400966e-07, metadata={"lo": 0.0})
+    d_r21: float = field(default=19.05460717963251, metadata={"lo": 0.0})
+    c_r22: float = field(default=3.154786722400966e-06, metadata={"lo": 0.0})
+    d_r22: float = field(default=1.9054607179632472, metadata={"lo": 0.0})
+    c_r3: float = field(default=1.905460717963247e-06, metadata={"lo": 0.0})
+    d_r3: float = field(default=0.4786300923226382, metadata={"lo": 0.0})
     # Eq. 35 bounds
     q_min: tuple[float, float, float] = (1e-7, 1e-7, 1e-9)
     q_max: tuple[float, float, float] = (1e-2, 1e-2, 1e-3)
