@@ -121,6 +121,7 @@ def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, c
         fin[fmu.I_ALPHA + w] = cout[o + 4]
         fin[fmu.I_FX + w] = cout[o]
         fin[fmu.I_FZ + w] = cout[o + 2]
+    fin[fmu.I_VARVX] = max(cout[25], 0.0)          # P_vx of the state filter (cov[0])
     fnew = sc[O_FNEW:O_FNEW + fmu.NSTATE]
     fout = sc[O_FOUT:O_FOUT + fmu.NOUT]
     j = tab_idx[i]

@@ -15,7 +15,10 @@ Validity and hold (the paper is silent; our rule). A wheel's sample is *valid* w
  5. the raw estimate lies in [mu_lo, mu_hi];
  6. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
     change, and a lagging force read against the current slip gives a wrong mu);
- 7. conditions 1-6 have held for ``persist`` consecutive samples (force and slip transients are shorter).
+ 7. the slip is well above its own uncertainty: |lambda| >= ``slip_sigma_factor`` x sigma_lambda, with
+    sigma_lambda = sqrt(P_vx)/v_X from the state filter's covariance (``cov`` in the state message). During
+    hard braking the filter's v_X is least certain, and a v_X error of 0.1 m/s at 10 m/s is a fake slip of 1 %;
+ 8. conditions 1-7 have held for ``persist`` consecutive samples (force and slip transients are shorter).
 A valid raw estimate enters a first-order low-pass filter (time constant ``tau``; the first valid sample
 of a wheel initialises it). When a sample is not valid, the wheel's last good value is held and its
 flag is 0. Until a wheel has had a valid sample it reports ``initial_mu`` with flag 0.
@@ -50,6 +53,7 @@ class FrictionConfig:
     mu_hi: float = field(default=1.5, metadata={"lo": 0.0})
     tau: float = field(default=0.05, metadata={"lo": 0.0})
     max_force_rate: float = field(default=1.0, metadata={"lo": 0.0})     # [F_z per s]
+    slip_sigma_factor: float = field(default=3.0, metadata={"lo": 0.0})
     persist: float = field(default=5.0, metadata={"lo": 1.0, "hi": 1000.0})
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     block3_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
@@ -107,6 +111,10 @@ class _FrictionEstimator:
         valid &= (float(msg["vx"]) >= c.v_min) & (_wheel(msg, "fz") >= c.fz_min)
         valid &= np.isfinite(raw) & (raw >= c.mu_lo) & (raw <= c.mu_hi)
         dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
+        cov = msg.get("cov")
+        if cov is not None and len(cov) == 9:
+            sigma_slip = np.sqrt(max(float(cov[0]), 0.0)) / max(float(msg["vx"]), c.v_min, 1e-3)
+            valid &= np.abs(_wheel(msg, "slip")) >= c.slip_sigma_factor * sigma_slip
         fx = _wheel(msg, "fx")
         if state.fx_prev is not None and dt > 0.0:
             valid &= np.abs(fx - state.fx_prev) <= c.max_force_rate * _wheel(msg, "fz") * dt

@@ -26,15 +26,15 @@ from .core import FrictionConfig, SimilarityPrincipleFriction, SlipSlopeFriction
 # parameter layout
 (P_KIND, P_VMIN, P_FZMIN, P_COSMIN, P_UTILMIN, P_SLIPMIN, P_MULO, P_MUHI, P_TAU, P_MU0, P_B3PAPER,
  P_SSLF, P_SSMIN, P_SSMAX, P_K0, P_THETA, P_BX, P_CX, P_DX, P_EX, P_KL1, P_KL2, P_ISLOPE, P_PSLIP,
- P_BL, P_KL, P_KMU, P_KEXC, P_RATE, P_PERSIST) = range(30)
-NPAR = 30
+ P_BL, P_KL, P_KMU, P_KEXC, P_RATE, P_PERSIST, P_SIGK) = range(31)
+NPAR = 31
 KIND_SP, KIND_SS = 0.0, 1.0
 
 S_MU, S_SEEN, S_HAST, S_TPREV, S_K, S_P, S_RUN, S_FXPREV, S_HASFX = 0, 4, 8, 9, 10, 14, 18, 22, 26
 NSTATE = 27
 
-I_T, I_VX, I_SLIP, I_ALPHA, I_FX, I_FZ = 0, 1, 2, 6, 10, 14
-NIN = 18
+I_T, I_VX, I_SLIP, I_ALPHA, I_FX, I_FZ, I_VARVX = 0, 1, 2, 6, 10, 14, 18
+NIN = 19   # I_VARVX: P_vx of the state filter, or -1 when the message has no covariance
 NOUT = 9
 
 _IN_KEYS = ("t", "vx", *(f"slip_{w}" for w in WHEELS), *(f"alpha_{w}" for w in WHEELS),
@@ -62,6 +62,7 @@ def pack_params(est: _FrictionEstimator) -> np.ndarray:
     # optional extensions of FrictionConfig (force-rate and persistence conditions): off when absent
     par[P_RATE] = float(getattr(c, "max_force_rate", -1.0))
     par[P_PERSIST] = float(getattr(c, "persist", 1.0))
+    par[P_SIGK] = float(getattr(c, "slip_sigma_factor", 0.0))
     return par
 
 
@@ -175,6 +176,9 @@ def friction_step(par, tk, tl, st, inp, new, out):
         valid = valid and math.isfinite(raw) and (raw >= par[P_MULO]) and (raw <= par[P_MUHI])
         if par[P_RATE] >= 0.0 and st[S_HASFX] != 0.0 and dt > 0.0:
             valid = valid and abs(fx - st[S_FXPREV + i]) <= par[P_RATE] * fz * dt
+        if inp[I_VARVX] >= 0.0:
+            sig = math.sqrt(inp[I_VARVX]) / max(vx, par[P_VMIN], 1e-3)
+            valid = valid and abs(slip) >= par[P_SIGK] * sig
         run = st[S_RUN + i] + 1.0 if valid else 0.0
         valid = valid and run >= par[P_PERSIST]
         new[S_RUN + i] = run
@@ -246,7 +250,9 @@ class _NumbaFriction:
         return FastFrictionState(state_buffer_from(self, from_outputs))
 
     def step(self, state: FastFrictionState, msg: Mapping[str, float]):
-        inp = np.array([msg[k] for k in _IN_KEYS], dtype=float)
+        cov = msg.get("cov")
+        var_vx = max(float(cov[0]), 0.0) if cov is not None and len(cov) == 9 else -1.0
+        inp = np.array([*(msg[k] for k in _IN_KEYS), var_vx], dtype=float)
         new = np.empty(NSTATE)
         out = np.empty(NOUT)
         friction_step(self._par, self._tk, self._tl, state.buf, inp, new, out)
