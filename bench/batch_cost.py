@@ -1,7 +1,7 @@
 """Vehicle-samples per second of vdse.batch.BatchEstimator (N vehicles per kernel call) against the numpy
 reference estimator and FilterPy's UKF, all measured in this run.
 
-    /tmp/venv/bin/python bench/batch_cost.py [--runs 5] [--sizes 1,10,100,1000] [--vehicle-samples 300000]
+    python bench/batch_cost.py [--runs 5] [--sizes 1,10,100,1000] [--vehicle-samples 300000]
                                              [--scenario serpentine] [--cpu 0] [--parallel]
 
 Each of the N vehicles replays the simulated log (bench/estimator_cost.py, 100 Hz, seed 0) with its steer

@@ -1,6 +1,6 @@
 """Per-sample cost of the in-process estimator (RLS + ASRCKF + SP) against FilterPy's UKF.
 
-    /tmp/venv/bin/python bench/estimator_cost.py [--runs 7] [--samples N] [--scenario serpentine]
+    python bench/estimator_cost.py [--runs 7] [--samples N] [--scenario serpentine]
                                                  [--cpu 0] [--synthetic] [--no-cache]
 
 What is timed (process CPU time by default, see timed(); one process pinned to one core, BLAS threads = 1):

@@ -1,7 +1,7 @@
 """Per-sample cost of the numba estimator (services/*/fast.py, vdse/batch.py) against the numpy reference
 and FilterPy's UKF, all measured in this run.
 
-    /tmp/venv/bin/python bench/fast_cost.py [--runs 5] [--samples 1500] [--scenario serpentine] [--cpu 0]
+    python bench/fast_cost.py [--runs 5] [--samples 1500] [--scenario serpentine] [--cpu 0]
 
 Setup, clock and inputs as bench/estimator_cost.py (imported from it: simulated log, prebuilt sensor dicts,
 process CPU time, one pinned core, BLAS threads = 1, median of >= 5 passes, warm-up pass not timed; numba

@@ -1,6 +1,6 @@
 """End-to-end latency, loss, CPU and memory of the distributed pipeline in real time, vs. a bare Zenoh relay.
 
-    /tmp/venv/bin/python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
+    python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
                                                    [--drain-timeout 10] [--filter asrckf] [--method sp]
                                                    [--no-relay] [--relay-queue] [--no-cache]
                                                    [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]

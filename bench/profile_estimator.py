@@ -1,6 +1,6 @@
 """cProfile of ``Estimator.step`` (RLS + ASRCKF + SP) over the cached serpentine log.
 
-    /tmp/venv/bin/python bench/profile_estimator.py [--samples 1000] [--top 30] [--sort tottime]
+    python bench/profile_estimator.py [--samples 1000] [--top 30] [--sort tottime]
                                                     [--synthetic] [--out /tmp/vdse_bench/estimator.prof]
 
 Prints (1) the top functions by own time (tottime) with their share of the profiled total, (2) the top
@@ -84,7 +84,7 @@ def main(argv=None):
 
     def short(fn, line, func):
         f = fn.replace("\\", "/")
-        for cut in ("/site-packages/", "/work/main/", "/lib/python3"):
+        for cut in ("/site-packages/", os.getcwd() + "/", "/lib/python3"):
             if cut in f:
                 f = f.split(cut, 1)[1]
         return f"{f}:{line}({func})" if fn != "~" else func

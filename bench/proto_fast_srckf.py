@@ -1,6 +1,6 @@
 """Prototype of the proposed SRCKF optimisations, measured in-process (nothing in the package is edited).
 
-    /tmp/venv/bin/python bench/proto_fast_srckf.py [--runs 5] [--samples 1000] [--cpu 0]
+    python bench/proto_fast_srckf.py [--runs 5] [--samples 1000] [--cpu 0]
 
 It monkeypatches, inside this process only:
 

@@ -1,6 +1,6 @@
 """How many vehicles one process per stage serves live: N vehicles at 100 Hz each, stages on `--vehicle-id '*'`.
 
-    /tmp/venv/bin/python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
+    python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
                                         [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect] [--retries 1]
                                         [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 

@@ -1,6 +1,6 @@
 """A bare Zenoh relay hop: the reference that `pipeline_latency.py` compares the pipeline's latency with.
 
-    /tmp/venv/bin/python bench/zenoh_relay.py --in KEY --out KEY --size BYTES [--token KEY] [--queue]
+    python bench/zenoh_relay.py --in KEY --out KEY --size BYTES [--token KEY] [--queue]
                                               [zenoh flags: -l ENDPOINT -e ENDPOINT ... --no-multicast-scouting]
 
 Subscribes ``--in``, and for every sample publishes on ``--out`` a payload of ``--size`` bytes carrying
