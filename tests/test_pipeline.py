@@ -68,9 +68,13 @@ def test_lockstep_srckf_ss_options(log2s, tmp_path):
 
 
 def test_realtime_500hz_10s_loses_no_sample(tmp_path):
+    """500 Hz real time needs the compiled stages: the numpy state filter alone costs ~1.6 ms a sample, so
+    its stage falls > 2 s behind within 10 s and (rightly, in real time) skips to the newest inputs."""
+    pytest.importorskip("numba", reason="real time at 500 Hz needs --backend numba (pip install -e '.[fast]')")
     log = short_log(tmp_path / "rt.csv", "serpentine", duration=10.0, rate_hz=500.0)
     out = tmp_path / "run"
-    r = vdse("run", "--log", str(log), "--out", str(out), "--realtime", "--rate", "500", timeout=400)
+    r = vdse("run", "--log", str(log), "--out", str(out), "--realtime", "--rate", "500", "--backend", "numba",
+             timeout=400)
     assert r.returncode == 0, r.stderr
     run = json.loads((out / "run.json").read_text())
     assert run["mode"] == "realtime" and run["samples"] == 5001

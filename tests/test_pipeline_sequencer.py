@@ -61,3 +61,22 @@ def test_realtime_counts_lost_and_late_and_uses_latest_feedback():
     (o,) = s.feed("sensors", m(3))
     assert o[1]["mu"] == 0.4 and s.counters["lost"] == 2
     assert s.feed("sensors", m(2)) == [] and s.counters["late"] == 1
+
+
+def test_realtime_backlog_held_then_skipped_to_newest():
+    """A stage far behind feeds its whole backlog with ``hold`` and then steps once, on the newest
+    complete sample; the skipped samples are counted lost, later arrivals of them late."""
+    s = VehicleSequencer(EchoCore, ("sensors", "tire_force"), realtime=True)
+    s.feed("sensors", m(0))
+    assert [o[0] for o in s.feed("tire_force", m(0))] == [0]
+    s.hold = True
+    for k in range(1, 6):
+        assert s.feed("sensors", m(k)) == []
+        if k < 5:
+            assert s.feed("tire_force", m(k)) == []       # sample 5 is incomplete (no tire_force yet)
+    s.hold = False
+    (o,) = s.advance()
+    assert o[0] == 4 and o[1]["n"] == 2                   # one step, on the newest complete sample
+    assert s.counters["lost"] == 3 and s.counters["processed"] == 2
+    assert [o[0] for o in s.feed("tire_force", m(5))] == [5]
+    assert s.feed("sensors", m(3)) == [] and s.counters["late"] == 1

@@ -12,8 +12,10 @@ feedback ``mu``); the newest reply produced by the same ``impl`` seeds its core
 (``initial_state(from_outputs=...)``, see :mod:`.sequencer`). A restarted stage so continues from the
 latest estimates on the bus instead of from zero; a different implementation (a swap) starts fresh.
 
-Real time: an input that waited longer than ``BEHIND_S`` in the queue is counted ``behind`` and logged
-(at most once a second): the stage cannot keep up.
+Real time: an input that waited longer than ``BEHIND_S`` in the queue is counted ``behind`` and logged; one
+that waited longer than ``SKIP_S`` makes the stage skip its whole backlog to the newest sample (the skipped
+ones are counted ``lost``), so latency stays bounded (2 s: long enough that a loaded machine's hiccup loses
+nothing, short enough that a stage that cannot keep up does not work through minutes of stale inputs).
 
 Zenoh callbacks only copy the payload into a queue; all decoding, core steps and publishing happen in the
 calling thread, so a core never runs concurrently with itself. SIGINT/SIGTERM stop the loop; everything
@@ -38,6 +40,7 @@ from vdse import schema
 from .sequencer import VehicleSequencer
 
 BEHIND_S = 0.2          # real time: an input older than this when dequeued means the stage falls behind
+SKIP_S = 2.0            # real time: an input older than this makes the stage skip its backlog to the newest
 SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
 SEED_ATTEMPTS = 2
 
@@ -202,9 +205,36 @@ class StageRunner:
                         topic, ke, payload, t_in = q.get(timeout=0.05)
                     except queue.Empty:
                         continue
-                    if self.realtime:
-                        self._check_behind(ke, t_in, q.qsize())
-                    self._handle(session, pubs, tokens, topic, ke, payload)
+                    if not self.realtime or not self._check_behind(ke, t_in, q.qsize()) \
+                            or time.monotonic() - t_in <= SKIP_S:
+                        self._handle(session, pubs, tokens, topic, ke, payload)
+                        continue
+                    # real time and far behind (the input waited > SKIP_S): take the whole backlog, buffer it,
+                    # then process the newest sample of each vehicle; the skipped ones are counted lost by the
+                    # sequencer. So latency stays bounded, and a hiccup shorter than SKIP_S loses nothing.
+                    batch = [(topic, ke, payload)]
+                    while True:
+                        try:
+                            topic, ke, payload, _ = q.get_nowait()
+                        except queue.Empty:
+                            break
+                        batch.append((topic, ke, payload))
+                    touched = {}
+                    for topic, ke, payload in batch:
+                        vid = self._handle(session, pubs, tokens, topic, ke, payload, hold=True)
+                        if vid:
+                            touched[vid] = True
+                    for vid in touched:
+                        seqr = self.vehicles.get(vid)
+                        if seqr is None:
+                            continue
+                        try:
+                            with self._lock:
+                                results = seqr.advance()
+                        except Exception as e:  # noqa: BLE001 - counted, the stage keeps running
+                            self._core_error(vid, "advance", e)
+                            continue
+                        self._publish(session, pubs, vid, seqr, results)
             finally:
                 for obj in list(tokens.values()) + subs + [qbl] + lvq + list(pubs.values()):
                     try:
@@ -214,10 +244,11 @@ class StageRunner:
         self.log("stopped")
         return 0
 
-    def _check_behind(self, ke: str, t_in: float, backlog: int) -> None:
+    def _check_behind(self, ke: str, t_in: float, backlog: int) -> bool:
+        """Count and log an input that waited longer than BEHIND_S; True when it did."""
         age = time.monotonic() - t_in
         if age <= BEHIND_S:
-            return
+            return False
         vid = schema.vehicle_of(ke)
         with self._lock:
             seqr = self.vehicles.get(vid)
@@ -227,18 +258,26 @@ class StageRunner:
         if now - self._behind_logged >= 1.0:
             self._behind_logged = now
             self.log(f"falling behind: input waited {age * 1e3:.0f} ms, {backlog} queued (vehicle {vid})")
+        return True
 
-    def _handle(self, session, pubs, tokens, topic, ke, payload):
+    def _core_error(self, vid, what, e):
+        with self._lock:
+            self.errors[vid] += 1
+            self.last_error = f"core error on {what}: {type(e).__name__}: {e}"
+        self.log(self.last_error)
+
+    def _handle(self, session, pubs, tokens, topic, ke, payload, hold: bool = False):
+        """Validate and feed one message; publish what it completes (unless ``hold``). Returns the vehicle id."""
         vid = schema.vehicle_of(ke)
         if not vid:
-            return
+            return None
         try:
             msg = schema.decode(topic, payload)
         except schema.SchemaError as e:
             with self._lock:
                 self.rejected.setdefault(vid, Counter())[e.reason] += 1
                 self.last_error = f"{topic}: {e}"
-            return
+            return None
         self._remember(vid, topic, int(msg["seq"]), msg.get("run"), payload)
         with self._lock:
             seqr = self.vehicles.get(vid)
@@ -250,13 +289,21 @@ class StageRunner:
             tokens[vid] = session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         try:
             with self._lock:
-                results = seqr.feed(topic, msg)
+                seqr.hold = hold
+                try:
+                    results = seqr.feed(topic, msg)
+                finally:
+                    seqr.hold = False
         except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
             with self._lock:
                 self.errors[vid] += 1
                 self.last_error = f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}"
             self.log(self.last_error)
-            return
+            return vid
+        self._publish(session, pubs, vid, seqr, results)
+        return vid
+
+    def _publish(self, session, pubs, vid, seqr, results):
         for seq, out, env, republished in results:
             pub = pubs.get(vid)
             if pub is None:

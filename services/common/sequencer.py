@@ -23,6 +23,9 @@ Resume (``seed``)
 Real time (``realtime=True``)
     The newest complete sample is processed at once with the latest feedback; older incomplete ones are
     dropped and counted ``lost``; arrivals older than the last processed sample are counted ``late``.
+    With ``hold`` set, messages are only buffered; :meth:`advance` then processes the newest complete
+    sample (the runner feeds a whole backlog this way, so a stage that fell behind skips to the latest
+    inputs instead of working through stale ones).
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ class VehicleSequencer:
         self.realtime = realtime
         self.counters: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
+        self.hold = False
         self._reset(None)
 
     # -- state ---------------------------------------------------------------------------------
@@ -112,7 +116,7 @@ class VehicleSequencer:
                 return []
             self.buf[topic][seq] = dict(msg)
             self._prune(self.buf[topic])
-            return self._advance_realtime()
+            return [] if self.hold else self._advance_realtime()
         if self.next is not None and seq < self.next:
             self.counters["stale"] += 1
             return []
@@ -174,6 +178,10 @@ class VehicleSequencer:
             for s in [s for s in self.fb if s < k - 1]:
                 del self.fb[s]
         return outs
+
+    def advance(self) -> list:
+        """Process what the buffered messages allow (after feeding with ``hold``)."""
+        return self._advance_realtime() if self.realtime else self._advance()
 
     def _advance_realtime(self) -> list:
         common = set.intersection(*(set(self.buf[p]) for p in self.primaries))
