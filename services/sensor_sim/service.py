@@ -61,7 +61,7 @@ def wait_for_stages(session: zenoh.Session, vehicle_id: str, stages: list[str], 
 
 
 def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego", realtime: bool = False,
-         rate: float = 100.0, resend_timeout: float = 1.0, wait_for: list[str] | None = None,
+         rate: float = 100.0, resend_timeout: float = 0.3, wait_for: list[str] | None = None,
          wait_timeout: float = 30.0, stop: threading.Event | None = None, quiet: bool = False) -> int:
     stop = stop or threading.Event()
     n = len(log["t"])
@@ -182,7 +182,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clean-sensors", action="store_true", help="simulate without sensor noise")
     parser.add_argument("--max-samples", type=int, default=None, help="publish only the first N samples")
     parser.add_argument("--realtime", action="store_true", help="pace by the wall clock; do not wait for mu")
-    parser.add_argument("--resend-timeout", type=float, default=1.0,
+    parser.add_argument("--resend-timeout", type=float, default=0.3,
                         help="lockstep: re-publish the pending sample after this many seconds without its mu")
     parser.add_argument("--wait-for", default="", metavar="STAGE,...",
                         help="wait until these stages are alive (liveliness) before the first sample")

@@ -40,7 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--vehicle-id", default="ego", help="vehicle id in the keys (default: ego)")
     p.add_argument("--max-samples", type=int, default=None, help="only the first N samples")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many seconds")
-    p.add_argument("--resend-timeout", type=float, default=1.0, help="lockstep re-send timeout [s]")
+    p.add_argument("--resend-timeout", type=float, default=0.3,
+                   help="lockstep re-send timeout [s]: a restarted or swapped stage gets the pending sample within it")
 
 
 class StageDied(RuntimeError):
