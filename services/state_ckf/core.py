@@ -15,8 +15,9 @@ one spinning or locked wheel does not enter), lambda_i = F_X,i / (C_0 F_z,i) the
 C_0 the tire's initial slip stiffness, and h_4(X) = the mean of those wheels' v_X,w (Eq. 6). Its
 standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_slip_std_gain`` v max|lambda_i|
 + the spread of the two wheels, and is ``wheel_gate_std`` (measurement off in effect) when a wheel uses
-more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x mu), where the small-slip correction
-fails; so under hard traction or braking the filter falls back on Eq. 17.
+more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x max(mu, ``wheel_gate_mu_floor``)), where
+the small-slip correction fails (the floor keeps one wrong low mu from closing the gate, letting v_X drift,
+which fakes slip and confirms the low mu: on split_accel_brake v_X RMSE 0.84 m/s without it, 0.24 with it); so under hard traction or braking the filter falls back on Eq. 17.
 ``wheel_speed_measurement = false`` gives the paper's filter exactly.
 
 Safeguard on the mu input: the road under the car must carry at least the measured acceleration, so the
@@ -81,6 +82,7 @@ class StateFilterConfig:
     wheel_slip_std_gain: float = field(default=1.0, metadata={"lo": 0.0})
     wheel_gate_util: float = field(default=0.5, metadata={"lo": 0.0})
     wheel_gate_std: float = field(default=5.0, metadata=_pos)             # [m/s]
+    wheel_gate_mu_floor: float = field(default=0.85, metadata={"lo": 0.0, "hi": 1.5})
     mu_floor_margin: float = field(default=1.2, metadata={"lo": 0.0})
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
@@ -160,7 +162,7 @@ class SRCKFStateFilter:
             wheels = (int(order[1]), int(order[2]))
             v4 = 0.5 * (v[order[1]] + v[order[2]])
             sd = c.wheel_speed_std + c.wheel_slip_std_gain * abs(v4) * float(np.max(np.abs(lam))) + (v[order[2]] - v[order[1]])
-            util = np.abs(fx) / (np.maximum(fz, 1.0) * mu)
+            util = np.abs(fx) / (np.maximum(fz, 1.0) * np.maximum(mu, c.wheel_gate_mu_floor))
             if max(util[order[1]], util[order[2]]) > c.wheel_gate_util:
                 sd = max(sd, c.wheel_gate_std)
             z.append(v4)

@@ -74,8 +74,8 @@ P_ADAPT = 63
 P_MU0 = 64
 P_STD0 = 65
 P_WSM = 68
-P_WSTD, P_WGAIN, P_WGATE_U, P_WGATE_STD, P_MUFLOOR, P_MUMIN, P_MUMAX = range(69, 76)
-NPAR = 76
+P_WSTD, P_WGAIN, P_WGATE_U, P_WGATE_STD, P_MUFLOOR, P_MUMIN, P_MUMAX, P_WGATE_MU = range(69, 77)
+NPAR = 77
 
 # state layout
 S_HASX, S_HASU, S_HASZ, S_TPREV = 0, 1, 2, 3
@@ -134,6 +134,7 @@ def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: boo
     par[P_WSM] = 1.0 if c.wheel_speed_measurement else 0.0
     par[P_WSTD:P_MUMAX + 1] = (c.wheel_speed_std, c.wheel_slip_std_gain, c.wheel_gate_util, c.wheel_gate_std,
                                c.mu_floor_margin, c.mu_min, c.mu_max)
+    par[P_WGATE_MU] = float(getattr(c, "wheel_gate_mu_floor", 0.0))
     return par
 
 
@@ -384,8 +385,8 @@ def ckf_step_wk(par, st, inp, new, out, wk):
                 w2 = i
         v4 = 0.5 * (v[w1] + v[w2])
         sd = par[P_WSTD] + par[P_WGAIN] * abs(v4) * lam_max + (v[w2] - v[w1])
-        u1 = abs(fx[w1]) / (max(fz[w1], 1.0) * mu[w1])
-        u2 = abs(fx[w2]) / (max(fz[w2], 1.0) * mu[w2])
+        u1 = abs(fx[w1]) / (max(fz[w1], 1.0) * max(mu[w1], par[P_WGATE_MU]))
+        u2 = abs(fx[w2]) / (max(fz[w2], 1.0) * max(mu[w2], par[P_WGATE_MU]))
         if max(u1, u2) > par[P_WGATE_U]:
             sd = max(sd, par[P_WGATE_STD])
         z[3] = v4
