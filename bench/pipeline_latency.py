@@ -57,6 +57,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
+from estimator_cost import git_state  # noqa: E402  (one git-state line for every bench)
 
 from vdse import schema  # noqa: E402
 from vdse.logformat import MEASURED  # noqa: E402
@@ -94,16 +95,6 @@ def machine_share(a: dict, b: dict, wall: float) -> str:
             f"steal {d['steal'] / wall:.2f} (of {os.cpu_count()})")
 
 
-def git_state() -> str:
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no",
-                                "--", "vdse", "services"], capture_output=True, text=True).stdout.split("\n")
-        dirty = [d[3:] for d in dirty if d.strip()]
-        return f"code: git {head}" + (f" + uncommitted {', '.join(dirty)}" if dirty else " (clean)")
-    except (OSError, subprocess.CalledProcessError):
-        return "code: (not a git checkout)"
 
 
 def machine() -> str:

@@ -15,7 +15,7 @@ from vdse import schema
 from vdse.logformat import ESTIMATES, MEASURED, read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
-from vdse.pipeline.testing import Mesh, max_abs_diff, replay_columns, short_log, wait_alive
+from vdse.pipeline.testing import Mesh, max_abs_diff, replay_columns, short_log, wait_alive, wait_until
 
 TOL = 1e-9
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
@@ -87,15 +87,6 @@ def _start_chain(mesh, log_dir, mu_method="sp", names=("tire_force_rls", "state_
     return [supervisor.start(n, mesh.args(n) + own[n], log_dir) for n in names]
 
 
-def _wait(pred, timeout, procs=()):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        for p in procs:
-            assert p.alive(), f"{p.name} died:\n{p.tail()}"
-        time.sleep(0.05)
-    return False
 
 
 def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
@@ -117,11 +108,11 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
                     "--log", str(log2s), "--resend-timeout", "0.3",
                     "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
                 procs.append(sim)
-                assert _wait(lambda: rec.count("mu") >= 60, 60, procs[:3])
+                assert wait_until(lambda: rec.count("mu") >= 60, 60, procs[:3])
                 old = procs[2]
                 assert supervisor.stop(old) == 0
                 procs.append(supervisor.start("mu_sp", mesh.args("mu_ss") + ["--method", "ss"], logs / "ss"))
-                assert _wait(lambda: not sim.alive(), 120, [procs[0], procs[1], procs[4]]), "run did not finish"
+                assert wait_until(lambda: not sim.alive(), 120, [procs[0], procs[1], procs[4]]), "run did not finish"
                 assert sim.popen.returncode == 0, sim.tail()
                 n = len(read_log(log2s)["t"])
                 assert rec.wait_complete(n, 10), f"gaps: {rec.gaps(n)}"

@@ -25,7 +25,7 @@ from vdse.logformat import read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect
-from vdse.pipeline.testing import Mesh, replay_columns, short_log, wait_alive
+from vdse.pipeline.testing import Mesh, replay_columns, short_log, wait_alive, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -34,15 +34,6 @@ OUTPUT = {"tire_force_rls": "tire_force", "state_ckf": "state", "mu_sp": "mu"}
 DEADLINE = 1.0
 
 
-def _wait(pred, timeout, procs=()):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        for p in procs:
-            assert p.alive(), f"{p.name} died:\n{p.tail()}"
-        time.sleep(0.02)
-    return False
 
 
 def _alive_stages(session, vid="ego", timeout=0.5):
@@ -99,7 +90,7 @@ def test_sigkill_restart_resumes_from_bus(victim, tmp_path):
                     "--log", str(log), "--resend-timeout", "0.3",
                     "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
                 extra.append(sim)
-                assert _wait(lambda: rec.count("mu") >= 100, 60, procs.values())
+                assert wait_until(lambda: rec.count("mu") >= 100, 60, procs.values())
                 # -- kill -------------------------------------------------------------------------
                 procs[victim].popen.kill()
                 t_kill = time.monotonic()
@@ -123,9 +114,9 @@ def test_sigkill_restart_resumes_from_bus(victim, tmp_path):
                 # -- restart ----------------------------------------------------------------------
                 new = supervisor.start(victim, mesh.args("restarted") + own[victim], logs / "restarted")
                 extra.append(new)
-                assert _wait(lambda: victim in _alive_stages(session, timeout=0.3), 60, [new])
+                assert wait_until(lambda: victim in _alive_stages(session, timeout=0.3), 60, [new])
                 t_alive = time.monotonic()
-                assert _wait(lambda: len(watch.msgs[OUTPUT[victim]]) > n_before, 10, [new]), "no output after restart"
+                assert wait_until(lambda: len(watch.msgs[OUTPUT[victim]]) > n_before, 10, [new]), "no output after restart"
                 t_first, first = watch.msgs[OUTPUT[victim]][n_before]
                 print(f"outputs back {t_first - t_alive:.3f} s after alive")
                 assert t_first - t_alive <= DEADLINE, f"outputs back {t_first - t_alive:.2f} s after the stage was alive"
@@ -139,7 +130,7 @@ def test_sigkill_restart_resumes_from_bus(victim, tmp_path):
                     (st["resumed_from"], last_out["seq"])
                 assert first["seq"] >= last_out["seq"]
                 # the run completes with no gap
-                assert _wait(lambda: not sim.alive(), 120, [new]), "run did not finish after the restart"
+                assert wait_until(lambda: not sim.alive(), 120, [new]), "run did not finish after the restart"
                 assert sim.popen.returncode == 0, sim.tail()
                 assert rec.wait_complete(n, 10), f"gaps: {rec.gaps(n)}"
                 est = rec.estimates()
@@ -238,15 +229,15 @@ def test_router_restart_is_survived(tmp_path):
                     "--log", str(log), "--resend-timeout", "0.3",
                     "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], tmp_path / "logs")
                 procs.append(sim)
-                assert _wait(lambda: rec.count("mu") >= 50, 60, procs)
+                assert wait_until(lambda: rec.count("mu") >= 50, 60, procs)
                 router.kill()                      # a crash, not a clean stop
                 router.wait(10)
                 at = rec.count("mu")
                 time.sleep(1.0)
                 assert all(p.alive() for p in procs), [p.tail() for p in procs if not p.alive()]
                 router = _start_router(port, logf)
-                assert _wait(lambda: rec.count("mu") > at + 20, 60, procs[:3]), "pipeline did not continue"
-                assert _wait(lambda: not sim.alive(), 120, procs[:3])
+                assert wait_until(lambda: rec.count("mu") > at + 20, 60, procs[:3]), "pipeline did not continue"
+                assert wait_until(lambda: not sim.alive(), 120, procs[:3])
                 assert sim.popen.returncode == 0, sim.tail()
                 assert rec.wait_complete(n, 15), f"gaps: {rec.gaps(n)}"
                 assert STAGES[0] in _alive_stages(session)

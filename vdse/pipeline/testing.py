@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import numpy as np
@@ -78,3 +79,15 @@ class ConstantMuCore:
 
 def constant_mu_core(vehicle_cfg, args):
     return ConstantMuCore()
+
+
+def wait_until(pred, timeout: float, procs=(), poll: float = 0.02) -> bool:
+    """Poll ``pred`` until it is true or ``timeout`` s pass; fail at once if one of ``procs`` died."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        for p in procs:
+            assert p.alive(), f"{p.name} died:\n{p.tail()}"
+        time.sleep(poll)
+    return False
