@@ -140,20 +140,25 @@ def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: boo
 
 # ---------------------------------------------------------------- vehicle and tire (scalar)
 @njit
+def vertical_load(i, mass, wheel_mass, lf, lr, h, track, ax, ay):
+    """Eq. 8 for wheel ``i`` (vdse.vehicle.vertical_loads), same operation order; shared by the kernels."""
+    L = lf + lr
+    ms = mass - 4.0 * wheel_mass
+    front = i < 2
+    l_other = lr if front else lf
+    sign_x = -1.0 if front else 1.0
+    side = 1.0 if i % 2 == 0 else -1.0
+    static = wheel_mass * G + ms * G * l_other / (2.0 * L)
+    long_t = sign_x * ms * ax * h / (2.0 * L)
+    lat_t = -side * ms * ay * h * l_other / (track * L)
+    return static + long_t + lat_t
+
+
+@njit
 def vertical_loads(par, ax, ay, fz):
-    """Eq. 8 (vdse.vehicle.vertical_loads), same operation order."""
-    L = par[P_LF] + par[P_LR]
-    ms = par[P_MASS] - 4.0 * par[P_WMASS]
-    h = par[P_H]
+    """Eq. 8 for the four wheels."""
     for i in range(4):
-        front = i < 2
-        l_other = par[P_LR] if front else par[P_LF]
-        sign_x = -1.0 if front else 1.0
-        side = 1.0 if i % 2 == 0 else -1.0
-        static = par[P_WMASS] * G + ms * G * l_other / (2.0 * L)
-        long_t = sign_x * ms * ax * h / (2.0 * L)
-        lat_t = -side * ms * ay * h * l_other / (par[P_TRACK] * L)
-        fz[i] = static + long_t + lat_t
+        fz[i] = vertical_load(i, par[P_MASS], par[P_WMASS], par[P_LF], par[P_LR], par[P_H], par[P_TRACK], ax, ay)
 
 
 @njit

@@ -16,7 +16,9 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import GRAVITY, WHEELS
+from vdse.params import WHEELS
+
+from services.state_ckf.fast import vertical_load
 
 from .core import FX_KEYS, FZ_KEYS, OMEGA_KEYS, TORQUE_KEYS, TireForceRLS
 
@@ -36,7 +38,6 @@ def numba_available() -> bool:
     return _numba is not None
 
 
-G = GRAVITY
 (P_MASS, P_WMASS, P_LF, P_LR, P_TRACK, P_IZ, P_IW, P_H, P_RW, P_FROLL, P_LAMBDA, P_TAU, P_LDT, P_TLAG,
  P_LOCK, P_LOCK_RATIO, P_LOCK_SPEED) = range(17)
 NPAR = 17
@@ -70,9 +71,6 @@ def rls_step(par, st, inp, new, out):
     t = inp[I_T]
     ax = inp[I_AX]
     ay = inp[I_AY]
-    L = par[P_LF] + par[P_LR]
-    ms = par[P_MASS] - 4.0 * par[P_WMASS]
-    h = par[P_H]
     Rw = par[P_RW]
     tau = par[P_TAU]
     first = st[S_HAST] == 0.0
@@ -86,15 +84,7 @@ def rls_step(par, st, inp, new, out):
     th = out[1:5]
     out[0] = t
     for i in range(4):
-        # Eq. 8 (vdse.vehicle.vertical_loads, same operation order)
-        front = i < 2
-        l_other = par[P_LR] if front else par[P_LF]
-        sign_x = -1.0 if front else 1.0
-        side = 1.0 if i % 2 == 0 else -1.0
-        static = par[P_WMASS] * G + ms * G * l_other / (2.0 * L)
-        long_t = sign_x * ms * ax * h / (2.0 * L)
-        lat_t = -side * ms * ay * h * l_other / (par[P_TRACK] * L)
-        fz = static + long_t + lat_t
+        fz = vertical_load(i, par[P_MASS], par[P_WMASS], par[P_LF], par[P_LR], par[P_H], par[P_TRACK], ax, ay)
         fzs[i] = fz
         omega = inp[I_OMEGA + i]
         if first:
