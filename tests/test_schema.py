@@ -156,3 +156,54 @@ def test_docs_describe_the_schema():
         assert f"`{f.name}`" in doc
     for text in ("\\|steer\\| <= 1", "-5 <= omega", "\\|torque\\| <= 5000", "\\|a\\| <= 50", "\\|yaw_rate\\| <= 5"):
         assert text in doc
+
+
+def _full(topic, msg):
+    try:
+        return ("ok", schema._full_validate(topic, msg))
+    except schema.SchemaError as e:
+        return ("err", e.reason)
+
+
+def _fast(topic, msg):
+    try:
+        return ("ok", schema.decode(topic, packed(msg)))
+    except schema.SchemaError as e:
+        return ("err", e.reason)
+
+
+def test_fast_path_agrees_with_the_full_check():
+    """decode's fast path (one loop over precomputed bounds) gives what the field-by-field check gives, on
+    valid messages of every topic and on 2000 seeded random corruptions of them."""
+    import random
+    rng = random.Random(7)
+    bases = {"sensors": good_msg(),
+             "state": schema.make_message("state", {**{c: 0.5 for c in ESTIMATES if not c.startswith("mu")},
+                                                    **{f"fy_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")},
+                                                    "t": 1.0, "cov": [0.1] * 9}, seq=1, stage="state_ckf"),
+             "mu": schema.make_message("mu", {**{f"mu_{w}": 0.8 for w in ("fl", "fr", "rl", "rr")},
+                                              **{f"mu_valid_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")},
+                                              "t": 1.0}, seq=1, stage="mu_sp", run="r", impl="mu_sp:sp")}
+    bad_values = [float("nan"), float("inf"), -float("inf"), 1e300, -1e300, 2, True, None, "x", [1.0], 0, -1,
+                  1.0, 5.0, 5.000001, -0.0]
+    for topic, base in bases.items():
+        assert _fast(topic, base) == _full(topic, base) and _fast(topic, base)[0] == "ok"
+        names = list(base)
+        for _ in range(700):
+            m = dict(base)
+            for _ in range(rng.choice((1, 1, 2))):
+                name = rng.choice(names)
+                r = rng.random()
+                if r < 0.15:
+                    m.pop(name, None)
+                elif name == "cov" and r < 0.5:
+                    cov = list(base["cov"])
+                    cov[rng.randrange(9)] = rng.choice(bad_values)
+                    m[name] = cov
+                else:
+                    m[name] = rng.choice(bad_values)
+            try:
+                packed(m)
+            except Exception:  # noqa: BLE001 - not representable in msgpack at all
+                continue
+            assert _fast(topic, m) == _full(topic, m), (topic, m)

@@ -21,6 +21,7 @@ and ignored. Decoding never raises anything but :class:`SchemaError`.
 from __future__ import annotations
 
 import math
+import sys
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -174,8 +175,8 @@ def _check_float(f: Field, v: Any) -> float:
     return x
 
 
-def validate(topic: str, msg: Any) -> dict:
-    """Check a decoded message against the schema of ``topic``; returns a clean copy (floats as float)."""
+def _full_validate(topic: str, msg: Any) -> dict:
+    """Field-by-field check: the reference, and the path that names what is wrong."""
     if not isinstance(msg, Mapping):
         raise SchemaError("not_a_map", f"payload is a {type(msg).__name__}, not a map")
     if "schema" not in msg:
@@ -192,13 +193,72 @@ def validate(topic: str, msg: Any) -> dict:
     return out
 
 
+def _bounds(f: Field) -> tuple[str, float, float]:
+    """(name, lo, hi) with open bounds as +-max float: inf and NaN then fail ``lo <= x <= hi`` too."""
+    big = sys.float_info.max
+    return (f.name, -big if f.lo is None else float(f.lo), big if f.hi is None else float(f.hi))
+
+
+#: topic -> (float fields as (name, lo, hi), floats9 fields as (name, lo, hi)) for :func:`_fast_ok`
+_FAST = {t: (tuple(_bounds(f) for f in flds if f.kind == "float"),
+             tuple(_bounds(f) for f in flds if f.kind == "floats9"))
+         for t, flds in FIELDS.items()}
+assert all(f.kind in ("float", "floats9") for flds in FIELDS.values() for f in flds)
+#: topic -> (names of float fields, names of floats9 fields), for :func:`make_message`
+_NAMES = {t: (tuple(b[0] for b in fl), tuple(b[0] for b in ls)) for t, (fl, ls) in _FAST.items()}
+
+
+def _fast_ok(topic: str, msg: Any) -> bool:
+    """True when ``msg`` certainly passes :func:`_full_validate` unchanged (every number already a float
+    in range, envelope well typed). False means "not sure": the full check then decides and says why.
+
+    This is the per-message path of every stage (a state message has 50+ fields): one loop over
+    precomputed bounds instead of a type dispatch per field, ~10x cheaper."""
+    if type(msg) is not dict:
+        return False
+    get = msg.get
+    seq = get("seq")
+    if type(seq) is not int or seq < 0 or get("schema") != SCHEMA_VERSION or type(get("schema")) is not int \
+            or type(get("stage")) is not str:
+        return False
+    run = get("run", "")
+    impl = get("impl", "")
+    if type(run) is not str or type(impl) is not str:
+        return False
+    floats, lists = _FAST[topic]
+    try:
+        for name, lo, hi in floats:
+            v = msg[name]
+            if v.__class__ is not float or not lo <= v <= hi:
+                return False
+        for name, lo, hi in lists:
+            v = msg[name]
+            if v.__class__ is not list or len(v) != 9:
+                return False
+            for x in v:
+                if x.__class__ is not float or not lo <= x <= hi:
+                    return False
+    except KeyError:
+        return False
+    return True
+
+
+def validate(topic: str, msg: Any) -> dict:
+    """Check a decoded message against the schema of ``topic``; returns a clean copy (floats as float)."""
+    if _fast_ok(topic, msg):
+        return dict(msg)
+    return _full_validate(topic, msg)
+
+
 def decode(topic: str, payload: bytes) -> dict:
     """Decode and validate a payload; raises only :class:`SchemaError`."""
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # noqa: BLE001 - any decoding problem is 'malformed'
         raise SchemaError("malformed", f"not msgpack: {type(e).__name__}: {e}") from None
-    return validate(topic, msg)
+    if _fast_ok(topic, msg):
+        return msg          # freshly decoded: nobody else holds it, no copy needed
+    return _full_validate(topic, msg)
 
 
 def _plain(v: Any) -> Any:
@@ -221,12 +281,13 @@ def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
 
     Schema fields are required (KeyError otherwise); extra numeric fields a core outputs are passed
     through unchecked (a downstream core may use them), other extras are dropped."""
-    msg: dict[str, Any] = {}
-    for f in FIELDS[topic]:
-        v = fields[f.name]
-        msg[f.name] = [float(x) for x in v] if f.kind == "floats9" else float(v)
+    floats, lists = _NAMES[topic]
+    msg: dict[str, Any] = {n: float(fields[n]) for n in floats}
+    for n in lists:
+        msg[n] = [float(x) for x in fields[n]]
     for k, v in fields.items():
-        if k not in msg and k not in ENVELOPE and isinstance(v, (int, float)) and not isinstance(v, bool):
+        if k not in msg and (v.__class__ is float or isinstance(v, (int, float)) and not isinstance(v, bool)) \
+                and k not in ENVELOPE:
             msg[k] = float(v)
     msg["seq"] = int(seq)
     msg["schema"] = SCHEMA_VERSION

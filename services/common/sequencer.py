@@ -32,7 +32,7 @@ from __future__ import annotations
 from collections import Counter, OrderedDict
 from typing import Any, Callable, Mapping
 
-from vdse.schema import payload_fields
+from vdse.schema import ENVELOPE, payload_fields
 
 MAX_BUFFER = 2000
 CACHE = 64
@@ -84,7 +84,9 @@ class VehicleSequencer:
 
     # -- input -----------------------------------------------------------------------------------
     def feed(self, topic: str, msg: Mapping[str, Any]) -> list[tuple[int, dict, dict, bool]]:
-        """Feed one validated message; returns [(seq, outputs, source_envelope, republished)]."""
+        """Feed one validated message; returns [(seq, outputs, source_envelope, republished)].
+
+        The message is kept as it is, not copied: the caller hands it over and must not change it."""
         self.received[topic] += 1
         seq = int(msg["seq"])
         run = msg.get("run")
@@ -93,11 +95,11 @@ class VehicleSequencer:
                 self.counters["stale"] += 1
                 return []
             if self.latest_fb is None or seq >= int(self.latest_fb["seq"]):
-                self.latest_fb = dict(msg)
+                self.latest_fb = msg
             if seq in self.fb:          # a second mu for the same sample (e.g. during a swap):
                 self.counters["duplicates"] += 1   # keep the first, as the simulator does
             else:
-                self.fb[seq] = dict(msg)
+                self.fb[seq] = msg
             self._prune(self.fb)
             return [] if self.realtime else self._advance()
         if run is not None and run != self.run:
@@ -114,13 +116,13 @@ class VehicleSequencer:
             if self.last is not None and seq <= self.last:
                 self.counters["late"] += 1
                 return []
-            self.buf[topic][seq] = dict(msg)
+            self.buf[topic][seq] = msg
             self._prune(self.buf[topic])
             return [] if self.hold else self._advance_realtime()
         if self.next is not None and seq < self.next:
             self.counters["stale"] += 1
             return []
-        self.buf[topic][seq] = dict(msg)
+        self.buf[topic][seq] = msg
         self._prune(self.buf[topic])
         return self._advance()
 
@@ -131,7 +133,9 @@ class VehicleSequencer:
     def _merged(self, k: int, fb: Mapping | None) -> dict:
         inputs: dict[str, Any] = {}
         for p in self.primaries:
-            inputs.update(payload_fields(self.buf[p][k]))
+            inputs.update(self.buf[p][k])
+        for e in ENVELOPE:
+            inputs.pop(e, None)
         if fb is not None:
             if self.feedback_fields is None:
                 inputs.update({f: v for f, v in payload_fields(fb).items() if f != "t"})
