@@ -2,7 +2,7 @@
 
     python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
                                                    [--drain-timeout 10] [--filter asrckf] [--method sp]
-                                                   [--no-relay] [--relay-queue] [--no-cache]
+                                                   [--no-relay] [--relay-handoff MODE] [--no-cache]
                                                    [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 Processes (all on 127.0.0.1, each a Zenoh peer listening on its own free port and connected to every
@@ -299,11 +299,11 @@ def verdict(ok: bool) -> str:
     return "ok" if ok else "MISSED"
 
 
-def start_relay(name, mesh, kin, kout, size, vid, logs, use_queue):
+def start_relay(name, mesh, kin, kout, size, vid, logs, handoff="callback"):
     """bench/zenoh_relay.py (a script, not a package module) as a process, output to logs/<name>.log."""
     from vdse.pipeline import supervisor
     argv = [sys.executable, str(REPO / "bench" / "zenoh_relay.py"), *mesh.args(name), "--in", kin, "--out", kout,
-            "--size", str(size), "--token", f"bench/{vid}/alive/{name}"] + (["--queue"] if use_queue else [])
+            "--size", str(size), "--token", f"bench/{vid}/alive/{name}"] + ["--handoff", handoff]
     fh = open(logs / f"{name}.log", "ab")
     pop = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -393,7 +393,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drain-timeout", type=float, default=10.0, help="max wait for the backlog [s]")
     ap.add_argument("--idle", type=float, default=3.0, help="drain ends when no mu came for this long [s]")
     ap.add_argument("--no-relay", action="store_true", help="skip the bare Zenoh relay reference")
-    ap.add_argument("--relay-queue", action="store_true", help="relays hand samples to a thread (as stages)")
+    ap.add_argument("--relay-handoff", default="callback",
+                    choices=("callback", "direct", "queue", "direct-queue"),
+                    help="how the reference relays hand a sample to their put (bench/zenoh_relay.py --handoff)")
+    ap.add_argument("--relay-queue", action="store_const", const="queue", dest="relay_handoff",
+                    help="same as --relay-handoff queue")
     ap.add_argument("--no-cache", action="store_true", help="re-simulate the source log")
     ap.add_argument("--vehicle-id", default="bench")
     add_stage_arg_option(ap)
@@ -463,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                          (f"bench/{vid}/relay/a", f"bench/{vid}/relay/b", size["state"], "relay_b"),
                          (f"bench/{vid}/relay/b", f"bench/{vid}/relay/c", size["mu"], "relay_c")]
                 for kin, kout, sz, name in chain:
-                    relays.append(start_relay(name, mesh, kin, kout, sz, vid, logs, args.relay_queue))
+                    relays.append(start_relay(name, mesh, kin, kout, sz, vid, logs, args.relay_handoff))
                 watches += [ProcWatch(r.name, r.popen.pid) for r in relays]
                 sub_relay = session.declare_subscriber(f"bench/{vid}/relay/c", relay_arr)
                 wait_alive(session, f"bench/{vid}/alive/*", [r.name for r in relays], 30.0, relays)

@@ -14,9 +14,14 @@ Sample number: an incoming payload that starts with ``VDSR`` carries it as a lit
 bytes 4..12 (relay to relay); anything else is taken as a vdse msgpack map (``seq`` field; the first
 hop reads the real ``vdse/<id>/sensors`` messages). The output is ``VDSR`` + seq + zero padding.
 
-By default the put happens in the Zenoh callback (the barest relay). ``--queue`` hands the sample to
-the main thread through a ``queue.Queue`` first, as ``services/common/runner.py`` does, to show what
-that hand-off costs.
+``--handoff`` picks how a sample reaches the code that puts (to show what each hand-off costs):
+
+* ``callback`` (default): the put happens in the Zenoh callback, which zenoh-python runs in its own
+  Python thread (``Callback(indirect=True)``, the default): the barest relay;
+* ``direct``: the same, with ``Callback(indirect=False)``: the callback runs in the Zenoh network thread;
+* ``queue``: the callback hands the sample to the main thread through a ``queue.Queue`` (the design of
+  ``services/common/runner.py`` before the direct hand-off);
+* ``direct-queue``: ``indirect=False`` callback + ``queue.Queue`` + main thread (the runner's design).
 """
 from __future__ import annotations
 
@@ -56,7 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, metavar="KEY")
     p.add_argument("--size", type=int, required=True, help="output payload size [bytes] (>= 12)")
     p.add_argument("--token", default=None, metavar="KEY", help="liveliness token to declare once ready")
-    p.add_argument("--queue", action="store_true", help="publish from the main thread via a queue")
+    p.add_argument("--handoff", choices=("callback", "direct", "queue", "direct-queue"), default="callback",
+                   help="how a sample reaches the put (default: callback)")
+    p.add_argument("--queue", action="store_const", const="queue", dest="handoff",
+                   help="same as --handoff queue")
     args = p.parse_args(argv)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -68,16 +76,17 @@ def main(argv: list[str] | None = None) -> int:
                                         congestion_control=zenoh.CongestionControl.BLOCK,
                                         reliability=zenoh.Reliability.RELIABLE)
         q: queue.Queue = queue.Queue()
-        if args.queue:
+        if args.handoff.endswith("queue"):
             def cb(sample):
                 q.put(sample.payload.to_bytes())
         else:
             def cb(sample):
                 pub.put(relay_payload(seq_of(sample.payload.to_bytes()), size))
-        sub = session.declare_subscriber(args.inp, cb)
+        handler = zenoh.handlers.Callback(cb, indirect=not args.handoff.startswith("direct"))
+        sub = session.declare_subscriber(args.inp, handler)
         token = session.liveliness().declare_token(args.token) if args.token else None
-        print(f"[relay] pid {os.getpid()} {args.inp} -> {args.out} ({size} B, "
-              f"{'queue' if args.queue else 'callback'})", file=sys.stderr, flush=True)
+        print(f"[relay] pid {os.getpid()} {args.inp} -> {args.out} ({size} B, {args.handoff})",
+              file=sys.stderr, flush=True)
         while not stop.is_set():
             try:
                 data = q.get(timeout=0.05)

@@ -1,0 +1,170 @@
+"""The stages' own per-message Python path, without Zenoh: decode, sequence, core step, encode.
+
+    python bench/stage_path.py [--samples 2000] [--runs 5] [--backend numba|numpy] [--profile STAGE]
+
+Runs the three stage runners (``services/common/runner.py``, real-time mode, as the live services)
+in one process, chained by hand: the sensors payloads of the cached serpentine log go to
+``tire_force_rls``; what it publishes, with the sensors, to ``state_ckf``; its state to ``mu_sp``; and
+mu back to ``state_ckf`` as feedback -- the very bytes the services would exchange. The Zenoh session is
+a stand-in whose publishers only keep the last payload, so the figures are the stage's own CPU per
+sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
+(``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). What a live
+process adds on top is the Zenoh receive/put and the thread hand-off (``bench/zenoh_relay.py``).
+``--profile STAGE`` prints a cProfile of that stage's path instead.
+"""
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse
+import statistics
+import sys
+import time
+import types
+import uuid
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from estimator_cost import git_state  # noqa: E402
+from pipeline_latency import sensor_payloads, source_log  # noqa: E402
+
+from services.common.runner import StageRunner  # noqa: E402
+
+STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
+
+
+class _Pub:
+    def __init__(self):
+        self.last = None
+
+    def put(self, data):
+        self.last = data
+
+
+class _Token:
+    def undeclare(self):
+        pass
+
+
+class FakeSession:
+    """Enough of a zenoh.Session for StageRunner._handle/_publish: publishers keep their last payload."""
+
+    def __init__(self):
+        self.pubs: dict[str, _Pub] = {}
+
+    def declare_publisher(self, key, **kw):
+        return self.pubs.setdefault(key, _Pub())
+
+    def liveliness(self):
+        return types.SimpleNamespace(declare_token=lambda k: _Token())
+
+
+def build_runners(backend: str) -> dict[str, StageRunner]:
+    from services.mu_sp import service as mu
+    from services.state_ckf import service as ckf
+    from services.tire_force_rls import service as rls
+    base = dict(vehicle=None, core=None, backend=backend, vehicle_id="ego", realtime=True)
+    specs = {"tire_force_rls": rls.build_spec(argparse.Namespace(**base)),
+             "state_ckf": ckf.build_spec(argparse.Namespace(**base, filter="asrckf")),
+             "mu_sp": mu.build_spec(argparse.Namespace(**base, method="sp"))}
+    return {n: StageRunner(s, "ego", realtime=True, log=lambda s: None) for n, s in specs.items()}
+
+
+class Chain:
+    """The three runners fed by hand, with per-stage CPU accumulators."""
+
+    def __init__(self, backend: str):
+        self.runners = build_runners(backend)
+        self.sess = {n: FakeSession() for n in STAGES}
+        self.pubs = {n: {} for n in STAGES}
+        self.tokens = {n: {"ego": _Token()} for n in STAGES}
+        self.cpu = dict.fromkeys(STAGES, 0.0)
+
+    def handle(self, stage, topic, payload):
+        r = self.runners[stage]
+        t0 = time.process_time()
+        r._handle(self.sess[stage], self.pubs[stage], self.tokens[stage], topic, f"vdse/ego/{topic}", payload)
+        self.cpu[stage] += time.process_time() - t0
+        pub = self.pubs[stage].get("ego")
+        return pub.last if pub is not None else None
+
+    def sample(self, sensors: bytes):
+        tf = self.handle("tire_force_rls", "sensors", sensors)
+        self.handle("state_ckf", "sensors", sensors)
+        st = self.handle("state_ckf", "tire_force", tf)
+        mu = self.handle("mu_sp", "state", st)
+        self.handle("state_ckf", "mu", mu)
+
+
+def core_share(chain: Chain) -> dict[str, float]:
+    """CPU seconds spent in each stage's core.step (wrapped timer)."""
+    acc = dict.fromkeys(STAGES, 0.0)
+    for n, r in chain.runners.items():
+        make = r.spec.make_core
+
+        def wrapped(vid, make=make, n=n):
+            core = make(vid)
+            step = core.step
+
+            def timed_step(state, inputs):
+                t0 = time.process_time()
+                try:
+                    return step(state, inputs)
+                finally:
+                    acc[n] += time.process_time() - t0
+            core.step = timed_step
+            return core
+        r.spec.make_core = wrapped
+    return acc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=2000)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--backend", choices=("numpy", "numba"), default="numba")
+    ap.add_argument("--profile", choices=STAGES, default=None)
+    args = ap.parse_args(argv)
+    print("== vdse bench: stage_path (the stage runners' per-message path, no Zenoh)")
+    print(f"{git_state()}; backend {args.backend}")
+    cols = source_log("serpentine", 1000.0, 5.0)
+    n = min(args.samples, len(cols["t"]))
+    runs = []
+    for r in range(args.runs + 1):              # run 0: warm-up (numba compile/load, first-vehicle setup)
+        payloads = sensor_payloads(cols, n, f"bench-{uuid.uuid4().hex[:8]}")
+        chain = Chain(args.backend)
+        acc = core_share(chain)
+        if args.profile and r == args.runs:
+            import cProfile
+            import pstats
+            chain.sample(payloads[0])
+            prof = cProfile.Profile()
+            prof.enable()
+            for p in payloads[1:]:
+                chain.sample(p)
+            prof.disable()
+            pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+            return 0
+        for p in payloads:
+            chain.sample(p)
+        if r:
+            runs.append({s: (chain.cpu[s] / n * 1e6, acc[s] / n * 1e6) for s in STAGES})
+    print(f"{n} samples per run, median of {args.runs} runs (us CPU per sample)")
+    print(f"{'stage':16s} {'path':>9s} {'core.step':>10s} {'rest':>9s}")
+    tot = [0.0, 0.0]
+    for s in STAGES:
+        path = statistics.median(r[s][0] for r in runs)
+        core = statistics.median(r[s][1] for r in runs)
+        tot[0] += path
+        tot[1] += core
+        print(f"{s:16s} {path:9.1f} {core:10.1f} {path - core:9.1f}")
+    print(f"{'total':16s} {tot[0]:9.1f} {tot[1]:10.1f} {tot[0] - tot[1]:9.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
