@@ -112,3 +112,15 @@ def test_replay_writes_estimates_and_handles_nonuniform_time(tmp_path):
     # a car rolling at 30 rad/s * 0.29 m with no torque: the filter stays near 8.7 m/s
     assert abs(est["vx"][-1] - 8.7) < 0.3
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_edge_runtime_default_and_user_override(monkeypatch):
+    """Every vdse process selects the one-thread Zenoh runtime unless the user set ZENOH_RUNTIME;
+    an empty value (which would make zenoh panic) counts as unset."""
+    from services.common.zconfig import EDGE_RUNTIME, use_edge_runtime
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    assert use_edge_runtime() == EDGE_RUNTIME
+    monkeypatch.setenv("ZENOH_RUNTIME", "")
+    assert use_edge_runtime() == EDGE_RUNTIME
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")
+    assert use_edge_runtime() == "(app: (worker_threads: 2))"

@@ -10,7 +10,7 @@ from typing import Callable
 import zenoh
 
 from .runner import StageRunner, StageSpec, add_stage_arguments, install_stop_handlers
-from .zconfig import add_config_arguments, get_config_from_args
+from .zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
 
 
 def load_factory(spec: str) -> Callable:
@@ -43,5 +43,6 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
     except ConfigError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
+    use_edge_runtime()
     zenoh.init_log_from_env_or("error")
     return StageRunner(spec, args.vehicle_id, args.realtime).run(conf, stop)

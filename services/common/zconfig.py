@@ -8,9 +8,27 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 
 import zenoh
+
+
+#: Zenoh's async runtimes (tx, rx, net, acceptor) all handed over to one application worker thread: on a
+#: small edge computer this saves the thread hand-offs of every message. Measured on the 2-core dev machine
+#: (bench/README.md, pipeline_latency --numba, 1 kHz): the three services 1.149 -> 1.061 cores, latency
+#: p50 1.55 -> 1.07 ms; a bare relay hop 0.13 -> 0.107 ms CPU per message.
+EDGE_RUNTIME = ("(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), "
+                "app: (worker_threads: 1))")
+
+
+def use_edge_runtime() -> str:
+    """Select :data:`EDGE_RUNTIME` unless ``ZENOH_RUNTIME`` is set (then the user's choice stands;
+    ``ZENOH_RUNTIME='()'`` gives zenoh's own defaults). Must run before the first Zenoh call of the
+    process; child processes inherit it. Returns the runtime in use."""
+    if not os.environ.get("ZENOH_RUNTIME"):      # an empty value would make zenoh panic: treat as unset
+        os.environ["ZENOH_RUNTIME"] = EDGE_RUNTIME
+    return os.environ["ZENOH_RUNTIME"]
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:

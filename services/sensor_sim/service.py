@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from services.common.runner import data_publisher, install_stop_handlers
-from services.common.zconfig import add_config_arguments, get_config_from_args
+from services.common.zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
 from vdse import schema
 from vdse.logformat import MEASURED, TRUTH, has_truth
 
@@ -203,6 +203,7 @@ def cli(argv: list[str] | None = None) -> int:
     except (ConfigError, LogError) as e:
         print(f"vdse-sensor-sim: error: {e}", file=sys.stderr)
         return 2
+    use_edge_runtime()
     zenoh.init_log_from_env_or("error")
     wait_for = [s for s in args.wait_for.split(",") if s]
     return main(conf, log, args.vehicle_id, args.realtime, args.rate, args.resend_timeout, wait_for,

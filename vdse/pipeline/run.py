@@ -95,7 +95,7 @@ def wait_drained(rec, n: int, idle: float, limit: float) -> bool:
 def run(args) -> int:
     import zenoh
 
-    from services.common.zconfig import free_ports, loopback_args, loopback_config
+    from services.common.zconfig import free_ports, loopback_args, loopback_config, use_edge_runtime
     from .recorder import Recorder
 
     from vdse.params import load_vehicle
@@ -122,6 +122,7 @@ def run(args) -> int:
     def on_term(signum, frame):     # SIGTERM: stop the stages like on Ctrl-C, never orphan them
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_term)
+    use_edge_runtime()              # this process's recorder session, and inherited by every stage
     zenoh.init_log_from_env_or("error")
     try:
         for s in STAGES:

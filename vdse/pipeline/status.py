@@ -53,10 +53,11 @@ def format_table(status: dict) -> str:
 def run(args) -> int:
     import zenoh
 
-    from services.common.zconfig import get_config_from_args
+    from services.common.zconfig import get_config_from_args, use_edge_runtime
     if not (args.connect or args.listen or args.config or args.multicast_scouting):
         print("vdse status: note: no --connect/--listen/--config given and multicast scouting is off; "
               "give --connect tcp/HOST:PORT of a stage or router", file=sys.stderr)
+    use_edge_runtime()
     zenoh.init_log_from_env_or("error")
     with zenoh.open(get_config_from_args(args)) as session:
         st = collect(session, args.vehicle_id, args.timeout)
