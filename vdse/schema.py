@@ -285,10 +285,11 @@ def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
     msg: dict[str, Any] = {n: float(fields[n]) for n in floats}
     for n in lists:
         msg[n] = [float(x) for x in fields[n]]
-    for k, v in fields.items():
-        if k not in msg and (v.__class__ is float or isinstance(v, (int, float)) and not isinstance(v, bool)) \
-                and k not in ENVELOPE:
-            msg[k] = float(v)
+    if len(fields) > len(msg):
+        for k in fields.keys() - msg.keys():
+            v = fields[k]
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ENVELOPE:
+                msg[k] = float(v)
     msg["seq"] = int(seq)
     msg["schema"] = SCHEMA_VERSION
     msg["stage"] = stage

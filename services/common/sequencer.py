@@ -118,7 +118,13 @@ class VehicleSequencer:
                 return []
             self.buf[topic][seq] = msg
             self._prune(self.buf[topic])
-            return [] if self.hold else self._advance_realtime()
+            if self.hold:
+                return []
+            # not holding, every complete sample is stepped as soon as it completes: so when this one
+            # completes sample seq, seq is the newest complete sample (the general search is not needed)
+            if all(seq in self.buf[p] for p in self.primaries):
+                return self._step_newest(seq)
+            return []
         if self.next is not None and seq < self.next:
             self.counters["stale"] += 1
             return []
@@ -191,14 +197,19 @@ class VehicleSequencer:
         common = set.intersection(*(set(self.buf[p]) for p in self.primaries))
         if not common:
             return []
-        k = max(common)
+        return self._step_newest(max(common))
+
+    def _step_newest(self, k: int) -> list:
+        """Real time: step sample k (the newest complete one) with the latest feedback; drop older inputs."""
         if self.last is not None and k > self.last + 1:
             self.counters["lost"] += k - self.last - 1
         fb = self.latest_fb if self.feedback is not None else None
         res = self._step(k, fb)
         for p in self.primaries:
-            for s in [s for s in self.buf[p] if s <= k]:
-                del self.buf[p][s]
+            b = self.buf[p]
+            if b:
+                for s in [s for s in b if s <= k]:
+                    del b[s]
         return [res]
 
     def pending(self) -> dict:
