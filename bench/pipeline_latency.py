@@ -113,7 +113,8 @@ def machine() -> str:
         zv = "?"
     return (f"cpu: {cpu} ({os.cpu_count()} logical cpus)\n"
             f"python {platform.python_version()} ({platform.python_implementation()}), numpy {np.__version__}, "
-            f"eclipse-zenoh {zv}, msgpack {'.'.join(map(str, msgpack.version))}\n{git_state()}")
+            f"eclipse-zenoh {zv}, msgpack {'.'.join(map(str, msgpack.version))}\n{git_state()}\n"
+            f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME') or '(unset: vdse sets services.common.zconfig.EDGE_RUNTIME)'}")
 
 
 # ---------------------------------------------------------------- /proc
@@ -432,6 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     logs = Path(tempfile.mkdtemp(prefix="pipeline_latency_", dir=Path(tempfile.gettempdir())))
     names = ("bench",) + STAGES + (("relay_a", "relay_b", "relay_c") if not args.no_relay else ())
     mesh = Mesh(names)
+    from services.common.zconfig import use_edge_runtime
+    use_edge_runtime()      # as every vdse process (children inherit it)
     zenoh.init_log_from_env_or("error")
     extra.setdefault("state_ckf", []).extend(["--filter", args.filter])
     extra.setdefault("mu_sp", []).extend(["--method", args.method])

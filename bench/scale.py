@@ -179,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stage flags: {numba_args({})}")
     ns = [int(x) for x in args.ns.split(",") if x.strip()]
     import zenoh
+    from services.common.zconfig import use_edge_runtime
+    use_edge_runtime()      # as every vdse process (children inherit it)
     zenoh.init_log_from_env_or("error")
     print("== vdse bench: scale (one process per stage, --vehicle-id '*', N vehicles from this source)")
     print(machine())

@@ -10,7 +10,7 @@ a stand-in whose publishers only keep the last payload, so the figures are the s
 sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
 (``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). What a live
 process adds on top is the Zenoh receive/put and the thread hand-off (``bench/zenoh_relay.py``).
-``--profile STAGE`` prints a cProfile of that stage's path instead.
+``--profile STAGE`` prints a cProfile of that stage's calls instead (cProfile roughly doubles them).
 """
 from __future__ import annotations
 
@@ -83,11 +83,17 @@ class Chain:
         self.pubs = {n: {} for n in STAGES}
         self.tokens = {n: {"ego": _Token()} for n in STAGES}
         self.cpu = dict.fromkeys(STAGES, 0.0)
+        self.profile = None             # (stage, cProfile.Profile): profile that stage's calls only
 
     def handle(self, stage, topic, payload):
         r = self.runners[stage]
+        prof = self.profile[1] if self.profile and self.profile[0] == stage else None
         t0 = time.process_time()
+        if prof:
+            prof.enable()
         r._handle(self.sess[stage], self.pubs[stage], self.tokens[stage], topic, f"vdse/ego/{topic}", payload)
+        if prof:
+            prof.disable()
         self.cpu[stage] += time.process_time() - t0
         pub = self.pubs[stage].get("ego")
         return pub.last if pub is not None else None
@@ -143,10 +149,9 @@ def main(argv=None) -> int:
             import pstats
             chain.sample(payloads[0])
             prof = cProfile.Profile()
-            prof.enable()
+            chain.profile = (args.profile, prof)
             for p in payloads[1:]:
                 chain.sample(p)
-            prof.disable()
             pstats.Stats(prof).sort_stats("tottime").print_stats(25)
             return 0
         for p in payloads:

@@ -69,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
+    from services.common.zconfig import use_edge_runtime
+    use_edge_runtime()      # as every vdse process (children inherit it)
     zenoh.init_log_from_env_or("error")
     size = max(12, args.size)
     with zenoh.open(get_config_from_args(args)) as session:
