@@ -207,3 +207,9 @@ def test_fast_path_agrees_with_the_full_check():
             except Exception:  # noqa: BLE001 - not representable in msgpack at all
                 continue
             assert _fast(topic, m) == _full(topic, m), (topic, m)
+
+
+def test_synthetic_inputs_are_schema_valid():
+    for topic in schema.TOPICS:
+        m = {**schema.synthetic_inputs([topic]), "seq": 0, "schema": 1, "stage": "x"}
+        assert schema.decode(topic, packed(m))["seq"] == 0

@@ -307,6 +307,30 @@ def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
     return msgpack.packb(msg, use_bin_type=True, use_single_float=False)
 
 
+def _benign(name: str) -> Any:
+    if name == "cov":
+        return [0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01]
+    if name.startswith("omega"):
+        return 30.0
+    if name.startswith("fz"):
+        return 4000.0
+    if name == "vx":
+        return 10.0
+    if name.startswith("mu_valid"):
+        return 0.0
+    if name.startswith("mu"):
+        return 0.85
+    return 0.0
+
+
+def synthetic_inputs(topics, extra_fields=()) -> dict:
+    """A schema-valid payload of each of ``topics`` merged (as a stage's core gets it) plus ``extra_fields``:
+    a car rolling straight at ~10 m/s on a dry road. For warming up a core before real data flows."""
+    out = {f.name: _benign(f.name) for t in topics for f in FIELDS[t]}
+    out.update({n: _benign(n) for n in extra_fields or ()})
+    return out
+
+
 def payload_fields(msg: Mapping[str, Any]) -> dict:
     """A message without its envelope (what a core gets)."""
     return {k: v for k, v in msg.items() if k not in ENVELOPE}

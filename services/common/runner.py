@@ -12,24 +12,28 @@ feedback ``mu``); the newest reply produced by the same ``impl`` seeds its core
 (``initial_state(from_outputs=...)``, see :mod:`.sequencer`). A restarted stage so continues from the
 latest estimates on the bus instead of from zero; a different implementation (a swap) starts fresh.
 
-Real time: an input that waited longer than ``BEHIND_S`` in the queue is counted ``behind`` and logged; one
-that waited longer than ``SKIP_S`` makes the stage skip its whole backlog to the newest sample (the skipped
-ones are counted ``lost``), so latency stays bounded (2 s: long enough that a loaded machine's hiccup loses
-nothing, short enough that a stage that cannot keep up does not work through minutes of stale inputs).
+Real time: an input that waited in the inbox longer than ``BEHIND_S`` is counted ``behind`` and logged;
+one that waited longer than ``SKIP_S`` is only buffered, not stepped, and the next fresh input steps the
+newest complete sample (the skipped ones are counted ``lost``). Shedding costs a decode, not a core step,
+so latency stays bounded (2 s: long enough that a loaded machine's hiccup loses nothing, short enough that
+a stage that cannot keep up does not work through minutes of stale inputs).
 
-Zenoh callbacks only copy the payload into a queue; all decoding, core steps and publishing happen in the
-calling thread, so a core never runs concurrently with itself. SIGINT/SIGTERM stop the loop; everything
-is undeclared and the session closed (``with zenoh.open``) before returning.
+Zenoh callbacks append the payload to an inbox; the first callback thread that finds no other one at work
+decodes, steps and publishes the inbox in arrival order, for at most ``CALLBACK_BUDGET_S``; over budget,
+the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:meth:`StageRunner._pump`). So a core never runs concurrently with itself, no
+thread is woken per message at a normal load, and no callback is kept from its subscriber for long.
+Before any input is processed, one core is stepped on a synthetic sample (:meth:`StageRunner._warm_up`).
+SIGINT/SIGTERM stop the loop; everything is undeclared and the session closed (``with zenoh.open``)
+before returning.
 """
 from __future__ import annotations
 
 import os
-import queue
 import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -43,6 +47,8 @@ BEHIND_S = 0.2          # real time: an input older than this when dequeued mean
 SKIP_S = 2.0            # real time: an input older than this makes the stage skip its backlog to the newest
 SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
 SEED_ATTEMPTS = 2
+CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
+INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
 
 
 @dataclass
@@ -88,6 +94,14 @@ class StageRunner:
         self.latest: dict[tuple[str, str], tuple] = {}   # (vid, topic) -> (seq, payload, run)
         self.seeds: dict[str, dict[str, dict]] = {}                  # vid -> topic -> message
         self._behind_logged = 0.0
+        self._inbox: deque = deque()
+        self._work = threading.Lock()
+        self._ready = False
+        self._session = None
+        self._pubs: dict[str, Any] = {}
+        self._tokens: dict[str, Any] = {}
+        self._wake = threading.Event()   # set by a callback that hands the rest of the inbox to the main thread
+        self._inline_off_until = 0.0     # monotonic time until which callbacks do not process (see _pump)
 
     # -- stats -------------------------------------------------------------------------------------
     def stats(self, vid: str) -> dict:
@@ -176,79 +190,127 @@ class StageRunner:
     # -- main loop ---------------------------------------------------------------------------------
     def run(self, conf: zenoh.Config, stop: threading.Event | None = None) -> int:
         stop = stop or threading.Event()
-        q: queue.Queue = queue.Queue()
         spec = self.spec
         topics = list(spec.primaries) + ([spec.feedback] if spec.feedback else [])
+        inbox = self._inbox
 
         def make_cb(topic):
             def cb(sample: zenoh.Sample):
-                q.put((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+                inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+                self._pump(CALLBACK_BUDGET_S)
             return cb
 
         with zenoh.open(conf) as session:
+            self._session = session
             subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), make_cb(t)) for t in topics]
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
-            pubs: dict[str, Any] = {}
-            tokens: dict[str, Any] = {}
             self._fetch_seeds(session)      # before our own last-value queryables and token exist
             # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
             # vdse/<id>/alive/<stage> for each vehicle it has seen
-            tokens[self.vehicle_id] = session.liveliness().declare_token(
+            self._tokens[self.vehicle_id] = session.liveliness().declare_token(
                 schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
                      f"({'realtime' if self.realtime else 'lockstep'})")
             lvq = [session.declare_queryable(schema.key(self.vehicle_id, t), self._on_latest_query(t))
                    for t in dict.fromkeys(topics + [spec.output])]
+            self._warm_up()
+            self._ready = True              # inputs that arrived during the start are processed from now on
             try:
                 while not stop.is_set():
-                    try:
-                        topic, ke, payload, t_in = q.get(timeout=0.05)
-                    except queue.Empty:
-                        continue
-                    if not self.realtime or not self._check_behind(ke, t_in, q.qsize()) \
-                            or time.monotonic() - t_in <= SKIP_S:
-                        self._handle(session, pubs, tokens, topic, ke, payload)
-                        continue
-                    # real time and far behind (the input waited > SKIP_S): take the whole backlog, buffer it,
-                    # then process the newest sample of each vehicle; the skipped ones are counted lost by the
-                    # sequencer. So latency stays bounded, and a hiccup shorter than SKIP_S loses nothing.
-                    batch = [(topic, ke, payload)]
-                    while True:
-                        try:
-                            topic, ke, payload, _ = q.get_nowait()
-                        except queue.Empty:
-                            break
-                        batch.append((topic, ke, payload))
-                    touched = {}
-                    for topic, ke, payload in batch:
-                        vid = self._handle(session, pubs, tokens, topic, ke, payload, hold=True)
-                        if vid:
-                            touched[vid] = True
-                    for vid in touched:
-                        seqr = self.vehicles.get(vid)
-                        if seqr is None:
-                            continue
-                        try:
-                            with self._lock:
-                                results = seqr.advance()
-                        except Exception as e:  # noqa: BLE001 - counted, the stage keeps running
-                            self._core_error(vid, "advance", e)
-                            continue
-                        self._publish(session, pubs, vid, seqr, results)
+                    if self._wake.wait(0.1):     # a callback handed the rest of the inbox over
+                        self._wake.clear()
+                    self._pump(None)             # (and a safety net every 0.1 s)
             finally:
-                for obj in list(tokens.values()) + subs + [qbl] + lvq + list(pubs.values()):
+                self._ready = False
+                for obj in subs:
                     try:
                         obj.undeclare()
                     except Exception:  # noqa: BLE001
                         pass
+                got = self._work.acquire(timeout=5.0)      # let a callback that is processing finish
+                try:
+                    for obj in list(self._tokens.values()) + [qbl] + lvq + list(self._pubs.values()):
+                        try:
+                            obj.undeclare()
+                        except Exception:  # noqa: BLE001
+                            pass
+                finally:
+                    if got:
+                        self._work.release()
         self.log("stopped")
         return 0
 
-    def _check_behind(self, ke: str, t_in: float, backlog: int) -> bool:
-        """Count and log an input that waited longer than BEHIND_S; True when it did."""
+    def _pump(self, budget: float | None) -> None:
+        """Process the inbox, in the callback thread that calls this when no other thread is at work.
+
+        zenoh-python runs each subscriber's callback in its own Python thread. A callback appends its
+        sample to the inbox and calls this: if no other thread is processing, it processes the inbox (in
+        arrival order) itself, for at most ``budget`` seconds; once over budget, what is left and all
+        inputs of the next ``INLINE_OFF_S`` go to the stage's main thread (woken by an event), and the
+        callbacks only append. Otherwise it returns at once and the
+        thread at work takes the sample too. So a core never runs concurrently with itself; at a normal
+        load no thread is woken per message (handing every sample to one thread cost ~0.05 ms of CPU per
+        message and ~0.1 ms of latency per hop: bench/README.md); and no callback thread is kept long from
+        its subscriber, whose channel drops samples when it is not emptied (measured: a callback stalled
+        for 1 s at 1 kHz lost ~750 samples). ``budget=None`` (the main thread) drains all. Checking the
+        inbox again after releasing the lock closes the race with a sample appended just before."""
+        inbox = self._inbox
+        if budget is not None and time.monotonic() < self._inline_off_until:
+            self._wake.set()                # the stage is slow just now: the main thread does the work
+            return
+        while self._ready and inbox and self._work.acquire(blocking=False):
+            over = False
+            try:
+                t0 = time.monotonic()
+                while inbox and self._ready:
+                    self._process(*inbox.popleft())
+                    if budget is not None and time.monotonic() - t0 > budget:
+                        over = True
+                        break
+            except Exception as e:  # noqa: BLE001 - never raise into Zenoh; the stage keeps running
+                with self._lock:
+                    self.last_error = f"runner error: {type(e).__name__}: {e}"
+                self.log(self.last_error)
+            finally:
+                self._work.release()
+            if over:
+                # over budget (a long backlog, or one slow step): the rest, and every input for the next
+                # INLINE_OFF_S, goes to the main thread; the callbacks only append, so Zenoh's channels are
+                # emptied at once and a backlog builds up in the inbox, where its age is seen.
+                self._inline_off_until = time.monotonic() + INLINE_OFF_S
+                self._wake.set()
+                return
+
+    def _warm_up(self) -> None:
+        """Build one core and step it once on a synthetic sample before any input is processed: the JIT
+        backends load their compiled kernels on the first call (~0.5-1 s), which must not happen in a
+        callback thread (see :meth:`_pump`). The result is discarded; a core that rejects the synthetic
+        sample is fine (its kernels are loaded by then, or it has none)."""
+        t0 = time.monotonic()
+        try:
+            core = self.spec.make_core(self.vehicle_id)
+            core.step(core.initial_state(), schema.synthetic_inputs(self.spec.primaries, self.spec.feedback_fields))
+        except Exception as e:  # noqa: BLE001
+            self.log(f"warm-up step: {type(e).__name__}: {e} (ignored)")
+        dt = time.monotonic() - t0
+        if dt > 0.2:
+            self.log(f"warm-up took {dt:.1f} s")
+
+    def _process(self, topic, ke, payload, t_in) -> None:
+        session, pubs, tokens = self._session, self._pubs, self._tokens
+        if not self.realtime:
+            self._handle(session, pubs, tokens, topic, ke, payload)
+            return
+        # real time: an input that waited longer than SKIP_S is only buffered, not stepped; the next fresh
+        # input then steps the newest complete sample and the skipped ones are counted lost by the sequencer.
+        # Shedding costs a decode, not a core step, so a stage that fell behind catches up at once: latency
+        # stays bounded, and a hiccup shorter than SKIP_S loses nothing.
         age = time.monotonic() - t_in
-        if age <= BEHIND_S:
-            return False
+        stale = age > BEHIND_S and self._behind(ke, age, len(self._inbox)) and age > SKIP_S
+        self._handle(session, pubs, tokens, topic, ke, payload, hold=stale)
+
+    def _behind(self, ke: str, age: float, backlog: int) -> bool:
+        """Count and log an input that waited longer than BEHIND_S (always True)."""
         vid = schema.vehicle_of(ke)
         with self._lock:
             seqr = self.vehicles.get(vid)

@@ -1,0 +1,163 @@
+"""services/common/runner.py without Zenoh: the inbox is processed by one thread at a time, in arrival
+order, nothing is left behind, a callback thread hands a long backlog to the main thread, and real time
+sheds inputs older than SKIP_S."""
+import threading
+import time
+import types
+
+import msgpack
+
+from services.common.runner import SKIP_S, StageRunner, StageSpec
+
+
+class _Pub:
+    def __init__(self, out):
+        self.out = out
+
+    def put(self, data):
+        self.out.append(msgpack.unpackb(data))
+
+
+class _Session:
+    def __init__(self):
+        self.out = []
+
+    def declare_publisher(self, key, **kw):
+        return _Pub(self.out)
+
+    def liveliness(self):
+        return types.SimpleNamespace(declare_token=lambda k: types.SimpleNamespace(undeclare=lambda: None))
+
+
+class _GuardedCore:
+    """Fails the test if two threads step it at once; slow enough that the callers overlap."""
+
+    def __init__(self, shared):
+        self.shared = shared
+
+    def initial_state(self, from_outputs=None):
+        return 0
+
+    def step(self, state, inputs):
+        with self.shared["lock"]:
+            self.shared["inside"] += 1
+            self.shared["max_inside"] = max(self.shared["max_inside"], self.shared["inside"])
+        time.sleep(0.0002)
+        with self.shared["lock"]:
+            self.shared["inside"] -= 1
+            self.shared["order"].append(inputs["t"])
+        return state + 1, {"t": inputs["t"], **{f"mu_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")},
+                           **{f"mu_valid_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")}}
+
+
+def _runner(realtime=False):
+    shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
+    spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
+    r = StageRunner(spec, "ego", realtime=realtime, log=lambda s: None)
+    r._session = _Session()
+    r._ready = True
+    return r, shared
+
+
+def _state(seq):
+    msg = {"seq": seq, "schema": 1, "stage": "state_ckf", "run": "r", "t": seq * 0.01, "vx": 10.0, "vy": 0.0,
+           "yaw_rate": 0.0, "beta": 0.0, "cov": [0.0] * 9}
+    for w in ("fl", "fr", "rl", "rr"):
+        msg.update({f"fx_{w}": 0.0, f"fy_{w}": 0.0, f"fz_{w}": 4000.0, f"slip_{w}": 0.0, f"alpha_{w}": 0.0})
+    return msgpack.packb(msg)
+
+
+def test_callbacks_of_four_threads_step_one_at_a_time_in_order_and_lose_nothing():
+    r, shared = _runner()
+    n_threads, per = 4, 150
+    payloads = [_state(k) for k in range(n_threads * per)]
+    next_seq = iter(range(len(payloads)))
+    take = threading.Lock()
+
+    def callback_thread():
+        for _ in range(per):
+            with take:                          # arrival order = seq order, as one subscriber in lockstep
+                k = next(next_seq)
+                r._inbox.append(("state", "vdse/ego/state", payloads[k], time.monotonic()))
+            r._pump(None)
+
+    threads = [threading.Thread(target=callback_thread) for _ in range(n_threads)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    r._pump(None)
+    assert not r._inbox
+    assert shared["max_inside"] == 1
+    assert len(r._session.out) == n_threads * per == r.published["ego"]
+    assert [m["seq"] for m in r._session.out] == list(range(n_threads * per))
+    assert shared["order"] == sorted(shared["order"])
+
+
+def test_nothing_is_processed_before_the_runner_is_ready():
+    r, shared = _runner()
+    r._ready = False
+    r._inbox.append(("state", "vdse/ego/state", _state(0), time.monotonic()))
+    r._pump(0.005)
+    assert len(r._inbox) == 1 and not r._session.out
+    r._ready = True
+    r._pump(0.005)
+    assert not r._inbox and [m["seq"] for m in r._session.out] == [0]
+
+
+def test_a_callback_hands_a_long_backlog_to_the_main_thread():
+    """With a budget, the callback thread stops after it and wakes the main thread for the rest."""
+    r, shared = _runner()
+    for k in range(40):                      # 40 steps of >= 0.2 ms: more than a 1 ms budget
+        r._inbox.append(("state", "vdse/ego/state", _state(k), time.monotonic()))
+    r._pump(0.001)
+    done = len(r._session.out)
+    assert 1 <= done < 40 and len(r._inbox) == 40 - done and r._wake.is_set()
+    r._inbox.append(("state", "vdse/ego/state", _state(40), time.monotonic()))
+    r._wake.clear()
+    r._pump(0.001)                           # for INLINE_OFF_S after, a callback only appends and wakes
+    assert len(r._session.out) == done and r._wake.is_set()
+    r._pump(None)                            # what the main thread does when woken
+    assert [m["seq"] for m in r._session.out] == list(range(41))
+
+
+def test_one_slow_step_sends_the_next_inputs_to_the_main_thread():
+    """A core step longer than the budget (a single-topic stage has no backlog in the inbox to show it)
+    also switches the callbacks to append-only, so Zenoh's per-subscriber channel cannot fill up."""
+    r, shared = _runner()
+    r._inbox.append(("state", "vdse/ego/state", _state(0), time.monotonic()))
+    r._pump(0.0001)                          # a step of >= 0.2 ms is over this budget
+    assert len(r._session.out) == 1 and r._inline_off_until > time.monotonic()
+    r._inbox.append(("state", "vdse/ego/state", _state(1), time.monotonic()))
+    r._pump(0.0001)
+    assert len(r._session.out) == 1 and len(r._inbox) == 1
+
+
+def test_warm_up_steps_one_core_on_a_synthetic_sample_and_survives_a_core_that_rejects_it():
+    r, shared = _runner()
+    r._warm_up()
+    assert len(shared["order"]) == 1 and not r._session.out and not r.vehicles
+
+    class Picky:
+        def initial_state(self, from_outputs=None):
+            return 0
+
+        def step(self, state, inputs):
+            raise ValueError("no such car")
+    logs = []
+    r2 = StageRunner(StageSpec("mu_sp", "x", ("state",), "mu", lambda vid: Picky()), log=logs.append)
+    r2._warm_up()
+    assert any("warm-up step: ValueError" in line for line in logs)
+
+
+def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
+    r, shared = _runner(realtime=True)
+    now = time.monotonic()
+    r._process("state", "vdse/ego/state", _state(0), now)
+    for k in range(1, 6):                     # waited SKIP_S + 1 s: buffered, not stepped
+        r._process("state", "vdse/ego/state", _state(k), now - SKIP_S - 1.0)
+    assert [m["seq"] for m in r._session.out] == [0]
+    r._process("state", "vdse/ego/state", _state(6), time.monotonic())
+    assert [m["seq"] for m in r._session.out] == [0, 6]
+    c = r.vehicles["ego"].counters
+    assert c["lost"] == 5 and c["behind"] == 5
