@@ -329,47 +329,21 @@ def add_stage_arg_option(ap) -> None:
                     help="extra flags for one stage, e.g. 'state_ckf:--core MODULE:CALLABLE' (repeatable)")
 
 
-# ---------------------------------------------------------------- --numba: the numba kernels as --core factories
-# (the services do not select services/<stage>/fast.py themselves yet; these factories, loaded by the stage
-# processes as `--core bench.pipeline_latency:numba_*_core`, build the same cores the services build, with
-# the numba classes, from the same vehicle file and stage sections)
-def numba_rls_core(veh, args):
-    from services.tire_force_rls.core import RLSConfig
-    from services.tire_force_rls.fast import NumbaTireForceRLS
-    from vdse.params import load_stage_config
-    return NumbaTireForceRLS(veh, load_stage_config(RLSConfig, "rls", args.vehicle))
-
-
-def numba_ckf_core(veh, args):
-    from services.state_ckf.core import StateFilterConfig
-    from services.state_ckf.fast import NUMBA_STATE_FILTERS
-    from vdse.params import load_stage_config
-    cfg = load_stage_config(StateFilterConfig, "state_filter", args.vehicle)
-    return NUMBA_STATE_FILTERS[getattr(args, "filter", "asrckf")](veh, cfg)
-
-
-def numba_mu_core(veh, args):
-    from services.mu_sp.core import FrictionConfig
-    from services.mu_sp.fast import NUMBA_FRICTION_ESTIMATORS
-    from vdse.params import load_stage_config
-    cfg = load_stage_config(FrictionConfig, "friction", args.vehicle)
-    return NUMBA_FRICTION_ESTIMATORS[getattr(args, "method", "sp")](veh, cfg)
-
-
-NUMBA_CORES = {"tire_force_rls": "numba_rls_core", "state_ckf": "numba_ckf_core", "mu_sp": "numba_mu_core"}
+# ---------------------------------------------------------------- --numba: the services' own --backend numba
+STAGE_NAMES = ("tire_force_rls", "state_ckf", "mu_sp")
 
 
 def numba_args(extra: dict[str, list[str]]) -> dict[str, list[str]]:
-    """Add ``--core bench.pipeline_latency:numba_*_core`` to every stage (numba must be installed)."""
+    """Add ``--backend numba`` to every stage (numba must be installed)."""
     import numba  # noqa: F401 - fail here, not in three stage processes
-    for st, fn in NUMBA_CORES.items():
-        extra.setdefault(st, []).extend(["--core", f"bench.pipeline_latency:{fn}"])
+    for st in STAGE_NAMES:
+        extra.setdefault(st, []).extend(["--backend", "numba"])
     return extra
 
 
 def add_numba_option(ap) -> None:
     ap.add_argument("--numba", action="store_true",
-                    help="run the stages with the numba kernels (services/<stage>/fast.py) via --core")
+                    help="run the stages with --backend numba (the kernels of services/<stage>/fast.py)")
 
 
 def start_stages(mesh, vid: str, logs: Path, extra: dict[str, list[str]] | None = None):
