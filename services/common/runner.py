@@ -251,8 +251,9 @@ class StageRunner:
         thread at work takes the sample too. So a core never runs concurrently with itself; at a normal
         load no thread is woken per message (handing every sample to one thread cost ~0.05 ms of CPU per
         message and ~0.1 ms of latency per hop: bench/README.md); and no callback thread is kept long from
-        its subscriber, whose channel drops samples when it is not emptied (measured: a callback stalled
-        for 1 s at 1 kHz lost ~750 samples). ``budget=None`` (the main thread) drains all. Checking the
+        its subscriber: a stalled callback stalls Zenoh behind it, and beyond a few hundred ms samples are
+        lost (bench/callback_stall.py: a callback stalled for 1 s at 1 kHz lost 230-750 of the ~1000
+        samples that arrived meanwhile, or its peers lost the link). ``budget=None`` (the main thread) drains all. Checking the
         inbox again after releasing the lock closes the race with a sample appended just before."""
         inbox = self._inbox
         if budget is not None and time.monotonic() < self._inline_off_until:

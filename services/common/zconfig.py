@@ -17,7 +17,7 @@ import zenoh
 #: Zenoh's async runtimes (tx, rx, net, acceptor) all handed over to one application worker thread: on a
 #: small edge computer this saves the thread hand-offs of every message. Measured on the 2-core dev machine
 #: (bench/README.md, pipeline_latency --numba, 1 kHz): the three services 1.149 -> 1.061 cores, latency
-#: p50 1.55 -> 1.07 ms; a bare relay hop 0.13 -> 0.107 ms CPU per message.
+#: p50 1.55 -> 1.07 ms; a bare relay hop 0.132 -> 0.106 ms CPU per message.
 EDGE_RUNTIME = ("(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), "
                 "app: (worker_threads: 1))")
 
