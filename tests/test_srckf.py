@@ -162,3 +162,34 @@ def test_adaptive_noise_bounded_positive_definite():
     Q1, R1 = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 1.0)
     Q2, _ = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 0.3)
     assert np.all(Q1 > Q0) and np.all(R1 < R0) and np.all(Q2 > Q1)
+
+
+def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
+    """split_accel_brake stops with the brake torque held: the RLS then reads T = F_X R as a braking force.
+    With the low-speed terms (defaults) v_X stays at the wheel speeds (0); without them (low_speed = 0)
+    Eq. 16 integrates that 'force' to about -1 m/s."""
+    import dataclasses
+
+    from services.sensor_sim import core as sim
+    from services.tire_force_rls.core import make_tire_force_estimator
+    from vdse.logformat import MEASURED
+    scn = dataclasses.replace(sim.load_scenario("split_accel_brake"), duration=7.0)
+    log = sim.simulate(scn, rate_hz=100, seed=0)
+    veh = load_vehicle()
+    stop = (log["t"] >= 6.0) & (log["t"] <= 7.0)
+    assert np.all(np.abs(log["true_vx"][stop]) < 0.11)
+
+    def worst_at_stop(cfg):
+        rls = make_tire_force_estimator(veh)
+        ckf = ASRCKFStateFilter(veh, cfg)
+        rs, cs, err = rls.initial_state(), ckf.initial_state(), []
+        for k in range(len(log["t"])):
+            s = {c: float(log[c][k]) for c in MEASURED}
+            rs, f = rls.step(rs, s)
+            cs, out = ckf.step(cs, {**s, **f})
+            if stop[k]:
+                err.append(abs(out["vx"] - log["true_vx"][k]))
+        return max(err)
+
+    assert worst_at_stop(StateFilterConfig()) < 0.2
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0)) > 0.5

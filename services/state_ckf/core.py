@@ -18,7 +18,16 @@ standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_
 more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x max(mu, ``wheel_gate_mu_floor``)), where
 the small-slip correction fails (the floor keeps one wrong low mu from closing the gate, letting v_X drift,
 which fakes slip and confirms the low mu: on split_accel_brake v_X RMSE 0.84 m/s without it, 0.24 with it); so under hard traction or braking the filter falls back on Eq. 17.
-``wheel_speed_measurement = false`` gives the paper's filter exactly.
+``wheel_speed_measurement = false`` and ``low_speed = 0`` give the paper's filter exactly.
+
+Extension: low-speed process noise on v_X (``low_speed``, ``low_speed_q_vx``). Below ~1.5 m/s the model's
+v_X rate is wrong: a brake torque held while the car stops reads as a braking force (the RLS sees
+T = F_X R with the wheel at rest), so Eq. 16 drives v_X below zero while the wheel speeds read 0
+(split_accel_brake: -1.6 m/s at standstill). Q_vx grows linearly from 0 at ``low_speed`` to
+``low_speed_q_vx`` at standstill (of the prior v_X estimate, so a car sliding on four locked wheels at
+speed is not affected), and z_4 holds v_X there; below ``low_speed`` the friction-use gate of z_4 is off
+too (the held brake torque reads as a force near the friction limit; at that speed a wheel's slip can
+move z_4 by less than the speed itself, and the two extreme wheels are dropped anyway).
 
 Safeguard on the mu input: the road under the car must carry at least the measured acceleration, so the
 mu used for F_y is at least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g. Without it one wrong low mu from
@@ -84,6 +93,11 @@ class StateFilterConfig:
     wheel_gate_std: float = field(default=5.0, metadata=_pos)             # [m/s]
     wheel_gate_mu_floor: float = field(default=0.85, metadata={"lo": 0.0, "hi": 1.5})
     mu_floor_margin: float = field(default=1.2, metadata={"lo": 0.0})
+    # low speed: the model's v_X rate is unreliable (a brake torque held at standstill reads as a force, the
+    # slip quantities are singular): process noise on v_X grows linearly from 0 at low_speed to
+    # low_speed_q_vx at standstill, so the wheel speeds hold v_X there. low_speed = 0: off (the paper)
+    low_speed: float = field(default=1.5, metadata={"lo": 0.0})               # [m/s]
+    low_speed_q_vx: float = field(default=1e-2, metadata={"lo": 0.0})         # [(m/s)^2 per step]
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
 
@@ -98,6 +112,15 @@ def adaptive_noise(cfg: StateFilterConfig, z_q: np.ndarray, z_r: np.ndarray, mu_
                   cfg.c_r21 * (cfg.d_r21 - ay) + cfg.c_r22 * (cfg.d_r22 - r),
                   cfg.c_r3 * (cfg.d_r3 - r)])
     return (np.clip(Q, cfg.q_min, cfg.q_max), np.clip(R, cfg.r_min, cfg.r_max))
+
+
+def low_speed_noise(cfg: StateFilterConfig, Q: np.ndarray, vx: float) -> np.ndarray:
+    """Q with the low-speed v_X term (``low_speed``, ``low_speed_q_vx``) added; ``vx`` = the prior estimate."""
+    if cfg.low_speed <= 0.0:
+        return Q
+    Q = np.array(Q, dtype=float)
+    Q[0] += cfg.low_speed_q_vx * max(0.0, 1.0 - abs(vx) / cfg.low_speed)
+    return Q
 
 
 @dataclass(frozen=True)
@@ -143,7 +166,8 @@ class SRCKFStateFilter:
             return StateFilterState(x=x, S=S, u_prev=None, z_prev=None, t_prev=float(from_outputs.get("t", np.nan)))
         return StateFilterState(x=None, S=None, u_prev=None, z_prev=None, t_prev=None)
 
-    def inputs_of(self, inputs: Mapping[str, float], dt: float) -> tuple[ModelInputs, np.ndarray]:
+    def inputs_of(self, inputs: Mapping[str, float], dt: float,
+                  vx_prior: float | None = None) -> tuple[ModelInputs, np.ndarray]:
         c = self.config
         ax, ay = float(inputs["ax"]), float(inputs["ay"])
         if all(f"mu_{w}" in inputs for w in _W):
@@ -163,7 +187,8 @@ class SRCKFStateFilter:
             v4 = 0.5 * (v[order[1]] + v[order[2]])
             sd = c.wheel_speed_std + c.wheel_slip_std_gain * abs(v4) * float(np.max(np.abs(lam))) + (v[order[2]] - v[order[1]])
             util = np.abs(fx) / (np.maximum(fz, 1.0) * np.maximum(mu, c.wheel_gate_mu_floor))
-            if max(util[order[1]], util[order[2]]) > c.wheel_gate_util:
+            slow = c.low_speed > 0.0 and vx_prior is not None and abs(vx_prior) < c.low_speed
+            if max(util[order[1]], util[order[2]]) > c.wheel_gate_util and not slow:
                 sd = max(sd, c.wheel_gate_std)
             z.append(v4)
             r4 = sd * sd
@@ -183,7 +208,7 @@ class SRCKFStateFilter:
 
     def step(self, state: StateFilterState, inputs: Mapping[str, float]) -> tuple[StateFilterState, dict]:
         t = float(inputs["t"])
-        u, z, r4 = self.inputs_of(inputs, 0.0)
+        u, z, r4 = self.inputs_of(inputs, 0.0, None if state.x is None else float(state.x[0]))
         mu_max = float(np.mean(u.mu))
         if state.x is None:
             # first sample: v_X from the mean wheel speed, v_Y = 0, r measured; update only
@@ -194,6 +219,7 @@ class SRCKFStateFilter:
         else:
             u_prev = replace(state.u_prev, dt=t - state.t_prev)
             Q, _ = self.noise(state.z_prev[:3], z[:3], float(np.mean(state.u_prev.mu)))
+            Q = low_speed_noise(self.config, Q, float(state.x[0]))
             x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
         _, R = self.noise(state.z_prev[:3] if state.z_prev is not None else z[:3], z[:3], mu_max)
         if r4 is not None:

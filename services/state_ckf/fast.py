@@ -75,7 +75,8 @@ P_MU0 = 64
 P_STD0 = 65
 P_WSM = 68
 P_WSTD, P_WGAIN, P_WGATE_U, P_WGATE_STD, P_MUFLOOR, P_MUMIN, P_MUMAX, P_WGATE_MU = range(69, 77)
-NPAR = 77
+P_LSV, P_LSQ = 77, 78       # low-speed process noise on v_X: speed, (m/s)^2 per step
+NPAR = 79
 
 # state layout
 S_HASX, S_HASU, S_HASZ, S_TPREV = 0, 1, 2, 3
@@ -135,6 +136,8 @@ def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: boo
     par[P_WSTD:P_MUMAX + 1] = (c.wheel_speed_std, c.wheel_slip_std_gain, c.wheel_gate_util, c.wheel_gate_std,
                                c.mu_floor_margin, c.mu_min, c.mu_max)
     par[P_WGATE_MU] = float(getattr(c, "wheel_gate_mu_floor", 0.0))
+    par[P_LSV] = c.low_speed
+    par[P_LSQ] = c.low_speed_q_vx
     return par
 
 
@@ -392,7 +395,8 @@ def ckf_step_wk(par, st, inp, new, out, wk):
         sd = par[P_WSTD] + par[P_WGAIN] * abs(v4) * lam_max + (v[w2] - v[w1])
         u1 = abs(fx[w1]) / (max(fz[w1], 1.0) * max(mu[w1], par[P_WGATE_MU]))
         u2 = abs(fx[w2]) / (max(fz[w2], 1.0) * max(mu[w2], par[P_WGATE_MU]))
-        if max(u1, u2) > par[P_WGATE_U]:
+        slow = par[P_LSV] > 0.0 and st[S_HASX] != 0.0 and abs(st[S_X]) < par[P_LSV]
+        if max(u1, u2) > par[P_WGATE_U] and not slow:
             sd = max(sd, par[P_WGATE_STD])
         z[3] = v4
         m_z = 4
@@ -428,6 +432,8 @@ def ckf_step_wk(par, st, inp, new, out, wk):
         pmu = st[S_UMU:S_UMU + 4]
         Q = wk[W_Q:W_Q + 3]
         noise_q(par, st[S_Z:S_Z + 3], (pmu[0] + pmu[1] + pmu[2] + pmu[3]) / 4.0, Q)
+        if par[P_LSV] > 0.0:
+            Q[0] += par[P_LSQ] * max(0.0, 1.0 - abs(st[S_X]) / par[P_LSV])
         pcoef = st[S_UCOEF:S_UCOEF + 16].reshape((4, 4))
         pmu_s = wk[W_PMUS:W_PMUS + 4]
         for i in range(4):
