@@ -65,3 +65,17 @@ def test_scenario_selection():
     assert ev.select_scenarios("serpentine,lane_change") == ["serpentine", "lane_change"]
     with pytest.raises(ConfigError):
         ev.select_scenarios("no_such_scenario")
+
+
+def test_every_missed_target_gets_why_and_what_would_reach_it():
+    import re
+    from pathlib import Path
+    keys = set(re.findall(r'Target\("(\w+)"', Path(ev.__file__).read_text()))
+    assert keys and keys <= set(ev.MISS_NOTES)
+    targets = [ev.Target("mu_coverage", "serpentine", "cov", 0.0, 0.6, ">="),
+               ev.Target("mu_coverage", "clothoid_split_mu", "cov", 0.1, 0.6, ">="),
+               ev.Target("vx_rmse", "serpentine", "vx", 0.01, 0.05, "<=", "m/s")]
+    text = ev.misses_section(targets)
+    assert text.count("**mu_coverage** (serpentine, clothoid_split_mu)") == 1 and "vx_rmse" not in text
+    assert "What would reach it:" in text
+    assert ev.misses_section(targets[2:]) == "Every target with data is met."

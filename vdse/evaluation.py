@@ -350,6 +350,65 @@ def targets_table(targets: list[Target]) -> str:
     return "\n".join(lines)
 
 
+#: target key -> (why it is missed, what would reach it): the analysis behind the misses of the shipped
+#: estimator on the shipped scenarios (docs/evaluation.md); printed in the report for each missed key.
+MISS_NOTES: dict[str, tuple[str, str]] = {
+    "mu_coverage": (
+        "mu_max is observable only where a tire leaves its linear region: there the similarity curves of "
+        "every mu coincide, so SP is flagged invalid (and holds its last good value). The serpentine "
+        "(a_y ~4 m/s^2 on mu 0.85, no longitudinal force) and most of the clothoid never get there; the "
+        "Fx-based SP also ignores lateral-only excitation (cos eta >= 0.5 rule).",
+        "Scenarios with more friction use, or a lateral SP branch fed by a measured lateral force "
+        "(F_y from a_y and the yaw acceleration, not from the model that itself needs mu)."),
+    "mu_p95": (
+        "Where SP is valid the mean error is 3-4 %; the tail comes from short stretches of hard braking "
+        "where a ~0.1 m/s v_X error fakes ~1 % of slip and the filter's P_vx is overconfident, so the "
+        "slip-uncertainty rule of mu_sp does not reject them.",
+        "An honest P_vx in hard braking (process noise that grows with the friction use), or an "
+        "independent v_X reference (GNSS, optical) during braking."),
+    "mu_max": (
+        "As for the p95: a few samples of fake slip during hard braking.",
+        "As for the p95."),
+    "mu_mean": (
+        "No counted sample (see coverage): the mean of the held value is not an estimate.",
+        "As for the coverage."),
+    "beta_ratio": (
+        "With the wheel-speed measurement of v_X both filters are observable and well damped; the "
+        "adaptive Q/R of Eq. 21-22 then changes beta by less than 8 %. The paper's gain came from a filter "
+        "without that measurement, where v_X and beta drift unless Q/R follow the manoeuvre.",
+        "Comparing without the wheel-speed measurement (state_filter.wheel_speed_measurement = false, "
+        "the paper's setup), or adapting R_4 and Q_vx to the slip as well."),
+    "sp_vs_ss": (
+        "Where neither method has enough excitation, both read the held/initial value; on "
+        "split_accel_brake the SP tail (fake slip in hard braking, see mu p95) is wider than the "
+        "slip-slope's.",
+        "As for the mu p95."),
+    "beta_rmse": (
+        "The lateral tire model of the filter (the paper's combined slip) differs from the plant's "
+        "(MF-Tyre cosine weighting).",
+        "A combined-slip model in Eq. 47 closer to the plant's, or fitting the tire (vdse fit-tire)."),
+    "vx_rmse": (
+        "v_X is observed only through the wheel speeds, which are gated off when a wheel uses more than "
+        "half of its friction.",
+        "An independent v_X reference, or a slip-aware z_4 model."),
+}
+
+
+def misses_section(targets: list[Target]) -> str:
+    """Why each missed target is missed and what would reach it (MISS_NOTES), one entry per target key."""
+    seen: dict[str, list[str]] = {}
+    for t in targets:
+        if t.passed is False:
+            seen.setdefault(t.key, []).append(t.scenario)
+    if not seen:
+        return "Every target with data is met."
+    lines = []
+    for key, scenarios in seen.items():
+        why, reach = MISS_NOTES.get(key, ("(no analysis recorded)", "(no analysis recorded)"))
+        lines += [f"- **{key}** ({', '.join(scenarios)}): {why} *What would reach it:* {reach}"]
+    return "\n".join(lines)
+
+
 def render_report(results: list[ScenarioResult], targets: list[Target], figures: list[str] | None,
                   figures_note: str = "", header: str = "") -> str:
     n_pass = sum(1 for t in targets if t.passed)
@@ -361,6 +420,7 @@ def render_report(results: list[ScenarioResult], targets: list[Target], figures:
               f"(definitions: docs/evaluation.md, vdse/evaluation.py). Margin: positive = better than the "
               f"threshold (pp = percentage points).", "",
               "## Targets", "", targets_table(targets), "",
+              "## Missed targets: why, and what would reach them", "", misses_section(targets), "",
               "## State RMSE (methods side by side)", "", state_table(results), "",
               "## Friction coefficient per wheel", "",
               "Relative error |mu_est - mu_true| / mu_true over counted samples (valid, > 0.5 s after a change "
