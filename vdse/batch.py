@@ -61,7 +61,8 @@ M_OMEGA = _M["omega_fl"]
 M_TORQUE = _M["torque_fl"]
 assert MEASURED[M_OMEGA:M_OMEGA + 4] == ("omega_fl", "omega_fr", "omega_rl", "omega_rr")
 assert MEASURED[M_TORQUE:M_TORQUE + 4] == ("torque_fl", "torque_fr", "torque_rl", "torque_rr")
-assert ESTIMATES == ("t", "vx", "vy", "yaw_rate", "beta", *(f"{q}_{w}" for q in ("fx", "fz", "slip", "alpha", "mu", "mu_valid")
+assert ESTIMATES == ("t", "vx", "vy", "yaw_rate", "beta", *(f"{q}_{w}" for q in ("fx", "fz", "slip", "alpha", "mu", "mu_valid",
+                                                                                "fy")
                                                           for w in ("fl", "fr", "rl", "rr")))
 
 
@@ -141,6 +142,7 @@ def vehicle_step(i, rls_par, ckf_par, fr_par, tabs_k, tabs_l, tab_idx, rls_st, c
         last_mu[i, w] = fout[1 + 2 * w]
         est[21 + w, i] = fout[1 + 2 * w]   # mu
         est[25 + w, i] = fout[2 + 2 * w]   # mu_valid
+        est[29 + w, i] = cout[o + 1]       # fy
 
 
 @njit

@@ -34,7 +34,7 @@ TRUTH = ("true_vx", "true_vy", "true_yaw_rate", "true_beta",
 #: Estimate columns written by `vdse replay` and `vdse run`.
 ESTIMATES = ("t", "vx", "vy", "yaw_rate", "beta",
              *per_wheel("fx"), *per_wheel("fz"), *per_wheel("slip"), *per_wheel("alpha"),
-             *per_wheel("mu"), *per_wheel("mu_valid"))
+             *per_wheel("mu"), *per_wheel("mu_valid"), *per_wheel("fy"))
 
 
 class LogError(ValueError):
