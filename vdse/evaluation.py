@@ -374,10 +374,14 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "As for the coverage."),
     "beta_ratio": (
         "With the wheel-speed measurement of v_X both filters are observable and well damped; the "
-        "adaptive Q/R of Eq. 21-22 then changes beta by less than 8 %. The paper's gain came from a filter "
-        "without that measurement, where v_X and beta drift unless Q/R follow the manoeuvre.",
-        "Comparing without the wheel-speed measurement (state_filter.wheel_speed_measurement = false, "
-        "the paper's setup), or adapting R_4 and Q_vx to the slip as well."),
+        "adaptive Q/R of Eq. 21-22 then changes beta by less than 8 %. The beta error is not a matter of "
+        "noise tuning: scaling the fixed Q and R by 0.1-10 (bench/noise_sweep.py) never takes the "
+        "serpentine's beta below 0.1257 deg (0.98 x SRCKF's); it is the lateral tire model's mismatch with "
+        "the plant. The paper's gain came from a filter without that measurement, where v_X and beta drift "
+        "unless Q/R follow the manoeuvre.",
+        "A lateral tire model closer to the plant's (then the noise tuning matters again); comparing "
+        "without the wheel-speed measurement (the paper's setup) does not help here: v_X then drifts by "
+        "5-13 m/s RMSE and beta with it."),
     "sp_vs_ss": (
         "Where neither method has enough excitation, both read the held/initial value; on "
         "split_accel_brake the SP tail (fake slip in hard braking, see mu p95) is wider than the "
