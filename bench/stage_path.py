@@ -79,9 +79,9 @@ class Chain:
 
     def __init__(self, backend: str):
         self.runners = build_runners(backend)
-        self.sess = {n: FakeSession() for n in STAGES}
-        self.pubs = {n: {} for n in STAGES}
-        self.tokens = {n: {"ego": _Token()} for n in STAGES}
+        for r in self.runners.values():         # what StageRunner.run sets up, with the stand-in session
+            r._session = FakeSession()
+            r._tokens["ego"] = _Token()
         self.cpu = dict.fromkeys(STAGES, 0.0)
         self.profile = None             # (stage, cProfile.Profile): profile that stage's calls only
 
@@ -91,11 +91,11 @@ class Chain:
         t0 = time.process_time()
         if prof:
             prof.enable()
-        r._handle(self.sess[stage], self.pubs[stage], self.tokens[stage], topic, f"vdse/ego/{topic}", payload)
+        r._handle(topic, f"vdse/ego/{topic}", payload)
         if prof:
             prof.disable()
         self.cpu[stage] += time.process_time() - t0
-        pub = self.pubs[stage].get("ego")
+        pub = r._pubs.get("ego")
         return pub.last if pub is not None else None
 
     def sample(self, sensors: bytes):

@@ -20,8 +20,9 @@ a stage that cannot keep up does not work through minutes of stale inputs).
 
 Zenoh callbacks append the payload to an inbox; the first callback thread that finds no other one at work
 decodes, steps and publishes the inbox in arrival order, for at most ``CALLBACK_BUDGET_S``; over budget,
-the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:meth:`StageRunner._pump`). So a core never runs concurrently with itself, no
-thread is woken per message at a normal load, and no callback is kept from its subscriber for long.
+the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:meth:`StageRunner._pump`).
+So a core never runs concurrently with itself, no thread is woken per message at a normal load, and no
+callback is kept from its subscriber for long.
 Before any input is processed, one core is stepped on a synthetic sample (:meth:`StageRunner._warm_up`).
 SIGINT/SIGTERM stop the loop; everything is undeclared and the session closed (``with zenoh.open``)
 before returning.
@@ -43,8 +44,8 @@ import zenoh
 from vdse import schema
 from .sequencer import VehicleSequencer
 
-BEHIND_S = 0.2          # real time: an input older than this when dequeued means the stage falls behind
-SKIP_S = 2.0            # real time: an input older than this makes the stage skip its backlog to the newest
+BEHIND_S = 0.2          # real time: an input that waited longer than this is counted "behind"
+SKIP_S = 2.0            # real time: an input that waited longer than this is shed (buffered, not stepped)
 SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
 SEED_ATTEMPTS = 2
 CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
@@ -244,17 +245,17 @@ class StageRunner:
         """Process the inbox, in the callback thread that calls this when no other thread is at work.
 
         zenoh-python runs each subscriber's callback in its own Python thread. A callback appends its
-        sample to the inbox and calls this: if no other thread is processing, it processes the inbox (in
-        arrival order) itself, for at most ``budget`` seconds; once over budget, what is left and all
-        inputs of the next ``INLINE_OFF_S`` go to the stage's main thread (woken by an event), and the
-        callbacks only append. Otherwise it returns at once and the
-        thread at work takes the sample too. So a core never runs concurrently with itself; at a normal
-        load no thread is woken per message (handing every sample to one thread cost ~0.05 ms of CPU per
-        message and ~0.1 ms of latency per hop: bench/README.md); and no callback thread is kept long from
-        its subscriber: a stalled callback stalls Zenoh behind it, and beyond a few hundred ms samples are
-        lost (bench/callback_stall.py: a callback stalled for 1 s at 1 kHz lost 230-750 of the ~1000
-        samples that arrived meanwhile, or its peers lost the link). ``budget=None`` (the main thread) drains all. Checking the
-        inbox again after releasing the lock closes the race with a sample appended just before."""
+        sample to the inbox and calls this. If no other thread is processing, it processes the inbox (in
+        arrival order) itself, for at most ``budget`` seconds; once over budget, what is left and all inputs
+        of the next ``INLINE_OFF_S`` go to the stage's main thread (woken by an event), and the callbacks only
+        append. If another thread is processing, it returns at once and that thread takes the sample too.
+
+        So a core never runs concurrently with itself; at a normal load no thread is woken per message
+        (handing every sample to one thread cost ~0.05 ms of CPU per message and ~0.1 ms of latency per
+        hop: bench/README.md); and no callback thread is kept long from its subscriber: a stalled callback
+        stalls Zenoh behind it, and beyond a few hundred ms samples are lost (bench/callback_stall.py).
+        ``budget=None`` (the main thread) drains all. Checking the inbox again after releasing the lock
+        closes the race with a sample appended just before."""
         inbox = self._inbox
         if budget is not None and time.monotonic() < self._inline_off_until:
             self._wake.set()                # the stage is slow just now: the main thread does the work
@@ -298,20 +299,20 @@ class StageRunner:
             self.log(f"warm-up took {dt:.1f} s")
 
     def _process(self, topic, ke, payload, t_in) -> None:
-        session, pubs, tokens = self._session, self._pubs, self._tokens
-        if not self.realtime:
-            self._handle(session, pubs, tokens, topic, ke, payload)
-            return
-        # real time: an input that waited longer than SKIP_S is only buffered, not stepped; the next fresh
-        # input then steps the newest complete sample and the skipped ones are counted lost by the sequencer.
-        # Shedding costs a decode, not a core step, so a stage that fell behind catches up at once: latency
-        # stays bounded, and a hiccup shorter than SKIP_S loses nothing.
-        age = time.monotonic() - t_in
-        stale = age > BEHIND_S and self._behind(ke, age, len(self._inbox)) and age > SKIP_S
-        self._handle(session, pubs, tokens, topic, ke, payload, hold=stale)
+        hold = False
+        if self.realtime:
+            # real time: an input that waited longer than SKIP_S is only buffered, not stepped; the next fresh
+            # input steps the newest complete sample and the skipped ones are counted lost by the sequencer.
+            # Shedding costs a decode, not a core step, so a stage that fell behind catches up at once:
+            # latency stays bounded, and a hiccup shorter than SKIP_S loses nothing.
+            age = time.monotonic() - t_in
+            if age > BEHIND_S:
+                self._count_behind(ke, age)
+                hold = age > SKIP_S
+        self._handle(topic, ke, payload, hold)
 
-    def _behind(self, ke: str, age: float, backlog: int) -> bool:
-        """Count and log an input that waited longer than BEHIND_S (always True)."""
+    def _count_behind(self, ke: str, age: float) -> None:
+        """Count and log (at most once a second) an input that waited longer than BEHIND_S."""
         vid = schema.vehicle_of(ke)
         with self._lock:
             seqr = self.vehicles.get(vid)
@@ -320,16 +321,16 @@ class StageRunner:
         now = time.monotonic()
         if now - self._behind_logged >= 1.0:
             self._behind_logged = now
-            self.log(f"falling behind: input waited {age * 1e3:.0f} ms, {backlog} queued (vehicle {vid})")
-        return True
+            self.log(f"falling behind: input waited {age * 1e3:.0f} ms, {len(self._inbox)} queued (vehicle {vid})")
 
-    def _core_error(self, vid, what, e):
+    def _error(self, vid, text: str) -> None:
+        """Count an error of vehicle ``vid`` and log it; the stage keeps running."""
         with self._lock:
             self.errors[vid] += 1
-            self.last_error = f"core error on {what}: {type(e).__name__}: {e}"
-        self.log(self.last_error)
+            self.last_error = text
+        self.log(text)
 
-    def _handle(self, session, pubs, tokens, topic, ke, payload, hold: bool = False):
+    def _handle(self, topic, ke, payload, hold: bool = False):
         """Validate and feed one message; publish what it completes (unless ``hold``). Returns the vehicle id."""
         vid = schema.vehicle_of(ke)
         if not vid:
@@ -348,8 +349,8 @@ class StageRunner:
                 seqr = self.vehicles[vid] = VehicleSequencer(
                     lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
                     self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
-        if vid not in tokens:
-            tokens[vid] = session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
+        if vid not in self._tokens:
+            self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         try:
             with self._lock:
                 seqr.hold = hold
@@ -358,27 +359,21 @@ class StageRunner:
                 finally:
                     seqr.hold = False
         except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
-            with self._lock:
-                self.errors[vid] += 1
-                self.last_error = f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}"
-            self.log(self.last_error)
+            self._error(vid, f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}")
             return vid
-        self._publish(session, pubs, vid, seqr, results)
+        self._publish(vid, seqr, results)
         return vid
 
-    def _publish(self, session, pubs, vid, seqr, results):
+    def _publish(self, vid, seqr, results):
         for seq, out, env, republished in results:
-            pub = pubs.get(vid)
+            pub = self._pubs.get(vid)
             if pub is None:
-                pub = pubs[vid] = data_publisher(session, schema.key(vid, self.spec.output))
+                pub = self._pubs[vid] = data_publisher(self._session, schema.key(vid, self.spec.output))
             try:
                 data = schema.encode(self.spec.output, out, seq=seq, stage=self.spec.name,
                                      run=env.get("run"), impl=self.spec.impl)
             except (KeyError, TypeError, ValueError) as e:
-                with self._lock:
-                    self.errors[vid] += 1
-                    self.last_error = f"cannot encode output seq {seq}: {e}"
-                self.log(self.last_error)
+                self._error(vid, f"cannot encode output seq {seq}: {e}")
                 continue
             pub.put(data)
             if not republished:
