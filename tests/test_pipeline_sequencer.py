@@ -63,9 +63,10 @@ def test_realtime_counts_lost_and_late_and_uses_latest_feedback():
     assert s.feed("sensors", m(2)) == [] and s.counters["late"] == 1
 
 
-def test_realtime_backlog_held_then_skipped_to_newest():
-    """A stage far behind feeds its whole backlog with ``hold`` and then steps once, on the newest
-    complete sample; the skipped samples are counted lost, later arrivals of them late."""
+def test_realtime_held_backlog_is_skipped_by_the_next_fresh_sample():
+    """Inputs the runner holds (they waited too long) are buffered, not stepped; the next input fed
+    without hold that completes a sample steps it, the held samples are counted lost, later arrivals of
+    them late."""
     s = VehicleSequencer(EchoCore, ("sensors", "tire_force"), realtime=True)
     s.feed("sensors", m(0))
     assert [o[0] for o in s.feed("tire_force", m(0))] == [0]
@@ -73,10 +74,10 @@ def test_realtime_backlog_held_then_skipped_to_newest():
     for k in range(1, 6):
         assert s.feed("sensors", m(k)) == []
         if k < 5:
-            assert s.feed("tire_force", m(k)) == []       # sample 5 is incomplete (no tire_force yet)
+            assert s.feed("tire_force", m(k)) == []       # samples 1-4 complete but held, 5 incomplete
     s.hold = False
-    (o,) = s.advance()
-    assert o[0] == 4 and o[1]["n"] == 2                   # one step, on the newest complete sample
-    assert s.counters["lost"] == 3 and s.counters["processed"] == 2
-    assert [o[0] for o in s.feed("tire_force", m(5))] == [5]
+    (o,) = s.feed("tire_force", m(5))
+    assert o[0] == 5 and o[1]["n"] == 2                   # one step, on the fresh sample
+    assert s.counters["lost"] == 4 and s.counters["processed"] == 2
+    assert all(not b for b in s.buf.values())
     assert s.feed("sensors", m(3)) == [] and s.counters["late"] == 1

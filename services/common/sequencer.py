@@ -23,9 +23,10 @@ Resume (``seed``)
 Real time (``realtime=True``)
     The newest complete sample is processed at once with the latest feedback; older incomplete ones are
     dropped and counted ``lost``; arrivals older than the last processed sample are counted ``late``.
-    With ``hold`` set, messages are only buffered; :meth:`advance` then processes the newest complete
-    sample (the runner feeds a whole backlog this way, so a stage that fell behind skips to the latest
-    inputs instead of working through stale ones).
+    With ``hold`` set, a message is only buffered (the runner holds inputs that waited too long); the
+    next message fed without ``hold`` that completes a sample steps it, and the held samples before it
+    are dropped and counted ``lost``: a stage that fell behind skips to the latest inputs instead of
+    working through stale ones.
 """
 from __future__ import annotations
 
@@ -188,16 +189,6 @@ class VehicleSequencer:
             for s in [s for s in self.fb if s < k - 1]:
                 del self.fb[s]
         return outs
-
-    def advance(self) -> list:
-        """Process what the buffered messages allow (after feeding with ``hold``)."""
-        return self._advance_realtime() if self.realtime else self._advance()
-
-    def _advance_realtime(self) -> list:
-        common = set.intersection(*(set(self.buf[p]) for p in self.primaries))
-        if not common:
-            return []
-        return self._step_newest(max(common))
 
     def _step_newest(self, k: int) -> list:
         """Real time: step sample k (the newest complete one) with the latest feedback; drop older inputs."""
