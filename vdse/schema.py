@@ -261,20 +261,6 @@ def decode(topic: str, payload: bytes) -> dict:
     return _full_validate(topic, msg)
 
 
-def _plain(v: Any) -> Any:
-    if isinstance(v, str) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [float(x) for x in v]
-    if hasattr(v, "tolist") and getattr(v, "ndim", 0) > 0:
-        return [float(x) for x in v.tolist()]
-    if isinstance(v, bool):
-        return v
-    if isinstance(v, int) and not hasattr(v, "dtype"):
-        return v
-    return float(v)
-
-
 def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
                  run: str | None = None, impl: str | None = None) -> dict:
     """Build a message dict of ``topic`` from ``fields``.
