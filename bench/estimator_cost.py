@@ -127,15 +127,19 @@ def git_state() -> str:
         return "code: (not a git checkout)"
 
 
-def machine() -> str:
-    cpu = "?"
+def cpu_model() -> str:
+    """The CPU model from /proc/cpuinfo ("?" where there is none); one helper for every bench."""
     try:
         for line in open("/proc/cpuinfo"):
             if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return "?"
+
+
+def machine() -> str:
+    cpu = cpu_model()
     import scipy
     import filterpy
     return (f"cpu: {cpu} ({os.cpu_count()} logical cpus, pinned to {sorted(os.sched_getaffinity(0))})\n"

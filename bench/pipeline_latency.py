@@ -57,7 +57,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
-from estimator_cost import git_state  # noqa: E402  (one git-state line for every bench)
+from estimator_cost import cpu_model, git_state  # noqa: E402  (one machine line for every bench)
 
 from vdse import schema  # noqa: E402
 from vdse.logformat import MEASURED  # noqa: E402
@@ -98,14 +98,7 @@ def machine_share(a: dict, b: dict, wall: float) -> str:
 
 
 def machine() -> str:
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     try:
         from importlib.metadata import version
         zv = version("eclipse-zenoh")
