@@ -212,8 +212,8 @@ def _fast_ok(topic: str, msg: Any) -> bool:
     """True when ``msg`` certainly passes :func:`_full_validate` unchanged (every number already a float
     in range, envelope well typed). False means "not sure": the full check then decides and says why.
 
-    This is the per-message path of every stage (a state message has 50+ fields): one loop over
-    precomputed bounds instead of a type dispatch per field, ~10x cheaper."""
+    This is the per-message path of every stage (a state message has 31 fields): one loop over
+    precomputed bounds instead of a type dispatch per field (state: ~45 -> ~14 us with the unpack)."""
     if type(msg) is not dict:
         return False
     get = msg.get
