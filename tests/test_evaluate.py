@@ -79,3 +79,14 @@ def test_every_missed_target_gets_why_and_what_would_reach_it():
     assert text.count("**mu_coverage** (serpentine, clothoid_split_mu)") == 1 and "vx_rmse" not in text
     assert "What would reach it:" in text
     assert ev.misses_section(targets[2:]) == "Every target with data is met."
+
+
+def test_worst_wheel_is_never_hidden_by_a_wheel_without_samples():
+    # fr has counted samples and misses; fl has none: the target must report fr's value, not n/a
+    m = {"mu": {"fl": {"p95_rel_err": None}, "fr": {"p95_rel_err": 0.0517},
+                "rl": {"p95_rel_err": None}, "rr": {"p95_rel_err": 0.0354}}}
+    detail, v = ev._worst(m, "p95_rel_err")
+    assert v == pytest.approx(0.0517) and detail.startswith("wheel fr") and "fl, rl" in detail
+    assert ev.Target("mu_p95", "x", "p95", v, ev.MU_P95, "<=").passed is False
+    detail, v = ev._worst({"mu": {"fl": {"p95_rel_err": None}}}, "p95_rel_err")
+    assert v is None and detail == "no counted sample"

@@ -11,8 +11,9 @@ Methods (state filter + friction estimator, each run with :func:`vdse.commands.r
 
 Targets (checked on ``ASRCKF+SP`` unless stated):
 
-* ``mu_p95`` / ``mu_max`` / ``mu_coverage``: per wheel p95 relative error <= 3 %, max <= 5 %,
-  coverage >= 60 % on clothoid_split_mu and serpentine (the worst wheel is reported);
+* ``mu_p95`` / ``mu_max``: per wheel p95 relative error <= 3 %, max <= 5 % on every scenario (the worst
+  wheel with counted samples is reported; wheels without any are named, and missed by the coverage);
+* ``mu_coverage``: per wheel coverage >= 60 % on clothoid_split_mu and serpentine (worst wheel);
 * ``mu_mean``: on serpentine, the mean mu estimate over all wheels' counted samples within 2 % of 0.85;
 * ``beta_rmse``: sideslip RMSE <= 0.15 deg on every scenario;
 * ``beta_ratio``: ASRCKF's beta RMSE <= 0.7 x SRCKF's (both with SP) on every scenario;
@@ -229,13 +230,16 @@ class Target:
 
 
 def _worst(metrics, key, worst_is_max=True):
-    vals = [(w, m[key]) for w, m in metrics["mu"].items()]
+    """(detail, value) of the worst wheel among those where the statistic exists; the detail also names
+    the wheels without it (no counted sample), so a wheel with data that misses is never hidden behind
+    one without (``None`` only when no wheel has the statistic)."""
+    vals = [(w, m[key]) for w, m in metrics["mu"].items() if m[key] is not None]
+    none = [w for w, m in metrics["mu"].items() if m[key] is None]
+    tail = f"; no counted sample: {', '.join(none)}" if none else ""
     if not vals:
-        return None, None
-    if any(v is None for _, v in vals):
-        w = next(w for w, v in vals if v is None)
-        return w, None
-    return (max if worst_is_max else min)(vals, key=lambda x: x[1])
+        return ("no counted sample" if none else "no wheel"), None
+    w, v = (max if worst_is_max else min)(vals, key=lambda x: x[1])
+    return f"wheel {w}{tail}", v
 
 
 def check_targets(results: list[ScenarioResult]) -> list[Target]:
@@ -244,14 +248,14 @@ def check_targets(results: list[ScenarioResult]) -> list[Target]:
         m = r.metrics.get(MAIN)
         if m is None:
             continue
+        if m["mu"]:
+            d, v = _worst(m, "p95_rel_err")
+            out.append(Target("mu_p95", r.name, "mu p95 rel. err (worst wheel)", v, MU_P95, "<=", "", d))
+            d, v = _worst(m, "max_rel_err")
+            out.append(Target("mu_max", r.name, "mu max rel. err (worst wheel)", v, MU_MAX, "<=", "", d))
         if r.name in MU_SCENARIOS:
-            w, v = _worst(m, "p95_rel_err")
-            out.append(Target("mu_p95", r.name, "mu p95 rel. err (worst wheel)", v, MU_P95, "<=", "", f"wheel {w}"))
-            w, v = _worst(m, "max_rel_err")
-            out.append(Target("mu_max", r.name, "mu max rel. err (worst wheel)", v, MU_MAX, "<=", "", f"wheel {w}"))
-            w, v = _worst(m, "coverage", worst_is_max=False)
-            out.append(Target("mu_coverage", r.name, "mu coverage (worst wheel)", v, MU_COVERAGE, ">=", "",
-                              f"wheel {w}"))
+            d, v = _worst(m, "coverage", worst_is_max=False)
+            out.append(Target("mu_coverage", r.name, "mu coverage (worst wheel)", v, MU_COVERAGE, ">=", "", d))
         if r.name == "serpentine":
             pairs = mu_counted(r.estimates[MAIN], r.log)
             est = np.concatenate([e for e, _ in pairs.values()]) if pairs else np.array([])
