@@ -119,3 +119,35 @@ def test_slip_slope_baseline_in_linear_region():
         st, out = ss.step(st, _msg(ss.tire, 0.02, 0.0, 1.0, 0.01 * k))
     assert out["mu_valid_fl"] == 1.0
     assert 0.8 < out["mu_fl"] < 1.2
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_force_transient_holds_every_wheel(backend):
+    """Rule 9: a jump of the total F_X (brake onset) makes every wheel invalid for transient_hold s, also
+    the wheel whose own force is steady (its slip carries the state filter's v_X lag); with the rule
+    off, that wheel stays valid."""
+    import dataclasses
+    from services.mu_sp.core import make_friction_estimator
+    if backend == "numba":
+        pytest.importorskip("numba")
+    veh = load_vehicle()
+    flags = {}
+    for rate in (1.0, 0.0):
+        cfg = dataclasses.replace(FrictionConfig(), transient_rate=rate, transient_hold=0.3)
+        sp = make_friction_estimator("sp", veh, cfg, backend=backend)
+        st = sp.initial_state()
+        seen = []
+        for k in range(100):
+            t = 0.01 * k
+            m = _msg(sp.tire, 0.10, 0.0, 0.5, t)
+            if k >= 20:
+                m["fx_fl"] = m["fx_fl"] - 2100.0 * 2.0      # fl's force jumps (one sample: 200 F_z/s)
+            st, out = sp.step(st, m)
+            seen.append((t, out["mu_valid_rr"], out["mu_valid_fl"]))
+        flags[rate] = seen
+    on = {round(t, 2): v for t, v, _ in flags[1.0]}
+    off = {round(t, 2): v for t, v, _ in flags[0.0]}
+    assert on[0.19] == 1.0 and off[0.19] == 1.0           # rr valid before the jump
+    assert all(on[round(0.2 + 0.01 * k, 2)] == 0.0 for k in range(30))   # held for 0.3 s
+    assert on[0.6] == 1.0                                  # valid again (after the hold and `persist`)
+    assert all(off[round(0.2 + 0.01 * k, 2)] == 1.0 for k in range(30))  # rule off: rr never held

@@ -365,13 +365,15 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "Scenarios with more friction use, or a lateral SP branch fed by a measured lateral force "
         "(F_y from a_y and the yaw acceleration, not from the model that itself needs mu)."),
     "mu_p95": (
-        "Where SP is valid the mean error is 3-4 %; the tail comes from short stretches of hard braking "
-        "where a ~0.1 m/s v_X error fakes ~1 % of slip and the filter's P_vx is overconfident, so the "
-        "slip-uncertainty rule of mu_sp does not reject them.",
-        "An honest P_vx in hard braking (process noise that grows with the friction use), or an "
+        "Where SP is valid outside force transients the errors are 1-3 %; the tail came from samples "
+        "read at a brake onset, where the state filter's v_X lags the RLS forces by ~0.14 m/s and fakes "
+        "~1 % of slip on every wheel (the filter's P_vx does not know the lag). mu_sp's transient rule "
+        "(rule 9, friction.transient_rate) now rejects those; where the p95 is still missed, the "
+        "remaining samples are of that kind.",
+        "An honest P_vx in hard braking (process noise that grows with the RLS lag), or an "
         "independent v_X reference (GNSS, optical) during braking."),
     "mu_max": (
-        "As for the p95: a few samples of fake slip during hard braking.",
+        "As for the p95: a few samples of fake slip around a force transient.",
         "As for the p95."),
     "mu_mean": (
         "No counted sample (see coverage): the mean of the held value is not an estimate.",
@@ -387,18 +389,23 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "without the wheel-speed measurement (the paper's setup) does not help here: v_X then drifts by "
         "5-13 m/s RMSE and beta with it."),
     "sp_vs_ss": (
-        "Where neither method has enough excitation, both read the held/initial value; on "
-        "split_accel_brake the SP tail (fake slip in hard braking, see mu p95) is wider than the "
-        "slip-slope's.",
-        "As for the mu p95."),
+        "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
+        "mu follows a force transient (|d sum F_X/dt| ~5 sum F_z/s) and is rejected by rule 9, while the "
+        "slip-slope method, which reads the linear region, has samples with 130-170 % error.",
+        "More friction use outside transients in the scenario, or a v_X reference that makes the slip "
+        "trustworthy right after a brake onset (then rule 9 can go)."),
     "beta_rmse": (
         "The lateral tire model of the filter (the paper's combined slip) differs from the plant's "
         "(MF-Tyre cosine weighting).",
         "A combined-slip model in Eq. 47 closer to the plant's, or fitting the tire (vdse fit-tire)."),
     "vx_rmse": (
         "v_X is observed only through the wheel speeds, which are gated off when a wheel uses more than "
-        "half of its friction.",
-        "An independent v_X reference, or a slip-aware z_4 model."),
+        "half of its friction; then v_X runs open loop on the RLS forces, which lag a brake onset "
+        "(split_accel_brake: +0.14 m/s at 3.1 s, 0.17-0.21 m/s RMS over 3.0-4.0 s). Before mu_sp's transient rule "
+        "a wrong low mu on the rear right (0.21-0.28 on 0.85) raised Q through Eq. 21 and happened to pull "
+        "v_X back sooner (0.040 m/s RMSE); with the right mu it is 0.068.",
+        "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
+        "or a process model for v_X driven by the measured a_X (no RLS lag)."),
 }
 
 
@@ -532,12 +539,10 @@ def summary_lines(results: list[ScenarioResult], targets: list[Target]) -> list[
     for r in results:
         for m, met in r.metrics.items():
             s = met["state"]
-            p95 = [v["p95_rel_err"] for v in met["mu"].values()]
-            mx = [v["max_rel_err"] for v in met["mu"].values()]
             cov = [v["coverage"] for v in met["mu"].values()]
-            worst = lambda xs: "n/a" if not xs or any(x is None for x in xs) else f"{100 * max(xs):.2f}%"
+            worst = lambda key: (lambda v: "n/a" if v is None else f"{100 * v:.2f}%")(_worst(met, key)[1])
             lines.append(f"{r.name:<20} {m:<10} {s['vx_rmse']:8.4f} {s['vy_rmse']:8.4f} {s['yaw_rate_rmse']:9.5f} "
-                         f"{s['beta_rmse_deg']:9.4f} {worst(p95):>8} {worst(mx):>8} "
+                         f"{s['beta_rmse_deg']:9.4f} {worst('p95_rel_err'):>8} {worst('max_rel_err'):>8} "
                          f"{(f'{100 * min(cov):.0f}%' if cov else 'n/a'):>6}")
     n_pass = sum(1 for t in targets if t.passed)
     n_miss = sum(1 for t in targets if t.passed is False)

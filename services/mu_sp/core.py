@@ -18,7 +18,14 @@ Validity and hold (the paper is silent; our rule). A wheel's sample is *valid* w
  7. the slip is well above its own uncertainty: |lambda| >= ``slip_sigma_factor`` x sigma_lambda, with
     sigma_lambda = sqrt(P_vx)/v_X from the state filter's covariance (``cov`` in the state message). During
     hard braking the filter's v_X is least certain, and a v_X error of 0.1 m/s at 10 m/s is a fake slip of 1 %;
- 8. conditions 1-7 have held for ``persist`` consecutive samples (force and slip transients are shorter).
+ 8. conditions 1-7 have held for ``persist`` consecutive samples (force and slip transients are shorter);
+ 9. the vehicle is not in a longitudinal force transient: no sample within the last ``transient_hold`` s
+    had |d(sum F_X)/dt| > ``transient_rate`` x sum F_z per second (0: off). The state filter integrates
+    v_X from the RLS forces, which lag a fast change of the total force (brake onset); until the wheel
+    speeds have pulled v_X back, every wheel's slip carries that v_X error, which rule 7 cannot see (the
+    filter's P_vx does not know the lag). On split_accel_brake the rear right, on 0.85, read 0.21-0.28 at
+    brake onset (v_X 0.14 m/s high, 1.9 % of fake slip against 0.7 % true). The RLS noise in sum F_X is
+    0.03-0.06 sum F_z/s (median), that brake onset 5.
 A valid raw estimate enters a first-order low-pass filter (time constant ``tau``; the first valid sample
 of a wheel initialises it). When a sample is not valid, the wheel's last good value is held and its
 flag is 0. Until a wheel has had a valid sample it reports ``initial_mu`` with flag 0.
@@ -56,6 +63,8 @@ class FrictionConfig:
     slip_sigma_factor: float = field(default=3.0, metadata={"lo": 0.0})
     persist: float = field(default=5.0, metadata={"lo": 1.0, "hi": 1000.0})
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
+    transient_rate: float = field(default=1.0, metadata={"lo": 0.0})    # [sum F_z per s]; 0: off
+    transient_hold: float = field(default=0.3, metadata={"lo": 0.0})    # [s]
     block3_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
     # slip-slope baseline
     ss_forgetting: float = field(default=0.98, metadata={"lo": 0.5, "hi": 1.0})
@@ -71,6 +80,7 @@ class FrictionState:
     aux: tuple = ()        # variant-specific (slip-slope RLS state)
     run: np.ndarray | None = None   # (4,) consecutive samples meeting the conditions
     fx_prev: np.ndarray | None = None
+    hold_until: float = -np.inf
 
 
 def _wheel(msg: Mapping[str, float], prefix: str) -> np.ndarray:
@@ -116,14 +126,21 @@ class _FrictionEstimator:
             sigma_slip = np.sqrt(max(float(cov[0]), 0.0)) / max(float(msg["vx"]), c.v_min, 1e-3)
             valid &= np.abs(_wheel(msg, "slip")) >= c.slip_sigma_factor * sigma_slip
         fx = _wheel(msg, "fx")
+        hold_until = state.hold_until
         if state.fx_prev is not None and dt > 0.0:
-            valid &= np.abs(fx - state.fx_prev) <= c.max_force_rate * _wheel(msg, "fz") * dt
+            fz = _wheel(msg, "fz")
+            valid &= np.abs(fx - state.fx_prev) <= c.max_force_rate * fz * dt
+            if c.transient_rate > 0.0 and abs(float(np.sum(fx - state.fx_prev))) > c.transient_rate * float(np.sum(fz)) * dt:
+                hold_until = t + c.transient_hold
+        if t < hold_until:
+            valid[:] = False
         run = np.where(valid, (state.run if state.run is not None else np.zeros(4)) + 1.0, 0.0)
         valid &= run >= c.persist
         a = dt / (c.tau + dt) if c.tau > 0 else 1.0
         filtered = np.where(state.seen, state.mu + a * (np.where(valid, raw, state.mu) - state.mu), raw)
         mu = np.where(valid, filtered, state.mu)
-        new = FrictionState(mu=mu, seen=state.seen | valid, t_prev=t, aux=aux, run=run, fx_prev=fx)
+        new = FrictionState(mu=mu, seen=state.seen | valid, t_prev=t, aux=aux, run=run, fx_prev=fx,
+                            hold_until=hold_until)
         out = {"t": t}
         for i, w in enumerate(_W):
             out[f"mu_{w}"] = float(mu[i])

@@ -7,7 +7,8 @@ The RayTable lookup ``exp(np.interp(k, table_k, table_logu))`` is reimplemented 
 Layouts (flat float64, one kernel also serves a batch, see :mod:`vdse.batch`):
 
 * parameters ``par`` (NPAR): :func:`pack_params`; the ray table (``table_k``, ``table_logu``) separately;
-* state ``st`` (NSTATE): mu[4], seen[4], has_t, t_prev, K[4], P[4] (slip-slope RLS);
+* state ``st`` (NSTATE): mu[4], seen[4], has_t, t_prev, K[4], P[4] (slip-slope RLS), run[4], fx_prev[4],
+  has_fx, hold_until (the vehicle force-transient hold);
 * inputs ``inp`` (NIN): t, vx, slip[4], alpha[4], fx[4], fz[4];
 * outputs ``out`` (NOUT): t, then per wheel (mu, mu_valid).
 """
@@ -26,12 +27,12 @@ from .core import FrictionConfig, SimilarityPrincipleFriction, SlipSlopeFriction
 # parameter layout
 (P_KIND, P_VMIN, P_FZMIN, P_COSMIN, P_UTILMIN, P_SLIPMIN, P_MULO, P_MUHI, P_TAU, P_MU0, P_B3PAPER,
  P_SSLF, P_SSMIN, P_SSMAX, P_K0, P_THETA, P_BX, P_CX, P_DX, P_EX, P_KL1, P_KL2, P_ISLOPE, P_PSLIP,
- P_BL, P_KL, P_KMU, P_KEXC, P_RATE, P_PERSIST, P_SIGK) = range(31)
-NPAR = 31
+ P_BL, P_KL, P_KMU, P_KEXC, P_RATE, P_PERSIST, P_SIGK, P_TRATE, P_THOLD) = range(33)
+NPAR = 33
 KIND_SP, KIND_SS = 0.0, 1.0
 
-S_MU, S_SEEN, S_HAST, S_TPREV, S_K, S_P, S_RUN, S_FXPREV, S_HASFX = 0, 4, 8, 9, 10, 14, 18, 22, 26
-NSTATE = 27
+S_MU, S_SEEN, S_HAST, S_TPREV, S_K, S_P, S_RUN, S_FXPREV, S_HASFX, S_HOLD = 0, 4, 8, 9, 10, 14, 18, 22, 26, 27
+NSTATE = 28
 
 I_T, I_VX, I_SLIP, I_ALPHA, I_FX, I_FZ, I_VARVX = 0, 1, 2, 6, 10, 14, 18
 NIN = 19   # I_VARVX: P_vx of the state filter, or -1 when the message has no covariance
@@ -63,6 +64,8 @@ def pack_params(est: _FrictionEstimator) -> np.ndarray:
     par[P_RATE] = float(getattr(c, "max_force_rate", -1.0))
     par[P_PERSIST] = float(getattr(c, "persist", 1.0))
     par[P_SIGK] = float(getattr(c, "slip_sigma_factor", 0.0))
+    par[P_TRATE] = float(getattr(c, "transient_rate", 0.0))
+    par[P_THOLD] = float(getattr(c, "transient_hold", 0.0))
     return par
 
 
@@ -153,6 +156,16 @@ def friction_step(par, tk, tl, st, inp, new, out):
     tau = par[P_TAU]
     a = dt / (tau + dt) if tau > 0 else 1.0
     out[0] = t
+    hold_until = st[S_HOLD]
+    if par[P_TRATE] > 0.0 and st[S_HASFX] != 0.0 and dt > 0.0:
+        dsum = 0.0
+        fzsum = 0.0
+        for i in range(4):
+            dsum += inp[I_FX + i] - st[S_FXPREV + i]
+            fzsum += inp[I_FZ + i]
+        if abs(dsum) > par[P_TRATE] * fzsum * dt:
+            hold_until = t + par[P_THOLD]
+    held = t < hold_until
     for i in range(4):
         slip = inp[I_SLIP + i]
         fx = inp[I_FX + i]
@@ -179,6 +192,7 @@ def friction_step(par, tk, tl, st, inp, new, out):
         if inp[I_VARVX] >= 0.0:
             sig = math.sqrt(inp[I_VARVX]) / max(vx, par[P_VMIN], 1e-3)
             valid = valid and abs(slip) >= par[P_SIGK] * sig
+        valid = valid and not held
         run = st[S_RUN + i] + 1.0 if valid else 0.0
         valid = valid and run >= par[P_PERSIST]
         new[S_RUN + i] = run
@@ -198,6 +212,7 @@ def friction_step(par, tk, tl, st, inp, new, out):
     new[S_HAST] = 1.0
     new[S_TPREV] = t
     new[S_HASFX] = 1.0
+    new[S_HOLD] = hold_until
 
 
 class FastFrictionState:
@@ -229,6 +244,7 @@ def state_buffer_from(est: _FrictionEstimator, from_outputs: Mapping[str, float]
     """Kernel state equal to the reference ``initial_state(from_outputs)``."""
     s = _FrictionEstimator.initial_state(est, from_outputs)
     buf = np.zeros(NSTATE)
+    buf[S_HOLD] = s.hold_until
     buf[S_MU:S_MU + 4] = s.mu
     buf[S_SEEN:S_SEEN + 4] = s.seen
     if s.aux:
