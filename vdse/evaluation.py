@@ -391,7 +391,7 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "sp_vs_ss": (
         "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
         "mu follows a force transient (|d sum F_X/dt| ~5 sum F_z/s) and is rejected by rule 9, while the "
-        "slip-slope method, which reads the linear region, has samples with 130-170 % error.",
+        "slip-slope method, which reads the linear region, has samples (pooled p95 error over 100 %).",
         "More friction use outside transients in the scenario, or a v_X reference that makes the slip "
         "trustworthy right after a brake onset (then rule 9 can go)."),
     "beta_rmse": (
@@ -403,7 +403,8 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "half of its friction; then v_X runs open loop on the RLS forces, which lag a brake onset "
         "(split_accel_brake: +0.14 m/s at 3.1 s, 0.17-0.21 m/s RMS over 3.0-4.0 s). Before mu_sp's transient rule "
         "a wrong low mu on the rear right (0.21-0.28 on 0.85) raised Q through Eq. 21 and happened to pull "
-        "v_X back sooner (0.040 m/s RMSE); with the right mu it is 0.068.",
+        "v_X back sooner (0.040 m/s RMSE); with the right mu and the old constants it was 0.068, after "
+        "recalibrating (budget 300) 0.030.",
         "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
         "or a process model for v_X driven by the measured a_X (no RLS lag)."),
 }

@@ -60,24 +60,27 @@ class StateFilterConfig:
     r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
     # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
-    # The defaults come from `vdse calibrate --budget 80 --jobs 2` (grouped parameters, Nelder-Mead, seed 0)
-    # on the calibration set, started from hand-set values: J 30.749 -> 20.922 there; on the evaluation set
-    # clothoid_split_mu and serpentine improved, split_accel_brake got worse (J 18.88 -> 21.33 in all); see
-    # the closing note of the evaluation issue and docs/evaluation.md.
-    c_q: tuple[float, ...] = (3.810921435926494e-06, 3.810921435926494e-06, 1.9054607179632474e-05,
-                              3.810921435926495e-05, 9.527303589816237e-05, 0.00038109214359264947,
-                              1.9054607179632472e-07, 3.8109214359264944e-07, 3.810921435926494e-06)
-    d_q: tuple[float, float, float] = (1.9054607179632474e-05, 0.00019054607179632473, 1.905460717963247e-06)
+    # The defaults come from `vdse calibrate --budget 300 --jobs 2` (grouped parameters, Nelder-Mead, seed 0)
+    # on the calibration set, started from the previous defaults (themselves from a budget-80 run), after
+    # mu_sp's force-transient rule: J 10.3994 -> 7.7743 there; on the evaluation set J 4.5843 -> 3.4812
+    # (v_X RMSE clothoid 0.025 -> 0.015, serpentine 0.0095 -> 0.0041, split_accel_brake 0.068 -> 0.030 m/s).
+    # With these constants R_1 and R_3 sit at r_max and R_2 at r_min for every driving state (Eq. 35
+    # clipping): the fit trusts a_Y fully, a_X (= sum F_X / m, lagging) and r little; Q carries the adaptation,
+    # and Q_r reaches q_max in 6 % (clothoid, split) to 72 % (serpentine) of the samples (at mu 0.85).
+    c_q: tuple[float, ...] = (3.894543562662243e-05, 3.894543562662243e-05, 0.00019472717813311216,
+                              0.0004186683582007259, 0.0010466708955018146, 0.004186683582007258,
+                              5.881251064513451e-05, 0.00011762502129026903, 0.0011762502129026903)
+    d_q: tuple[float, float, float] = (0.00019472717813311216, 0.002093341791003629, 0.0005881251064513451)
     kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
     rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    c_r1: float = field(default=1.9054607179632474e-05, metadata={"lo": 0.0})
-    d_r1: float = field(default=19.05460717963251, metadata={"lo": 0.0})
-    c_r21: float = field(default=3.154786722400966e-07, metadata={"lo": 0.0})
-    d_r21: float = field(default=19.05460717963251, metadata={"lo": 0.0})
-    c_r22: float = field(default=3.154786722400966e-06, metadata={"lo": 0.0})
-    d_r22: float = field(default=1.9054607179632472, metadata={"lo": 0.0})
-    c_r3: float = field(default=1.905460717963247e-06, metadata={"lo": 0.0})
-    d_r3: float = field(default=0.4786300923226382, metadata={"lo": 0.0})
+    c_r1: float = field(default=0.006793326357985832, metadata={"lo": 0.0})
+    d_r1: float = field(default=1308.1555999878835, metadata={"lo": 0.0})
+    c_r21: float = field(default=5.424258480847297e-08, metadata={"lo": 0.0})
+    d_r21: float = field(default=0.00604541964312109, metadata={"lo": 0.0})
+    c_r22: float = field(default=5.424258480847297e-07, metadata={"lo": 0.0})
+    d_r22: float = field(default=0.08056865249949086, metadata={"lo": 0.0})
+    c_r3: float = field(default=0.017213415079871546, metadata={"lo": 0.0})
+    d_r3: float = field(default=33.352177064677804, metadata={"lo": 0.0})
     # Eq. 35 bounds
     q_min: tuple[float, float, float] = (1e-7, 1e-7, 1e-9)
     q_max: tuple[float, float, float] = (1e-2, 1e-2, 1e-3)

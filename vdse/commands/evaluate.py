@@ -48,7 +48,7 @@ def run(args) -> int:
               + (f"; truncated to {duration:g} s" if duration is not None else "; full length")
               + (f"; vehicle file {args.vehicle}" if args.vehicle else
                  "; paper car defaults, with the state filter's adaptive constants from the shipped calibration "
-                 "(`vdse calibrate --budget 80 --jobs 2`, see services/state_ckf/core.py)") + ".")
+                 "(`vdse calibrate --budget 300 --jobs 2`, see services/state_ckf/core.py)") + ".")
     (out / "report.md").write_text(ev.render_report(results, targets, figures, note, header))
     (out / "metrics.json").write_text(json.dumps(
         {r.name: r.metrics for r in results}, indent=2) + "\n")
