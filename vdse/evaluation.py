@@ -380,14 +380,17 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "As for the coverage."),
     "beta_ratio": (
         "With the wheel-speed measurement of v_X both filters are observable and well damped; the "
-        "adaptive Q/R of Eq. 21-22 then changes beta by less than 8 %. The beta error is not a matter of "
+        "adaptive Q/R of Eq. 21-22 then changes beta by less than 1 %. The beta error is not a matter of "
         "noise tuning: scaling the fixed Q and R by 0.1-10 (bench/noise_sweep.py) never takes the "
-        "serpentine's beta below 0.1257 deg (0.98 x SRCKF's); it is the lateral tire model's mismatch with "
-        "the plant. The paper's gain came from a filter without that measurement, where v_X and beta drift "
-        "unless Q/R follow the manoeuvre.",
-        "A lateral tire model closer to the plant's (then the noise tuning matters again); comparing "
-        "without the wheel-speed measurement (the paper's setup) does not help here: v_X then drifts by "
-        "5-13 m/s RMSE and beta with it."),
+        "serpentine's beta below 0.1257 deg (0.98 x SRCKF's), and with noise-free sensors it is still "
+        "0.1226 deg (ASRCKF) / 0.1231 (SRCKF): the floor is the model. The plant has tire relaxation "
+        "(sigma_alpha 0.45 m, ~46 ms at 35 km/h), roll dynamics with their own front/rear load transfer and "
+        "MF-Tyre combined slip; Eq. 16-18 have none of these. (On clothoid_split_mu the error is sensor "
+        "noise: 0.037 deg noisy, 0.007 clean.) The paper's gain came from a filter without the wheel-speed "
+        "measurement, where v_X and beta drift unless Q/R follow the manoeuvre.",
+        "A process model closer to the plant's (tire relaxation states, roll load transfer), then the "
+        "noise tuning matters again; comparing without the wheel-speed measurement (the paper's setup) "
+        "does not help here: v_X then drifts by 5-13 m/s RMSE and beta with it."),
     "sp_vs_ss": (
         "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
         "mu follows a force transient (|d sum F_X/dt| ~5 sum F_z/s) and is rejected by rule 9, while the "
