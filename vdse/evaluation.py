@@ -405,8 +405,8 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "v_X is observed only through the wheel speeds, which are gated off when a wheel uses more than "
         "half of its friction; then v_X runs open loop on the RLS forces, which lag a brake onset "
         "(split_accel_brake: +0.14 m/s at 3.1 s, 0.17-0.21 m/s RMS over 3.0-4.0 s). Before mu_sp's transient rule "
-        "a wrong low mu on the rear right (0.21-0.28 on 0.85) raised Q through Eq. 21 and happened to pull "
-        "v_X back sooner (0.040 m/s RMSE); with the right mu and the old constants it was 0.068, after "
+        "a wrong low mu on the rear right (0.21-0.28 on 0.85), fed back into the filter (Q of Eq. 21, that "
+        "wheel's modelled F_y), happened to pull v_X back sooner (0.040 m/s RMSE); with the right mu and the old constants it was 0.068, after "
         "recalibrating (budget 300) 0.030.",
         "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
         "or a process model for v_X driven by the measured a_X (no RLS lag)."),
