@@ -65,7 +65,7 @@ class StateFilterConfig:
     # mu_sp's force-transient rule: J 10.3994 -> 7.7743 there; on the evaluation set J 4.5843 -> 3.4812
     # (v_X RMSE clothoid 0.025 -> 0.015, serpentine 0.0095 -> 0.0041, split_accel_brake 0.068 -> 0.030 m/s).
     # With these constants R_1 and R_3 sit at r_max and R_2 at r_min for every driving state (Eq. 35
-    # clipping): the fit trusts a_Y fully, a_X (= sum F_X / m, lagging) and r little; Q carries the adaptation,
+    # clipping): the fit trusts a_Y very strongly, a_X (= sum F_X / m, lagging) and r little; Q adapts,
     # and Q_r reaches q_max in 6 % (clothoid, split) to 72 % (serpentine) of the samples (at mu 0.85).
     c_q: tuple[float, ...] = (3.894543562662243e-05, 3.894543562662243e-05, 0.00019472717813311216,
                               0.0004186683582007259, 0.0010466708955018146, 0.004186683582007258,
