@@ -4,8 +4,8 @@ high true friction use.
     python bench/mu_validity.py [--scenario clothoid_split_mu] [--use 0.5] [--seed 0]
 
 Replays the scenario (100 Hz, numpy reference, ASRCKF+SP with the shipped defaults) and, for every wheel-sample
-whose true friction use sqrt(F_x^2 + F_y^2) / (mu F_z) exceeds ``--use``, evaluates the rules of
-``services/mu_sp/core.py`` one by one on the estimated inputs (the persistence rule 8 excluded). Prints how
+whose true friction use sqrt(F_x^2 + F_y^2) / (mu F_z) exceeds ``--use``, reads the rule masks of
+``SimilarityPrincipleFriction.rules`` (services/mu_sp/core.py; every rule but persistence, rule 8). Prints how
 many such samples there are, how often each rule fails (a sample may fail several), and per wheel the first
 rule that fails. A rule that fails almost everywhere is where the observability is lost (the excitation rule:
 the point lies where the similarity curves of every mu nearly coincide).
@@ -44,30 +44,11 @@ def main(argv=None) -> int:
     def audited(self, state, msg):
         i = row.get(round(float(msg["t"]), 6))
         if isinstance(self, mc.SimilarityPrincipleFriction) and i is not None:
-            c = self.config
-            lam, alpha = mc._wheel(msg, "slip"), mc._wheel(msg, "alpha")
-            fx, fz = mc._wheel(msg, "fx"), mc._wheel(msg, "fz")
-            _, lam_eq, _, cos_eta, _ = self.tire.theoretical_slip(lam, alpha)
-            mu_util = np.abs(fx) / (np.maximum(cos_eta, 1e-6) * np.maximum(fz, 1.0))
-            mu, block = self.mu_from_point(lam_eq, mu_util)
-            k = mu_util / np.maximum(lam_eq, 1e-9)
-            cov = msg.get("cov")
-            sig = np.sqrt(max(float(cov[0]), 0.0)) / max(float(msg["vx"]), c.v_min, 1e-3) if cov is not None else 0.0
-            dt = 0.0 if state.t_prev is None else float(msg["t"]) - state.t_prev
+            _, masks, _, _ = self.rules(state, msg)          # the core's own rules, one mask each
             for j, w in enumerate(WHEELS):
                 if use[w][i] <= a.use:
                     continue
-                rules = [
-                    ("1 speed", float(msg["vx"]) >= c.v_min), ("2 load", fz[j] >= c.fz_min),
-                    ("3 cos_eta", cos_eta[j] >= c.cos_eta_min), ("4 excitation", k[j] <= self.k_excitation),
-                    ("4 util_min", mu_util[j] >= c.util_min), ("4 slip_min", lam_eq[j] >= c.slip_min),
-                    ("4 on the curve", block[j] > 0), ("4 force with slip", np.sign(fx[j]) == np.sign(lam[j])),
-                    ("5 range", bool(np.isfinite(mu[j]) and c.mu_lo <= mu[j] <= c.mu_hi)),
-                    ("6 force rate", state.fx_prev is None or dt <= 0
-                     or abs(fx[j] - state.fx_prev[j]) <= c.max_force_rate * fz[j] * dt),
-                    ("7 slip sigma", abs(lam[j]) >= c.slip_sigma_factor * sig),
-                    ("9 transient", float(msg["t"]) >= state.hold_until)]
-                failed = [name for name, ok in rules if not ok]
+                failed = [name for name in sorted(masks) if not masks[name][j]]
                 n[w] += 1
                 for name in failed:
                     fails[name] += 1

@@ -111,29 +111,47 @@ class _FrictionEstimator:
     def _initial_aux(self):
         return ()
 
-    def raw_estimate(self, state, msg) -> tuple[np.ndarray, np.ndarray, tuple]:
+    def raw_estimate(self, state, msg) -> tuple[np.ndarray, dict[str, np.ndarray], tuple]:
+        """(raw mu per wheel, the variant's own rules as named (4,) masks, True = met, aux)."""
         raise NotImplementedError
+
+    def rules(self, state: FrictionState, msg: Mapping[str, float]):
+        """The raw estimate and every validity rule but persistence (rules 1-7 and 9 of the module docstring)
+        as named (4,) masks, True = met: ``(raw, masks, aux, hold_until)``. A sample is valid when all masks
+        hold and they have held for ``persist`` samples (:meth:`step`); ``bench/mu_validity.py`` reads the
+        masks one by one."""
+        c = self.config
+        t = float(msg["t"])
+        vx = float(msg["vx"])
+        fx, fz = _wheel(msg, "fx"), _wheel(msg, "fz")
+        raw, masks, aux = self.raw_estimate(state, msg)
+        ok = np.ones(4, dtype=bool)
+        masks["1 speed"] = ok & (vx >= c.v_min)
+        masks["2 load"] = fz >= c.fz_min
+        masks["5 range"] = np.isfinite(raw) & (raw >= c.mu_lo) & (raw <= c.mu_hi)
+        cov = msg.get("cov")
+        masks["7 slip sigma"] = ok
+        if cov is not None and len(cov) == 9:
+            sigma_slip = np.sqrt(max(float(cov[0]), 0.0)) / max(vx, c.v_min, 1e-3)
+            masks["7 slip sigma"] = np.abs(_wheel(msg, "slip")) >= c.slip_sigma_factor * sigma_slip
+        dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
+        masks["6 force rate"] = ok
+        hold_until = state.hold_until
+        if state.fx_prev is not None and dt > 0.0:
+            dfx = fx - state.fx_prev
+            masks["6 force rate"] = np.abs(dfx) <= c.max_force_rate * fz * dt
+            if c.transient_rate > 0.0 and abs(float(np.sum(dfx))) > c.transient_rate * float(np.sum(fz)) * dt:
+                hold_until = t + c.transient_hold
+        masks["9 transient"] = ok & (t >= hold_until)
+        return raw, masks, aux, hold_until
 
     def step(self, state: FrictionState, msg: Mapping[str, float]) -> tuple[FrictionState, dict]:
         c = self.config
         t = float(msg["t"])
-        raw, valid, aux = self.raw_estimate(state, msg)
-        valid &= (float(msg["vx"]) >= c.v_min) & (_wheel(msg, "fz") >= c.fz_min)
-        valid &= np.isfinite(raw) & (raw >= c.mu_lo) & (raw <= c.mu_hi)
-        dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
-        cov = msg.get("cov")
-        if cov is not None and len(cov) == 9:
-            sigma_slip = np.sqrt(max(float(cov[0]), 0.0)) / max(float(msg["vx"]), c.v_min, 1e-3)
-            valid &= np.abs(_wheel(msg, "slip")) >= c.slip_sigma_factor * sigma_slip
+        raw, masks, aux, hold_until = self.rules(state, msg)
+        valid = np.logical_and.reduce(list(masks.values()))
         fx = _wheel(msg, "fx")
-        hold_until = state.hold_until
-        if state.fx_prev is not None and dt > 0.0:
-            fz = _wheel(msg, "fz")
-            valid &= np.abs(fx - state.fx_prev) <= c.max_force_rate * fz * dt
-            if c.transient_rate > 0.0 and abs(float(np.sum(fx - state.fx_prev))) > c.transient_rate * float(np.sum(fz)) * dt:
-                hold_until = t + c.transient_hold
-        if t < hold_until:
-            valid[:] = False
+        dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
         run = np.where(valid, (state.run if state.run is not None else np.zeros(4)) + 1.0, 0.0)
         valid &= run >= c.persist
         a = dt / (c.tau + dt) if c.tau > 0 else 1.0
@@ -181,11 +199,12 @@ class SimilarityPrincipleFriction(_FrictionEstimator):
         mu_util = np.abs(fx) / (np.maximum(cos_eta, 1e-6) * np.maximum(fz, 1.0))  # Eq. 47
         mu, block = self.mu_from_point(lam_eq, mu_util)
         k = mu_util / np.maximum(lam_eq, 1e-9)
-        valid = ((cos_eta >= c.cos_eta_min) & (k <= self.k_excitation) & (mu_util >= c.util_min)
-                 & (lam_eq >= c.slip_min) & (block > 0))
-        # the force must act in the direction of the slip (driving force with driving slip)
-        valid &= (np.sign(fx) == np.sign(lam))
-        return mu, valid, ()
+        masks = {"3 cos_eta": cos_eta >= c.cos_eta_min, "4 excitation": k <= self.k_excitation,
+                 "4 util_min": mu_util >= c.util_min, "4 slip_min": lam_eq >= c.slip_min,
+                 "4 on the curve": block > 0,
+                 # the force must act in the direction of the slip (driving force with driving slip)
+                 "4 force with slip": np.sign(fx) == np.sign(lam)}
+        return mu, masks, ()
 
 
 class SlipSlopeFriction(_FrictionEstimator):
@@ -213,7 +232,7 @@ class SlipSlopeFriction(_FrictionEstimator):
         gain = P * lam / (lf + lam * P * lam)
         K_new = np.where(excited, K + gain * (util - lam * K), K)
         P_new = np.where(excited, (1.0 - gain * lam) * P / lf, P)
-        return K_new / self.k0, excited, (K_new, P_new)
+        return K_new / self.k0, {"ss excited": excited}, (K_new, P_new)
 
 
 FRICTION_ESTIMATORS = {"sp": SimilarityPrincipleFriction, "ss": SlipSlopeFriction}
