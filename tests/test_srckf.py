@@ -161,8 +161,8 @@ def test_adaptive_noise_bounded_positive_definite():
     # (calibrated) constants put R at the Eq. 35 bounds in every state and Q_r at q_max already at moderate
     # excitation, so the directions are checked with hand-set constants inside the bounds
     import dataclasses
-    cfg = dataclasses.replace(cfg, c_q=(1e-6,) * 9, d_q=(1e-5, 1e-5, 1e-7), c_r1=1e-4, d_r1=10.0, c_r21=1e-5, d_r21=10.0, c_r22=1e-4, d_r22=1.0,
-                              c_r3=1e-6, d_r3=1.0)
+    cfg = dataclasses.replace(cfg, c_q=(1e-6,) * 9, d_q=(1e-5, 1e-5, 1e-7), c_r1=1e-4, d_r1=10.0,
+                              c_r21=1e-5, d_r21=10.0, c_r22=1e-4, d_r22=1.0, c_r3=1e-6, d_r3=1.0)
     Q0, R0 = adaptive_noise(cfg, [0, 0, 0], [0, 0, 0], 1.0)
     Q1, R1 = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 1.0)
     Q2, _ = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 0.3)

@@ -393,7 +393,7 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "does not help here: v_X then drifts by 5-13 m/s RMSE and beta with it."),
     "sp_vs_ss": (
         "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
-        "mu follows a force transient (|d sum F_X/dt| ~5 sum F_z/s) and is rejected by rule 9, while the "
+        "mu follows a force transient (|d sum F_X/dt| 2.7-5.2 sum F_z/s) and is rejected by rule 9, while the "
         "slip-slope method, which reads the linear region, has samples (pooled p95 error over 100 %).",
         "More friction use outside transients in the scenario, or a v_X reference that makes the slip "
         "trustworthy right after a brake onset (then rule 9 can go)."),
@@ -406,8 +406,8 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "half of its friction; then v_X runs open loop on the RLS forces, which lag a brake onset "
         "(split_accel_brake: +0.14 m/s at 3.1 s, 0.17-0.21 m/s RMS over 3.0-4.0 s). Before mu_sp's transient rule "
         "a wrong low mu on the rear right (0.21-0.28 on 0.85), fed back into the filter (Q of Eq. 21, that "
-        "wheel's modelled F_y), happened to pull v_X back sooner (0.040 m/s RMSE); with the right mu and the old constants it was 0.068, after "
-        "recalibrating (budget 300) 0.030.",
+        "wheel's modelled F_y), happened to pull v_X back sooner (0.040 m/s RMSE); with the right mu and "
+        "the old constants it was 0.068, after recalibrating (budget 300) 0.030.",
         "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
         "or a process model for v_X driven by the measured a_X (no RLS lag)."),
 }
@@ -536,6 +536,10 @@ def make_figures(results: list[ScenarioResult], outdir: str | Path) -> list[str]
     return paths
 
 
+def _pct(v, nd: int) -> str:
+    return "n/a" if v is None else f"{100 * v:.{nd}f}%"
+
+
 def summary_lines(results: list[ScenarioResult], targets: list[Target]) -> list[str]:
     """A short plain-text summary (printed by ``vdse evaluate``)."""
     lines = [f"{'scenario':<20} {'method':<10} {'vx[m/s]':>8} {'vy[m/s]':>8} {'r[rad/s]':>9} {'beta[deg]':>9} "
@@ -543,11 +547,10 @@ def summary_lines(results: list[ScenarioResult], targets: list[Target]) -> list[
     for r in results:
         for m, met in r.metrics.items():
             s = met["state"]
-            cov = [v["coverage"] for v in met["mu"].values()]
-            worst = lambda key: (lambda v: "n/a" if v is None else f"{100 * v:.2f}%")(_worst(met, key)[1])
+            p95, mx = _worst(met, "p95_rel_err")[1], _worst(met, "max_rel_err")[1]
+            cov = _worst(met, "coverage", worst_is_max=False)[1]
             lines.append(f"{r.name:<20} {m:<10} {s['vx_rmse']:8.4f} {s['vy_rmse']:8.4f} {s['yaw_rate_rmse']:9.5f} "
-                         f"{s['beta_rmse_deg']:9.4f} {worst('p95_rel_err'):>8} {worst('max_rel_err'):>8} "
-                         f"{(f'{100 * min(cov):.0f}%' if cov else 'n/a'):>6}")
+                         f"{s['beta_rmse_deg']:9.4f} {_pct(p95, 2):>8} {_pct(mx, 2):>8} {_pct(cov, 0):>6}")
     n_pass = sum(1 for t in targets if t.passed)
     n_miss = sum(1 for t in targets if t.passed is False)
     lines.append(f"targets: {n_pass} pass, {n_miss} miss, {len(targets) - n_pass - n_miss} n/a")
