@@ -1,6 +1,6 @@
 """The Zenoh + Python floor of the pipeline's message pattern: bare relays in place of the three stages.
 
-    python bench/message_floor.py [--vehicles 50] [--rate 100] [--duration 5] [--size-sensors 280]
+    python bench/message_floor.py [--vehicles 50] [--rate 100] [--duration 5] [--size-sensors 280] [--poll-ms MS]
 
 Three relay processes subscribe by key wildcard as the stages do and forward payloads without decoding
 them, with the pipeline's message pattern per vehicle-sample: ``rls`` gets ``vdse/*/sensors`` and puts
@@ -28,7 +28,7 @@ KEYS = {"rls": (("sensors",), "sensors", "tire_force"),
 SIZES = {"tire_force": 210, "state": 545, "mu": 213}
 
 
-def relay(role: str, zargs: list[str]) -> int:
+def relay(role: str, zargs: list[str], poll: float = 0.0) -> int:
     import zenoh
 
     from services.common.zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
@@ -54,11 +54,23 @@ def relay(role: str, zargs: list[str]) -> int:
                                                           reliability=zenoh.Reliability.RELIABLE)
                 pub.put(payload)
             return cb
-        subs = [s.declare_subscriber(f"vdse/*/{t}", make_cb(t)) for t in subs_topics]
+        if poll:     # as the stages' --poll-ms: the main thread drains FIFOs in bursts
+            cbs = [make_cb(t) for t in subs_topics]
+            subs = [s.declare_subscriber(f"vdse/*/{t}", zenoh.handlers.FifoChannel(200_000)) for t in subs_topics]
+        else:
+            subs = [s.declare_subscriber(f"vdse/*/{t}", make_cb(t)) for t in subs_topics]
         tok = s.liveliness().declare_token(f"bench/floor/alive/{role}")
         try:
+            due = time.monotonic()
             while True:
-                time.sleep(1.0)
+                if not poll:
+                    time.sleep(1.0)
+                    continue
+                due = max(due + poll, time.monotonic())
+                time.sleep(max(0.0, due - time.monotonic()))
+                for sub, cb in zip(subs, cbs):
+                    while (smp := sub.try_recv()) is not None:
+                        cb(smp)
         except KeyboardInterrupt:
             pass
         for o in subs + [tok]:
@@ -77,17 +89,20 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--size-sensors", type=int, default=280)
+    ap.add_argument("--poll-ms", type=float, default=0.0,
+                    help="relays drain their subscribers every MS ms instead of putting in the callbacks")
     ap.add_argument("--role", choices=tuple(KEYS), help=argparse.SUPPRESS)
     args, rest = ap.parse_known_args(argv)
     if args.role:
-        return relay(args.role, rest)
+        return relay(args.role, rest, args.poll_ms / 1e3)
     import zenoh
 
     from services.common.zconfig import use_edge_runtime
     from vdse.pipeline.testing import Mesh
     use_edge_runtime()
     mesh = Mesh(["src", *KEYS])
-    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", r, *mesh.args(r)]) for r in KEYS}
+    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", r,
+                                            "--poll-ms", str(args.poll_ms), *mesh.args(r)]) for r in KEYS}
     n, got = args.vehicles, [0]
     try:
         with zenoh.open(mesh.config("src")) as s:
@@ -119,7 +134,8 @@ def main(argv=None) -> int:
             time.sleep(2.0)
             sent = steps * n
             print(f"== vdse bench: message_floor ({n} vehicles x {args.rate:g} Hz = {n * args.rate:,.0f} samples/s, "
-                  f"{args.duration:g} s; bare relays with the stages' message pattern)")
+                  f"{args.duration:g} s; bare relays with the stages' message pattern"
+                  f"{f', polled every {args.poll_ms:g} ms' if args.poll_ms else ', put in the callbacks'})")
             print(f"source pace: {sent} samples in {wall:.2f} s (planned {args.duration:g} s); mu back {got[0]} of {sent}")
             tot = 0.0
             for r in KEYS:

@@ -2,7 +2,7 @@
 
     python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
                                         [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect] [--retries 1]
-                                        [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                        [--numba] [--poll-ms MS] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
 --vehicle-id '*' --realtime`` (one process each, loopback peers, multicast scouting off, as
@@ -73,6 +73,9 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     extra = parse_stage_args(args.stage_arg)
     if args.numba:
         numba_args(extra)
+    if args.poll_ms:
+        for st in STAGES:
+            extra.setdefault(st, []).extend(["--poll-ms", f"{args.poll_ms:g}"])
     procs = start_stages(mesh, "*", logs, extra)
     watches = [ProcWatch(p.name, p.popen.pid) for p in procs]
     me = ProcWatch("bench", os.getpid())
@@ -166,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--p99-limit", type=float, default=100.0, help="pass: latency p99 <= this [ms]")
     ap.add_argument("--drain-timeout", type=float, default=10.0)
     ap.add_argument("--scenario", default="serpentine")
+    ap.add_argument("--poll-ms", type=float, default=0.0,
+                    help="run every stage with --poll-ms MS (inputs drained in bursts; default 0: callbacks)")
     ap.add_argument("--keep-going", action="store_true", help="do not stop at the first failing N")
     ap.add_argument("--retries", type=int, default=1,
                     help="re-run a failing N this many times before calling it failed (default 1; 0 on a quiet host)")
@@ -188,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     cols = source_log(args.scenario, args.rate, 30.0)
     print(f"source: {args.scenario} at {args.rate:g} Hz per vehicle, trial = {args.warmup:g} s warm-up + "
           f"{args.duration:g} s measured; pass = lost 0, p99 <= {args.p99_limit:g} ms, source on pace")
+    print("stages take their inputs " + (f"in bursts every {args.poll_ms:g} ms (--poll-ms)" if args.poll_ms
+                                         else "in Zenoh's callbacks (inline dispatch)"))
     logs_root = Path(tempfile.mkdtemp(prefix="scale_", dir=tempfile.gettempdir()))
     print(HEADER, flush=True)
     results = []

@@ -321,13 +321,15 @@ def test_console_scripts(script, opt):
         assert flag in r.stdout
 
 
-def test_one_process_per_stage_serves_two_vehicles(log2s, tmp_path):
+@pytest.mark.parametrize("poll", [[], ["--poll-ms", "5"]], ids=["callbacks", "poll-5ms"])
+def test_one_process_per_stage_serves_two_vehicles(poll, log2s, tmp_path):
     """Wildcard stages ('*') keep one core state per vehicle; two simulators drive car1 and car2 at once
-    (car2 with another seed's log); each vehicle's estimates equal its own replay."""
+    (car2 with another seed's log); each vehicle's estimates equal its own replay. The same with the
+    stages in poll mode (inputs drained in bursts by the main thread instead of Zenoh's callbacks)."""
     log_b = short_log(tmp_path / "b.csv", "lane_change", duration=1.0, seed=5)
     mesh = Mesh(["test", *STAGES, "sim1", "sim2"])
     logs = tmp_path / "logs"
-    procs = [supervisor.start(n, mesh.args(n) + ["--vehicle-id", "*"], logs) for n in STAGES]
+    procs = [supervisor.start(n, mesh.args(n) + ["--vehicle-id", "*"] + poll, logs) for n in STAGES]
     try:
         with zenoh.open(mesh.config("test")) as session:
             recs = {v: Recorder(session, v) for v in ("car1", "car2")}
@@ -353,6 +355,15 @@ def test_one_process_per_stage_serves_two_vehicles(log2s, tmp_path):
         supervisor.stop_all(procs)
     assert {"car1", "car2"} <= set(st)
     assert st["car2"]["state_ckf"]["processed"] == len(read_log(log_b)["t"])
+    if poll:
+        assert "polled every 5 ms" in (logs / "state_ckf.log").read_text()
+
+
+@pytest.mark.parametrize("value", ["-1", "1001", "fast"])
+def test_stage_rejects_a_bad_poll_period(value):
+    r = subprocess.run([sys.executable, "-m", "services.state_ckf", "--poll-ms", value],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--poll-ms" in r.stderr, r.stderr
 
 
 def test_core_plugin_option(log2s, tmp_path):

@@ -29,6 +29,7 @@ before returning.
 """
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import sys
@@ -50,6 +51,7 @@ SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outpu
 SEED_ATTEMPTS = 2
 CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
+POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's FIFO holds (~10 s of a 200-vehicle fleet)
 
 
 @dataclass
@@ -80,8 +82,11 @@ def data_publisher(session: zenoh.Session, key_expr: str):
 
 class StageRunner:
     def __init__(self, spec: StageSpec, vehicle_id: str = "ego", realtime: bool = False,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, poll_s: float = 0.0):
+        if not (poll_s >= 0.0 and poll_s <= 1.0):
+            raise ValueError(f"poll period {poll_s!r} s: expected 0 (callbacks) to 1 s")
         self.spec = spec
+        self.poll_s = float(poll_s)
         self.vehicle_id = vehicle_id
         self.realtime = realtime
         self.vehicles: dict[str, VehicleSequencer] = {}
@@ -203,7 +208,11 @@ class StageRunner:
 
         with zenoh.open(conf) as session:
             self._session = session
-            subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), make_cb(t)) for t in topics]
+            if self.poll_s:
+                subs = [session.declare_subscriber(schema.key(self.vehicle_id, t),
+                                                   zenoh.handlers.FifoChannel(POLL_CAPACITY)) for t in topics]
+            else:
+                subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), make_cb(t)) for t in topics]
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
             self._fetch_seeds(session)      # before our own last-value queryables and token exist
             # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
@@ -211,12 +220,15 @@ class StageRunner:
             self._tokens[self.vehicle_id] = session.liveliness().declare_token(
                 schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
-                     f"({'realtime' if self.realtime else 'lockstep'})")
+                     f"({'realtime' if self.realtime else 'lockstep'}"
+                     f"{f', polled every {self.poll_s * 1e3:g} ms' if self.poll_s else ''})")
             lvq = [session.declare_queryable(schema.key(self.vehicle_id, t), self._on_latest_query(t))
                    for t in dict.fromkeys(topics + [spec.output])]
             self._warm_up()
             self._ready = True              # inputs that arrived during the start are processed from now on
             try:
+                if self.poll_s:
+                    self._poll_loop(stop, list(zip(topics, subs)))
                 while not stop.is_set():
                     if self._wake.wait(0.1):     # a callback handed the rest of the inbox over
                         self._wake.clear()
@@ -240,6 +252,24 @@ class StageRunner:
                         self._work.release()
         self.log("stopped")
         return 0
+
+    def _poll_loop(self, stop: threading.Event, subs) -> None:
+        """Poll mode (``poll_s`` > 0): every ``poll_s`` the main thread drains each subscriber's FIFO and
+        processes what came, in one burst. No Python code runs per message in Zenoh's threads and the
+        outputs leave in bursts that Zenoh batches, which cuts the CPU per message by a quarter to a third
+        (bench/message_floor.py --poll-ms) at the price of up to ``poll_s`` of latency per stage. The age
+        of an input (``BEHIND_S``/``SKIP_S``) counts from the drain, not from its arrival."""
+        inbox = self._inbox
+        due = time.monotonic()
+        while True:
+            due += self.poll_s
+            if stop.wait(max(0.0, due - time.monotonic())):
+                return
+            due = max(due, time.monotonic() - self.poll_s)     # a burst longer than the period: no catch-up
+            for topic, sub in subs:
+                while (sample := sub.try_recv()) is not None:
+                    inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+            self._pump(None)
 
     def _pump(self, budget: float | None) -> None:
         """Process the inbox, in the callback thread that calls this when no other thread is at work.
@@ -393,3 +423,17 @@ def add_stage_arguments(parser) -> None:
     parser.add_argument("--realtime", action="store_true",
                         help="real-time mode: use the latest inputs, count lost/late samples "
                              "(default: lockstep, process every sample in seq order)")
+    parser.add_argument("--poll-ms", type=_poll_ms, default=0.0, metavar="MS",
+                        help="poll mode: process the inputs in bursts every MS ms (0..1000) instead of "
+                             "in Zenoh's callbacks; less CPU per message for a fleet, up to MS ms more "
+                             "latency per stage (default 0: callbacks)")
+
+
+def _poll_ms(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 1000.0:
+        raise argparse.ArgumentTypeError(f"{text} ms: expected 0 to 1000")
+    return v

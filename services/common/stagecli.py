@@ -45,4 +45,4 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
         return 2
     use_edge_runtime()
     zenoh.init_log_from_env_or("error")
-    return StageRunner(spec, args.vehicle_id, args.realtime).run(conf, stop)
+    return StageRunner(spec, args.vehicle_id, args.realtime, poll_s=args.poll_ms / 1e3).run(conf, stop)
