@@ -1,5 +1,5 @@
 """services/common/sequencer.py without Zenoh: seq ordering, joins, feedback, duplicates, realtime counts."""
-from services.common.sequencer import VehicleSequencer
+from services.common.sequencer import CACHE, VehicleSequencer
 
 
 class EchoCore:
@@ -81,3 +81,16 @@ def test_realtime_held_backlog_is_skipped_by_the_next_fresh_sample():
     assert s.counters["lost"] == 4 and s.counters["processed"] == 2
     assert all(not b for b in s.buf.values())
     assert s.feed("sensors", m(3)) == [] and s.counters["late"] == 1
+
+def test_realtime_feedback_buffer_stays_small_and_still_counts_duplicates():
+    """Real time keeps only the newest feedback messages (it steps with the latest one): a long run must not
+    grow a buffer that every message then searches."""
+    s = VehicleSequencer(EchoCore, ("sensors",), feedback="mu", realtime=True)
+    for k in range(3 * CACHE):
+        s.feed("sensors", m(k))
+        s.feed("mu", m(k, mu=0.01 * (k % 50)))
+    assert len(s.fb) == CACHE and min(s.fb) == 2 * CACHE
+    s.feed("mu", m(3 * CACHE - 1, mu=0.9))
+    assert s.counters["duplicates"] == 1
+    (o,) = s.feed("sensors", m(3 * CACHE))
+    assert o[0] == 3 * CACHE and s.counters["lost"] == 0 and s.counters["processed"] == 3 * CACHE + 1

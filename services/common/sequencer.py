@@ -101,8 +101,14 @@ class VehicleSequencer:
                 self.counters["duplicates"] += 1   # keep the first, as the simulator does
             else:
                 self.fb[seq] = msg
+            if self.realtime:
+                # real time steps with latest_fb only; fb serves the duplicate count: keep the newest CACHE
+                # (dropping the first inserted is O(1); min() over a full buffer cost ~25 us a message)
+                while len(self.fb) > CACHE:
+                    del self.fb[next(iter(self.fb))]
+                return []
             self._prune(self.fb)
-            return [] if self.realtime else self._advance()
+            return self._advance()
         if run is not None and run != self.run:
             if self.run is not None or self.last is not None:
                 self.counters["resets"] += 1
