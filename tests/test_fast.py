@@ -46,9 +46,14 @@ def make_estimator(sf, mm, sf_cfg=None, fr_cfg=None):
 CASES = {
     "asrckf-sp-serpentine": ("asrckf", "sp", "serpentine", 1000, {}, {}),
     "asrckf-sp-split": ("asrckf", "sp", "split_accel_brake", 1201, {}, {}),   # wheel lock-up at samples 301-382
-    "srckf-ss-split": ("srckf", "ss", "split_accel_brake", 1201, {}, {}),
+    # the paper's fixed Q/R with the relaxed tire diverge on split_accel_brake (docs/evaluation.md), and a
+    # diverging filter amplifies rounding (numba vs numpy 2.5e-8 by sample 867): this case uses the paper's model
+    "srckf-ss-split": ("srckf", "ss", "split_accel_brake", 1201, {"lateral_relaxation": 0.0}, {}),
+    "srckf-ss-serpentine": ("srckf", "ss", "serpentine", 600, {}, {}),
     "asrckf-nowheel-paper-split": ("asrckf", "sp", "split_accel_brake", 600,
                                    {"wheel_speed_measurement": False}, {"block3_rule": "paper"}),
+    "asrckf-norelax-serpentine": ("asrckf", "sp", "serpentine", 600, {"lateral_relaxation": 0.0}, {}),
+    "srckf-relax-serpentine": ("srckf", "sp", "serpentine", 600, {"lateral_relaxation": 0.45}, {}),
 }
 
 
@@ -148,7 +153,7 @@ def test_stages_match_reference(case):
         assert_outputs_close(outs, [o for _, o in rec[stage]], f"{case} {stage}")
 
 
-@pytest.mark.parametrize("case", ["asrckf-sp-split", "srckf-ss-split"])
+@pytest.mark.parametrize("case", ["asrckf-sp-split", "srckf-ss-serpentine"])     # default configs
 def test_fused_chain_matches_reference(case):
     rec = reference(case)
     sf, mm = CASES[case][:2]

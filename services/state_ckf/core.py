@@ -18,7 +18,20 @@ standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_
 more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x max(mu, ``wheel_gate_mu_floor``)), where
 the small-slip correction fails (the floor keeps one wrong low mu from closing the gate, letting v_X drift,
 which fakes slip and confirms the low mu: on split_accel_brake v_X RMSE 0.84 m/s without it, 0.24 with it); so under hard traction or braking the filter falls back on Eq. 17.
-``wheel_speed_measurement = false`` and ``low_speed = 0`` give the paper's filter exactly.
+``wheel_speed_measurement = false``, ``low_speed = 0`` and ``lateral_relaxation = 0`` give the paper's
+filter exactly.
+
+Extension: tire lateral relaxation (``lateral_relaxation`` = sigma_alpha, 0.45 m by default). A tire
+builds up its side force over about sigma of travel, so F_y lags the kinematic slip angle of Eq. 7 by
+~sigma/v_X (46 ms at 35 km/h). Eq. 17-18 take F_y at the kinematic angle; the a_Y measurement then pulls
+v_Y to the angle that explains the lagged force, and that lag was the sideslip error left with
+noise-free sensors (serpentine: beta RMSE 0.123 deg clean, 0.021 with a plant without relaxation;
+bench/beta_floor.py). Eq. R1 (ours): the contact patch carries the relaxed angle
+alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1)), g = 1 - exp(-|v_xw| T / sigma), and F_y is taken at
+alpha_r. The filter keeps alpha_r(k-1) per wheel next to its state (not estimated: the 3-state filter of
+the paper stays): the predict uses alpha_r(k-1) at every cubature point, the update alpha_r(k) of each
+point (g from the predicted mean's wheel speeds), and after the update alpha_r(k) is taken at the
+posterior mean. The first sample (and a restart from outputs) starts it at the kinematic angle.
 
 Extension: low-speed process noise on v_X (``low_speed``, ``low_speed_q_vx``). Below ~1.5 m/s the model's
 v_X rate is wrong: a brake torque held while the car stops reads as a braking force (the RLS sees
@@ -41,10 +54,10 @@ from typing import Mapping
 import numpy as np
 
 from vdse.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
-from vdse.vehicle import vertical_loads
+from vdse.vehicle import vertical_loads, wheel_velocities
 
 from . import srckf
-from .model import ModelInputs, VehicleModel
+from .model import ModelInputs, VehicleModel, relaxation_gain, relaxed_slip_angle
 
 _W = WHEELS
 _pos = {"lo": 0.0, "lo_open": True}
@@ -60,27 +73,29 @@ class StateFilterConfig:
     r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
     # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
     # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
-    # The defaults come from `vdse calibrate --budget 300 --jobs 2` (grouped parameters, Nelder-Mead, seed 0)
-    # on the calibration set, started from the previous defaults (themselves from a budget-80 run), after
-    # mu_sp's force-transient rule: J 10.3994 -> 7.7743 there; on the evaluation set J 4.5843 -> 3.4812
-    # (v_X RMSE clothoid 0.025 -> 0.015, serpentine 0.0095 -> 0.0041, split_accel_brake 0.068 -> 0.030 m/s).
-    # With these constants R_1 and R_3 sit at r_max and R_2 at r_min for every driving state (Eq. 35
-    # clipping): the fit trusts a_Y very strongly, a_X (= sum F_X / m, lagging) and r little; Q adapts,
-    # and Q_r reaches q_max in 6 % (clothoid, split) to 72 % (serpentine) of the samples (at mu 0.85).
-    c_q: tuple[float, ...] = (3.894543562662243e-05, 3.894543562662243e-05, 0.00019472717813311216,
-                              0.0004186683582007259, 0.0010466708955018146, 0.004186683582007258,
-                              5.881251064513451e-05, 0.00011762502129026903, 0.0011762502129026903)
-    d_q: tuple[float, float, float] = (0.00019472717813311216, 0.002093341791003629, 0.0005881251064513451)
+    # The defaults come from `vdse calibrate --start START --budget 300 --jobs 2` (grouped parameters,
+    # Nelder-Mead, seed 0) on the calibration set, with the tire relaxation of the model on
+    # (lateral_relaxation = 0.45 m). START: the previous defaults with R constants of the order of the
+    # sensor noise (c_r1 = c_r21 = c_r22 = 0.0025, d_r1 = d_r21 = 10, d_r22 = 1, c_r3 = 5e-5, d_r3 = 1), since from
+    # the previous defaults (R_2 at r_min: a_Y trusted ~80x beyond its noise) the relaxed model diverged on
+    # split_accel_brake. J 13.8484 -> 6.5191 there (the previous defaults without relaxation: 7.7743); on
+    # the evaluation set J 11.0372 -> 1.7836 (beta RMSE clothoid 0.011, serpentine 0.031, split_accel_brake
+    # 0.034 deg; without relaxation 0.037 / 0.128 / 0.092). With these constants R_1 and R_2 sit at r_max
+    # (sigma 1 m/s^2, the model carries v_Y and a_Y corrects it slowly); R_3 adapts.
+    c_q: tuple[float, ...] = (4.40865568651925e-05, 4.40865568651925e-05, 0.00022043278432596253,
+                              4.3707054582765655e-08, 1.0926763645691412e-07, 4.370705458276565e-07,
+                              0.0038565471550196326, 0.007713094310039265, 0.07713094310039265)
+    d_q: tuple[float, float, float] = (0.00022043278432596253, 2.1853527291382824e-07, 0.03856547155019632)
     kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
     rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    c_r1: float = field(default=0.006793326357985832, metadata={"lo": 0.0})
-    d_r1: float = field(default=1308.1555999878835, metadata={"lo": 0.0})
-    c_r21: float = field(default=5.424258480847297e-08, metadata={"lo": 0.0})
-    d_r21: float = field(default=0.00604541964312109, metadata={"lo": 0.0})
-    c_r22: float = field(default=5.424258480847297e-07, metadata={"lo": 0.0})
-    d_r22: float = field(default=0.08056865249949086, metadata={"lo": 0.0})
-    c_r3: float = field(default=0.017213415079871546, metadata={"lo": 0.0})
-    d_r3: float = field(default=33.352177064677804, metadata={"lo": 0.0})
+    c_r1: float = field(default=0.15269430265030284, metadata={"lo": 0.0})
+    d_r1: float = field(default=2652.7308130342244, metadata={"lo": 0.0})
+    c_r21: float = field(default=22.43577039303612, metadata={"lo": 0.0})
+    d_r21: float = field(default=6.519259122881789, metadata={"lo": 0.0})
+    c_r22: float = field(default=22.43577039303612, metadata={"lo": 0.0})
+    d_r22: float = field(default=0.3176003364636557, metadata={"lo": 0.0})
+    c_r3: float = field(default=0.0002519375558550821, metadata={"lo": 0.0})
+    d_r3: float = field(default=4.7693581832916125, metadata={"lo": 0.0})
     # Eq. 35 bounds
     q_min: tuple[float, float, float] = (1e-7, 1e-7, 1e-9)
     q_max: tuple[float, float, float] = (1e-2, 1e-2, 1e-3)
@@ -101,6 +116,11 @@ class StateFilterConfig:
     # low_speed_q_vx at standstill, so the wheel speeds hold v_X there. low_speed = 0: off (the paper)
     low_speed: float = field(default=1.5, metadata={"lo": 0.0})               # [m/s]
     low_speed_q_vx: float = field(default=1e-2, metadata={"lo": 0.0})         # [(m/s)^2 per step]
+    # Extension (beyond the paper): the tire's lateral relaxation length sigma_alpha [m]. F_y of the model
+    # is taken at the relaxed slip angle of Eq. R1 (model.relaxed_slip_angle), not at the kinematic one
+    # of Eq. 7: a tire builds up its side force over ~sigma of travel (the plant's 0.45 m is a typical
+    # passenger-car value). 0: off (the paper's Eq. 17-18).
+    lateral_relaxation: float = field(default=0.45, metadata={"lo": 0.0, "hi": 5.0})
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
 
@@ -133,6 +153,7 @@ class StateFilterState:
     u_prev: ModelInputs | None
     z_prev: np.ndarray | None
     t_prev: float | None
+    alpha_lag: np.ndarray | None = None   # relaxed slip angles (lateral_relaxation > 0)
 
 
 def _wheel(inputs: Mapping[str, float], prefix: str) -> np.ndarray:
@@ -223,12 +244,23 @@ class SRCKFStateFilter:
             u_prev = replace(state.u_prev, dt=t - state.t_prev)
             Q, _ = self.noise(state.z_prev[:3], z[:3], float(np.mean(state.u_prev.mu)))
             Q = low_speed_noise(self.config, Q, float(state.x[0]))
+            if state.alpha_lag is not None:
+                u_prev = replace(u_prev, alpha_lag=state.alpha_lag, relax_gain=0.0)
             x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
         _, R = self.noise(state.z_prev[:3] if state.z_prev is not None else z[:3], z[:3], mu_max)
         if r4 is not None:
             R = np.append(R, r4)
+        sigma = self.config.lateral_relaxation
+        if sigma > 0.0 and state.alpha_lag is not None and state.t_prev is not None:
+            v_xw, _ = wheel_velocities(x[0], x[1], x[2], u.steer, self.vehicle.vehicle)
+            u = replace(u, alpha_lag=state.alpha_lag, relax_gain=relaxation_gain(t - state.t_prev, v_xw, sigma))
         x, S, _, _, _ = srckf.update(x, S, z, self.model.h, np.diag(np.sqrt(R)), u, self.xi)
-        new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t)
+        alpha_lag = None
+        if sigma > 0.0:
+            _, alpha = self.model.wheel_kinematics(x, u)
+            alpha_lag = relaxed_slip_angle(alpha, u)
+            u = replace(u, alpha_lag=alpha_lag, relax_gain=0.0)
+        new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t, alpha_lag=alpha_lag)
         return new, self.outputs(t, x, S, u)
 
     def outputs(self, t, x, S, u: ModelInputs) -> dict:

@@ -76,7 +76,8 @@ P_STD0 = 65
 P_WSM = 68
 P_WSTD, P_WGAIN, P_WGATE_U, P_WGATE_STD, P_MUFLOOR, P_MUMIN, P_MUMAX, P_WGATE_MU = range(69, 77)
 P_LSV, P_LSQ = 77, 78       # low-speed process noise on v_X: speed, (m/s)^2 per step
-NPAR = 79
+P_RELAX = 79                # lateral relaxation length sigma_alpha [m] (0: off)
+NPAR = 80
 
 # state layout
 S_HASX, S_HASU, S_HASZ, S_TPREV = 0, 1, 2, 3
@@ -90,7 +91,9 @@ S_UMU = 29
 S_Z = 33
 S_UCOEF = 36        # lateral MF (B, C, D, E) per wheel of u(k-1), 16
 S_UCS = 52          # cos, sin of u(k-1).steer
-NSTATE = 54
+S_HASLAG = 54       # relaxed slip angles known
+S_ALAG = 55         # relaxed slip angle per wheel [rad], 4
+NSTATE = 59
 
 # inputs layout
 I_T, I_AX, I_AY, I_R, I_STEER = range(5)
@@ -138,6 +141,7 @@ def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: boo
     par[P_WGATE_MU] = float(getattr(c, "wheel_gate_mu_floor", 0.0))
     par[P_LSV] = c.low_speed
     par[P_LSQ] = c.low_speed_q_vx
+    par[P_RELAX] = c.lateral_relaxation
     return par
 
 
@@ -201,9 +205,11 @@ def lateral_force_q(theta, slip, q, coef, i, mu_s):
 
 
 @njit(inline="always")
-def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out, fy_out):
+def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out, fy_out,
+                  relax, alag, gain):
     """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``; with
-    ``wants_kin`` also slip ratio, tan(alpha) and F_y per wheel."""
+    ``wants_kin`` also slip ratio, tan(alpha) (kinematic) and F_y per wheel. With ``relax`` F_y is taken at
+    the relaxed slip angle alag + gain (alpha - alag) of model.relaxed_slip_angle (Eq. R1)."""
     half = 0.5 * par[P_TRACK]
     Rw = par[P_RW]
     theta = par[P_THETA]
@@ -229,7 +235,11 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
         den = max(max(wr, v_xw), V_MIN)
         slip = (wr - v_xw) / den
         q = v_yw / max(abs(v_xw), V_MIN)
-        fy = lateral_force_q(theta, slip, q, coef, i, mu_s[i])
+        if relax:
+            fy = lateral_force_q(theta, slip, math.tan(alag[i] + gain[i] * (math.atan(q) - alag[i])), coef, i,
+                                 mu_s[i])
+        else:
+            fy = lateral_force_q(theta, slip, q, coef, i, mu_s[i])
         if wants_kin:
             slip_out[i] = slip
             q_out[i] = q
@@ -244,6 +254,19 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
         FY += fby
         MZ += xi * fby - side * half * fbx
     return FX / par[P_MASS], FY / par[P_MASS], MZ / par[P_IZ]
+
+
+@njit(inline="always")
+def wheel_speeds(par, vx, vy, r, cs, sn, vxw):
+    """v_xw per wheel (Eq. 6, as the loop of :func:`accelerations`) at one state."""
+    half = 0.5 * par[P_TRACK]
+    for i in range(4):
+        side = 1.0 if i % 2 == 0 else -1.0
+        ux = vx - r * side * half
+        if i < 2:
+            vxw[i] = ux * cs + (vy + r * par[P_LF]) * sn
+        else:
+            vxw[i] = ux
 
 
 @njit
@@ -323,7 +346,7 @@ _W_SIZES = (("mu", 4), ("fz", 4), ("z", 4), ("lam", 4), ("vw", 4), ("v", 4), ("c
             ("x", 3), ("S", 9), ("vxw", 4), ("kin1", 4), ("kin2", 4), ("kin3", 4), ("X", 18), ("Q", 3),
             ("pmu_s", 4), ("Xp", 18), ("A", 30), ("Rn", 4), ("Z", 24), ("vcg", 4), ("zp", 4), ("Au", 40),
             ("zeta", 24), ("SZ", 16), ("chi", 18), ("Pxz", 12), ("W", 12), ("KT", 12), ("innov", 4), ("xn", 3),
-            ("A2", 30), ("Sn", 9))
+            ("A2", 30), ("Sn", 9), ("gain", 4), ("alag", 4))
 _off = 0
 W_OFF = {}
 for _name, _n in _W_SIZES:
@@ -331,7 +354,8 @@ for _name, _n in _W_SIZES:
     _off += _n
 NWORK = _off
 (W_MU, W_FZ, W_Z, W_LAM, W_VW, W_V, W_COEF, W_MUS, W_X, W_S, W_VXW, W_K1, W_K2, W_K3, W_XX, W_Q, W_PMUS, W_XP,
- W_A, W_RN, W_ZZ, W_VCG, W_ZP, W_AU, W_ZETA, W_SZ, W_CHI, W_PXZ, W_WW, W_KT, W_INNOV, W_XN, W_A2, W_SN) = (
+ W_A, W_RN, W_ZZ, W_VCG, W_ZP, W_AU, W_ZETA, W_SZ, W_CHI, W_PXZ, W_WW, W_KT, W_INNOV, W_XN, W_A2, W_SN, W_GAIN,
+ W_ALAG) = (
     W_OFF[k] for k, _ in _W_SIZES)
 
 
@@ -429,6 +453,7 @@ def ckf_step_wk(par, st, inp, new, out, wk):
     else:
         # ---- predict with u(k-1), dt = t - t_prev, Q(k-1)
         dt = t - st[S_TPREV]
+        relax_p = st[S_HASLAG] != 0.0
         pmu = st[S_UMU:S_UMU + 4]
         Q = wk[W_Q:W_Q + 3]
         noise_q(par, st[S_Z:S_Z + 3], (pmu[0] + pmu[1] + pmu[2] + pmu[3]) / 4.0, Q)
@@ -449,10 +474,13 @@ def ckf_step_wk(par, st, inp, new, out, wk):
                 X[i, j] = xs[j] + cS
                 X[3 + i, j] = xs[j] - cS
         Xp = wk[W_XP:W_XP + 18].reshape((6, 3))
+        zero = wk[W_GAIN:W_GAIN + 4]        # predict: F_y at the relaxed slip angles of u(k-1) (gain 0)
+        for i in range(4):
+            zero[i] = 0.0
         for p in range(6):
             vx, vy, r = X[p, 0], X[p, 1], X[p, 2]
             a_x, a_y, rdot = accelerations(par, vx, vy, r, pcs, psn, pomega, pfx, pcoef, pmu_s, vxw, False,
-                                           kin1, kin2, kin3)
+                                           kin1, kin2, kin3, relax_p, st[S_ALAG:S_ALAG + 4], zero)
             Xp[p, 0] = vx + dt * (r * vy + a_x)
             Xp[p, 1] = vy + dt * (-r * vx + a_y)
             Xp[p, 2] = r + dt * rdot
@@ -469,7 +497,16 @@ def ckf_step_wk(par, st, inp, new, out, wk):
                 A[j, 6 + q] = math.sqrt(Q[j]) if q == j else 0.0
         tria(A, 3, 9, S)
 
-    # ---- update with z(k), u(k), R(k)
+    # ---- update with z(k), u(k), R(k); relaxation gain from the predicted mean's wheel speeds
+    gain = wk[W_GAIN:W_GAIN + 4]
+    alag = wk[W_ALAG:W_ALAG + 4]
+    relax = par[P_RELAX] > 0.0 and st[S_HASLAG] != 0.0 and st[S_HASX] != 0.0
+    if relax:
+        dtu = t - st[S_TPREV]
+        wheel_speeds(par, x[0], x[1], x[2], cs, sn, vxw)
+        for i in range(4):
+            alag[i] = st[S_ALAG + i]
+            gain[i] = 1.0 - math.exp(-abs(vxw[i]) * dtu / par[P_RELAX])
     Rn = wk[W_RN:W_RN + 4]
     noise_r(par, z, Rn)
     Rn[3] = r4
@@ -482,7 +519,7 @@ def ckf_step_wk(par, st, inp, new, out, wk):
     vcg = wk[W_VCG:W_VCG + 4]
     for p in range(6):
         a_x, a_y, _ = accelerations(par, X[p, 0], X[p, 1], X[p, 2], cs, sn, omega, fx, coef, mu_s, vxw, False,
-                                    kin1, kin2, kin3)
+                                    kin1, kin2, kin3, relax, alag, gain)
         Z[p, 0] = a_x
         Z[p, 1] = a_y
         Z[p, 2] = X[p, 2]
@@ -574,8 +611,18 @@ def ckf_step_wk(par, st, inp, new, out, wk):
         for j in range(4):
             new[S_UCOEF + 4 * i + j] = coef[i, j]
 
-    # ---- outputs
-    accelerations(par, xn[0], xn[1], xn[2], cs, sn, omega, fx, coef, mu_s, vxw, True, kin1, kin2, kin3)
+    # ---- outputs (F_y at the new relaxed slip angles: alag + gain (alpha(x_n) - alag))
+    accelerations(par, xn[0], xn[1], xn[2], cs, sn, omega, fx, coef, mu_s, vxw, True, kin1, kin2, kin3,
+                  relax, alag, gain)
+    if par[P_RELAX] > 0.0:
+        new[S_HASLAG] = 1.0
+        for i in range(4):
+            a = math.atan(kin2[i])
+            new[S_ALAG + i] = alag[i] + gain[i] * (a - alag[i]) if relax else a
+    else:
+        new[S_HASLAG] = 0.0
+        for i in range(4):
+            new[S_ALAG + i] = 0.0
     out[0] = t
     out[1] = xn[0]
     out[2] = xn[1]

@@ -30,6 +30,22 @@ class ModelInputs:
     speed_wheels: tuple = ()   # wheels whose speeds form the v_X measurement (empty: Eq. 18 only)
     to_cg: object = None       # affine map of wheel speeds to the CG (see state_ckf.core)
     yaw_rate_meas: float = 0.0
+    alpha_lag: np.ndarray | None = None   # (4,) relaxed slip angles of the previous sample (None: no relaxation)
+    relax_gain: np.ndarray | float = 0.0  # (4,) share of the kinematic slip angle taken this step (Eq. R1)
+
+
+def relaxation_gain(dt: float, v_xw, relaxation_length: float):
+    """Eq. R1's gain: the share of the kinematic slip angle a tire of relaxation length sigma takes over
+    dt at wheel speed v_xw, g = 1 - exp(-|v_xw| dt / sigma) (first-order lag in travelled distance)."""
+    return 1.0 - np.exp(-np.abs(v_xw) * dt / relaxation_length)
+
+
+def relaxed_slip_angle(alpha, u: ModelInputs):
+    """Eq. R1 (our extension, beyond the paper): the slip angle the contact patch carries,
+    alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1)); with no relaxation, alpha itself."""
+    if u.alpha_lag is None:
+        return alpha
+    return u.alpha_lag + u.relax_gain * (alpha - u.alpha_lag)
 
 
 class VehicleModel:
@@ -45,7 +61,7 @@ class VehicleModel:
     def tire_forces(self, X: np.ndarray, u: ModelInputs):
         """(F_x, F_y) per wheel at states X: F_x from the RLS, F_y from the combined lateral MF."""
         lam, alpha = self.wheel_kinematics(X, u)
-        fy = self.tire.lateral_force(lam, alpha, u.fz, u.mu)
+        fy = self.tire.lateral_force(lam, relaxed_slip_angle(alpha, u), u.fz, u.mu)
         fx = np.broadcast_to(u.fx, fy.shape)
         return fx, fy
 
@@ -56,7 +72,7 @@ class VehicleModel:
     def _accelerations(self, X, u):
         v_xw, v_yw = wheel_velocities(X[..., 0], X[..., 1], X[..., 2], u.steer, self.p)
         lam, alpha = slip_ratio(u.omega, v_xw, self.p.wheel_radius), slip_angles(v_xw, v_yw)
-        fy = self.tire.lateral_force(lam, alpha, u.fz, u.mu)
+        fy = self.tire.lateral_force(lam, relaxed_slip_angle(alpha, u), u.fz, u.mu)
         fx = np.broadcast_to(u.fx, fy.shape)
         FX, FY, _, _ = body_forces(fx, fy, u.steer)
         return FX / self.p.mass, FY / self.p.mass, yaw_moment(fx, fy, u.steer, self.p) / self.p.yaw_inertia, v_xw
