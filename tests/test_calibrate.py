@@ -60,3 +60,26 @@ def test_written_file_loads_with_base_sections(tmp_path):
     p.write_text(vehicle_toml(StateFilterConfig(), base, "comment"))
     assert load_vehicle(p).vehicle.mass == 900.0
     assert load_stage_config(StateFilterConfig, "state_filter", p) == StateFilterConfig()
+
+
+def test_fixed_mode_fits_only_the_baselines_q_and_r(tmp_path, capsys):
+    """--params fixed tunes the SRCKF baseline's q_fixed/r_fixed (J measured on SRCKF+SP) and leaves the
+    adaptive constants alone."""
+    cfg = StateFilterConfig()
+    back = from_theta(to_theta(cfg, "fixed"), cfg, "fixed")
+    np.testing.assert_allclose(back.q_fixed + back.r_fixed, cfg.q_fixed + cfg.r_fixed, rtol=1e-12)
+    start = tmp_path / "bad_fixed.toml"
+    bad = dataclasses.replace(cfg, q_fixed=(1e-9, 1e-9, 1e-11))     # the model trusted 1e5x too much
+    start.write_text(vehicle_toml(bad))
+    out = tmp_path / "fixed.toml"
+    rc = main(["calibrate", "--params", "fixed", "--out", str(out), "--budget", "8", "--start", str(start),
+               "--scenarios", "lane_change", "--eval-scenarios", "none", "--duration", "3",
+               "--cache-dir", str(tmp_path / "cache")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "(SRCKF+SP)" in text
+    j0, j1 = map(float, re.search(r"calibration set: J ([0-9.]+) -> ([0-9.]+)", text).groups())
+    assert j1 < 0.95 * j0, (j0, j1)
+    got = load_stage_config(StateFilterConfig, "state_filter", out)
+    assert got.q_fixed != bad.q_fixed
+    assert dataclasses.replace(got, q_fixed=bad.q_fixed, r_fixed=bad.r_fixed) == bad

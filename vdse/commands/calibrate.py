@@ -6,10 +6,12 @@
   - ``grouped`` (default, 10 parameters): one log-scale per Q row (multiplies c_q[i, :] and d_q[i]),
     one per R entry (c_r1; c_r21 and c_r22 together; c_r3), and the four offsets d_r1, d_r21, d_r22, d_r3;
   - ``full`` (26 parameters): every one of c_q (9), d_q (3), kappa (3), rho (3), c_r1, d_r1, c_r21,
-    d_r21, c_r22, d_r22, c_r3, d_r3.
+    d_r21, c_r22, d_r22, c_r3, d_r3;
+  - ``fixed`` (6 parameters): the fixed Q and R of the SRCKF baseline (``q_fixed``, ``r_fixed``), with the
+    objective on SRCKF+SP: the best fixed-noise filter, to tell what the adaptation adds from what tuning does.
 
   Each log-parameter is boxed to within a factor 1e4 of its start value.
-* **Objective** (ASRCKF+SP replayed with :func:`vdse.commands.replay.replay_log`, calibration scenarios only):
+* **Objective** (ASRCKF+SP, or SRCKF+SP for ``fixed``, replayed with :func:`vdse.commands.replay.replay_log`, calibration scenarios only):
   ``J = sum over scenarios of beta_RMSE[deg] / 0.15 + vx_RMSE[m/s] / 0.05 + vy_RMSE[m/s] / 0.05``,
   i.e. each error relative to its target, so J <= 3 per scenario means every target is met.
 * **Optimizer**: ``scipy.optimize.minimize`` (Nelder-Mead with an initial simplex of factor-10 steps, or
@@ -53,19 +55,29 @@ def _pos(v):
     return max(float(v), 1e-15)
 
 
+def objective_method(mode: str) -> str:
+    """The method whose errors J measures: the SRCKF baseline for ``fixed``, else the estimator."""
+    return "SRCKF+SP" if mode == "fixed" else ev.MAIN
+
+
 def to_theta(cfg, mode: str) -> np.ndarray:
     """The log-parameters of ``cfg`` (grouped: relative to ``cfg`` itself, i.e. zeros for the scales)."""
+    if mode == "fixed":
+        return np.log([_pos(v) for v in list(cfg.q_fixed) + list(cfg.r_fixed)])
     if mode == "full":
         vals = list(cfg.c_q) + list(cfg.d_q) + list(cfg.kappa) + list(cfg.rho) + [getattr(cfg, k) for k in R_KEYS]
         return np.log([_pos(v) for v in vals])
     if mode == "grouped":
         return np.array([0.0] * 6 + [math.log(_pos(getattr(cfg, k))) for k in ("d_r1", "d_r21", "d_r22", "d_r3")])
-    raise ConfigError(f"unknown parametrisation {mode!r} (grouped, full)")
+    raise ConfigError(f"unknown parametrisation {mode!r} (grouped, full, fixed)")
 
 
 def from_theta(theta, start, mode: str):
     """The StateFilterConfig of log-parameters ``theta`` (grouped: scales applied to ``start``)."""
     th = np.asarray(theta, dtype=float)
+    if mode == "fixed":
+        v = [float(x) for x in np.exp(th)]
+        return dataclasses.replace(start, q_fixed=tuple(v[0:3]), r_fixed=tuple(v[3:6]))
     if mode == "full":
         v = np.exp(th)
         kw = dict(c_q=tuple(v[0:9]), d_q=tuple(v[9:12]), kappa=tuple(v[12:15]), rho=tuple(v[15:18]))
@@ -116,13 +128,13 @@ def objective_terms(metrics: dict) -> float:
 
 
 def _replay_metrics(job):
-    log, toml_text = job
+    log, toml_text, method = job
     from ..metrics import compute_metrics
     fd, path = tempfile.mkstemp(suffix=".toml", prefix="vdse_cal_")
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(toml_text)
-        est = ev.run_method(log, ev.MAIN, path)
+        est = ev.run_method(log, method, path)
     finally:
         os.unlink(path)
     return compute_metrics(est, log)
@@ -131,8 +143,8 @@ def _replay_metrics(job):
 class Objective:
     """J(config) over a fixed set of logs; counts evaluations and keeps the best point."""
 
-    def __init__(self, logs: dict, base: dict | None, jobs: int = 1):
-        self.logs, self.base, self.jobs = logs, base, jobs
+    def __init__(self, logs: dict, base: dict | None, jobs: int = 1, method: str = ev.MAIN):
+        self.logs, self.base, self.jobs, self.method = logs, base, jobs, method
         self.nfev, self.best, self.best_cfg, self.history = 0, math.inf, None, []
         self._pool = None
         if jobs > 1 and len(logs) > 1:
@@ -145,7 +157,7 @@ class Objective:
 
     def metrics(self, cfg) -> dict:
         text = vehicle_toml(cfg, self.base)
-        jobs = [(log, text) for log in self.logs.values()]
+        jobs = [(log, text, self.method) for log in self.logs.values()]
         outs = list(self._pool.map(_replay_metrics, jobs)) if self._pool else [_replay_metrics(j) for j in jobs]
         return dict(zip(self.logs, outs))
 
@@ -171,7 +183,7 @@ def calibrate(start, logs: dict, budget: int, mode: str = "grouped", method: str
 
     if budget < 1:
         raise ConfigError(f"--budget must be >= 1, got {budget}")
-    obj = Objective(logs, base, jobs)
+    obj = Objective(logs, base, jobs, objective_method(mode))
     try:
         theta0 = to_theta(start, mode)
         j0 = obj(start)
@@ -216,7 +228,8 @@ def add_arguments(p):
     p.add_argument("--eval-scenarios", default="evaluation", metavar="SET|NAME,...|none",
                    help="scenarios for the before/after figures (default: the evaluation set)")
     p.add_argument("--duration", type=float, metavar="S", help="truncate every scenario to its first S seconds")
-    p.add_argument("--params", choices=("grouped", "full"), default="grouped", help="parametrisation (default grouped)")
+    p.add_argument("--params", choices=("grouped", "full", "fixed"), default="grouped",
+                   help="parametrisation (default grouped; fixed: the SRCKF baseline's fixed Q and R)")
     p.add_argument("--method", choices=("nelder-mead", "powell"), default="nelder-mead")
     p.add_argument("--cache-dir", metavar="DIR", help=f"simulated-log cache (default: {ev.default_cache_dir()})")
     p.add_argument("--jobs", type=int, default=1, help="parallel replays over scenarios (default 1)")
@@ -248,7 +261,8 @@ def run(args) -> int:
     logs = _logs(args.scenarios, args.seed, args.duration, args.cache_dir)
     print(f"calibrating {args.params} parameters on {', '.join(logs)} "
           f"({sum(len(l['t']) for l in logs.values())} samples), budget {args.budget}, {args.method}")
-    print("objective J = sum over scenarios of beta_RMSE/0.15 deg + vx_RMSE/0.05 m/s + vy_RMSE/0.05 m/s (ASRCKF+SP)")
+    print("objective J = sum over scenarios of beta_RMSE/0.15 deg + vx_RMSE/0.05 m/s + vy_RMSE/0.05 m/s "
+          f"({objective_method(args.params)})")
     best, j0, j1, nfev = calibrate(start, logs, args.budget, args.params, args.method, base, max(1, args.jobs),
                                    log_fn=lambda s: print(s, file=sys.stderr))
     print(f"calibration set: J {j0:.4f} -> {j1:.4f} ({100 * (j1 - j0) / j0:+.1f} %) in {nfev} evaluations")
@@ -261,7 +275,7 @@ def run(args) -> int:
     load_stage_config(cls, "state_filter", out)  # round-trip check
     if args.eval_scenarios and args.eval_scenarios != "none":
         elogs = _logs(args.eval_scenarios, args.seed, args.duration, args.cache_dir)
-        obj = Objective(elogs, base, max(1, args.jobs))
+        obj = Objective(elogs, base, max(1, args.jobs), objective_method(args.params))
         try:
             before, after = obj.metrics(start), obj.metrics(best)
         finally:
