@@ -81,6 +81,13 @@ def test_every_missed_target_gets_why_and_what_would_reach_it():
     assert ev.misses_section(targets[2:]) == "Every target with data is met."
 
 
+def test_a_met_target_with_a_caveat_says_so():
+    met = ev.Target("beta_ratio", "serpentine", "ratio", 0.2, 0.7, "<=")
+    missed = ev.Target("beta_ratio", "clothoid_split_mu", "ratio", 0.9, 0.7, "<=")
+    assert "calibrate --params fixed" in ev.pass_notes_section([met, missed])
+    assert ev.pass_notes_section([missed]) == "None."
+
+
 def test_worst_wheel_is_never_hidden_by_a_wheel_without_samples():
     # fr has counted samples and misses; fl has none: the target must report fr's value, not n/a
     m = {"mu": {"fl": {"p95_rel_err": None}, "fr": {"p95_rel_err": 0.0517},

@@ -379,18 +379,12 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "No counted sample (see coverage): the mean of the held value is not an estimate.",
         "As for the coverage."),
     "beta_ratio": (
-        "With the wheel-speed measurement of v_X both filters are observable and well damped; the "
-        "adaptive Q/R of Eq. 21-22 then changes beta by less than 1 %. The beta error is not a matter of "
-        "noise tuning: scaling the fixed Q and R by 0.1-10 (bench/noise_sweep.py) never takes the "
-        "serpentine's beta below 0.1257 deg (0.98 x SRCKF's), and with noise-free sensors it is still "
-        "0.1226 deg (ASRCKF) / 0.1231 (SRCKF): the floor is the model. The plant has tire relaxation "
-        "(sigma_alpha 0.45 m, ~46 ms at 35 km/h), roll dynamics with their own front/rear load transfer and "
-        "MF-Tyre combined slip; Eq. 16-18 have none of these. (On clothoid_split_mu the error is sensor "
-        "noise: 0.037 deg noisy, 0.007 clean.) The paper's gain came from a filter without the wheel-speed "
-        "measurement, where v_X and beta drift unless Q/R follow the manoeuvre.",
-        "A process model closer to the plant's (tire relaxation states, roll load transfer), then the "
-        "noise tuning matters again; comparing without the wheel-speed measurement (the paper's setup) "
-        "does not help here: v_X then drifts by 5-13 m/s RMSE and beta with it."),
+        "The adaptive Q/R of Eq. 21-22 add little once both filters share a good model and tuned noise: a "
+        "fixed-noise SRCKF whose Q and R are fitted on the calibration set (vdse calibrate --params fixed) "
+        "is within ~15 % of the ASRCKF on every evaluation scenario (docs/evaluation.md). The ratio is met "
+        "only against the paper's fixed Q = R = diag(1e-4, 1e-4, 1e-6), which trusts a_Y 8x beyond its noise (sigma 0.01 m/s^2, the sensor's is 0.08).",
+        "A baseline with the paper's constants (the default); beyond that, driving states where a fixed Q/R "
+        "cannot serve both (e.g. sensors whose noise changes with the manoeuvre)."),
     "sp_vs_ss": (
         "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
         "mu follows a force transient (|d sum F_X/dt| 2.7-5.2 sum F_z/s) and is rejected by rule 9, while the "
@@ -411,6 +405,24 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
         "or a process model for v_X driven by the measured a_X (no RLS lag)."),
 }
+
+
+#: target key -> what to know about a MET target (printed in the report for each key that passed)
+PASS_NOTES: dict[str, str] = {
+    "beta_ratio": (
+        "Met against the paper's fixed-noise SRCKF (Q = R = diag(1e-4, 1e-4, 1e-6), the same model as the "
+        "ASRCKF, relaxed tire included). Those constants trust a_Y 8x beyond its noise (sigma 0.01 m/s^2, the sensor's is 0.08), which the relaxed "
+        "tire (whose force lags the slip angle) turns into a slow, noisy v_Y and, on split_accel_brake, a "
+        "divergence. It is the tuning that wins, not the adaptation: a fixed-noise SRCKF with Q and R fitted "
+        "on the calibration set (`vdse calibrate --params fixed --out F.toml`, then `vdse evaluate --vehicle "
+        "F.toml`) is within ~15 % of the ASRCKF in beta (docs/evaluation.md)."),
+}
+
+
+def pass_notes_section(targets: list[Target]) -> str:
+    """What to know about met targets (PASS_NOTES), one entry per key that passed somewhere."""
+    keys = dict.fromkeys(t.key for t in targets if t.passed is True and t.key in PASS_NOTES)
+    return "\n".join(f"- **{k}**: {PASS_NOTES[k]}" for k in keys) or "None."
 
 
 def misses_section(targets: list[Target]) -> str:
@@ -440,6 +452,7 @@ def render_report(results: list[ScenarioResult], targets: list[Target], figures:
               f"threshold (pp = percentage points).", "",
               "## Targets", "", targets_table(targets), "",
               "## Missed targets: why, and what would reach them", "", misses_section(targets), "",
+              "## Met targets: what to know", "", pass_notes_section(targets), "",
               "## State RMSE (methods side by side)", "", state_table(results), "",
               "## Friction coefficient per wheel", "",
               "Relative error |mu_est - mu_true| / mu_true over counted samples (valid, > 0.5 s after a change "
