@@ -198,3 +198,30 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
 
     assert worst_at_stop(StateFilterConfig()) < 0.2
     assert worst_at_stop(StateFilterConfig(low_speed=0.0)) > 0.5
+
+
+def test_relaxation_gain_is_a_share_of_the_step():
+    from services.state_ckf.model import relaxation_gain
+    v = np.array([0.0, 10.0, -10.0, 1e4])
+    g = relaxation_gain(0.01, v, 0.45)
+    np.testing.assert_allclose(g[:3], [0.0, 1.0 - np.exp(-0.1 / 0.45), 1.0 - np.exp(-0.1 / 0.45)])
+    assert g[3] == pytest.approx(1.0)
+    np.testing.assert_array_equal(relaxation_gain(-0.01, v, 0.45), 0.0)   # time going back takes nothing
+
+
+def test_relaxed_tire_removes_the_model_floor_of_the_sideslip(tmp_path):
+    """With noise-free sensors what is left of the beta error is the model's. The plant's tire builds up its
+    side force over its relaxation length; the relaxed model (Eq. R1) must take most of that error away
+    (full serpentine: 0.123 -> 0.030 deg), with the same fixed Q/R."""
+    from services.sensor_sim.core import load_scenario, simulate
+    from vdse import evaluation as ev
+    from vdse.metrics import compute_metrics
+    log = simulate(load_scenario("serpentine"), seed=0, clean_sensors=True)
+    log = {k: v[:1000] for k, v in log.items()}                      # 10 s, three steering periods
+    rmse = {}
+    for sigma in (0.0, 0.45):
+        f = tmp_path / f"relax_{sigma}.toml"
+        f.write_text(f"[state_filter]\nlateral_relaxation = {sigma}\n")
+        est = ev.run_method(log, "SRCKF+SP", f)
+        rmse[sigma] = compute_metrics(est, log)["state"]["beta_rmse_deg"]
+    assert rmse[0.45] < 0.5 * rmse[0.0], rmse

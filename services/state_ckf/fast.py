@@ -502,7 +502,7 @@ def ckf_step_wk(par, st, inp, new, out, wk):
     alag = wk[W_ALAG:W_ALAG + 4]
     relax = par[P_RELAX] > 0.0 and st[S_HASLAG] != 0.0 and st[S_HASX] != 0.0
     if relax:
-        dtu = t - st[S_TPREV]
+        dtu = max(t - st[S_TPREV], 0.0)
         wheel_speeds(par, x[0], x[1], x[2], cs, sn, vxw)
         for i in range(4):
             alag[i] = st[S_ALAG + i]

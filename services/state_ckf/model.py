@@ -36,8 +36,9 @@ class ModelInputs:
 
 def relaxation_gain(dt: float, v_xw, relaxation_length: float):
     """Eq. R1's gain: the share of the kinematic slip angle a tire of relaxation length sigma takes over
-    dt at wheel speed v_xw, g = 1 - exp(-|v_xw| dt / sigma) (first-order lag in travelled distance)."""
-    return 1.0 - np.exp(-np.abs(v_xw) * dt / relaxation_length)
+    dt at wheel speed v_xw, g = 1 - exp(-|v_xw| dt / sigma) (first-order lag in travelled distance); in
+    [0, 1) (a time step that is not positive takes nothing)."""
+    return 1.0 - np.exp(-np.abs(v_xw) * max(dt, 0.0) / relaxation_length)
 
 
 def relaxed_slip_angle(alpha, u: ModelInputs):
