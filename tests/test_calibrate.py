@@ -83,3 +83,15 @@ def test_fixed_mode_fits_only_the_baselines_q_and_r(tmp_path, capsys):
     got = load_stage_config(StateFilterConfig, "state_filter", out)
     assert got.q_fixed != bad.q_fixed
     assert dataclasses.replace(got, q_fixed=bad.q_fixed, r_fixed=bad.r_fixed) == bad
+
+
+def test_the_shipped_calibration_start_loads():
+    """vdse/data/calibration_start.toml is the --start of the run that gave the shipped defaults."""
+    from pathlib import Path
+
+    import vdse
+    path = Path(vdse.__file__).parent / "data" / "calibration_start.toml"
+    start = load_stage_config(StateFilterConfig, "state_filter", path)
+    assert start.lateral_relaxation == StateFilterConfig().lateral_relaxation == 0.45
+    assert start.c_r1 == 0.0025 and start != StateFilterConfig()
+    assert "--start vdse/data/calibration_start.toml" in path.read_text()

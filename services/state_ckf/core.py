@@ -74,6 +74,7 @@ class StateFilterConfig:
     # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
     # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
     # The defaults come from `vdse calibrate --start START --budget 300 --jobs 2` (grouped parameters,
+    # START = vdse/data/calibration_start.toml; the run reproduces these constants bit for bit;
     # Nelder-Mead, seed 0) on the calibration set, with the tire relaxation of the model on
     # (lateral_relaxation = 0.45 m). START: the previous defaults with R constants of the order of the
     # sensor noise (c_r1 = c_r21 = c_r22 = 0.0025, d_r1 = d_r21 = 10, d_r22 = 1, c_r3 = 5e-5, d_r3 = 1), since from
