@@ -245,14 +245,12 @@ class SRCKFStateFilter:
             u_prev = replace(state.u_prev, dt=t - state.t_prev)
             Q, _ = self.noise(state.z_prev[:3], z[:3], float(np.mean(state.u_prev.mu)))
             Q = low_speed_noise(self.config, Q, float(state.x[0]))
-            if state.alpha_lag is not None:
-                u_prev = replace(u_prev, alpha_lag=state.alpha_lag, relax_gain=0.0)
             x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
         _, R = self.noise(state.z_prev[:3] if state.z_prev is not None else z[:3], z[:3], mu_max)
         if r4 is not None:
             R = np.append(R, r4)
         sigma = self.config.lateral_relaxation
-        if sigma > 0.0 and state.alpha_lag is not None and state.t_prev is not None:
+        if state.alpha_lag is not None:          # set only with sigma > 0, after a first update
             v_xw, _ = wheel_velocities(x[0], x[1], x[2], u.steer, self.vehicle.vehicle)
             u = replace(u, alpha_lag=state.alpha_lag, relax_gain=relaxation_gain(t - state.t_prev, v_xw, sigma))
         x, S, _, _, _ = srckf.update(x, S, z, self.model.h, np.diag(np.sqrt(R)), u, self.xi)
@@ -261,6 +259,7 @@ class SRCKFStateFilter:
             _, alpha = self.model.wheel_kinematics(x, u)
             alpha_lag = relaxed_slip_angle(alpha, u)
             u = replace(u, alpha_lag=alpha_lag, relax_gain=0.0)
+        # u(k) with alpha_r(k) and gain 0: the next predict (and the outputs) take F_y at alpha_r(k)
         new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t, alpha_lag=alpha_lag)
         return new, self.outputs(t, x, S, u)
 

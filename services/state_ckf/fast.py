@@ -205,6 +205,19 @@ def lateral_force_q(theta, slip, q, coef, i, mu_s):
 
 
 @njit(inline="always")
+def wheel_velocity(par, i, vx, vy, r, cs, sn):
+    """Eq. 6 for wheel i at one state: (v_xw, v_yw) in the wheel frame (cs, sn: cos, sin of the steer,
+    front wheels only)."""
+    side = 1.0 if i % 2 == 0 else -1.0
+    half = 0.5 * par[P_TRACK]
+    ux = vx - r * side * half
+    if i < 2:
+        uy = vy + r * par[P_LF]
+        return ux * cs + uy * sn, -ux * sn + uy * cs
+    return ux, vy - r * par[P_LR]
+
+
+@njit(inline="always")
 def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin, slip_out, q_out, fy_out,
                   relax, alag, gain):
     """VehicleModel._accelerations at one point: returns (a_X, a_Y, r'); v_xw per wheel into ``vxw``; with
@@ -220,16 +233,11 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
         front = i < 2
         side = 1.0 if i % 2 == 0 else -1.0
         xi = par[P_LF] if front else -par[P_LR]
-        ux = vx - r * side * half
-        uy = vy + r * xi
+        v_xw, v_yw = wheel_velocity(par, i, vx, vy, r, cs, sn)
         if front:
             c, s = cs, sn
-            v_xw = ux * c + uy * s
-            v_yw = -ux * s + uy * c
         else:
             c, s = 1.0, 0.0
-            v_xw = ux
-            v_yw = uy
         vxw[i] = v_xw
         wr = omega[i] * Rw
         den = max(max(wr, v_xw), V_MIN)
@@ -254,19 +262,6 @@ def accelerations(par, vx, vy, r, cs, sn, omega, fx, coef, mu_s, vxw, wants_kin,
         FY += fby
         MZ += xi * fby - side * half * fbx
     return FX / par[P_MASS], FY / par[P_MASS], MZ / par[P_IZ]
-
-
-@njit(inline="always")
-def wheel_speeds(par, vx, vy, r, cs, sn, vxw):
-    """v_xw per wheel (Eq. 6, as the loop of :func:`accelerations`) at one state."""
-    half = 0.5 * par[P_TRACK]
-    for i in range(4):
-        side = 1.0 if i % 2 == 0 else -1.0
-        ux = vx - r * side * half
-        if i < 2:
-            vxw[i] = ux * cs + (vy + r * par[P_LF]) * sn
-        else:
-            vxw[i] = ux
 
 
 @njit
@@ -500,11 +495,11 @@ def ckf_step_wk(par, st, inp, new, out, wk):
     # ---- update with z(k), u(k), R(k); relaxation gain from the predicted mean's wheel speeds
     gain = wk[W_GAIN:W_GAIN + 4]
     alag = wk[W_ALAG:W_ALAG + 4]
-    relax = par[P_RELAX] > 0.0 and st[S_HASLAG] != 0.0 and st[S_HASX] != 0.0
+    relax = st[S_HASLAG] != 0.0        # set only with P_RELAX > 0, after a first update
     if relax:
         dtu = max(t - st[S_TPREV], 0.0)
-        wheel_speeds(par, x[0], x[1], x[2], cs, sn, vxw)
         for i in range(4):
+            vxw[i] = wheel_velocity(par, i, x[0], x[1], x[2], cs, sn)[0]
             alag[i] = st[S_ALAG + i]
             gain[i] = 1.0 - math.exp(-abs(vxw[i]) * dtu / par[P_RELAX])
     Rn = wk[W_RN:W_RN + 4]
