@@ -143,8 +143,8 @@ def _replay_metrics(job):
 class Objective:
     """J(config) over a fixed set of logs; counts evaluations and keeps the best point."""
 
-    def __init__(self, logs: dict, base: dict | None, jobs: int = 1, method: str = ev.MAIN):
-        self.logs, self.base, self.jobs, self.method = logs, base, jobs, method
+    def __init__(self, logs: dict, base: dict | None, jobs: int = 1, replay_method: str = ev.MAIN):
+        self.logs, self.base, self.jobs, self.replay_method = logs, base, jobs, replay_method
         self.nfev, self.best, self.best_cfg, self.history = 0, math.inf, None, []
         self._pool = None
         if jobs > 1 and len(logs) > 1:
@@ -157,7 +157,7 @@ class Objective:
 
     def metrics(self, cfg) -> dict:
         text = vehicle_toml(cfg, self.base)
-        jobs = [(log, text, self.method) for log in self.logs.values()]
+        jobs = [(log, text, self.replay_method) for log in self.logs.values()]
         outs = list(self._pool.map(_replay_metrics, jobs)) if self._pool else [_replay_metrics(j) for j in jobs]
         return dict(zip(self.logs, outs))
 

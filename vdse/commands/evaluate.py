@@ -44,12 +44,14 @@ def run(args) -> int:
         note = "Figures were skipped: matplotlib is not importable (pip install matplotlib)."
     else:
         figures = ev.make_figures(results, out)
+    from services.state_ckf.core import StateFilterConfig
     header = (f"Scenarios: {', '.join(names)}; seed {args.seed}; rate {args.rate:g} Hz"
               + (f"; truncated to {duration:g} s" if duration is not None else "; full length")
               + (f"; vehicle file {args.vehicle}" if args.vehicle else
                  "; paper car defaults: the state filter's model with the relaxed tire (lateral_relaxation "
-                 "0.45 m) and its adaptive constants from the shipped calibration (`vdse calibrate --start "
-                 "vdse/data/calibration_start.toml --budget 300 --jobs 2`, see services/state_ckf/core.py)") + ".")
+                 f"{StateFilterConfig().lateral_relaxation:g} m) and its adaptive constants from the shipped "
+                 "calibration (`vdse calibrate --start vdse/data/calibration_start.toml --budget 300 --jobs 2`, "
+                 "see services/state_ckf/core.py)") + ".")
     (out / "report.md").write_text(ev.render_report(results, targets, figures, note, header))
     (out / "metrics.json").write_text(json.dumps(
         {r.name: r.metrics for r in results}, indent=2) + "\n")
