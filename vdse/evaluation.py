@@ -361,9 +361,12 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "mu_max is observable only where a tire leaves its linear region: there the similarity curves of "
         "every mu coincide, so SP is flagged invalid (and holds its last good value). The serpentine "
         "(a_y ~4 m/s^2 on mu 0.85, no longitudinal force) and most of the clothoid never get there; the "
-        "Fx-based SP also ignores lateral-only excitation (cos eta >= 0.5 rule).",
-        "Scenarios with more friction use, or a lateral SP branch fed by a measured lateral force "
-        "(F_y from a_y and the yaw acceleration, not from the model that itself needs mu)."),
+        "Fx-based SP also ignores lateral-only excitation (cos eta >= 0.5 rule). Even fed the plant's exact "
+        "truth (bench/mu_oracle.py: no noise, no RLS, no filter) the raw SP estimate is within 3 % on at "
+        "most 21 % of the clothoid's samples and 5 % of the serpentine's: a rule that flags only right "
+        "estimates cannot reach 60 %.",
+        "Not the paper's method on these scenarios. Scenarios with more friction use; or a friction "
+        "estimator whose information does not come from the force-slip curve (e.g. a road-surface sensor)."),
     "mu_p95": (
         "Where SP is valid outside force transients the errors are 1-3 %; the tail came from samples "
         "read at a brake onset, where the state filter's v_X lags the RLS forces by ~0.14 m/s and fakes "
