@@ -8,7 +8,9 @@ in one process, chained by hand: the sensors payloads of the cached serpentine l
 mu back to ``state_ckf`` as feedback -- the very bytes the services would exchange. The Zenoh session is
 a stand-in whose publishers only keep the last payload, so the figures are the stage's own CPU per
 sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
-(``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). What a live
+(``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). ``codec`` is the part
+of the rest that bare msgpack unpack/pack of the same payloads costs (timed separately, same process): with
+``core.step`` it is the floor of any Python stage on this wire format. What a live
 process adds on top is the Zenoh receive/put and the thread hand-off (``bench/zenoh_relay.py``).
 ``--profile STAGE`` prints a cProfile of that stage's calls instead (cProfile roughly doubles them).
 """
@@ -26,6 +28,8 @@ import time
 import types
 import uuid
 from pathlib import Path
+
+import msgpack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -83,6 +87,8 @@ class Chain:
             r._session = FakeSession()
             r._tokens["ego"] = _Token()
         self.cpu = dict.fromkeys(STAGES, 0.0)
+        self._last_out: dict[str, bytes | None] = {}
+        self.wire: dict[str, list] = {s: [] for s in STAGES}   # stage -> [(payload in, payload out or None)]
         self.profile = None             # (stage, cProfile.Profile): profile that stage's calls only
 
     def handle(self, stage, topic, payload):
@@ -96,7 +102,10 @@ class Chain:
             prof.disable()
         self.cpu[stage] += time.process_time() - t0
         pub = r._pubs.get("ego")
-        return pub.last if pub is not None else None
+        out = pub.last if pub is not None else None
+        self.wire[stage].append((payload, out if out is not self._last_out.get(stage) else None))
+        self._last_out[stage] = out
+        return out
 
     def sample(self, sensors: bytes):
         tf = self.handle("tire_force_rls", "sensors", sensors)
@@ -104,6 +113,18 @@ class Chain:
         st = self.handle("state_ckf", "tire_force", tf)
         mu = self.handle("mu_sp", "state", st)
         self.handle("state_ckf", "mu", mu)
+
+
+def codec_cost(wire: list) -> float:
+    """CPU seconds to msgpack-decode every input payload and re-encode every output of one stage: what any
+    stage in Python on this wire format pays per message, before validation, sequencing and its core."""
+    outs = [msgpack.unpackb(o, raw=False) for _, o in wire if o is not None]
+    t0 = time.process_time()
+    for p, _ in wire:
+        msgpack.unpackb(p, raw=False, strict_map_key=True)
+    for m in outs:
+        msgpack.packb(m, use_bin_type=True, use_single_float=False)
+    return time.process_time() - t0
 
 
 def core_share(chain: Chain) -> dict[str, float]:
@@ -157,17 +178,19 @@ def main(argv=None) -> int:
         for p in payloads:
             chain.sample(p)
         if r:
-            runs.append({s: (chain.cpu[s] / n * 1e6, acc[s] / n * 1e6) for s in STAGES})
+            runs.append({s: (chain.cpu[s] / n * 1e6, acc[s] / n * 1e6, codec_cost(chain.wire[s]) / n * 1e6)
+                         for s in STAGES})
     print(f"{n} samples per run, median of {args.runs} runs (us CPU per sample)")
-    print(f"{'stage':16s} {'path':>9s} {'core.step':>10s} {'rest':>9s}")
-    tot = [0.0, 0.0]
+    print(f"{'stage':16s} {'path':>9s} {'core.step':>10s} {'rest':>9s} {'of it codec':>12s}")
+    tot = [0.0, 0.0, 0.0]
     for s in STAGES:
-        path = statistics.median(r[s][0] for r in runs)
-        core = statistics.median(r[s][1] for r in runs)
+        path, core, codec = (statistics.median(r[s][j] for r in runs) for j in range(3))
         tot[0] += path
         tot[1] += core
-        print(f"{s:16s} {path:9.1f} {core:10.1f} {path - core:9.1f}")
-    print(f"{'total':16s} {tot[0]:9.1f} {tot[1]:10.1f} {tot[0] - tot[1]:9.1f}")
+        tot[2] += codec
+        print(f"{s:16s} {path:9.1f} {core:10.1f} {path - core:9.1f} {codec:12.1f}")
+    print(f"{'total':16s} {tot[0]:9.1f} {tot[1]:10.1f} {tot[0] - tot[1]:9.1f} {tot[2]:12.1f}")
+    print(f"floor of any Python stage on this wire (codec + core.step): {tot[1] + tot[2]:.1f} us per sample")
     return 0
 
 
