@@ -389,11 +389,14 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
         "A baseline with the paper's constants (the default); beyond that, driving states where a fixed Q/R "
         "cannot serve both (e.g. sensors whose noise changes with the manoeuvre)."),
     "sp_vs_ss": (
-        "A method without any counted sample loses. On clothoid_split_mu every sample where SP could read "
-        "mu follows a force transient (|d sum F_X/dt| 2.7-5.2 sum F_z/s) and is rejected by rule 9, while the "
-        "slip-slope method, which reads the linear region, has samples (pooled p95 error over 100 %).",
-        "More friction use outside transients in the scenario, or a v_X reference that makes the slip "
-        "trustworthy right after a brake onset (then rule 9 can go)."),
+        "A method without any counted sample loses. On clothoid_split_mu, SP fed the plant's exact truth "
+        "(bench/mu_oracle.py) reads only the front right over 25.5-27.7 s, a locked wheel (slip -0.96 on mu "
+        "0.30). tire_force_rls takes a locked wheel's force from the IMU (m a_X minus the rolling wheels), and "
+        "the accelerometer's noise (0.08 m/s^2) and per-run offset (0.05 m/s^2) make that force 14 % noisy "
+        "and 9 % biased (seed 0); the noise also trips rule 9 (force transient). The slip-slope method, which "
+        "reads the linear region, has samples (pooled p95 error over 100 %).",
+        "An a_X offset estimate (e.g. from the wheel speeds while all wheels roll) and a longer average of "
+        "locked-wheel readings; or scenarios with friction use on rolling wheels."),
     "beta_rmse": (
         "The lateral tire model of the filter (the paper's combined slip) differs from the plant's "
         "(MF-Tyre cosine weighting).",
