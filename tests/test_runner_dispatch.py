@@ -7,7 +7,7 @@ import types
 
 import msgpack
 
-from services.common.runner import SKIP_S, StageRunner, StageSpec
+from services.common.runner import POLL_FLUSH, SKIP_S, StageRunner, StageSpec
 
 
 class _Pub:
@@ -50,10 +50,10 @@ class _GuardedCore:
                            **{f"mu_valid_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")}}
 
 
-def _runner(realtime=False):
+def _runner(realtime=False, poll_s=0.0):
     shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
     spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
-    r = StageRunner(spec, "ego", realtime=realtime, log=lambda s: None)
+    r = StageRunner(spec, "ego", realtime=realtime, log=lambda s: None, poll_s=poll_s)
     r._session = _Session()
     r._ready = True
     return r, shared
@@ -161,3 +161,28 @@ def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
     assert [m["seq"] for m in r._session.out] == [0, 6]
     c = r.vehicles["ego"].counters
     assert c["lost"] == 5 and c["behind"] == 5
+
+
+def test_poll_mode_puts_a_bursts_outputs_together_in_order_and_counts_them():
+    """Poll mode queues the outputs of a burst and puts them back to back (they share Zenoh's batches);
+    a long burst is put every POLL_FLUSH outputs, so its first outputs do not wait for its end."""
+    r, _ = _runner(realtime=True, poll_s=0.005)
+    n = POLL_FLUSH + 10
+    now = time.monotonic()
+    for k in range(n):
+        r._inbox.append(("state", "vdse/ego/state", _state(k), now))
+    puts_seen = []
+    orig = r._flush
+
+    def flush():
+        puts_seen.append(len(r._outbox))
+        orig()
+    r._flush = flush
+    r._pump(None)
+    assert [m["seq"] for m in r._session.out] == list(range(POLL_FLUSH))    # the first POLL_FLUSH, put at once
+    assert r.published["ego"] == POLL_FLUSH
+    r._flush()                                                             # the end of the burst
+    assert [m["seq"] for m in r._session.out] == list(range(n))
+    assert r.published["ego"] == n and puts_seen == [POLL_FLUSH, 10]
+    r._flush()                                                             # nothing left: no put, no count
+    assert r.published["ego"] == n and len(r._session.out) == n

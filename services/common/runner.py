@@ -52,6 +52,7 @@ SEED_ATTEMPTS = 2
 CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
 POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's FIFO holds (~10 s of a 200-vehicle fleet)
+POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
 
 
 @dataclass
@@ -108,6 +109,9 @@ class StageRunner:
         self._tokens: dict[str, Any] = {}
         self._wake = threading.Event()   # set by a callback that hands the rest of the inbox to the main thread
         self._inline_off_until = 0.0     # monotonic time until which callbacks do not process (see _pump)
+        # outputs queued to be put together (_flush): always in poll mode, during a backlog with callbacks;
+        # None: put at once
+        self._outbox: list | None = [] if poll_s else None
 
     # -- stats -------------------------------------------------------------------------------------
     def stats(self, vid: str) -> dict:
@@ -270,6 +274,27 @@ class StageRunner:
                 while (sample := sub.try_recv()) is not None:
                     inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
             self._pump(None)
+            self._flush()
+
+    def _flush(self) -> None:
+        """Put the outputs that :meth:`_publish` queued (poll mode: a burst; callback mode: a backlog, see
+        :meth:`_pump`), back to back, in order. Puts spread over a burst each find Zenoh's transmit queue
+        empty and leave one by one (one write, and one wake-up of every receiver, per message); put together
+        they share batches: ~10x less CPU per put and ~5x less per receipt (bench/put_batching.py)."""
+        box = self._outbox
+        if not box:
+            return
+        self._outbox = []       # (callback mode sets it back to None after its backlog)
+        n = Counter()
+        for vid, pub, data in box:
+            try:
+                pub.put(data)
+                n[vid] += 1
+            except Exception as e:  # noqa: BLE001 - a failed put is counted, the stage keeps running
+                self._error(vid, f"cannot put output: {type(e).__name__}: {e}")
+        with self._lock:
+            for vid, k in n.items():
+                self.published[vid] += k
 
     def _pump(self, budget: float | None) -> None:
         """Process the inbox, in the callback thread that calls this when no other thread is at work.
@@ -292,6 +317,10 @@ class StageRunner:
             return
         while self._ready and inbox and self._work.acquire(blocking=False):
             over = False
+            # a backlog (callback mode): its outputs are put together at its end, as in poll mode (_flush)
+            backlog = self._outbox is None and len(inbox) > 1
+            if backlog:
+                self._outbox = []
             try:
                 t0 = time.monotonic()
                 while inbox and self._ready:
@@ -304,6 +333,9 @@ class StageRunner:
                     self.last_error = f"runner error: {type(e).__name__}: {e}"
                 self.log(self.last_error)
             finally:
+                if backlog:
+                    self._flush()
+                    self._outbox = None
                 self._work.release()
             if over:
                 # over budget (a long backlog, or one slow step): the rest, and every input for the next
@@ -405,13 +437,20 @@ class StageRunner:
             except (KeyError, TypeError, ValueError) as e:
                 self._error(vid, f"cannot encode output seq {seq}: {e}")
                 continue
-            pub.put(data)
+            box = self._outbox
+            if box is None:
+                pub.put(data)
+            else:
+                box.append((vid, pub, data))     # poll mode: put with the rest of the burst (_flush)
             if not republished:
                 self._remember(vid, self.spec.output, seq, env.get("run"), data)
             with self._lock:
-                self.published[vid] += 1
+                if box is None:
+                    self.published[vid] += 1
                 if republished:
                     seqr.counters["republished"] += 1
+        if self._outbox is not None and len(self._outbox) >= POLL_FLUSH:
+            self._flush()
 
 
 def add_stage_arguments(parser) -> None:
