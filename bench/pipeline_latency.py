@@ -42,6 +42,7 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import dataclasses
+import math
 import platform
 import statistics
 import subprocess
@@ -222,16 +223,19 @@ def wait_alive(session, key: str, names, timeout: float, procs=()) -> None:
     raise RuntimeError(f"not alive after {timeout} s: {sorted(set(names) - seen)}")
 
 
-def paced_publish(items, rate: float, t_pub: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+def paced_publish(items, rate: float, t_pub: np.ndarray | None = None,
+                  tick: float = 0.0) -> tuple[np.ndarray, float, float]:
     """Publish ``items`` = [(publisher, payload)] at ``rate`` items/s by the wall clock (sleep, no spin:
     the machine has 2 cores). Returns (publish times, t0, t_end); item i is put at t0 + i/rate or, when
-    late, at once (never skipped). The time is read just before ``put``."""
+    late, at once (never skipped); with ``tick`` > 0 [s], at the start of the tick it falls in (the items
+    of one tick back to back). The time is read just before ``put``."""
     n = len(items)
     t_pub = np.empty(n) if t_pub is None else t_pub
     t0 = time.perf_counter() + 0.01
     period = 1.0 / rate
     for i, (pub, payload) in enumerate(items):
-        delay = t0 + i * period - time.perf_counter()
+        due = i * period if tick <= 0.0 else math.floor(i * period / tick) * tick
+        delay = t0 + due - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
         t_pub[i] = time.perf_counter()

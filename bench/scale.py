@@ -2,14 +2,16 @@
 
     python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
                                         [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect] [--retries 1]
-                                        [--numba] [--poll-ms MS] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                        [--numba] [--poll-ms MS] [--source-tick-ms MS] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
 --vehicle-id '*' --realtime`` (one process each, loopback peers, multicast scouting off, as
 `pipeline_latency.py`), and this bench as the source of N vehicles ``v000..``: every vehicle publishes
 schema-valid ``vdse/<vid>/sensors`` (plain zenoh + msgpack, one publisher per vehicle, its own run id and
 its own start offset in the log) at ``--rate`` Hz, paced by the wall clock, the vehicles staggered
-evenly within the period (so the stages see an even N x rate stream, not bursts of N). The bench
+evenly within the period (so the stages see an even N x rate stream, not bursts of N). With
+``--source-tick-ms MS`` the samples due within each MS ms tick are put together at its start (vehicles
+whose clocks are not evenly spread; their puts then share Zenoh's batches, see bench/put_batching.py). The bench
 subscribes ``vdse/*/mu`` and times every (vehicle, seq) from its put to its mu with one clock.
 
 A trial starts with a join: seq 0 of every vehicle, unpaced, and a wait (<= 120 s) for all N mu, so that
@@ -100,7 +102,7 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
             for w in watches + [me]:
                 w.mark("start")
             ct0 = cpu_times()
-            _, t0, t_end = paced_publish(items, N * rate, t_pub[N:])
+            _, t0, t_end = paced_publish(items, N * rate, t_pub[N:], tick=args.source_tick_ms / 1e3)
             for w in watches + [me]:
                 w.mark("published")
             pub_wall = t_end - t0
@@ -169,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--p99-limit", type=float, default=100.0, help="pass: latency p99 <= this [ms]")
     ap.add_argument("--drain-timeout", type=float, default=10.0)
     ap.add_argument("--scenario", default="serpentine")
+    ap.add_argument("--source-tick-ms", type=float, default=0.0,
+                    help="the source puts the samples due within each tick of MS ms together (default 0: "
+                         "every sample at its own time, the vehicles evenly staggered)")
     ap.add_argument("--poll-ms", type=float, default=0.0,
                     help="run every stage with --poll-ms MS (inputs drained in bursts; default 0: callbacks)")
     ap.add_argument("--keep-going", action="store_true", help="do not stop at the first failing N")
@@ -195,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.duration:g} s measured; pass = lost 0, p99 <= {args.p99_limit:g} ms, source on pace")
     print("stages take their inputs " + (f"in bursts every {args.poll_ms:g} ms (--poll-ms)" if args.poll_ms
                                          else "in Zenoh's callbacks (inline dispatch)"))
+    print("the source puts " + (f"the samples due in each {args.source_tick_ms:g} ms tick together (--source-tick-ms)"
+                                if args.source_tick_ms > 0 else "every sample at its own time (vehicles evenly staggered)"))
     logs_root = Path(tempfile.mkdtemp(prefix="scale_", dir=tempfile.gettempdir()))
     print(HEADER, flush=True)
     results = []
