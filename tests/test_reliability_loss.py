@@ -18,6 +18,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 
 from services.common.sequencer import VehicleSequencer
@@ -45,7 +46,9 @@ def _publisher(session, key):
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
-def test_realtime_drops_and_reorders_are_counted_and_bounded(tmp_path):
+@pytest.mark.parametrize("poll", [[], ["--poll-ms", "5"]], ids=["callbacks", "poll-5ms"])
+def test_realtime_drops_and_reorders_are_counted_and_bounded(poll, tmp_path):
+    """The same in poll mode (ring channels drained in bursts, outputs put together at a burst's end)."""
     vid, rate = "rt1", 100.0
     log = read_log(short_log(tmp_path / "log.csv", "serpentine", duration=4.0, rate_hz=rate))
     n = len(log["t"])
@@ -56,7 +59,7 @@ def test_realtime_drops_and_reorders_are_counted_and_bounded(tmp_path):
     for k in order:
         ref.feed("sensors", {"seq": k, "schema": 1, "stage": "x", "run": "lossy", "t": 0.0})
     mesh = Mesh(["test", *STAGES])
-    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", vid, "--realtime"], tmp_path / "logs")
+    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", vid, "--realtime"] + poll, tmp_path / "logs")
              for s in STAGES]
     try:
         with zenoh.open(mesh.config("test")) as session:
@@ -101,6 +104,8 @@ def test_realtime_drops_and_reorders_are_counted_and_bounded(tmp_path):
     print(f"dropped {len(dropped)}, delayed {len(delayed)}, gaps {len(gaps)}, max |vx err| {err.max():.3f} m/s, "
           f"rls counters {rls['counters']}, ckf counters {ckf['counters']}")
     assert err.max() < 2.0
+    if poll:
+        assert "polled every 5 ms" in (tmp_path / "logs" / "state_ckf.log").read_text()
 
 
 def test_realtime_stage_that_falls_behind_says_so(tmp_path):

@@ -51,7 +51,7 @@ SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outpu
 SEED_ATTEMPTS = 2
 CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
-POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's FIFO holds (~10 s of a 200-vehicle fleet)
+POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's channel holds (~10 s of a 200-vehicle fleet)
 POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
 
 
@@ -213,8 +213,11 @@ class StageRunner:
         with zenoh.open(conf) as session:
             self._session = session
             if self.poll_s:
-                subs = [session.declare_subscriber(schema.key(self.vehicle_id, t),
-                                                   zenoh.handlers.FifoChannel(POLL_CAPACITY)) for t in topics]
+                # real time: a ring that drops its oldest when full (they would be shed anyway, and the
+                # sequencer counts them lost); lockstep: a FIFO that blocks Zenoh when full (back-pressure)
+                channel = zenoh.handlers.RingChannel if self.realtime else zenoh.handlers.FifoChannel
+                subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), channel(POLL_CAPACITY))
+                        for t in topics]
             else:
                 subs = [session.declare_subscriber(schema.key(self.vehicle_id, t), make_cb(t)) for t in topics]
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
