@@ -186,3 +186,24 @@ def test_poll_mode_puts_a_bursts_outputs_together_in_order_and_counts_them():
     assert r.published["ego"] == n and puts_seen == [POLL_FLUSH, 10]
     r._flush()                                                             # nothing left: no put, no count
     assert r.published["ego"] == n and len(r._session.out) == n
+
+
+def test_a_callback_backlog_is_put_together_at_its_end_a_lone_input_at_once():
+    r, _ = _runner(realtime=True)
+    seen = []
+    orig = r._process
+
+    def process(*a):
+        orig(*a)
+        seen.append(len(r._session.out))     # outputs put so far, right after each step
+    r._process = process
+    now = time.monotonic()
+    r._inbox.append(("state", "vdse/ego/state", _state(0), now))
+    r._pump(1.0)                              # a lone input: its output leaves during its processing
+    assert seen == [1] and r._outbox is None
+    for k in (1, 2, 3):                       # a backlog of three
+        r._inbox.append(("state", "vdse/ego/state", _state(k), now))
+    r._pump(1.0)
+    assert seen == [1, 1, 1, 1]               # nothing put while the backlog was processed ...
+    assert [m["seq"] for m in r._session.out] == [0, 1, 2, 3]   # ... then all of it, in order
+    assert r._outbox is None and r.published["ego"] == 4
