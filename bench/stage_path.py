@@ -9,7 +9,7 @@ mu back to ``state_ckf`` as feedback -- the very bytes the services would exchan
 a stand-in whose publishers only keep the last payload, so the figures are the stage's own CPU per
 sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
 (``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). ``codec`` is the part
-of the rest that bare msgpack unpack/pack of the same payloads costs (timed separately, same process): with
+of the rest that bare decoding/encoding of the same payloads with the shipped codec (msgspec) costs (timed separately, same process): with
 ``core.step`` it is the floor of any Python stage on this wire format. What a live
 process adds on top is the Zenoh receive/put and the thread hand-off (``bench/zenoh_relay.py``).
 ``--profile STAGE`` prints a cProfile of that stage's calls instead (cProfile roughly doubles them).
@@ -29,14 +29,13 @@ import types
 import uuid
 from pathlib import Path
 
-import msgpack
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from estimator_cost import git_state  # noqa: E402
 from pipeline_latency import sensor_payloads, source_log  # noqa: E402
 
 from services.common.runner import StageRunner  # noqa: E402
+from vdse import schema  # noqa: E402
 
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 
@@ -116,14 +115,16 @@ class Chain:
 
 
 def codec_cost(wire: list) -> float:
-    """CPU seconds to msgpack-decode every input payload and re-encode every output of one stage: what any
-    stage in Python on this wire format pays per message, before validation, sequencing and its core."""
-    outs = [msgpack.unpackb(o, raw=False) for _, o in wire if o is not None]
+    """CPU seconds to decode every input payload and re-encode every output of one stage with the shipped
+    codec (vdse.schema's msgspec decoder and encoder): what any stage in Python on this wire format pays
+    per message, before validation, sequencing and its core."""
+    dec, enc = schema._DECODER.decode, schema._ENCODER.encode
+    outs = [dec(o) for _, o in wire if o is not None]
     t0 = time.process_time()
     for p, _ in wire:
-        msgpack.unpackb(p, raw=False, strict_map_key=True)
+        dec(p)
     for m in outs:
-        msgpack.packb(m, use_bin_type=True, use_single_float=False)
+        enc(m)
     return time.process_time() - t0
 
 

@@ -213,3 +213,23 @@ def test_synthetic_inputs_are_schema_valid():
     for topic in schema.TOPICS:
         m = {**schema.synthetic_inputs([topic]), "seq": 0, "schema": 1, "stage": "x"}
         assert schema.decode(topic, packed(m))["seq"] == 0
+
+
+@pytest.mark.parametrize("topic", ["sensors", "tire_force", "state", "mu"])
+def test_codec_speaks_plain_msgpack(topic):
+    """The shipped codec (msgspec) writes the bytes msgpack-python writes and reads what it writes: a stage
+    swapped for another msgpack implementation sees the same wire."""
+    import msgpack
+    fields = schema.synthetic_inputs([topic])
+    msg = schema.make_message(topic, fields, seq=7, stage="x", run="r1", impl="x:y")
+    data = schema.encode(topic, fields, seq=7, stage="x", run="r1", impl="x:y")
+    assert data == msgpack.packb(msg, use_bin_type=True, use_single_float=False)
+    assert schema.decode(topic, data) == msgpack.unpackb(data, raw=False) == msg
+    assert schema.decode(topic, msgpack.packb(msg)) == msg
+
+
+def test_a_map_with_a_non_string_key_is_malformed():
+    import msgpack
+    msg = schema.make_message("mu", schema.synthetic_inputs(["mu"]), seq=0, stage="mu_sp")
+    msg[3] = 1.0
+    assert reason("mu", msgpack.packb(msg))[0] == "malformed"

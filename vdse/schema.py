@@ -17,6 +17,10 @@ message also carries the envelope fields
 A message that does not fit is rejected with :class:`SchemaError`; its ``reason`` is one of
 :data:`REASONS` and is what the stages count (``rejected`` counters). Unknown extra fields are allowed
 and ignored. Decoding never raises anything but :class:`SchemaError`.
+
+The codec is msgspec's msgpack decoder and encoder (C): for our maps ~2.5x faster to decode and ~3.5x to
+encode than msgpack-python, the same bytes out and the same Python objects in (`bench/codec.py`); any
+msgpack implementation reads and writes the wire format.
 """
 from __future__ import annotations
 
@@ -26,12 +30,15 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-import msgpack
+import msgspec
 
 from .logformat import MEASURED, TRUTH, per_wheel
 
 SCHEMA_VERSION = 1
 ENCODING = "application/msgpack"
+_DECODER = msgspec.msgpack.Decoder(dict[str, Any])   # a map with str keys; values as msgpack-python gives them
+_ANY_DECODER = msgspec.msgpack.Decoder()             # what a rejected payload is (for its reason)
+_ENCODER = msgspec.msgpack.Encoder()     # float -> float64, int -> the smallest int, str -> str
 
 #: Reasons a message is rejected (the keys of the ``rejected`` counters).
 REASONS = ("malformed", "not_a_map", "bad_version", "missing_field", "wrong_type", "not_finite",
@@ -253,9 +260,15 @@ def validate(topic: str, msg: Any) -> dict:
 def decode(topic: str, payload: bytes) -> dict:
     """Decode and validate a payload; raises only :class:`SchemaError`."""
     try:
-        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as e:  # noqa: BLE001 - any decoding problem is 'malformed'
-        raise SchemaError("malformed", f"not msgpack: {type(e).__name__}: {e}") from None
+        msg = _DECODER.decode(payload)
+    except Exception:  # noqa: BLE001 - not a map with string keys, or not msgpack: find out which
+        try:
+            msg = _ANY_DECODER.decode(payload)
+        except Exception as e:  # noqa: BLE001 - any decoding problem is 'malformed'
+            raise SchemaError("malformed", f"not msgpack: {type(e).__name__}: {e}") from None
+        if isinstance(msg, dict):
+            raise SchemaError("malformed", "map keys must be strings") from None
+        return _full_validate(topic, msg)       # another msgpack value: not_a_map
     if _fast_ok(topic, msg):
         return msg          # freshly decoded: nobody else holds it, no copy needed
     return _full_validate(topic, msg)
@@ -290,7 +303,7 @@ def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
            run: str | None = None, impl: str | None = None) -> bytes:
     """Encode a message of ``topic`` (float64 for every float: exact round trip)."""
     msg = make_message(topic, fields, seq=seq, stage=stage, run=run, impl=impl)
-    return msgpack.packb(msg, use_bin_type=True, use_single_float=False)
+    return _ENCODER.encode(msg)
 
 
 def _benign(name: str) -> Any:
