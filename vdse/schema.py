@@ -28,7 +28,7 @@ import math
 import sys
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Annotated, Any, Mapping, Union
 
 import msgspec
 
@@ -215,6 +215,28 @@ assert all(f.kind in ("float", "floats9") for flds in FIELDS.values() for f in f
 _NAMES = {t: (tuple(b[0] for b in fl), tuple(b[0] for b in ls)) for t, (fl, ls) in _FAST.items()}
 
 
+def _typed_decoder(topic: str) -> msgspec.msgpack.Decoder:
+    """A msgspec decoder of ``topic``'s message as a Struct built from :data:`FIELDS`: every float in its
+    bounds (open bounds as +-max float, so NaN and inf fail), ``cov`` a list of 9 such floats, ``seq`` an
+    int >= 0, ``schema`` an int, ``stage`` a str, ``run``/``impl`` a str or absent, no other field. What
+    it accepts, :func:`_full_validate` accepts with the same result (ints taken as floats, as there); what
+    it refuses goes to the untyped path, which names the reason (and passes unknown fields through)."""
+    floats, lists = _FAST[topic]
+    f64 = lambda lo, hi: Annotated[float, msgspec.Meta(ge=lo, le=hi)]  # noqa: E731
+    fields = [(n, f64(lo, hi)) for n, lo, hi in floats]
+    fields += [(n, Annotated[list[f64(lo, hi)], msgspec.Meta(min_length=9, max_length=9)]) for n, lo, hi in lists]
+    fields += [("seq", Annotated[int, msgspec.Meta(ge=0)]), ("schema", int), ("stage", str),
+               ("run", Union[str, msgspec.UnsetType], msgspec.UNSET),
+               ("impl", Union[str, msgspec.UnsetType], msgspec.UNSET)]
+    struct = msgspec.defstruct(f"{topic.title().replace('_', '')}Message", fields, forbid_unknown_fields=True)
+    return msgspec.msgpack.Decoder(struct)
+
+
+_TYPED = {t: _typed_decoder(t) for t in FIELDS}
+_asdict = msgspec.structs.asdict
+_UNSET = msgspec.UNSET
+
+
 def _fast_ok(topic: str, msg: Any) -> bool:
     """True when ``msg`` certainly passes :func:`_full_validate` unchanged (every number already a float
     in range, envelope well typed). False means "not sure": the full check then decides and says why.
@@ -258,7 +280,22 @@ def validate(topic: str, msg: Any) -> dict:
 
 
 def decode(topic: str, payload: bytes) -> dict:
-    """Decode and validate a payload; raises only :class:`SchemaError`."""
+    """Decode and validate a payload; raises only :class:`SchemaError`.
+
+    The typed decoder (:func:`_typed_decoder`, C) decodes and checks a well-formed message at once; a
+    message it refuses (bad input, or unknown extra fields) takes the untyped path below."""
+    try:
+        obj = _TYPED[topic].decode(payload)
+    except Exception:  # noqa: BLE001 - not certainly valid: the untyped path decides and says why
+        pass
+    else:
+        if obj.schema == SCHEMA_VERSION:
+            msg = _asdict(obj)
+            if obj.run is _UNSET:
+                del msg["run"]
+            if obj.impl is _UNSET:
+                del msg["impl"]
+            return msg
     try:
         msg = _DECODER.decode(payload)
     except Exception:  # noqa: BLE001 - not a map with string keys, or not msgpack: find out which
