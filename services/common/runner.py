@@ -133,10 +133,11 @@ class StageRunner:
 
     # -- last-value cache (resume after a restart) -------------------------------------------------
     def _remember(self, vid: str, topic: str, seq: int, run, payload: bytes) -> None:
-        with self._lock:
-            old = self.latest.get((vid, topic))
-            if old is None or seq >= old[0] or run != old[2]:
-                self.latest[(vid, topic)] = (seq, payload, run)
+        """Keep ``payload`` as the latest of (vid, topic) unless an older seq of the same run. Call with
+        ``self._lock`` held."""
+        old = self.latest.get((vid, topic))
+        if old is None or seq >= old[0] or run != old[2]:
+            self.latest[(vid, topic)] = (seq, payload, run)
 
     def _on_latest_query(self, topic: str):
         def handler(query: zenoh.Query) -> None:
@@ -407,17 +408,16 @@ class StageRunner:
                 self.rejected.setdefault(vid, Counter())[e.reason] += 1
                 self.last_error = f"{topic}: {e}"
             return None
-        self._remember(vid, topic, int(msg["seq"]), msg.get("run"), payload)
-        with self._lock:
-            seqr = self.vehicles.get(vid)
-            if seqr is None:
-                seqr = self.vehicles[vid] = VehicleSequencer(
-                    lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
-                    self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
         if vid not in self._tokens:
             self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         try:
-            with self._lock:
+            with self._lock:        # one lock for the cache, the sequencer and its core (stats read them)
+                self._remember(vid, topic, msg["seq"], msg.get("run"), payload)
+                seqr = self.vehicles.get(vid)
+                if seqr is None:
+                    seqr = self.vehicles[vid] = VehicleSequencer(
+                        lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
+                        self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
                 seqr.hold = hold
                 try:
                     results = seqr.feed(topic, msg)
@@ -445,9 +445,9 @@ class StageRunner:
                 pub.put(data)
             else:
                 box.append((vid, pub, data))     # poll mode: put with the rest of the burst (_flush)
-            if not republished:
-                self._remember(vid, self.spec.output, seq, env.get("run"), data)
             with self._lock:
+                if not republished:
+                    self._remember(vid, self.spec.output, seq, env.get("run"), data)
                 if box is None:
                     self.published[vid] += 1
                 if republished:

@@ -268,7 +268,9 @@ class _NumbaFriction:
     def step(self, state: FastFrictionState, msg: Mapping[str, float]):
         cov = msg.get("cov")
         var_vx = max(float(cov[0]), 0.0) if cov is not None and len(cov) == 9 else -1.0
-        inp = np.array([*(msg[k] for k in _IN_KEYS), var_vx], dtype=float)
+        vals = [msg[k] for k in _IN_KEYS]
+        vals.append(var_vx)
+        inp = np.array(vals, dtype=float)
         new = np.empty(NSTATE)
         out = np.empty(NOUT)
         friction_step(self._par, self._tk, self._tl, state.buf, inp, new, out)
