@@ -241,8 +241,8 @@ def _fast_ok(topic: str, msg: Any) -> bool:
     """True when ``msg`` certainly passes :func:`_full_validate` unchanged (every number already a float
     in range, envelope well typed). False means "not sure": the full check then decides and says why.
 
-    This is the per-message path of every stage (a state message has 31 fields): one loop over
-    precomputed bounds instead of a type dispatch per field (state: ~45 -> ~14 us with the unpack)."""
+    One loop over precomputed bounds instead of a type dispatch per field. :func:`decode` uses it for
+    messages the typed decoder refused (e.g. ones with extra fields); :func:`validate` for decoded maps."""
     if type(msg) is not dict:
         return False
     get = msg.get
