@@ -34,14 +34,18 @@ def cpu_s() -> float:
     return t.user + t.system
 
 
-def subscriber(zargs, n: int) -> int:
-    import zenoh
-
+def zenoh_config(zargs):
+    """The Zenoh config of a child process from its --mode/--connect/--listen flags, edge runtime selected."""
     from services.common.zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
     p = argparse.ArgumentParser()
     add_config_arguments(p)
     use_edge_runtime()
-    with zenoh.open(get_config_from_args(p.parse_args(zargs))) as s:
+    return get_config_from_args(p.parse_args(zargs))
+
+
+def subscriber(zargs, n: int) -> int:
+    import zenoh
+    with zenoh.open(zenoh_config(zargs)) as s:
         q = s.declare_subscriber("b/**", zenoh.handlers.FifoChannel(1_000_000))
         print("ready", flush=True)
         got, t0, last = 0, None, time.monotonic()
@@ -61,12 +65,7 @@ def subscriber(zargs, n: int) -> int:
 
 def publisher(zargs, a) -> int:
     import zenoh
-
-    from services.common.zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
-    p = argparse.ArgumentParser()
-    add_config_arguments(p)
-    use_edge_runtime()
-    with zenoh.open(get_config_from_args(p.parse_args(zargs))) as s:
+    with zenoh.open(zenoh_config(zargs)) as s:
         pubs = [s.declare_publisher(f"b/v{i:03d}/mu", congestion_control=zenoh.CongestionControl.BLOCK,
                                     reliability=zenoh.Reliability.RELIABLE) for i in range(a.keys)]
         time.sleep(1.0)                       # routes to the subscriber
