@@ -37,7 +37,7 @@ from estimator_cost import git_state, machine, make_ukf, record_stage_inputs  # 
 
 from vdse.batch import BatchEstimator  # noqa: E402
 from vdse.estimator import Estimator  # noqa: E402
-from vdse.logformat import ESTIMATES, MEASURED  # noqa: E402
+from services.common.logformat import ESTIMATES, MEASURED  # noqa: E402
 
 TARGET_VSPS = 200_000.0
 

@@ -1,11 +1,11 @@
-"""The wire codec: msgspec (what vdse.schema uses) against msgpack-python, on the pipeline's own payloads.
+"""The wire codec: msgspec (what services.common.schema uses) against msgpack-python, on the pipeline's own payloads.
 
     python bench/codec.py [--samples 2000] [--runs 5]
 
 Runs the three stage runners in one process as `stage_path.py` does (cached serpentine log, numba cores)
 to collect the very payloads the services exchange (sensors, tire_force, state, mu), then times, per
 topic and in the same process: decoding each payload with msgpack-python (``unpackb(raw=False,
-strict_map_key=True)``, the codec before) and with msgspec (``vdse.schema``'s decoder), and re-encoding
+strict_map_key=True)``, the codec before) and with msgspec (``services.common.schema``'s decoder), and re-encoding
 the decoded maps with each (``packb(use_bin_type=True, use_single_float=False)`` against msgspec's
 encoder). Also checks that both decoders give equal maps and both encoders the same bytes. Prints us per
 message (median of ``--runs``) and the ratio msgpack / msgspec.
@@ -27,7 +27,7 @@ from estimator_cost import git_state  # noqa: E402
 from pipeline_latency import sensor_payloads, source_log  # noqa: E402
 from stage_path import Chain  # noqa: E402
 
-from vdse import schema  # noqa: E402
+from services.common import schema  # noqa: E402
 
 INPUT_OF = {"tire_force_rls": "sensors", "mu_sp": "state"}   # stage -> the topic of its stepping input
 

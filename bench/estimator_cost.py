@@ -47,7 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from vdse.estimator import MU_KEYS, Estimator  # noqa: E402
-from vdse.logformat import MEASURED  # noqa: E402
+from services.common.logformat import MEASURED  # noqa: E402
 
 TARGET_SPS = 20_000.0
 TARGET_RATIO = 0.35

@@ -40,7 +40,7 @@ from services.state_ckf.fast import NumbaASRCKFStateFilter, numba_available  # n
 from services.tire_force_rls.fast import NumbaTireForceRLS  # noqa: E402
 from vdse.batch import FusedEstimator, batch_step  # noqa: E402
 from vdse.estimator import Estimator  # noqa: E402
-from vdse.logformat import ESTIMATES, MEASURED  # noqa: E402
+from services.common.logformat import ESTIMATES, MEASURED  # noqa: E402
 
 
 def numba_estimator() -> Estimator:

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.mu_sp import core as mc  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
-from vdse.params import WHEELS, load_vehicle  # noqa: E402
+from services.common.params import WHEELS, load_vehicle  # noqa: E402
 
 
 def truth_messages(log):

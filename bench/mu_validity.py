@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.mu_sp import core as mc  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
-from vdse.params import WHEELS  # noqa: E402
+from services.common.params import WHEELS  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -24,8 +24,8 @@ from services.mu_sp.core import make_friction_estimator  # noqa: E402
 from services.sensor_sim import core as sim  # noqa: E402
 from services.state_ckf.core import StateFilterConfig, make_state_filter  # noqa: E402
 from services.tire_force_rls.core import make_tire_force_estimator  # noqa: E402
-from vdse.logformat import MEASURED  # noqa: E402
-from vdse.params import WHEELS, load_vehicle  # noqa: E402
+from services.common.logformat import MEASURED  # noqa: E402
+from services.common.params import WHEELS, load_vehicle  # noqa: E402
 
 
 def beta_rmse(veh, cfg: StateFilterConfig, log) -> float:

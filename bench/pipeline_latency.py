@@ -60,8 +60,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 from estimator_cost import cpu_model, git_state  # noqa: E402  (one machine line for every bench)
 
-from vdse import schema  # noqa: E402
-from vdse.logformat import MEASURED  # noqa: E402
+from services.common import schema  # noqa: E402
+from services.common.logformat import MEASURED  # noqa: E402
 
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 TARGETS = {"p50_ms": 1.0, "p99_ms": 3.0, "ratio": 1.5, "cores": 1.0}

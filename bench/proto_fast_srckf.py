@@ -11,7 +11,7 @@ It monkeypatches, inside this process only:
   factor as the sign-fixed R of QR(A^T), without np.linalg.qr/triu/where), and the gain by scalar
   forward/back substitution instead of two scipy ``solve_triangular`` calls;
 * ``model``: ``VehicleModel._accelerations`` by :func:`lean_accelerations` (see its docstring);
-* optionally (``vdse.tire.lateral_coefficients``) a one-entry memo keyed on the bytes of F_z: the state
+* optionally (``services.common.tire.lateral_coefficients``) a one-entry memo keyed on the bytes of F_z: the state
   filter evaluates the lateral MF coefficients three times per sample for the same F_z(k) / F_z(k-1).
 
 and reports us/sample of the full estimator with each patch, and the largest absolute and relative
@@ -40,9 +40,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from estimator_cost import sensor_rows, simulated_log, timed  # noqa: E402
 
 import services.state_ckf.srckf as srckf  # noqa: E402
-import vdse.tire as vtire  # noqa: E402
+import services.common.tire as vtire  # noqa: E402
 from vdse.estimator import Estimator  # noqa: E402
-from vdse.logformat import ESTIMATES  # noqa: E402
+from services.common.logformat import ESTIMATES  # noqa: E402
 
 _sqrt = math.sqrt
 
@@ -139,7 +139,7 @@ def memo_lateral_coefficients(b, fz_newton):
 
 
 from services.state_ckf.model import VehicleModel  # noqa: E402
-from vdse.vehicle import V_MIN  # noqa: E402
+from services.common.vehicle import V_MIN  # noqa: E402
 
 _FRONT4 = np.array([True, True, False, False])
 _SIDE4 = np.array([1.0, -1.0, 1.0, -1.0])

@@ -51,7 +51,7 @@ from pipeline_latency import (STAGES, Arrivals, ProcWatch, cpu_times, data_publi
                               source_log, start_stages, wait_alive,
                               add_stage_arg_option, parse_stage_args, add_numba_option, numba_args)
 
-from vdse import schema  # noqa: E402
+from services.common import schema  # noqa: E402
 
 TARGET_N = 50
 

@@ -35,7 +35,7 @@ from estimator_cost import git_state  # noqa: E402
 from pipeline_latency import sensor_payloads, source_log  # noqa: E402
 
 from services.common.runner import StageRunner  # noqa: E402
-from vdse import schema  # noqa: E402
+from services.common import schema  # noqa: E402
 
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 
@@ -116,7 +116,7 @@ class Chain:
 
 def codec_cost(wire: list) -> float:
     """CPU seconds to decode every input payload and re-encode every output of one stage with the shipped
-    codec (vdse.schema's msgspec decoder and encoder): what any stage in Python on this wire format pays
+    codec (services.common.schema's msgspec decoder and encoder): what any stage in Python on this wire format pays
     per message, before validation, sequencing and its core."""
     dec, enc = schema._DECODER.decode, schema._ENCODER.encode
     outs = [dec(o) for _, o in wire if o is not None]

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("numba")
 
 from services.sensor_sim.core import load_scenario, simulate  # noqa: E402
-from vdse.logformat import ESTIMATES, MEASURED, TRUTH, read_log, write_csv  # noqa: E402
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH, read_log, write_csv  # noqa: E402
 
 
 @pytest.fixture(scope="module")

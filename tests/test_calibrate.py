@@ -9,7 +9,7 @@ import numpy as np
 from services.state_ckf.core import StateFilterConfig
 from vdse.cli import main
 from vdse.commands.calibrate import from_theta, to_theta, vehicle_toml
-from vdse.params import load_stage_config, load_vehicle
+from services.common.params import load_stage_config, load_vehicle
 
 
 def bad_start() -> StateFilterConfig:

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from vdse.cli import main
-from vdse.logformat import ESTIMATES, MEASURED, LogError, read_log, write_csv
-from vdse.params import ConfigError, load_stage_config, load_vehicle
+from services.common.logformat import ESTIMATES, MEASURED, LogError, read_log, write_csv
+from services.common.params import ConfigError, load_stage_config, load_vehicle
 from services.state_ckf.core import StateFilterConfig
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from vdse import evaluation as ev
 from vdse.cli import main
-from vdse.params import ConfigError
+from services.common.params import ConfigError
 
 
 def test_report_and_figures_from_short_run(tmp_path, capsys):

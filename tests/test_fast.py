@@ -16,7 +16,7 @@ from services.state_ckf.fast import NUMBA_STATE_FILTERS, numba_available, tria  
 from services.tire_force_rls.fast import NumbaTireForceRLS  # noqa: E402
 from vdse.batch import BatchEstimator, FusedEstimator  # noqa: E402
 from vdse.estimator import MU_KEYS, Estimator  # noqa: E402
-from vdse.logformat import ESTIMATES, MEASURED  # noqa: E402
+from services.common.logformat import ESTIMATES, MEASURED  # noqa: E402
 
 TOL = 1e-9
 _LOGS: dict = {}

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vdse.cli import main
-from vdse.params import ConfigError, TireParams, load_vehicle
+from services.common.params import ConfigError, TireParams, load_vehicle
 from vdse.tire_fit import fit_tire, long_shape_of, read_samples, synthetic_samples, write_samples
 
 # A "true" tire different from the paper's (the start values of the fit), still a valid curve.

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from services.mu_sp.core import FrictionConfig, SimilarityPrincipleFriction, SlipSlopeFriction
-from vdse.params import load_vehicle
-from vdse.tire import MagicFormulaTire
+from services.common.params import load_vehicle
+from services.common.tire import MagicFormulaTire
 
 MUS = (0.2, 0.5, 0.85, 1.0)
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from vdse.logformat import read_log
+from services.common.logformat import read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from vdse import schema
-from vdse.logformat import ESTIMATES, MEASURED, read_log
+from services.common import schema
+from services.common.logformat import ESTIMATES, MEASURED, read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.testing import Mesh, max_abs_diff, replay_columns, short_log, wait_alive, wait_until
@@ -94,7 +94,7 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
     from services.state_ckf.core import make_state_filter
     from services.tire_force_rls.core import TireForceRLS
     from vdse.estimator import MU_KEYS
-    from vdse.params import load_vehicle
+    from services.common.params import load_vehicle
 
     mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp", "mu_ss", "sensor_sim"])
     logs = tmp_path / "logs"

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from services.common.zconfig import free_ports
-from vdse.logformat import ESTIMATES, read_log
+from services.common.logformat import ESTIMATES, read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.testing import max_abs_diff, replay_columns, short_log, wait_alive

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from services.common.zconfig import free_ports
-from vdse.logformat import read_log
+from services.common.logformat import read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect
@@ -54,7 +54,7 @@ class OutputWatch:
     """Arrival times of every message on vdse/ego/<topic> (valid ones), by seq."""
 
     def __init__(self, session, topics):
-        from vdse import schema
+        from services.common import schema
         self.msgs = {t: [] for t in topics}
         self._subs = []
         for t in topics:

@@ -17,8 +17,8 @@ import msgpack
 import numpy as np
 import zenoh
 
-from vdse import schema
-from vdse.logformat import ESTIMATES, MEASURED, read_log
+from services.common import schema
+from services.common.logformat import ESTIMATES, MEASURED, read_log
 from vdse.pipeline import faults, supervisor
 from vdse.pipeline.testing import Mesh, replay_columns, short_log, wait_alive
 

@@ -22,8 +22,8 @@ import pytest
 import zenoh
 
 from services.common.sequencer import VehicleSequencer
-from vdse import schema
-from vdse.logformat import ESTIMATES, MEASURED, read_log
+from services.common import schema
+from services.common.logformat import ESTIMATES, MEASURED, read_log
 from vdse.pipeline import faults, supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect

@@ -2,8 +2,8 @@
 import numpy as np
 
 from services.tire_force_rls.core import RLSConfig, TireForceRLS, rls_update
-from vdse.params import load_vehicle
-from vdse.vehicle import rolling_resistance_force, vertical_loads
+from services.common.params import load_vehicle
+from services.common.vehicle import rolling_resistance_force, vertical_loads
 
 
 def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):

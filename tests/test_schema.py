@@ -4,8 +4,8 @@ import math
 import msgpack
 import pytest
 
-from vdse import schema
-from vdse.logformat import ESTIMATES, MEASURED
+from services.common import schema
+from services.common.logformat import ESTIMATES, MEASURED
 
 
 def sensors(**over):

@@ -24,8 +24,8 @@ import pytest
 import zenoh
 
 from services.common.zconfig import free_ports
-from vdse import schema
-from vdse.logformat import MEASURED, read_log
+from services.common import schema
+from services.common.logformat import MEASURED, read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect

@@ -12,10 +12,10 @@ from services.sensor_sim.core import list_scenarios, load_scenario, run_plant, s
 from services.sensor_sim.driver import ReferencePath
 from services.sensor_sim.sensors import measure
 from services.sensor_sim.tire import PlantTire
-from vdse.logformat import MEASURED, TRUTH, read_log, write_csv
-from vdse.params import WHEELS, ConfigError, load_vehicle
-from vdse.tire import MagicFormulaTire
-from vdse.vehicle import body_accelerations, wheel_spin_acceleration
+from services.common.logformat import MEASURED, TRUTH, read_log, write_csv
+from services.common.params import WHEELS, ConfigError, load_vehicle
+from services.common.tire import MagicFormulaTire
+from services.common.vehicle import body_accelerations, wheel_spin_acceleration
 
 VEH = load_vehicle().vehicle
 

@@ -5,7 +5,7 @@ import pytest
 from services.state_ckf import srckf
 from services.state_ckf.core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
 from services.state_ckf.model import ModelInputs, VehicleModel
-from vdse.params import load_vehicle
+from services.common.params import load_vehicle
 
 
 def test_cubature_points_eq19():
@@ -177,7 +177,7 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
 
     from services.sensor_sim import core as sim
     from services.tire_force_rls.core import make_tire_force_estimator
-    from vdse.logformat import MEASURED
+    from services.common.logformat import MEASURED
     scn = dataclasses.replace(sim.load_scenario("split_accel_brake"), duration=7.0)
     log = sim.simulate(scn, rate_hz=100, seed=0)
     veh = load_vehicle()

@@ -29,8 +29,8 @@ from services.state_ckf.core import StateFilterConfig, make_state_filter
 from services.tire_force_rls import fast as frls
 from services.tire_force_rls.core import RLSConfig, TireForceRLS
 
-from .logformat import ESTIMATES, MEASURED
-from .params import VehicleConfig, load_stage_config, load_vehicle
+from services.common.logformat import ESTIMATES, MEASURED
+from services.common.params import VehicleConfig, load_stage_config, load_vehicle
 
 try:
     import numba as _numba

@@ -44,8 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    from .params import ConfigError
-    from .logformat import LogError
+    from services.common.params import ConfigError
+    from services.common.logformat import LogError
     try:
         return int(modules[args.command].run(args) or 0)
     except (ConfigError, LogError) as e:

@@ -9,8 +9,8 @@ from services.mu_sp.core import FrictionConfig, make_friction_estimator
 from services.state_ckf.core import StateFilterConfig, make_state_filter
 from services.tire_force_rls.core import RLSConfig, make_tire_force_estimator
 
-from .logformat import ESTIMATES
-from .params import WHEELS, VehicleConfig, load_stage_config, load_vehicle
+from services.common.logformat import ESTIMATES
+from services.common.params import WHEELS, VehicleConfig, load_stage_config, load_vehicle
 
 MU_KEYS = tuple(f"mu_{w}" for w in WHEELS)
 

@@ -36,7 +36,7 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 
 from .metrics import SETTLE_S, compute_metrics, settled_mask
-from .params import WHEELS, ConfigError
+from services.common.params import WHEELS, ConfigError
 
 #: method label -> (state filter, mu method)
 METHODS: dict[str, tuple[str, str]] = {

@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .params import WHEELS
+from services.common.params import WHEELS
 
 SETTLE_S = 0.5
 BETA_MIN_SPEED = 1.0

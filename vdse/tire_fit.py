@@ -1,10 +1,10 @@
-"""Fit the estimator's tire model (:mod:`vdse.tire`) to pure-slip samples (``vdse fit-tire``).
+"""Fit the estimator's tire model (:mod:`services.common.tire`) to pure-slip samples (``vdse fit-tire``).
 
 Input: a table of pure-slip samples with columns ``fz, slip, alpha, fx, fy`` (SI: N, -, rad, N, N).
 Longitudinal rows have ``alpha = 0``, lateral rows ``slip = 0`` (a row with both zero counts for both).
 
 **Longitudinal.** The model is ``F_x = F_z * mu_x0(slip)`` with the Magic Formula shape B, C, E and the
-friction coefficient D/F_z all evaluated at ``nominal_load`` (module docstring of :mod:`vdse.tire`). Only
+friction coefficient D/F_z all evaluated at ``nominal_load`` (module docstring of :mod:`services.common.tire`). Only
 that one curve matters, so of a0..a8 only four combinations are identifiable: B, C, D/F_z and E at the
 nominal load. We fit those four (``scipy.optimize.least_squares`` on the force residuals) and map them back
 to Table-1 coefficients by keeping a1, a3, a5, a6, a7 at the reference values (the paper's Table 1 unless
@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares, minimize_scalar
 
-from .params import ConfigError, TireParams
-from .tire import MagicFormulaTire, lateral_coefficients, longitudinal_coefficients, magic_formula
+from services.common.params import ConfigError, TireParams
+from services.common.tire import MagicFormulaTire, lateral_coefficients, longitudinal_coefficients, magic_formula
 
 COLUMNS = ("fz", "slip", "alpha", "fx", "fy")
 #: Minimum number of rows per direction (more than the 4 resp. 7 unknowns, with margin).
@@ -211,7 +211,7 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
 
 
 def tire_toml(tire: TireParams, comment: str = "") -> str:
-    """The [tire] section of a vehicle file (loadable by :func:`vdse.params.load_vehicle`)."""
+    """The [tire] section of a vehicle file (loadable by :func:`services.common.params.load_vehicle`)."""
     fmt = lambda v: repr(float(v))
     lines = []
     if comment:

@@ -42,7 +42,7 @@ from typing import Any, Callable
 import msgpack
 import zenoh
 
-from vdse import schema
+from services.common import schema
 from .sequencer import VehicleSequencer
 
 BEHIND_S = 0.2          # real time: an input that waited longer than this is counted "behind"

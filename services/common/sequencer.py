@@ -33,7 +33,7 @@ from __future__ import annotations
 from collections import Counter, OrderedDict
 from typing import Any, Callable, Mapping
 
-from vdse.schema import ENVELOPE, payload_fields
+from services.common.schema import ENVELOPE, payload_fields
 
 MAX_BUFFER = 2000
 CACHE = 64

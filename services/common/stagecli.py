@@ -34,7 +34,7 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
     parser.add_argument("--core", metavar="MODULE:CALLABLE", default=None,
                         help="use another core implementation: CALLABLE(vehicle_cfg, args) -> core")
     args = parser.parse_args(argv)
-    from vdse.params import ConfigError
+    from services.common.params import ConfigError
     stop = threading.Event()
     install_stop_handlers(stop)
     try:

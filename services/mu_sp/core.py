@@ -37,8 +37,8 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import WHEELS, VehicleConfig, load_vehicle
-from vdse.tire import MagicFormulaTire
+from services.common.params import WHEELS, VehicleConfig, load_vehicle
+from services.common.tire import MagicFormulaTire
 
 from .similarity import (RayTable, SimilarityBaseline, block3_curve_mu, derive_baseline, ray_intersection_block1,
                          ray_intersection_block2)

@@ -20,7 +20,7 @@ from typing import Mapping
 import numpy as np
 
 from services.state_ckf.fast import _sign, njit, numba_available  # noqa: F401  (numba_available re-exported)
-from vdse.params import WHEELS
+from services.common.params import WHEELS
 
 from .core import FrictionConfig, SimilarityPrincipleFriction, SlipSlopeFriction, _FrictionEstimator
 

@@ -18,7 +18,7 @@ def add_own(parser: argparse.ArgumentParser) -> None:
 
 
 def build_spec(args: argparse.Namespace) -> StageSpec:
-    from vdse.params import load_stage_config, load_vehicle
+    from services.common.params import load_stage_config, load_vehicle
     veh = load_vehicle(args.vehicle)
     method = getattr(args, "method", "sp")
     if args.core:

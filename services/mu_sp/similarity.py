@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
-from vdse.tire import MagicFormulaTire
+from services.common.tire import MagicFormulaTire
 
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 import time
 
-from vdse.logformat import MEASURED, TRUTH, write_csv
+from services.common.logformat import MEASURED, TRUTH, write_csv
 
 
 def add_arguments(parser):

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vdse.logformat import MEASURED, TRUTH
-from vdse.vehicle import slip_angles, slip_ratio
-from vdse.params import WHEELS, ConfigError, VehicleConfig, VehicleParams, load_vehicle
+from services.common.logformat import MEASURED, TRUTH
+from services.common.vehicle import slip_angles, slip_ratio
+from services.common.params import WHEELS, ConfigError, VehicleConfig, VehicleParams, load_vehicle
 
 from .driver import Driver, ReferencePath
 from .plant import ODO, OMEGA, TORQUE, Plant

@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vdse.params import GRAVITY, VehicleParams
+from services.common.params import GRAVITY, VehicleParams
 
 from .tire import PlantTire
 
@@ -73,7 +73,7 @@ def _rng(lo=None, hi=None, *, lo_open=False):
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Plant parameters not in :class:`vdse.params.VehicleParams` (values for an ~800 kg city car)."""
+    """Plant parameters not in :class:`services.common.params.VehicleParams` (values for an ~800 kg city car)."""
 
     roll_inertia: float = field(default=250.0, metadata=_rng(1.0, 1e5))      # I_xx sprung [kg m^2]
     pitch_inertia: float = field(default=700.0, metadata=_rng(1.0, 1e5))     # I_yy sprung [kg m^2]

@@ -47,7 +47,7 @@ Format (all SI unless the key says otherwise; see docs/sensor_sim.md for a full 
     [plant]                        # optional overrides of PlantParams (services/sensor_sim/plant.py)
     [plant_tire]                   # optional overrides of PlantTireParams (services/sensor_sim/tire.py)
 
-Every problem raises :class:`vdse.params.ConfigError` naming the file and the key.
+Every problem raises :class:`services.common.params.ConfigError` naming the file and the key.
 """
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from vdse.params import ConfigError, build_section, read_toml
+from services.common.params import ConfigError, build_section, read_toml
 
 from .driver import DriverParams
 from .plant import PlantParams

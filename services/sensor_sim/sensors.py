@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vdse.logformat import per_wheel
+from services.common.logformat import per_wheel
 
 
 def _rng(lo=None, hi=None):

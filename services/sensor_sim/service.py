@@ -22,8 +22,8 @@ import zenoh
 
 from services.common.runner import data_publisher, install_stop_handlers
 from services.common.zconfig import add_config_arguments, get_config_from_args, use_edge_runtime
-from vdse import schema
-from vdse.logformat import MEASURED, TRUTH, has_truth
+from services.common import schema
+from services.common.logformat import MEASURED, TRUTH, has_truth
 
 STAGE = "sensor_sim"
 
@@ -31,11 +31,11 @@ STAGE = "sensor_sim"
 def load_source(args: argparse.Namespace) -> dict[str, np.ndarray]:
     """The log to publish: ``--log FILE`` or ``--scenario NAME`` simulated at ``--rate``."""
     if args.log:
-        from vdse.logformat import read_log
+        from services.common.logformat import read_log
         log = read_log(args.log)
     else:
         from services.sensor_sim import core as sim
-        from vdse.params import load_vehicle
+        from services.common.params import load_vehicle
         veh = load_vehicle(args.vehicle)
         log = sim.simulate(sim.load_scenario(args.scenario), rate_hz=args.rate, seed=args.seed,
                            clean_sensors=args.clean_sensors, vehicle=veh)
@@ -193,8 +193,8 @@ def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vdse-sensor-sim", description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
-    from vdse.logformat import LogError
-    from vdse.params import ConfigError
+    from services.common.logformat import LogError
+    from services.common.params import ConfigError
     stop = threading.Event()
     install_stop_handlers(stop)
     try:

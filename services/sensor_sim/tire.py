@@ -11,7 +11,7 @@ References
 Decisions
 ---------
 * Longitudinal: the B, C, E shape of Table 1 is frozen at the nominal load (2 kN) exactly as in
-  :mod:`vdse.tire` (Table 1's E(F_z) is invalid away from 2 kN). The friction coefficient
+  :mod:`services.common.tire` (Table 1's E(F_z) is invalid away from 2 kN). The friction coefficient
   D/F_z gets a mild load sensitivity of its own: D/F_z = mu_x,nom (1 + p_dx1 dfz), dfz = (F_z-F_z0)/F_z0,
   with p_dx1 = -0.04 (4 % less grip per 100 % more load, a typical MF-Tyre p_Dx2-like value). The
   slip stiffness therefore scales as F_z (1 + p_dx1 dfz) as well.
@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vdse.params import TireParams
-from vdse.tire import longitudinal_coefficients
+from services.common.params import TireParams
+from services.common.tire import longitudinal_coefficients
 
 
 def _rng(lo=None, hi=None, *, lo_open=False):

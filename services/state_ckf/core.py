@@ -53,8 +53,8 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
-from vdse.vehicle import vertical_loads, wheel_velocities
+from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
+from services.common.vehicle import vertical_loads, wheel_velocities
 
 from . import srckf
 from .model import ModelInputs, VehicleModel, relaxation_gain, relaxed_slip_angle

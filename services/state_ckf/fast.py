@@ -1,7 +1,7 @@
 """Numba-compiled SRCKF / ASRCKF step: the numerics of :mod:`services.state_ckf.core` (``inputs_of`` with the
 wheel-speed measurement z_4, ``_to_cg``, the mu floor, ``adaptive_noise``, ``outputs``), of
 :mod:`services.state_ckf.model` (f, h), :mod:`services.state_ckf.srckf` (predict, update, tria),
-:mod:`vdse.vehicle` and the lateral Magic Formula of :mod:`vdse.tire`, written as scalar loops.
+:mod:`services.common.vehicle` and the lateral Magic Formula of :mod:`services.common.tire`, written as scalar loops.
 
 Same results as the numpy reference up to rounding (transcendental functions, summation order, Tria by
 modified Gram-Schmidt instead of Householder QR: the same unique lower factor with a non-negative
@@ -25,7 +25,7 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import GRAVITY, WHEELS, VehicleConfig
+from services.common.params import GRAVITY, WHEELS, VehicleConfig
 
 from .core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
 
@@ -148,7 +148,7 @@ def pack_params(vehicle: VehicleConfig, config: StateFilterConfig, adaptive: boo
 # ---------------------------------------------------------------- vehicle and tire (scalar)
 @njit
 def vertical_load(i, mass, wheel_mass, lf, lr, h, track, ax, ay):
-    """Eq. 8 for wheel ``i`` (vdse.vehicle.vertical_loads), same operation order; shared by the kernels."""
+    """Eq. 8 for wheel ``i`` (services.common.vehicle.vertical_loads), same operation order; shared by the kernels."""
     L = lf + lr
     ms = mass - 4.0 * wheel_mass
     front = i < 2

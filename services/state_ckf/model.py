@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vdse.params import VehicleConfig
-from vdse.tire import MagicFormulaTire
-from vdse.vehicle import body_forces, slip_angles, slip_ratio, wheel_velocities, yaw_moment
+from services.common.params import VehicleConfig
+from services.common.tire import MagicFormulaTire
+from services.common.vehicle import body_forces, slip_angles, slip_ratio, wheel_velocities, yaw_moment
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ import threading
 
 import zenoh
 
-from vdse.params import WHEELS
+from services.common.params import WHEELS
 from services.common.runner import StageRunner, StageSpec
 from services.common.stagecli import load_factory, stage_main
 
@@ -19,7 +19,7 @@ def add_own(parser: argparse.ArgumentParser) -> None:
 
 
 def build_spec(args: argparse.Namespace) -> StageSpec:
-    from vdse.params import load_stage_config, load_vehicle
+    from services.common.params import load_stage_config, load_vehicle
     veh = load_vehicle(args.vehicle)
     kind = getattr(args, "filter", "asrckf")
     if args.core:

@@ -42,8 +42,8 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import WHEELS, VehicleConfig, load_vehicle
-from vdse.vehicle import rolling_resistance_force, vertical_loads
+from services.common.params import WHEELS, VehicleConfig, load_vehicle
+from services.common.vehicle import rolling_resistance_force, vertical_loads
 
 FX_KEYS = tuple(f"fx_{w}" for w in WHEELS)
 FZ_KEYS = tuple(f"fz_{w}" for w in WHEELS)

@@ -16,7 +16,7 @@ from typing import Mapping
 
 import numpy as np
 
-from vdse.params import WHEELS
+from services.common.params import WHEELS
 
 from services.state_ckf.fast import vertical_load
 

@@ -13,7 +13,7 @@ STAGE = "tire_force_rls"
 
 
 def build_spec(args: argparse.Namespace) -> StageSpec:
-    from vdse.params import load_stage_config, load_vehicle
+    from services.common.params import load_stage_config, load_vehicle
     veh = load_vehicle(args.vehicle)
     if args.core:
         factory = load_factory(args.core)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import evaluation as ev
-from ..params import ConfigError, load_stage_config, read_toml
+from services.common.params import ConfigError, load_stage_config, read_toml
 
 BOX = math.log(1e4)
 STEP = math.log(10.0)
@@ -251,7 +251,7 @@ def run(args) -> int:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
     base = read_toml(args.vehicle) if args.vehicle else None
     if args.vehicle:
-        from ..params import load_vehicle
+        from services.common.params import load_vehicle
         load_vehicle(args.vehicle)  # validate
     start = load_stage_config(cls, "state_filter", args.start or args.vehicle)
     cal_names = ev.select_scenarios(args.scenarios)

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from .. import evaluation as ev
-from ..params import ConfigError
+from services.common.params import ConfigError
 
 
 def add_arguments(p):

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..params import load_vehicle
-from ..tire import MagicFormulaTire
+from services.common.params import load_vehicle
+from services.common.tire import MagicFormulaTire
 from ..tire_fit import fit_tire, read_samples, tire_toml
 
 

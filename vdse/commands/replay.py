@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..estimator import Estimator
-from ..logformat import ESTIMATES, MEASURED, has_truth, read_log, write_csv
+from services.common.logformat import ESTIMATES, MEASURED, has_truth, read_log, write_csv
 from ..metrics import compute_metrics
 
 

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import msgpack
 
-from vdse import schema
+from services.common import schema
 
 CATEGORIES = ("random_bytes", "not_a_map", "non_str_key", "missing_field", "wrong_type", "not_finite",
               "out_of_range", "bad_version", "truncated", "trailing")
@@ -101,7 +101,7 @@ def _one(topic: str, base: Mapping[str, Any], cat: str, rng: random.Random) -> b
 
 
 def malformed(topic: str, base: Mapping[str, Any], rng: random.Random) -> tuple[bytes, str]:
-    """A payload for ``topic`` that :func:`vdse.schema.decode` rejects, and its category."""
+    """A payload for ``topic`` that :func:`services.common.schema.decode` rejects, and its category."""
     while True:
         cat = rng.choice(CATEGORIES)
         data = _one(topic, base, cat, rng)

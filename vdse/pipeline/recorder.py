@@ -9,8 +9,8 @@ from collections import Counter
 import numpy as np
 import zenoh
 
-from vdse import schema
-from vdse.logformat import ESTIMATES, MEASURED, TRUTH
+from services.common import schema
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH
 
 TOPICS = ("sensors", "truth", "state", "mu")
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdse.logformat import ESTIMATES, MEASURED, TRUTH, has_truth, write_csv
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH, has_truth, write_csv
 from . import supervisor
 
 STAGES = supervisor.ESTIMATOR_STAGES
@@ -98,7 +98,7 @@ def run(args) -> int:
     from services.common.zconfig import free_ports, loopback_args, loopback_config, use_edge_runtime
     from .recorder import Recorder
 
-    from vdse.params import load_vehicle
+    from services.common.params import load_vehicle
     load_vehicle(args.vehicle)          # a bad vehicle file is reported here (ConfigError), not per stage
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdse.logformat import ESTIMATES, MEASURED, TRUTH, write_csv
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH, write_csv
 
 
 def short_log(path: str | Path, scenario: str = "serpentine", duration: float = 3.0, rate_hz: float = 100.0,
@@ -69,7 +69,7 @@ class ConstantMuCore:
         return None
 
     def step(self, state, inputs):
-        from vdse.params import WHEELS
+        from services.common.params import WHEELS
         out = {"t": float(inputs["t"])}
         for w in WHEELS:
             out[f"mu_{w}"] = 0.5

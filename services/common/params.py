@@ -1,6 +1,6 @@
 """Vehicle and tire parameters as typed config objects, loaded from TOML.
 
-The shipped default (``vdse/data/paper_car.toml``) is the car of Chen et al. 2022, Tables 1 and 3.
+The shipped default (``services/common/vehicles/paper_car.toml``) is the car of Chen et al. 2022, Tables 1 and 3.
 Values the paper does not give are documented in that file and in ``docs/decisions.md``.
 
 A ``--vehicle FILE`` may override any subset of keys; a wrong, missing or out-of-range key raises
@@ -57,7 +57,7 @@ class TireParams:
 
     ``a`` are the longitudinal a0..a8, ``b`` the lateral b0..b6, both for F_z in kN and forces in N.
     ``nominal_load`` [N] is where the longitudinal shape factors B, C, E are evaluated (Table 1 is not
-    usable literally across the load range; see :mod:`vdse.tire`).
+    usable literally across the load range; see :mod:`services.common.tire`).
     """
 
     a: tuple[float, ...] = (1.706, -18.452, 1011.2, 2786.0, 61795.0, -0.436, -6.49, 12.58, 1.73)
@@ -131,7 +131,7 @@ def read_toml(path: str | Path) -> dict:
 
 
 def default_vehicle_path() -> Path:
-    return Path(str(resources.files("vdse") / "data" / "paper_car.toml"))
+    return Path(str(resources.files("services.common") / "vehicles" / "paper_car.toml"))
 
 
 def load_vehicle(path: str | Path | None = None) -> VehicleConfig:

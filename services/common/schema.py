@@ -1,7 +1,7 @@
 """The wire schema of the pipeline, defined once (documented in docs/pipeline.md).
 
 Every message is a msgpack map (encoding ``application/msgpack``) published on
-``vdse/<vehicle-id>/<topic>``. Field names are the log format's column names (:mod:`vdse.logformat`):
+``vdse/<vehicle-id>/<topic>``. Field names are the log format's column names (:mod:`services.common.logformat`):
 measured names on ``sensors``, ``true_*`` on ``truth``, estimate names on the stage outputs. Every
 message also carries the envelope fields
 
