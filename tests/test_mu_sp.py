@@ -121,20 +121,17 @@ def test_slip_slope_baseline_in_linear_region():
     assert 0.8 < out["mu_fl"] < 1.2
 
 
-@pytest.mark.parametrize("backend", ["numpy", "numba"])
-def test_force_transient_holds_every_wheel(backend):
+def test_force_transient_holds_every_wheel():
     """Rule 9: a jump of the total F_X (brake onset) makes every wheel invalid for transient_hold s, also
     the wheel whose own force is steady (its slip carries the state filter's v_X lag); with the rule
     off, that wheel stays valid."""
     import dataclasses
     from services.mu_sp.core import make_friction_estimator
-    if backend == "numba":
-        pytest.importorskip("numba")
     veh = load_vehicle()
     flags = {}
     for rate in (1.0, 0.0):
         cfg = dataclasses.replace(FrictionConfig(), transient_rate=rate, transient_hold=0.3)
-        sp = make_friction_estimator("sp", veh, cfg, backend=backend)
+        sp = make_friction_estimator("sp", veh, cfg)
         st = sp.initial_state()
         seen = []
         for k in range(100):

@@ -93,7 +93,8 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
     from services.mu_sp.core import make_friction_estimator
     from services.state_ckf.core import make_state_filter
     from services.tire_force_rls.core import TireForceRLS
-    from vdse.estimator import MU_KEYS
+    from services.common.logformat import per_wheel
+    MU_KEYS = per_wheel("mu")
     from services.common.params import load_vehicle
 
     mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp", "mu_ss", "sensor_sim"])

@@ -1,9 +1,15 @@
 """Tire-force RLS (Eq. 10-15) on data made by the wheel-spin equation (Eq. 2)."""
 import numpy as np
 
+from services.common.params import GRAVITY, load_vehicle
 from services.tire_force_rls.core import RLSConfig, TireForceRLS, rls_update
-from services.common.params import load_vehicle
-from services.common.vehicle import rolling_resistance_force, vertical_loads
+
+
+def _static_loads(p):
+    """Eq. 8 at rest: each wheel carries m_w g plus its half of its axle's share of the sprung weight."""
+    L, ms = p.lf + p.lr, p.mass - 4 * p.wheel_mass
+    front, rear = ms * GRAVITY * p.lr / (2 * L), ms * GRAVITY * p.lf / (2 * L)
+    return p.wheel_mass * GRAVITY + np.array([front, front, rear, rear])
 
 
 def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
@@ -14,14 +20,14 @@ def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
     rls = TireForceRLS(veh, RLSConfig(torque_lag=0.0))   # this test wheel has no motor lag
     st = rls.initial_state()
     omega = np.full(4, 40.0)
-    fz = vertical_loads(0.0, 0.0, p)
+    fz = _static_loads(p)
     est, true = [], []
     for k in range(n):
         t = k * dt
         fx = fx_true_of_t(t)
         torque = fx * p.wheel_radius + np.array([20.0, 22.0, 18.0, 21.0])  # all wheels spin up gently
         # exact integration of a constant-torque wheel over one step (forces held)
-        omega = omega + dt * (torque - (fx + rolling_resistance_force(omega, fz, p)) * p.wheel_radius) / p.wheel_inertia
+        omega = omega + dt * (torque - (fx + p.rolling_resistance * fz * np.tanh(omega / 0.5)) * p.wheel_radius) / p.wheel_inertia
         meas = {"t": t, "ax": 0.0, "ay": 0.0, "steer": 0.0, "yaw_rate": 0.0}
         for i, w in enumerate(("fl", "fr", "rl", "rr")):
             meas[f"omega_{w}"] = omega[i] + noise * rng.normal()
@@ -34,8 +40,12 @@ def _run(fx_true_of_t, n=600, dt=0.01, noise=0.0, seed=0):
 
 def test_rls_update_scalar_algebra():
     # with psi = R and no forgetting, one update from P -> inf jumps to y/psi
-    theta, P, K, e = rls_update(np.zeros(2), np.full(2, 1e12), np.array([29.0, -58.0]), 0.29, 1.0)
-    np.testing.assert_allclose(theta, [100.0, -200.0], rtol=1e-9)
+    for y, want in ((29.0, 100.0), (-58.0, -200.0)):
+        theta, P = rls_update(0.0, 1e12, y, 0.29, 1.0)
+        assert abs(theta - want) < 1e-9 * abs(want)
+        # the covariance collapses to 1 / psi^2 per unit noise; the (1 - K psi) P form of Eq. 15 cancels
+        # catastrophically at P(0) = 1e12 (1 - K psi = 8e-14), so only to ~1e-5 relative
+        assert abs(P * 0.29**2 - 1.0) < 1e-4
 
 
 def test_rls_converges_to_constant_force_within_1_percent():

@@ -121,16 +121,6 @@ def test_mu_range():
     assert reason("mu", packed(m)) == ("out_of_range", "mu_valid_fl")
 
 
-def test_validator_counts_by_reason():
-    v = schema.Validator()
-    assert v.decode("sensors", b"\xc1") is None
-    assert v.decode("sensors", packed(good_msg(ax=math.nan))) is None
-    assert v.decode("sensors", packed(good_msg(ax=math.nan))) is None
-    assert v.decode("sensors", packed(good_msg(steer=2.0))) is None
-    assert v.decode("sensors", packed(good_msg())) is not None
-    assert dict(v.rejected) == {"malformed": 1, "not_finite": 2, "out_of_range": 1}
-
-
 def test_keys():
     assert schema.key("ego", "sensors") == "vdse/ego/sensors"
     assert schema.alive_key("car7", "mu_sp") == "vdse/car7/alive/mu_sp"

@@ -15,9 +15,23 @@ from services.sensor_sim.tire import PlantTire
 from services.common.logformat import MEASURED, TRUTH, read_log, write_csv
 from services.common.params import WHEELS, ConfigError, load_vehicle
 from services.common.tire import MagicFormulaTire
-from services.common.vehicle import body_accelerations, wheel_spin_acceleration
 
 VEH = load_vehicle().vehicle
+
+
+def wheel_spin_acceleration(torque, fx, fz, omega, p):
+    """Eq. 2 over arrays (the test's own reference): I_w omega' = T - (F_x + f_roll F_z tanh(omega/0.5)) R."""
+    return (torque - (fx + p.rolling_resistance * fz * np.tanh(omega / 0.5)) * p.wheel_radius) / p.wheel_inertia
+
+
+def body_accelerations(fx, fy, steer, p):
+    """Eq. 1 over arrays (the test's own reference): the tire forces' resultant in body axes over m and the
+    yaw moment over I_z; fx, fy (n, 4) in the wheel frames, the front wheels steered by steer (n,)."""
+    d = np.where([True, True, False, False], np.asarray(steer)[:, None], 0.0)
+    fbx, fby = fx * np.cos(d) - fy * np.sin(d), fx * np.sin(d) + fy * np.cos(d)
+    xi = np.array([p.lf, p.lf, -p.lr, -p.lr])
+    yi = np.array([1.0, -1.0, 1.0, -1.0]) * 0.5 * p.track
+    return fbx.sum(-1) / p.mass, fby.sum(-1) / p.mass, (xi * fby - yi * fbx).sum(-1) / p.yaw_inertia
 
 
 def _w(log, prefix):

@@ -1,11 +1,23 @@
-"""The SRCKF of Table 2 against exact references: a linear Kalman filter and a dense-covariance CKF."""
+"""The SRCKF of Table 2 against exact references: a linear Kalman filter and a dense-covariance CKF; the
+compiled filter against the readable one (services/common/srckf.py's predict/update), step by step.
+
+Tolerances follow from the numerics. The oracle (Householder QR) and the compiled algebra (modified
+Gram-Schmidt) compute the same unique factor in a different order: on one step from the same state they
+agree to a few ulps times the factor's condition number (< 1e4 for the random states below), so 1e-9
+relative is tight and holds on any CPU. Over 1000 steps of the linear model, rounding grows only as fast as
+the filter's own error dynamics allow (they are stable), so 1e-9 absolute holds there too.
+"""
+import dataclasses
+
 import numpy as np
 import pytest
 
-from services.state_ckf import srckf
-from services.state_ckf.core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
-from services.state_ckf.model import ModelInputs, VehicleModel
+from services.common import srckf
+from services.common.layout import new_record
 from services.common.params import load_vehicle
+from services.state_ckf import core as ckf_core
+from services.state_ckf.core import ASRCKFStateFilter, SRCKFStateFilter, StateFilterConfig
+from services.state_ckf.model import MODEL_INPUTS, measurement_model, process_model, relaxation_gain
 
 
 def test_cubature_points_eq19():
@@ -68,38 +80,153 @@ def test_shapes_are_validated():
         srckf.predict(np.zeros(3), np.eye(3), lambda X, u: X[:, :2], np.eye(3))
 
 
-def _vehicle_inputs(k, rng):
-    """A cornering, accelerating car's inputs for the vehicle model."""
-    t = 0.01 * k
-    return ModelInputs(dt=0.01, steer=0.04 * np.sin(0.7 * t), omega=np.full(4, 15.0 / 0.29) * (1 + 0.03 * np.sin(t)),
-                       fx=np.array([150.0, 160.0, 140.0, 155.0]) + rng.normal(0, 5, 4),
-                       fz=np.array([2100.0, 2050.0, 1900.0, 1850.0]), mu=np.array([0.9, 0.5, 0.9, 0.5]))
+def test_compiled_algebra_equals_exact_kalman_filter_on_linear_model():
+    """time_update / measurement_update (the compiled SRCKF algebra) on a linear model: the exact KF."""
+    rng = np.random.default_rng(43)
+    n, m, dt = 3, 2, 0.01
+    F = np.array([[1.0, dt, 0.5 * dt**2], [0.0, 1.0, dt], [0.0, 0.0, 0.98]])
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    q, r = np.array([1e-6, 1e-4, 1e-3]), np.array([1e-2, 4e-2])
+    x_kf, P_kf = np.array([1.0, -0.5, 0.2]), np.diag([0.5, 0.3, 0.1])
+    x, S = x_kf.copy(), np.linalg.cholesky(P_kf)
+    truth = x_kf.copy()
+    X = np.empty((6, 3))
+    worst = 0.0
+    for _ in range(1000):
+        truth = F @ truth + rng.normal(0, np.sqrt(q))
+        z = H @ truth + rng.normal(0, np.sqrt(r))
+        x_kf = F @ x_kf
+        P_kf = F @ P_kf @ F.T + np.diag(q)
+        K = P_kf @ H.T @ np.linalg.inv(H @ P_kf @ H.T + np.diag(r))
+        x_kf = x_kf + K @ (z - H @ x_kf)
+        P_kf = (np.eye(n) - K @ H) @ P_kf
+        srckf.cubature_points_into(x, S, X)
+        x_p, S_p = np.empty(3), np.empty((3, 3))
+        srckf.time_update(X @ F.T, np.sqrt(q), x_p, S_p)
+        srckf.cubature_points_into(x_p, S_p, X)
+        x, S, innov, S_z = np.empty(3), np.empty((3, 3)), np.empty(m), np.empty((m, m))
+        srckf.measurement_update(x_p, X, X @ H.T, z, np.sqrt(r), x, S, innov, S_z)
+        assert np.allclose(np.triu(S, 1), 0.0) and np.all(np.diag(S) >= 0)
+        worst = max(worst, np.abs(x - x_kf).max(), np.abs(S @ S.T - P_kf).max())
+    assert worst < 1e-9, worst
+
+
+def test_tria_mgs_equals_tria():
+    rng = np.random.default_rng(2)
+    for k in (3, 7, 10):
+        A = rng.normal(size=(3, k)) * np.array([[1.0], [1e-2], [1e-4]])
+        L = np.empty((3, 3))
+        srckf.tria_mgs(A.copy(), L)
+        np.testing.assert_allclose(L, srckf.tria(A), rtol=1e-12, atol=1e-18)
+
+
+def _model_functions(par):
+    """The vehicle model kernels as the oracle's vectorised f(X, u) and h(X, u)."""
+    def f(X, u):
+        Xp = np.empty_like(X)
+        process_model(par, u, np.ascontiguousarray(X), Xp)
+        return Xp
+
+    def h(X, u):
+        Z = np.empty((X.shape[0], 4 if u["speed_wheels"][0] >= 0 else 3))
+        measurement_model(par, u, np.ascontiguousarray(X), Z)
+        return Z
+    return f, h
+
+
+def _random_inputs(rng, t, mu=True):
+    speed = rng.uniform(3.0, 30.0)
+    row = {"t": t, "steer": rng.uniform(-0.1, 0.1), "ax": rng.uniform(-6, 4), "ay": rng.uniform(-6, 6),
+           "yaw_rate": rng.uniform(-0.5, 0.5)}
+    for w in ("fl", "fr", "rl", "rr"):
+        row[f"omega_{w}"] = speed / 0.29 * (1 + rng.uniform(-0.05, 0.05))
+        row[f"fx_{w}"] = rng.uniform(-2000, 1500)
+        if mu:
+            row[f"mu_{w}"] = rng.uniform(0.1, 1.2)
+    return row
+
+
+@pytest.mark.parametrize("kind", ["asrckf", "srckf"])
+def test_compiled_filter_step_equals_oracle(kind):
+    """filter_step against the oracle predict/update with the same model, noise and inputs, one step from
+    each of 200 random states (x, S) and input pairs."""
+    rng = np.random.default_rng(11)
+    filt = ckf_core.make_state_filter(kind, load_vehicle())
+    par = filt.params[0]
+    f, h = _model_functions(par)
+    worst = 0.0
+    for trial in range(200):
+        prev, cur = _random_inputs(rng, 1.0), _random_inputs(rng, 1.01, mu=trial % 3 != 0)
+        st = filt.initial_state()
+        st, _ = filt.step(st, prev)                   # u(k-1), z(k-1) and t_prev of a real step
+        s = st[0]
+        A = rng.normal(size=(3, 3)) * np.array([0.3, 0.1, 0.01])
+        s["S"] = np.linalg.cholesky(A @ A.T + np.diag([1e-4, 1e-4, 1e-6]))
+        s["x"] = s["x"] + rng.normal(0, [0.3, 0.1, 0.02])
+        x0, S0 = s["x"].copy(), s["S"].copy()
+        # oracle
+        u_prev = new_record(MODEL_INPUTS)
+        u_prev[0] = s["u_prev"]
+        u_prev[0]["dt"] = 0.01
+        u_prev[0]["relax"] = s["has_lag"]
+        u_prev[0]["alpha_lag"] = s["alpha_lag"]
+        u_prev[0]["relax_gain"] = 0.0
+        Q = np.empty(3)
+        ckf_core.process_noise(par, s["z_prev"], float(np.mean(s["u_prev"]["mu"])), float(x0[0]), Q)
+        x_p, S_p = srckf.predict(x0, S0, f, np.diag(np.sqrt(Q)), u_prev[0], srckf.unit_cubature_points(3))
+        new, _ = filt.step(st, cur)
+        u = new[0]["u_prev"].copy()                   # u(k) as the kernel built it (gain of the prior mean)
+        z = [cur["ax"], cur["ay"], cur["yaw_rate"]]
+        m = 4 if u["speed_wheels"][0] >= 0 else 3
+        R = np.empty(m)
+        if m == 4:
+            z4, R4 = ckf_core.wheel_speed_measurement(par, st[0], u)     # from the prior state, as the kernel
+            z, R[3] = z + [z4], R4
+        ckf_core.measurement_noise(par, np.array(z), R)
+        # the update's relaxation gain from the oracle's prior mean (the kernel uses its own prior mean)
+        if s["has_lag"]:
+            from services.common.vehicle import wheel_velocity
+            for i in range(4):
+                v_xw, _ = wheel_velocity(par["vehicle"], i, x_p[0], x_p[1], x_p[2], u["cos_d"], u["sin_d"])
+                u["relax_gain"][i] = relaxation_gain(0.01, v_xw, par["lateral_relaxation"])
+        x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, srckf.unit_cubature_points(3))
+        x_c, S_c = new[0]["x"], new[0]["S"]
+        worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
+                    np.max(np.abs(S_c - S_o)) / np.max(np.abs(S_o)))
+    assert worst < 1e-9, worst
 
 
 def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
-    """On the nonlinear vehicle model, S stays lower triangular and S S^T equals a dense CKF's P."""
+    """On the nonlinear vehicle model, the oracle's S stays lower triangular and S S^T equals a dense CKF's P."""
     rng = np.random.default_rng(7)
-    model = VehicleModel(load_vehicle())
+    filt = SRCKFStateFilter(load_vehicle())
+    par = filt.params[0]
+    f, h = _model_functions(par)
     xi = srckf.unit_cubature_points(3)
     Q = np.diag([1e-4, 1e-4, 1e-6])
     R = np.diag([1e-2, 1e-2, 1e-5])
     x_s = np.array([15.0, 0.1, 0.05])
     S = np.diag([0.5, 0.2, 0.02])
     x_d, P = x_s.copy(), S @ S.T
+    u = new_record(MODEL_INPUTS)[0]
+    st = filt.initial_state()[0]
     worst = 0.0
     for k in range(300):
-        u = _vehicle_inputs(k, rng)
+        row = _random_inputs(rng, 0.01 * k)
+        inp = ckf_core.INPUTS.pack(row)[0]
+        ckf_core.model_inputs(par, inp, u)
+        u["dt"] = 0.01
         z = np.array([0.7, 1.5 * np.sin(0.01 * k), 0.1]) + rng.normal(0, [0.1, 0.1, 0.003])
-        x_s, S = srckf.predict(x_s, S, model.f, np.sqrt(Q), u, xi)
-        x_s, S, *_ = srckf.update(x_s, S, z, model.h, np.sqrt(R), u, xi)
+        x_s, S = srckf.predict(x_s, S, f, np.sqrt(Q), u, xi)
+        x_s, S, *_ = srckf.update(x_s, S, z, h, np.sqrt(R), u, xi)
         assert np.allclose(np.triu(S, 1), 0.0)
         # dense-covariance CKF (Arasaratnam & Haykin 2009, Sec. III)
         X = x_d + xi @ np.linalg.cholesky(P).T
-        Xp = model.f(X, u)
+        Xp = f(X, u)
         x_d = Xp.mean(axis=0)
         P = (Xp - x_d).T @ (Xp - x_d) / 6 + Q
         X = x_d + xi @ np.linalg.cholesky(P).T
-        Z = model.h(X, u)
+        Z = h(X, u)
         zm = Z.mean(axis=0)
         Pzz = (Z - zm).T @ (Z - zm) / 6 + R
         Pxz = (X - x_d).T @ (Z - zm) / 6
@@ -149,8 +276,16 @@ def test_asrckf_adapts_and_differs_from_srckf():
     assert np.all(np.linalg.eigvalsh(P) > 0)
 
 
+def _noise(cfg, z_q, z_r, mu):
+    par = ASRCKFStateFilter(load_vehicle(), cfg).params[0]
+    Q, R = np.empty(3), np.empty(3)
+    ckf_core.process_noise(par, np.asarray(z_q, float), mu, 100.0, Q)    # far above low_speed
+    ckf_core.measurement_noise(par, np.asarray(z_r, float), R)
+    return Q, R
+
+
 def test_adaptive_noise_bounded_positive_definite():
-    from services.state_ckf.core import adaptive_noise
+    adaptive_noise = _noise
     cfg = StateFilterConfig()
     for z in ([0, 0, 0], [60.0, 60.0, 6.0], [-3, 4, 0.5]):
         for mu in (0.05, 0.5, 1.5):
@@ -160,7 +295,6 @@ def test_adaptive_noise_bounded_positive_definite():
     # Eq. 21-22 directions: Q grows with excitation and falls with mu; R falls with excitation. The shipped
     # (calibrated) constants put R at the Eq. 35 bounds in every state and Q_r at q_max already at moderate
     # excitation, so the directions are checked with hand-set constants inside the bounds
-    import dataclasses
     cfg = dataclasses.replace(cfg, c_q=(1e-6,) * 9, d_q=(1e-5, 1e-5, 1e-7), c_r1=1e-4, d_r1=10.0,
                               c_r21=1e-5, d_r21=10.0, c_r22=1e-4, d_r22=1.0, c_r3=1e-6, d_r3=1.0)
     Q0, R0 = adaptive_noise(cfg, [0, 0, 0], [0, 0, 0], 1.0)
@@ -173,8 +307,6 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
     """split_accel_brake stops with the brake torque held: the RLS then reads T = F_X R as a braking force.
     With the low-speed terms (defaults) v_X stays at the wheel speeds (0); without them (low_speed = 0)
     Eq. 16 integrates that 'force' to about -1 m/s."""
-    import dataclasses
-
     from services.sensor_sim import core as sim
     from services.tire_force_rls.core import make_tire_force_estimator
     from services.common.logformat import MEASURED
@@ -201,12 +333,11 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
 
 
 def test_relaxation_gain_is_a_share_of_the_step():
-    from services.state_ckf.model import relaxation_gain
-    v = np.array([0.0, 10.0, -10.0, 1e4])
-    g = relaxation_gain(0.01, v, 0.45)
-    np.testing.assert_allclose(g[:3], [0.0, 1.0 - np.exp(-0.1 / 0.45), 1.0 - np.exp(-0.1 / 0.45)])
+    v = [0.0, 10.0, -10.0, 1e4]
+    g = [relaxation_gain(0.01, x, 0.45) for x in v]
+    np.testing.assert_allclose(g[:3], [0.0, 1.0 - np.exp(-0.1 / 0.45), 1.0 - np.exp(-0.1 / 0.45)], rtol=1e-14)
     assert g[3] == pytest.approx(1.0)
-    np.testing.assert_array_equal(relaxation_gain(-0.01, v, 0.45), 0.0)   # time going back takes nothing
+    assert all(relaxation_gain(-0.01, x, 0.45) == 0.0 for x in v)   # time going back takes nothing
 
 
 def test_relaxed_tire_removes_the_model_floor_of_the_sideslip(tmp_path):

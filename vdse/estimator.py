@@ -1,51 +1,175 @@
-"""The three stage cores chained in one process, with the same mu feedback as the distributed pipeline:
-the state filter at sample k uses the mu published for sample k-1 (none before the first)."""
+"""The estimator chain, RLS -> state filter -> friction, compiled once and used everywhere in one process
+(`vdse replay`, `vdse evaluate`, `vdse calibrate`, the tests and benches).
+
+It has the distributed pipeline's mu feedback: the state filter at sample k uses the mu published for
+sample k-1 (none before the first). Each stage is its own kernel (the same one its stage process runs), so
+a lockstep run of the pipeline equals a replay bit for bit.
+
+* :func:`chain_step` - one sample through the three kernels (a kernel itself);
+* :func:`replay_records` - a whole log in one kernel call;
+* :class:`Estimator` - the chain for one vehicle with the stage cores' dict interface, and
+  :meth:`Estimator.replay` for log columns.
+"""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Mapping
 
-from services.mu_sp.core import FrictionConfig, make_friction_estimator
-from services.state_ckf.core import StateFilterConfig, make_state_filter
-from services.tire_force_rls.core import RLSConfig, make_tire_force_estimator
+import numpy as np
 
+from services.common.jit import njit
+from services.common.layout import WireLayout, columns_to_records, new_record, records_to_columns, topic_layout
 from services.common.logformat import ESTIMATES
-from services.common.params import WHEELS, VehicleConfig, load_stage_config, load_vehicle
+from services.common.params import VehicleConfig, load_stage_config, load_vehicle
+from services.mu_sp import core as mu_sp
+from services.state_ckf import core as state_ckf
+from services.tire_force_rls import core as rls
 
-MU_KEYS = tuple(f"mu_{w}" for w in WHEELS)
+#: The chain's state: each stage's, the last mu fed back, and the messages between the stages of a step
+#: (kernels allocate no record of their own: a record must live in an array its caller holds).
+CHAIN_STATE = np.dtype([("rls", rls.STATE), ("ckf", state_ckf.STATE), ("mu", mu_sp.STATE),
+                        ("has_mu", "f8"), ("last_mu", "f8", (4,)),
+                        ("force", rls.OUTPUTS.dtype), ("ckf_in", state_ckf.INPUTS.dtype),
+                        ("state", state_ckf.OUTPUTS.dtype), ("mu_in", mu_sp.INPUTS.dtype),
+                        ("mu_out", mu_sp.OUTPUTS.dtype)])
+
+SENSORS = topic_layout("sensors")
+#: A row of estimates.csv.
+ESTIMATE_ROW = WireLayout.of_fields(ESTIMATES)
 
 
-def estimate_row(state_out: Mapping, mu_out: Mapping) -> dict:
+
+@njit
+def estimate_row(state, mu, row):
     """One row of estimates.csv from a state message and the mu message of the same sample."""
-    row = {**state_out, **mu_out}
-    return {c: float(row[c]) for c in ESTIMATES}
+    row.t = state.t
+    row.vx = state.vx
+    row.vy = state.vy
+    row.yaw_rate = state.yaw_rate
+    row.beta = state.beta
+    for i in range(4):
+        row.fx[i] = state.fx[i]
+        row.fz[i] = state.fz[i]
+        row.slip[i] = state.slip[i]
+        row.alpha[i] = state.alpha[i]
+        row.fy[i] = state.fy[i]
+        row.mu[i] = mu.mu[i]
+        row.mu_valid[i] = mu.mu_valid[i]
+
+
+@njit
+def chain_step(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors, row):
+    """One sample through RLS, state filter and friction, in place on the chain state ``cs``; the estimates
+    into ``row``. The state filter takes the friction's mu of the previous sample."""
+    force = cs.force
+    rls.rls_step(rls_par, cs.rls, sensors, force)
+    ckf_in = cs.ckf_in
+    ckf_in.t = sensors.t
+    ckf_in.ax = sensors.ax
+    ckf_in.ay = sensors.ay
+    ckf_in.yaw_rate = sensors.yaw_rate
+    ckf_in.steer = sensors.steer
+    for i in range(4):
+        ckf_in.omega[i] = sensors.omega[i]
+        ckf_in.fx[i] = force.fx[i]
+        ckf_in.mu[i] = cs.last_mu[i]
+    ckf_in.has_mu = cs.has_mu
+    state = cs.state
+    state_ckf.filter_step(ckf_par, cs.ckf, ckf_in, state)
+    mu_in = cs.mu_in
+    mu_in.t = state.t
+    mu_in.vx = state.vx
+    for i in range(4):
+        mu_in.fx[i] = state.fx[i]
+        mu_in.fz[i] = state.fz[i]
+        mu_in.slip[i] = state.slip[i]
+        mu_in.alpha[i] = state.alpha[i]
+    for j in range(9):
+        mu_in.cov[j] = state.cov[j]
+    mu_in.has_cov = 1.0
+    mu = cs.mu_out
+    mu_sp.friction_step(mu_par, slopes, log_slips, cs.mu, mu_in, mu)
+    for i in range(4):
+        cs.last_mu[i] = mu.mu[i]
+    cs.has_mu = 1.0
+    estimate_row(state, mu, row)
+
+
+@njit
+def replay_records(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors, rows):
+    """:func:`chain_step` over every sample of ``sensors`` (n,), the estimates into ``rows`` (n,)."""
+    for k in range(sensors.shape[0]):
+        chain_step(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors[k], rows[k])
 
 
 class Estimator:
-    """RLS -> state filter -> friction, sample by sample (``step(sensors) -> estimate row``)."""
+    """RLS -> state filter -> friction for one vehicle.
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car; default: ``vehicle_file`` or the paper car.
+    state_filter : str
+        "asrckf" or "srckf".
+    mu_method : str
+        "sp" or "ss".
+    vehicle_file : str or Path, optional
+        A vehicle TOML; its [rls], [state_filter] and [friction] sections configure the stages.
+    """
 
     def __init__(self, vehicle: VehicleConfig | None = None, state_filter: str = "asrckf", mu_method: str = "sp",
-                 vehicle_file: str | Path | None = None, backend: str = "numpy"):
+                 vehicle_file: str | Path | None = None):
         self.vehicle = vehicle or load_vehicle(vehicle_file)
-        self.rls = make_tire_force_estimator(self.vehicle, load_stage_config(RLSConfig, "rls", vehicle_file), backend)
-        self.ckf = make_state_filter(state_filter, self.vehicle,
-                                     load_stage_config(StateFilterConfig, "state_filter", vehicle_file), backend)
-        self.friction = make_friction_estimator(mu_method, self.vehicle,
-                                                load_stage_config(FrictionConfig, "friction", vehicle_file), backend)
+        self.rls = rls.make_tire_force_estimator(self.vehicle, load_stage_config(rls.RLSConfig, "rls", vehicle_file))
+        self.ckf = state_ckf.make_state_filter(
+            state_filter, self.vehicle, load_stage_config(state_ckf.StateFilterConfig, "state_filter", vehicle_file))
+        self.friction = mu_sp.make_friction_estimator(
+            mu_method, self.vehicle, load_stage_config(mu_sp.FrictionConfig, "friction", vehicle_file))
         self.reset()
 
-    def reset(self):
-        self.rls_state = self.rls.initial_state()
-        self.ckf_state = self.ckf.initial_state()
-        self.mu_state = self.friction.initial_state()
-        self.last_mu: dict | None = None
+    def reset(self) -> None:
+        """Back to the state before the first sample."""
+        cs = new_record(CHAIN_STATE)
+        cs[0]["rls"] = self.rls.initial_state()[0]
+        cs[0]["ckf"] = self.ckf.initial_state()[0]
+        cs[0]["mu"] = self.friction.initial_state()[0]
+        self.state = cs
+
+    def _args(self):
+        return (self.rls.params[0], self.ckf.params[0], self.friction.params[0], self.friction.rays.slopes,
+                self.friction.rays.log_slips, self.state[0])
 
     def step(self, sensors: Mapping[str, float]) -> dict:
-        self.rls_state, force = self.rls.step(self.rls_state, sensors)
-        ckf_in = {**sensors, **force}
-        if self.last_mu is not None:
-            ckf_in.update({k: self.last_mu[k] for k in MU_KEYS})
-        self.ckf_state, state = self.ckf.step(self.ckf_state, ckf_in)
-        self.mu_state, mu = self.friction.step(self.mu_state, state)
-        self.last_mu = mu
-        return estimate_row(state, mu)
+        """One sample of sensor fields -> one row of estimates.
+
+        Parameters
+        ----------
+        sensors : mapping
+            The ``sensors`` fields (the log's measured columns).
+
+        Returns
+        -------
+        dict
+            The estimates.csv columns of this sample.
+        """
+        row = ESTIMATE_ROW.new()
+        chain_step(*self._args(), SENSORS.pack(sensors)[0], row[0])
+        return ESTIMATE_ROW.unpack(row)
+
+    def replay(self, log: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every sample of a log (columns), continuing from the current state.
+
+        Parameters
+        ----------
+        log : mapping of str to (n,) arrays
+            At least the measured columns.
+
+        Returns
+        -------
+        dict of str to (n,) arrays
+            The estimates.csv columns.
+        """
+        sensors = columns_to_records(SENSORS, log)
+        rows = new_record(ESTIMATE_ROW.dtype, len(sensors))
+        replay_records(*self._args(), sensors, rows)
+        return records_to_columns(ESTIMATE_ROW, rows)

@@ -117,26 +117,13 @@ def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: 
     return log
 
 
-def truncate_log(log: Mapping[str, np.ndarray], duration: float | None) -> dict[str, np.ndarray]:
-    if duration is None:
-        return dict(log)
-    t = np.asarray(log["t"])
-    n = int(np.searchsorted(t, t[0] + duration, side="right"))
-    return {k: np.asarray(v)[:n] for k, v in log.items()}
-
-
 # ------------------------------------------------------------------------------------------ running
-def default_backend() -> str:
-    """numba when it is installed (same numerics as numpy to ~1e-12, ~40x faster), else numpy."""
-    from services.state_ckf.fast import numba_available
-    return "numba" if numba_available() else "numpy"
-
-
-def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None, backend: str | None = None) -> dict[str, np.ndarray]:
-    from .commands.replay import replay_log
+def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None) -> dict[str, np.ndarray]:
+    """The estimate columns of ``method`` (a key of :data:`METHODS`) replayed on ``log``."""
+    from .estimator import Estimator
 
     sf, mu = METHODS[method]
-    return replay_log(log, vehicle_file, sf, mu, backend=backend or default_backend())
+    return Estimator(state_filter=sf, mu_method=mu, vehicle_file=vehicle_file).replay(log)
 
 
 @dataclass

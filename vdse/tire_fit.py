@@ -36,7 +36,7 @@ import numpy as np
 from scipy.optimize import least_squares, minimize_scalar
 
 from services.common.params import ConfigError, TireParams
-from services.common.tire import MagicFormulaTire, lateral_coefficients, longitudinal_coefficients, magic_formula
+from services.common.tire import MagicFormulaTire, lateral_coefficients, longitudinal_coefficients, magic_formula_of
 
 COLUMNS = ("fz", "slip", "alpha", "fx", "fy")
 #: Minimum number of rows per direction (more than the 4 resp. 7 unknowns, with margin).
@@ -160,7 +160,7 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
 
     def res_l(p):
         B, C, dn, E = p
-        return (fx_l - fz_l * magic_formula(s_l, B, C, dn, E)) / scale_l
+        return (fx_l - fz_l * magic_formula_of(s_l, B, C, dn, E)) / scale_l
 
     lb = [1e-3, 0.1, 1e-3, -20.0]
     ub = [1e3, 3.0, 5.0, 0.999]
@@ -179,7 +179,7 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
 
     def model_y(b):
         c = lateral_coefficients(b, fz_y)
-        return magic_formula(np.abs(al), c.B, c.C, c.D, c.E)
+        return magic_formula_of(np.abs(al), c.B, c.C, c.D, c.E)
 
     def res_y(q):
         with np.errstate(all="ignore"):

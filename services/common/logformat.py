@@ -107,6 +107,3 @@ def write_csv(path: str | Path, columns: Mapping[str, np.ndarray], order: Iterab
         buf.write(",".join(format_value(c[k]) for c in cols) + "\n")
     p.write_text(buf.getvalue())
 
-
-def rows_to_columns(rows: list[Mapping[str, float]], order: Iterable[str]) -> dict[str, np.ndarray]:
-    return {c: np.array([float(r[c]) for r in rows]) for c in order}

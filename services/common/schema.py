@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import sys
-from collections import Counter
 from dataclasses import dataclass
 from typing import Annotated, Any, Mapping, Union
 
@@ -370,22 +369,6 @@ def synthetic_inputs(topics, extra_fields=()) -> dict:
 def payload_fields(msg: Mapping[str, Any]) -> dict:
     """A message without its envelope (what a core gets)."""
     return {k: v for k, v in msg.items() if k not in ENVELOPE}
-
-
-class Validator:
-    """Decode + validate, counting rejections by reason (``counts``) and acceptances."""
-
-    def __init__(self):
-        self.rejected: Counter[str] = Counter()
-        self.last_error: str = ""
-
-    def decode(self, topic: str, payload: bytes) -> dict | None:
-        try:
-            return decode(topic, payload)
-        except SchemaError as e:
-            self.rejected[e.reason] += 1
-            self.last_error = f"{topic}: {e}"
-            return None
 
 
 def schema_table_markdown() -> str:

@@ -1,18 +1,20 @@
-"""Magic Formula tire with similarity scaling and similarity-principle combined slip (Section 2.2).
+"""Magic Formula tire with similarity scaling and similarity-principle combined slip (Section 2.2), as
+compiled kernels on scalars, plus :class:`MagicFormulaTire`, the same kernels over numpy arrays for start-up
+work (the similarity baseline, fits, figures).
 
-Everything here broadcasts over numpy arrays, so one call serves four wheels, all cubature points,
-or many vehicles at once.
+The kernels take the tire record :data:`TIRE` (from :func:`tire_record`): Table 1's coefficients and the
+longitudinal shape frozen at the nominal load (see below).
 
 Decisions (see also docs/decisions.md):
 
 * **Table 1 across the load range.** Read literally (F_z in kN), the longitudinal curvature factor
   E(F_z) = a6 F_z^2 + a7 F_z + a8 is 0.93 at 2.000 kN but exceeds 1 (a non-monotonic, invalid curve)
-  below ~1.995 kN and falls to -2 at 2.2 kN, where the peak moves to a slip of 0.05. The car's static
-  loads (2.06-2.31 kN) sit exactly in that range. We therefore evaluate the longitudinal B, C, E *and*
+  below ~1.995 kN and falls to -2 at 2.2 kN, where the peak moves to a slip of 0.05. The paper car's static
+  loads (1.9-2.1 kN) sit exactly in that range. We therefore evaluate the longitudinal B, C, E *and*
   the friction coefficient D/F_z at a nominal load (``TireParams.nominal_load``, 2 kN) and let the force
-  scale linearly with F_z: ``F_x0 = F_z * f_x(slip)``. This is the similarity principle's own premise
+  scale linearly with F_z: ``F_x0 = F_z * mu_x0(slip)``. This is the similarity principle's own premise
   (a load-independent normalised curve mu' = F/F_z), gives the paper's baseline constants within a few
-  per cent (tests/test_tire.py), and keeps the curve valid at every load.
+  per cent (tests/test_mu_sp.py), and keeps the curve valid at every load.
   The lateral set (Table 1, b0..b6) is well behaved with the slip angle in rad and is used literally,
   with its load dependence (cornering stiffness ~30 kN/rad at 2 kN).
 * **Eq. 9 as printed** maps the theoretical slip back with ``sigma/(1+sigma)``, which would not reduce to
@@ -25,30 +27,183 @@ Decisions (see also docs/decisions.md):
 * **Ratio of peak slips.** sigma_Xmax / sigma_Ymax = theta = theta_X / theta_Y (Eq. 38-39); only the ratio
   enters the combined model.
 * **Eq. 4 and Eq. 9.** F*_X = Y_mu(lambda') with Y_mu(x) = (mu/mu0) Y_0((mu0/mu) x), mu0 = 1. The
-  printed ``Y_mu(mu0 lambda'/mu)`` would apply the scaling twice.
+  printed ``Y_mu(mu0 lambda'/mu)`` would apply the scaling twice. mu is held at >= :data:`MU_EPS`.
 * **Signs.** Slip ratio positive when driving gives F_x of the same sign. Slip angle as in Eq. 7
   (alpha = direction of the wheel's velocity minus its heading, positive when the contact patch slides
   to the left) gives a lateral force of the opposite sign: F_y = -sign(alpha) |...|.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .jit import njit, ufunc
+from .layout import config_dtype, pack_config
 from .params import TireParams
 
-_EPS = 1e-9
+#: Below this theoretical slip the combined-slip direction (cos eta, sin eta) is taken as pure longitudinal.
+SLIP_EPS = 1e-9
+#: Smallest peak friction the similarity scaling divides by.
+MU_EPS = 1e-3
+
+#: The record type of :class:`TireParams` plus the longitudinal shape at the nominal load
+#: (``bx``, ``cx``, ``dx_per_fz``, ``ex``) and the peak-slip ratio ``theta`` = theta_X / theta_Y.
+TIRE = config_dtype(TireParams, extra=("bx", "cx", "dx_per_fz", "ex", "theta"))
 
 
+@njit
 def magic_formula(x, B, C, D, E):
     """Eq. 3: Y_0(x) = D sin{C arctan[B x - E (B x - arctan(B x))]}."""
     bx = B * x
-    return D * np.sin(C * np.arctan(bx - E * (bx - np.arctan(bx))))
+    return D * math.sin(C * math.atan(bx - E * (bx - math.atan(bx))))
+
+
+@njit
+def longitudinal_shape(a, fz):
+    """Table 1 longitudinal set at load ``fz`` [N] (evaluated with F_z in kN; D in N).
+
+    C = a0, D = a1 F_z^2 + a2 F_z, B = (a3 F_z^2 + a4 F_z) exp(a5 F_z) / (C D), E = a6 F_z^2 + a7 F_z + a8.
+    Returns (B, C, D, E).
+    """
+    f = fz / 1000.0
+    C = a[0]
+    D = a[1] * f**2 + a[2] * f
+    bcd = (a[3] * f**2 + a[4] * f) * math.exp(a[5] * f)
+    return bcd / (C * D), C, D, a[6] * f**2 + a[7] * f + a[8]
+
+
+@njit
+def lateral_shape(b, fz):
+    """Table 1 lateral set at load ``fz`` [N], held at >= 1 N: C = b0, D = b1 F_z^2 + b2 F_z,
+    B = b3 sin[2 arctan(F_z/b4)]/(C D), E = b5 F_z + b6 (F_z in kN). Returns (B, C, D, E)."""
+    f = max(fz, 1.0) / 1000.0
+    D = b[1] * (f * f) + b[2] * f
+    bcd = b[3] * math.sin(2.0 * math.atan(f / b[4]))
+    return bcd / (b[0] * D), b[0], D, b[5] * f + b[6]
+
+
+@njit
+def mu_x0(tire, u):
+    """The normalised pure longitudinal curve mu'_0(lambda) = F_x0/F_z at mu = 1 (odd in slip), frozen at
+    the nominal load (module docstring); Eq. 44's baseline curve."""
+    return magic_formula(u, tire.bx, tire.cx, tire.dx_per_fz, tire.ex)
+
+
+@njit
+def theoretical_slip(theta, slip, tan_alpha):
+    """Normalised combined-slip quantities of Eq. 9 / Eq. 39 / Eq. 46.
+
+    Parameters
+    ----------
+    theta : float
+        theta_X / theta_Y.
+    slip, tan_alpha : float
+        Slip ratio and tan of the slip angle.
+
+    Returns
+    -------
+    (s, lambda_eq, alpha_eq, cos_eta, sin_eta)
+        s = sqrt(lambda^2 + theta^2 tan^2 alpha); lambda' = s/(1+|lambda|-s) (the inverse of the module
+        docstring, denominator held at >= 1e-3); alpha' = arctan(s / ((1+|lambda|) theta));
+        cos eta = |lambda|/s, sin eta = theta |tan alpha|/s (1 and 0 below SLIP_EPS).
+    """
+    lam = abs(slip)
+    ty = theta * abs(tan_alpha)
+    s = math.sqrt(lam * lam + ty * ty)
+    lam_eq = s / max(1.0 + lam - s, 1e-3)
+    alpha_eq = math.atan(s / ((1.0 + lam) * theta))
+    if s > SLIP_EPS:
+        return s, lam_eq, alpha_eq, lam / s, ty / s
+    return s, lam_eq, alpha_eq, 1.0, 0.0
+
+
+@njit
+def sign(x):
+    """-1, 0 or +1 (and nan for nan), as numpy's sign."""
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    return x
+
+
+@njit
+def lateral_force(theta, B, C, D, E, slip, tan_alpha, mu):
+    """Eq. 9, the lateral force of the combined model [N]: F_y = -sign(alpha) Y_mu(alpha') sin(eta), with
+    Y_mu(x) = mu Y_0(x / mu) (Eq. 4) of the lateral curve (B, C, D, E) at this wheel's load.
+
+    Parameters
+    ----------
+    theta : float
+        theta_X / theta_Y.
+    B, C, D, E : float
+        The lateral Magic Formula at the wheel's F_z (:func:`lateral_shape`).
+    slip, tan_alpha : float
+        Slip ratio and tan of the slip angle.
+    mu : float
+        Peak friction (held at >= MU_EPS).
+
+    Returns
+    -------
+    float
+        F_y [N].
+    """
+    mu_s = max(mu, MU_EPS)
+    _, _, alpha_eq, _, sin_eta = theoretical_slip(theta, slip, tan_alpha)
+    return -sign(tan_alpha) * (mu_s * magic_formula(alpha_eq / mu_s, B, C, D, E)) * sin_eta
+
+
+@njit
+def longitudinal_force(tire, slip, tan_alpha, fz, mu):
+    """Eq. 9, the longitudinal force of the combined model [N]: F_x = sign(lambda) F_z mu mu'_0(lambda'/mu)
+    cos(eta) (Eq. 4 on the normalised curve)."""
+    mu_s = max(mu, MU_EPS)
+    _, lam_eq, _, cos_eta, _ = theoretical_slip(tire.theta, slip, tan_alpha)
+    return sign(slip) * (mu_s * (max(fz, 0.0) * mu_x0(tire, lam_eq / mu_s))) * cos_eta
+
+
+@njit
+def equivalent_utilization(cos_eta, fx, fz):
+    """Eq. 47: mu'_utilize = |F_x| / (cos(eta) F_z) (= |F*_X|/F_z, Eq. 41-43), cos eta and F_z held at
+    >= 1e-6 and 1 N."""
+    return abs(fx) / (max(cos_eta, 1e-6) * max(fz, 1.0))
+
+
+def tire_record(p: TireParams) -> np.ndarray:
+    """The kernels' tire record of ``p``, with the longitudinal shape at the nominal load (shape (1,)).
+
+    Parameters
+    ----------
+    p : TireParams
+
+    Returns
+    -------
+    numpy.ndarray
+        A record of :data:`TIRE`.
+
+    Raises
+    ------
+    ValueError
+        When the longitudinal curve at the nominal load is not a valid Magic Formula (B, D > 0, E < 1).
+    """
+    a = np.asarray(p.a, dtype=float)
+    B, C, D, E = longitudinal_shape(a, float(p.nominal_load))
+    if not (E < 1.0 and D > 0 and B > 0):
+        raise ValueError(f"longitudinal MF at nominal load {p.nominal_load} N is invalid: "
+                         f"B={B:.4g}, D={D:.4g}, E={E:.4g} (need B, D > 0, E < 1)")
+    return pack_config(TIRE, p, bx=B, cx=C, dx_per_fz=D / p.nominal_load, ex=E, theta=p.theta_x / p.theta_y)
+
+
+#: :func:`magic_formula` over arrays.
+magic_formula_of = ufunc(magic_formula, 5)
 
 
 @dataclass(frozen=True)
 class MFCoefficients:
+    """Magic Formula coefficients (floats or arrays)."""
+
     B: float | np.ndarray
     C: float | np.ndarray
     D: float | np.ndarray
@@ -56,109 +211,70 @@ class MFCoefficients:
 
 
 def longitudinal_coefficients(a, fz_newton) -> MFCoefficients:
-    """Table 1 longitudinal set at load ``fz_newton`` [N] (evaluated with F_z in kN; D in N).
-
-    C = a0, D = a1 F_z^2 + a2 F_z, B = (a3 F_z^2 + a4 F_z) exp(a5 F_z) / (C D), E = a6 F_z^2 + a7 F_z + a8.
-    """
-    fz = np.asarray(fz_newton, dtype=float) / 1000.0
-    C = a[0]
-    D = a[1] * fz**2 + a[2] * fz
-    bcd = (a[3] * fz**2 + a[4] * fz) * np.exp(a[5] * fz)
-    B = bcd / (C * D)
-    E = a[6] * fz**2 + a[7] * fz + a[8]
-    return MFCoefficients(B, C, D, E)
+    """:func:`longitudinal_shape` at a load or an array of loads [N]."""
+    a = np.asarray(a, dtype=float)
+    out = np.vectorize(lambda f: longitudinal_shape(a, float(f)), otypes=[float] * 4)(fz_newton)
+    return MFCoefficients(*out)
 
 
 def lateral_coefficients(b, fz_newton) -> MFCoefficients:
-    """Table 1 lateral set: C = b0, D = b1 F_z^2 + b2 F_z, B = b3 sin[2 arctan(F_z/b4)]/(C D), E = b5 F_z + b6."""
-    fz = np.maximum(np.asarray(fz_newton, dtype=float), 1.0) / 1000.0
-    C = b[0]
-    D = b[1] * fz**2 + b[2] * fz
-    bcd = b[3] * np.sin(2.0 * np.arctan(fz / b[4]))
-    B = bcd / (C * D)
-    E = b[5] * fz + b[6]
-    return MFCoefficients(B, C, D, E)
+    """:func:`lateral_shape` at a load or an array of loads [N]."""
+    b = np.asarray(b, dtype=float)
+    out = np.vectorize(lambda f: lateral_shape(b, float(f)), otypes=[float] * 4)(fz_newton)
+    return MFCoefficients(*out)
 
 
 class MagicFormulaTire:
-    """The estimator's tire: pure slip (Eq. 3), similarity scaling (Eq. 4), combined slip (Eq. 9)."""
+    """The estimator's tire over numpy arrays (start-up work, fits, figures): the kernels of this module
+    broadcast with ``np.vectorize``; the kernels themselves are the implementation.
+
+    Parameters
+    ----------
+    params : TireParams, optional
+        Default: Table 1.
+    """
 
     def __init__(self, params: TireParams | None = None):
         self.params = params or TireParams()
-        p = self.params
-        c = longitudinal_coefficients(p.a, p.nominal_load)
-        if not (float(c.E) < 1.0 and float(c.D) > 0 and float(c.B) > 0):
-            raise ValueError(f"longitudinal MF at nominal load {p.nominal_load} N is invalid: "
-                             f"B={float(c.B):.4g}, D={float(c.D):.4g}, E={float(c.E):.4g} (need B, D > 0, E < 1)")
-        # Normalised longitudinal curve mu'_0(lambda) = Y_0(lambda)/F_z, frozen at the nominal load.
-        self._bx, self._cx, self._ex = float(c.B), float(c.C), float(c.E)
-        self._dx_per_fz = float(c.D) / p.nominal_load
-        self.theta = p.theta_x / p.theta_y
+        self.record = tire_record(self.params)
+        self.theta = float(self.record[0]["theta"])
+        rec = self.record[0]
+        self.longitudinal = MFCoefficients(float(rec["bx"]), float(rec["cx"]), float(rec["dx_per_fz"]),
+                                           float(rec["ex"]))
+        b = np.asarray(self.params.b, dtype=float)
+        self._theoretical = np.vectorize(lambda s, t: theoretical_slip(self.theta, s, t), otypes=[float] * 5)
+        self._fx = np.vectorize(lambda s, t, fz, mu: longitudinal_force(rec, s, t, fz, mu), otypes=[float])
+        self._fy = np.vectorize(lambda s, t, fz, mu: lateral_force(self.theta, *lateral_shape(b, fz), s, t, mu),
+                                otypes=[float])
 
-    # ---- pure slip, mu0 = 1 ----
     def mu_x0(self, slip):
-        """Normalised pure longitudinal curve mu'_0(lambda) = F_x0/F_z at mu = 1 (odd in slip)."""
-        return magic_formula(slip, self._bx, self._cx, self._dx_per_fz, self._ex)
+        """Normalised pure longitudinal curve mu'_0(lambda) = F_x0/F_z at mu = 1 (:func:`mu_x0`)."""
+        c = self.longitudinal
+        return magic_formula_of(slip, c.B, c.C, c.D, c.E)
 
     def fx0(self, slip, fz):
-        """Pure longitudinal force at mu0 = 1 [N], Eq. 3 with the nominal-load shape (module docstring)."""
+        """Pure longitudinal force at mu = 1 [N]: F_z mu'_0(lambda)."""
         return np.asarray(fz) * self.mu_x0(slip)
 
     def fy0_mag(self, alpha, fz):
-        """Pure lateral force magnitude-form Y_0(alpha) at mu0 = 1 [N], Table 1 lateral set (odd in alpha)."""
+        """Pure lateral curve Y_0(alpha) at mu = 1 and load fz [N] (odd in alpha)."""
         c = lateral_coefficients(self.params.b, fz)
-        return magic_formula(alpha, c.B, c.C, c.D, c.E)
+        return magic_formula_of(alpha, c.B, c.C, c.D, c.E)
 
-    # ---- similarity scaling ----
-    @staticmethod
-    def scaled(y0, x, mu, *args):
-        """Eq. 4: Y_mu(x) = (mu/mu0) Y_0((mu0/mu) x) with mu0 = 1."""
-        mu = np.maximum(mu, 1e-3)
-        return mu * y0(x / mu, *args)
-
-    # ---- combined slip ----
     def theoretical_slip(self, slip, alpha):
-        """Normalised combined-slip quantities of Eq. 9 / Eq. 39.
-
-        Returns (s, lambda_eq, alpha_eq, cos_eta, sin_eta) with
-        s = sqrt(lambda^2 + theta^2 tan^2 alpha), lambda' = s/(1+|lambda|-s) (Eq. 39/46 with the sign
-        correction of the module docstring), alpha' = arctan(s / ((1+|lambda|) theta)),
-        cos eta = |lambda|/s, sin eta = theta |tan alpha| / s.
-        """
-        lam = np.abs(slip)
-        ta = np.abs(np.tan(alpha))
-        ty = self.theta * ta
-        s = np.sqrt(lam**2 + ty**2)
-        denom = np.maximum(1.0 + lam - s, 1e-3)
-        lam_eq = s / denom
-        alpha_eq = np.arctan(s / ((1.0 + lam) * self.theta))
-        safe = np.where(s > _EPS, s, 1.0)
-        cos_eta = np.where(s > _EPS, lam / safe, 1.0)
-        sin_eta = np.where(s > _EPS, ty / safe, 0.0)
-        return s, lam_eq, alpha_eq, cos_eta, sin_eta
+        """:func:`theoretical_slip` of slip ratios and slip angles [rad]: (s, lambda', alpha', cos eta, sin eta)."""
+        return self._theoretical(slip, np.tan(alpha))
 
     def combined_forces(self, slip, alpha, fz, mu):
-        """Eq. 9: tire forces (F_x, F_y) [N] under combined slip on a road of peak friction mu."""
-        fz = np.maximum(np.asarray(fz, dtype=float), 0.0)
-        _, lam_eq, alpha_eq, cos_eta, sin_eta = self.theoretical_slip(slip, alpha)
-        fx_star = self.scaled(self.fx0, lam_eq, mu, fz)
-        fy_star = self.scaled(self.fy0_mag, alpha_eq, mu, fz)
-        fx = np.sign(slip) * fx_star * cos_eta
-        fy = -np.sign(alpha) * fy_star * sin_eta
-        return fx, fy
+        """Eq. 9: (F_x, F_y) [N] under combined slip on a road of peak friction mu."""
+        t = np.tan(alpha)
+        return self._fx(slip, t, fz, mu), self._fy(slip, t, fz, mu)
 
-    def lateral_force(self, slip, alpha, fz, mu):
-        """F_y alone of :meth:`combined_forces` (the state filter's lateral model, Eq. 17-18)."""
-        fz = np.maximum(np.asarray(fz, dtype=float), 0.0)
-        _, _, alpha_eq, _, sin_eta = self.theoretical_slip(slip, alpha)
-        return -np.sign(alpha) * self.scaled(self.fy0_mag, alpha_eq, mu, fz) * sin_eta
-
-    # ---- quantities for the similarity principle (Section 4.2) ----
     def equivalent_slip(self, slip, alpha):
-        """Eq. 46: equivalent longitudinal slip ratio lambda' of the measured (lambda, alpha)."""
+        """Eq. 46: the equivalent longitudinal slip ratio lambda' of (lambda, alpha)."""
         return self.theoretical_slip(slip, alpha)[1]
 
     def equivalent_utilization(self, slip, alpha, fx, fz):
-        """Eq. 47: mu'_utilize = (s/|lambda|) |F_x| / F_z (= |F*_X|/F_z, Eq. 41-43)."""
-        s, _, _, cos_eta, _ = self.theoretical_slip(slip, alpha)
-        return np.abs(fx) / (np.maximum(cos_eta, 1e-6) * np.maximum(fz, 1.0))
+        """Eq. 47: mu'_utilize of the force fx at (lambda, alpha)."""
+        cos_eta = self.theoretical_slip(slip, alpha)[3]
+        return np.vectorize(equivalent_utilization, otypes=[float])(cos_eta, fx, fz)

@@ -1,8 +1,10 @@
-"""The 7-DOF vehicle model of Section 2.1: body x/y/yaw (Eq. 1) and four wheel spins (Eq. 2), with the
-wheel velocities (Eq. 6), slip ratios (Eq. 5), slip angles (Eq. 7) and vertical loads (Eq. 8).
+"""The 7-DOF vehicle model of Section 2.1 as compiled per-wheel kernels: wheel velocities (Eq. 6), slip ratio
+(Eq. 5), slip angle (Eq. 7), vertical loads (Eq. 8), the tire forces' resultant and yaw moment (Eq. 1) and
+the wheel-spin equation (Eq. 2).
 
-Arrays of wheel quantities have the wheels on the last axis in the order (fl, fr, rl, rr); all
-functions broadcast over leading axes (cubature points, vehicles).
+Every kernel takes the vehicle record :data:`VEHICLE` (from :func:`vehicle_record`) and one wheel index
+``i`` (0 fl, 1 fr, 2 rl, 3 rr; fl at +y, front wheels steered by delta); arrays are handled by the caller's
+loop, and :data:`slip_ratio_of` / :data:`slip_angle_of` are the same kernels as numpy ufuncs.
 
 Decisions (docs/decisions.md):
 
@@ -12,107 +14,173 @@ Decisions (docs/decisions.md):
   and bounded at low speed).
 * Eq. 5 has two branches (driving: denominator omega R; braking: denominator v). With the sign
   convention "positive when driving" both are ``(omega R - v) / max(omega R, v)``, bounded in [-1, 1]:
-  -1 is a locked wheel, +1 a wheel spinning on the spot. Below ``V_MIN`` the denominator is held at
+  -1 is a locked wheel, +1 a wheel spinning on the spot. Below :data:`V_MIN` the denominator is held at
   ``V_MIN`` so the ratio stays finite at standstill.
 * Eq. 8 as printed puts ``m g l_r/(l_f+l_r)`` on *each* wheel, which sums to twice the weight: the PDF
   dropped the factor 2 of each axle's share. We read m (812 kg, "vehicle mass") as the total mass, of
   which m_s = m - 4 m_w is sprung; Eq. 8 becomes
   ``F_z = m_w g + m_s g l/(2L) -/+ m_s a_x h/(2L) -/+ m_s a_y h l/(B_w L)``, which sums to m g. The
   accelerations are the IMU's a_x, a_y (= v_X' - r v_Y and v_Y' + r v_X, the CG acceleration).
-* Rolling resistance F_f = f_roll F_z (Eq. 2) opposes the wheel's rotation.
+* Rolling resistance F_f = f_roll F_z (Eq. 2) opposes the wheel's rotation (tanh over 0.5 rad/s).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from .jit import njit, ufunc
+from .layout import config_dtype, pack_config
 from .params import GRAVITY, VehicleParams
 
 #: Speed [m/s] below which slip ratio and slip angle denominators are held (standstill guard).
 V_MIN = 0.5
+#: Wheel speed [rad/s] over which the rolling resistance reaches its full value (tanh).
+ROLLING_OMEGA = 0.5
 
-# Lateral position (+y left) and longitudinal position of each wheel relative to the CG, as signs.
-_SIDE = np.array([1.0, -1.0, 1.0, -1.0])       # fl, fr at +y/-y; rl, rr
-_FRONT = np.array([True, True, False, False])
+#: The record type of :class:`VehicleParams` as the kernels read it.
+VEHICLE = config_dtype(VehicleParams)
 
 
-def wheel_velocities(vx, vy, r, steer, p: VehicleParams):
-    """Eq. 6 (and its lateral companion): velocity of each wheel centre in the wheel's own frame.
+def vehicle_record(p: VehicleParams) -> np.ndarray:
+    """The kernels' vehicle record of ``p`` (shape (1,)).
 
-    Returns (v_xw, v_yw), shape (..., 4): v_xw along the wheel heading, v_yw across it (left).
+    Parameters
+    ----------
+    p : VehicleParams
+        Body and wheel parameters.
+
+    Returns
+    -------
+    numpy.ndarray
+        A record of :data:`VEHICLE`.
     """
-    vx = np.asarray(vx, dtype=float)[..., None]
-    vy = np.asarray(vy, dtype=float)[..., None]
-    r = np.asarray(r, dtype=float)[..., None]
-    steer = np.asarray(steer, dtype=float)[..., None]
-    half = 0.5 * p.track
-    # body-frame velocity of each wheel centre: v + r x rho, rho = (x_i, y_i)
-    xi = np.where(_FRONT, p.lf, -p.lr)
-    ux = vx - r * _SIDE * half
-    uy = vy + r * xi
-    d = np.where(_FRONT, steer, 0.0)
-    c, s = np.cos(d), np.sin(d)
-    return ux * c + uy * s, -ux * s + uy * c
+    return pack_config(VEHICLE, p)
 
 
-def slip_ratio(omega, v_xw, wheel_radius: float):
-    """Eq. 5 with the sign convention 'positive when driving': (omega R - v) / max(omega R, v)."""
-    wr = np.asarray(omega) * wheel_radius
-    den = np.maximum(np.maximum(wr, v_xw), V_MIN)
-    return (wr - v_xw) / den
+@njit
+def is_front(i):
+    """True for the steered front wheels (fl, fr)."""
+    return i < 2
 
 
-def slip_angles(v_xw, v_yw):
-    """Eq. 7 (arctan form): alpha = arctan(v_yw / v_xw) in the wheel frame (= direction minus heading)."""
-    return np.arctan(v_yw / np.maximum(np.abs(v_xw), V_MIN))
+@njit
+def side_sign(i):
+    """+1 for a left wheel (fl, rl, at +y), -1 for a right wheel."""
+    return 1.0 if i % 2 == 0 else -1.0
 
 
-def vertical_loads(ax, ay, p: VehicleParams):
-    """Eq. 8 (quasi-static load transfer; with the factor-2 correction of the module docstring)."""
-    ax = np.asarray(ax, dtype=float)[..., None]
-    ay = np.asarray(ay, dtype=float)[..., None]
-    L = p.wheelbase
-    ms = p.mass - 4.0 * p.wheel_mass
-    l_other = np.where(_FRONT, p.lr, p.lf)              # static share of each axle
-    sign_x = np.where(_FRONT, -1.0, 1.0)                 # accelerating unloads the front
-    static = p.wheel_mass * GRAVITY + ms * GRAVITY * l_other / (2.0 * L)
-    long_transfer = sign_x * ms * ax * p.cg_height / (2.0 * L)
-    lat_transfer = -_SIDE * ms * ay * p.cg_height * l_other / (p.track * L)   # left turn (ay>0) unloads left
+@njit
+def vertical_load(veh, i, ax, ay):
+    """Eq. 8, quasi-static load transfer with the factor-2 correction (module docstring) [N].
+
+    Parameters
+    ----------
+    veh : VEHICLE record
+    i : int
+        Wheel index.
+    ax, ay : float
+        IMU accelerations at the CG [m/s^2].
+
+    Returns
+    -------
+    float
+        F_z of wheel i.
+    """
+    L = veh.lf + veh.lr
+    ms = veh.mass - 4.0 * veh.wheel_mass
+    front = is_front(i)
+    l_other = veh.lr if front else veh.lf          # static share of this axle
+    sign_x = -1.0 if front else 1.0                 # accelerating unloads the front
+    side = side_sign(i)
+    static = veh.wheel_mass * GRAVITY + ms * GRAVITY * l_other / (2.0 * L)
+    long_transfer = sign_x * ms * ax * veh.cg_height / (2.0 * L)
+    lat_transfer = -side * ms * ay * veh.cg_height * l_other / (veh.track * L)   # a left turn unloads the left
     return static + long_transfer + lat_transfer
 
 
-def body_forces(fx, fy, steer):
-    """Resultant of the tire forces in body axes: (F_X, F_Y) with the front wheels steered by delta (Eq. 1)."""
-    steer = np.asarray(steer, dtype=float)[..., None]
-    d = np.where(_FRONT, steer, 0.0)
-    c, s = np.cos(d), np.sin(d)
-    FX = (fx * c - fy * s).sum(axis=-1)
-    FY = (fx * s + fy * c).sum(axis=-1)
-    return FX, FY, c, s
+@njit
+def wheel_velocity(veh, i, vx, vy, r, cos_d, sin_d):
+    """Eq. 6 and its lateral companion: the velocity of wheel i's centre in the wheel's own frame.
+
+    Parameters
+    ----------
+    veh : VEHICLE record
+    i : int
+    vx, vy, r : float
+        Body velocities [m/s] and yaw rate [rad/s].
+    cos_d, sin_d : float
+        cos and sin of the front road-wheel angle (used for the front wheels only).
+
+    Returns
+    -------
+    (float, float)
+        (v_xw along the wheel heading, v_yw across it, to the left) [m/s].
+    """
+    ux = vx - r * side_sign(i) * 0.5 * veh.track
+    if is_front(i):
+        uy = vy + r * veh.lf
+        return ux * cos_d + uy * sin_d, -ux * sin_d + uy * cos_d
+    return ux, vy - r * veh.lr
 
 
-def yaw_moment(fx, fy, steer, p: VehicleParams):
-    """Right-hand side of the yaw equation of Eq. 1 [N m]."""
-    steer = np.asarray(steer, dtype=float)[..., None]
-    d = np.where(_FRONT, steer, 0.0)
-    c, s = np.cos(d), np.sin(d)
-    xi = np.where(_FRONT, p.lf, -p.lr)
-    yi = _SIDE * 0.5 * p.track
-    fbx = fx * c - fy * s
-    fby = fx * s + fy * c
-    return (xi * fby - yi * fbx).sum(axis=-1)
+@njit
+def slip_ratio(omega, v_xw, wheel_radius):
+    """Eq. 5 with the sign convention 'positive when driving': (omega R - v) / max(omega R, v, V_MIN)."""
+    wr = omega * wheel_radius
+    return (wr - v_xw) / max(max(wr, v_xw), V_MIN)
 
 
-def body_accelerations(fx, fy, steer, p: VehicleParams):
-    """Eq. 1: IMU accelerations a_x = (v_X' - r v_Y), a_y = (v_Y' + r v_X) and yaw acceleration r'."""
-    FX, FY, _, _ = body_forces(fx, fy, steer)
-    return FX / p.mass, FY / p.mass, yaw_moment(fx, fy, steer, p) / p.yaw_inertia
+@njit
+def slip_angle_tangent(v_xw, v_yw):
+    """Eq. 7 (arctan form): tan(alpha) = v_yw / max(|v_xw|, V_MIN); alpha = arctan of it [rad]."""
+    return v_yw / max(abs(v_xw), V_MIN)
 
 
-def rolling_resistance_force(omega, fz, p: VehicleParams):
-    """F_f = f_roll F_z, opposing the rotation (Eq. 2)."""
-    return p.rolling_resistance * np.asarray(fz) * np.tanh(np.asarray(omega) / 0.5)
+@njit
+def slip_angle(v_xw, v_yw):
+    """Eq. 7 (arctan form): alpha = arctan(v_yw / max(|v_xw|, V_MIN)) [rad] (direction of travel minus heading)."""
+    return math.atan(slip_angle_tangent(v_xw, v_yw))
 
 
-def wheel_spin_acceleration(torque, fx, fz, omega, p: VehicleParams):
-    """Eq. 2: I_w omega' = T_d - T_b - F_x R - F_f R."""
-    return (np.asarray(torque) - (np.asarray(fx) + rolling_resistance_force(omega, fz, p)) * p.wheel_radius) / p.wheel_inertia
+@njit
+def rolling_resistance_force(rolling_resistance, fz, omega):
+    """Eq. 2: F_f = f_roll F_z, opposing the rotation [N]."""
+    return rolling_resistance * fz * math.tanh(omega / ROLLING_OMEGA)
+
+
+@njit
+def force_in_body(i, fx, fy, cos_d, sin_d):
+    """The tire force (F_x, F_y) of wheel i in body axes (front wheels rotated by delta), Eq. 1."""
+    if is_front(i):
+        return fx * cos_d - fy * sin_d, fx * sin_d + fy * cos_d
+    return fx, fy
+
+
+@njit
+def yaw_moment(veh, i, fbx, fby):
+    """Wheel i's share of the yaw moment of Eq. 1, x_i F_yb - y_i F_xb [N m], from its body-axis force."""
+    xi = veh.lf if is_front(i) else -veh.lr
+    return xi * fby - side_sign(i) * 0.5 * veh.track * fbx
+
+
+@njit
+def wheel_spin_acceleration(veh, torque, fx, fz, omega):
+    """Eq. 2: omega' = (T - (F_x + F_f) R) / I_w [rad/s^2], T = drive minus brake torque."""
+    return (torque - (fx + rolling_resistance_force(veh.rolling_resistance, fz, omega)) * veh.wheel_radius
+            ) / veh.wheel_inertia
+
+
+@njit
+def cg_speed(veh, i, v_xw, cos_d, sin_d, r):
+    """The CG's v_X that explains wheel i's longitudinal speed v_xw by Eq. 6 with the measured yaw rate r
+    (v_Y sin(delta) neglected): the affine map of the wheel-speed measurement of v_X (state_ckf)."""
+    side = side_sign(i) * 0.5 * veh.track * r
+    if is_front(i):
+        return (v_xw - r * veh.lf * sin_d) / cos_d + side
+    return v_xw + side
+
+
+#: :func:`slip_ratio` and :func:`slip_angle` as numpy ufuncs (arrays of wheels, samples, ...).
+slip_ratio_of = ufunc(slip_ratio, 3)
+slip_angle_of = ufunc(slip_angle, 2)

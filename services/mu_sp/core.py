@@ -32,16 +32,19 @@ flag is 0. Until a wheel has had a valid sample it reports ``initial_mu`` with f
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
 
+from services.common.jit import njit
+from services.common.layout import WireLayout, as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
+from services.common.logformat import per_wheel
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
-from services.common.tire import MagicFormulaTire
+from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
 
-from .similarity import (RayTable, SimilarityBaseline, block3_curve_mu, derive_baseline, ray_intersection_block1,
-                         ray_intersection_block2)
+from .similarity import RayTable, SimilarityBaseline, derive_baseline, mu_from_point
 
 _W = WHEELS
 
@@ -72,23 +75,119 @@ class FrictionConfig:
     ss_slip_max: float = field(default=0.03, metadata={"lo": 0.0})
 
 
-@dataclass(frozen=True)
-class FrictionState:
-    mu: np.ndarray         # (4,) current output
-    seen: np.ndarray       # (4,) bool: had a valid sample
-    t_prev: float | None
-    aux: tuple = ()        # variant-specific (slip-slope RLS state)
-    run: np.ndarray | None = None   # (4,) consecutive samples meeting the conditions
-    fx_prev: np.ndarray | None = None
-    hold_until: float = -np.inf
+#: Method codes in the parameter record.
+METHOD_SP, METHOD_SS = 0.0, 1.0
+
+#: The estimator's parameters: the config, the tire, the method and the baseline constants derived from it.
+PARAMS = config_dtype(FrictionConfig, extra=(
+    ("tire", TIRE), "method", "k_lambda1", "k_lambda2", "initial_slope", "p_slip", "b_lambda", "k_lambda",
+    "k_mu", "k_excitation", "ss_k0"))
+
+#: Per wheel: the output mu, whether it has had a valid sample, the persistence counter and the last force;
+#: the slip-slope RLS (K, P); the vehicle force-transient hold.
+STATE = np.dtype([
+    ("started", "f8"), ("t_prev", "f8"),
+    ("mu", "f8", (4,)), ("seen", "f8", (4,)), ("run", "f8", (4,)),
+    ("has_fx", "f8"), ("fx_prev", "f8", (4,)),
+    ("ss_K", "f8", (4,)), ("ss_P", "f8", (4,)),
+    ("hold_until", "f8"),          # [s] rule 9: every wheel invalid until then
+])
+
+#: Inputs: the fields of the ``state`` topic that the friction uses (its covariance optional); outputs: the
+#: ``mu`` topic.
+INPUTS = WireLayout.of_fields(("t", "vx", *per_wheel("slip"), *per_wheel("alpha"), *per_wheel("fx"),
+                               *per_wheel("fz"), "cov:9"), optional={"cov": 0.0})
+OUTPUTS = topic_layout("mu")
 
 
-def _wheel(msg: Mapping[str, float], prefix: str) -> np.ndarray:
-    return np.array([float(msg[f"{prefix}_{w}"]) for w in _W])
+@njit
+def sp_estimate(par, slopes, log_slips, slip, alpha, fx, fz):
+    """The partitioned similarity principle for one wheel (Eq. 46-50) and its own validity rules 3 and 4
+    (module docstring): returns (raw mu, rules met)."""
+    s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, math.tan(alpha))   # Eq. 46
+    mu_util = equivalent_utilization(cos_eta, fx, fz)                                    # Eq. 47
+    mu, block = mu_from_point(par, slopes, log_slips, lam_eq, mu_util)                   # Eq. 48-50
+    k = mu_util / max(lam_eq, 1e-9)
+    ok = (cos_eta >= par.cos_eta_min and k <= par.k_excitation and mu_util >= par.util_min
+          and lam_eq >= par.slip_min and block > 0)
+    return mu, ok and sign(fx) == sign(slip)       # the force acts in the direction of the slip
 
 
-class _FrictionEstimator:
-    name = "friction"
+@njit
+def ss_estimate(par, st, i, slip, fx, fz):
+    """The slip-slope baseline for wheel i: one RLS step of K in mu'_utilize = K lambda over
+    ``ss_slip_min`` <= |lambda| <= ``ss_slip_max``; returns (raw mu = K / K_0, excited)."""
+    lam = abs(slip)
+    util = abs(fx) / max(fz, 1.0)                  # Eq. 37
+    excited = par.ss_slip_min <= lam <= par.ss_slip_max
+    if excited:
+        lf = par.ss_forgetting
+        K, P = st.ss_K[i], st.ss_P[i]
+        gain = P * lam / (lf + lam * P * lam)
+        st.ss_K[i] = K + gain * (util - lam * K)
+        st.ss_P[i] = (1.0 - gain * lam) * P / lf
+    return st.ss_K[i] / par.ss_k0, excited
+
+
+@njit
+def friction_step(par, slopes, log_slips, st, inp, out):
+    """One sample, in place on the state record ``st``: each wheel's raw estimate, the validity rules 1-9
+    (module docstring), the low-pass filter of valid samples and the hold of invalid ones; the ``mu``
+    message into ``out``."""
+    t = inp.t
+    vx = inp.vx
+    dt = 0.0 if st.started == 0.0 else max(t - st.t_prev, 0.0)
+    a = dt / (par.tau + dt) if par.tau > 0 else 1.0
+    if par.transient_rate > 0.0 and st.has_fx != 0.0 and dt > 0.0:      # rule 9
+        dsum = 0.0
+        fzsum = 0.0
+        for i in range(4):
+            dsum += inp.fx[i] - st.fx_prev[i]
+            fzsum += inp.fz[i]
+        if abs(dsum) > par.transient_rate * fzsum * dt:
+            st.hold_until = t + par.transient_hold
+    held = t < st.hold_until
+    var_vx = max(inp.cov[0], 0.0) if inp.has_cov != 0.0 else -1.0
+    out.t = t
+    for i in range(4):
+        slip, fx, fz = inp.slip[i], inp.fx[i], inp.fz[i]
+        if par.method == METHOD_SS:
+            raw, valid = ss_estimate(par, st, i, slip, fx, fz)
+        else:
+            raw, valid = sp_estimate(par, slopes, log_slips, slip, inp.alpha[i], fx, fz)
+        valid = valid and vx >= par.v_min and fz >= par.fz_min                       # rules 1, 2
+        valid = valid and math.isfinite(raw) and par.mu_lo <= raw <= par.mu_hi        # rule 5
+        if par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0:              # rule 6
+            valid = valid and abs(fx - st.fx_prev[i]) <= par.max_force_rate * fz * dt
+        if var_vx >= 0.0:                                                            # rule 7
+            valid = valid and abs(slip) >= par.slip_sigma_factor * (math.sqrt(var_vx) / max(vx, par.v_min, 1e-3))
+        valid = valid and not held                                                   # rule 9
+        st.run[i] = st.run[i] + 1.0 if valid else 0.0                                # rule 8
+        valid = valid and st.run[i] >= par.persist
+        st.fx_prev[i] = fx
+        if valid:
+            st.mu[i] = st.mu[i] + a * (raw - st.mu[i]) if st.seen[i] != 0.0 else raw
+            st.seen[i] = 1.0
+        out.mu[i] = st.mu[i]
+        out.mu_valid[i] = 1.0 if valid else 0.0
+    st.started = 1.0
+    st.t_prev = t
+    st.has_fx = 1.0
+
+
+class SimilarityPrincipleFriction:
+    """The friction role by the partitioned similarity principle, Eq. 46-50 (the paper's method).
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car (its tire gives the baseline curve).
+    config : FrictionConfig, optional
+        The ``[friction]`` settings.
+    """
+
+    name = "sp"
+    method = METHOD_SP
 
     def __init__(self, vehicle: VehicleConfig | None = None, config: FrictionConfig | None = None):
         self.vehicle = vehicle or load_vehicle()
@@ -98,155 +197,99 @@ class _FrictionEstimator:
         self.rays = RayTable(self.tire)
         b = self.baseline
         u_exc = self.config.excitation * b.p_slip
-        self.k_excitation = float(self.tire.mu_x0(u_exc)) / u_exc if u_exc > 0 else np.inf
-
-    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> FrictionState:
-        mu = np.full(4, self.config.initial_mu)
-        seen = np.zeros(4, dtype=bool)
-        if from_outputs is not None and all(f"mu_{w}" in from_outputs for w in _W):
-            mu = _wheel(from_outputs, "mu")
-            seen = np.ones(4, dtype=bool)
-        return FrictionState(mu=mu, seen=seen, t_prev=None, aux=self._initial_aux())
-
-    def _initial_aux(self):
-        return ()
-
-    def raw_estimate(self, state, msg) -> tuple[np.ndarray, dict[str, np.ndarray], tuple]:
-        """(raw mu per wheel, the variant's own rules as named (4,) masks, True = met, aux)."""
-        raise NotImplementedError
-
-    def rules(self, state: FrictionState, msg: Mapping[str, float]):
-        """The raw estimate and every validity rule but persistence (rules 1-7 and 9 of the module docstring)
-        as named (4,) masks, True = met: ``(raw, masks, aux, hold_until)``. A sample is valid when all masks
-        hold and they have held for ``persist`` samples (:meth:`step`); ``bench/mu_validity.py`` reads the
-        masks one by one."""
-        c = self.config
-        t = float(msg["t"])
-        vx = float(msg["vx"])
-        fx, fz = _wheel(msg, "fx"), _wheel(msg, "fz")
-        raw, masks, aux = self.raw_estimate(state, msg)
-        ok = np.ones(4, dtype=bool)
-        masks["1 speed"] = ok & (vx >= c.v_min)
-        masks["2 load"] = fz >= c.fz_min
-        masks["5 range"] = np.isfinite(raw) & (raw >= c.mu_lo) & (raw <= c.mu_hi)
-        cov = msg.get("cov")
-        masks["7 slip sigma"] = ok
-        if cov is not None and len(cov) == 9:
-            sigma_slip = np.sqrt(max(float(cov[0]), 0.0)) / max(vx, c.v_min, 1e-3)
-            masks["7 slip sigma"] = np.abs(_wheel(msg, "slip")) >= c.slip_sigma_factor * sigma_slip
-        dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
-        masks["6 force rate"] = ok
-        hold_until = state.hold_until
-        if state.fx_prev is not None and dt > 0.0:
-            dfx = fx - state.fx_prev
-            masks["6 force rate"] = np.abs(dfx) <= c.max_force_rate * fz * dt
-            if c.transient_rate > 0.0 and abs(float(np.sum(dfx))) > c.transient_rate * float(np.sum(fz)) * dt:
-                hold_until = t + c.transient_hold
-        masks["9 transient"] = ok & (t >= hold_until)
-        return raw, masks, aux, hold_until
-
-    def step(self, state: FrictionState, msg: Mapping[str, float]) -> tuple[FrictionState, dict]:
-        c = self.config
-        t = float(msg["t"])
-        raw, masks, aux, hold_until = self.rules(state, msg)
-        valid = np.logical_and.reduce(list(masks.values()))
-        fx = _wheel(msg, "fx")
-        dt = 0.0 if state.t_prev is None else max(t - state.t_prev, 0.0)
-        run = np.where(valid, (state.run if state.run is not None else np.zeros(4)) + 1.0, 0.0)
-        valid &= run >= c.persist
-        a = dt / (c.tau + dt) if c.tau > 0 else 1.0
-        filtered = np.where(state.seen, state.mu + a * (np.where(valid, raw, state.mu) - state.mu), raw)
-        mu = np.where(valid, filtered, state.mu)
-        new = FrictionState(mu=mu, seen=state.seen | valid, t_prev=t, aux=aux, run=run, fx_prev=fx,
-                            hold_until=hold_until)
-        out = {"t": t}
-        for i, w in enumerate(_W):
-            out[f"mu_{w}"] = float(mu[i])
-            out[f"mu_valid_{w}"] = 1.0 if valid[i] else 0.0
-        return new, out
-
-
-class SimilarityPrincipleFriction(_FrictionEstimator):
-    """Partitioned similarity principle, Eq. 46-50."""
-
-    name = "sp"
+        k_excitation = float(self.tire.mu_x0(u_exc)) / u_exc if u_exc > 0 else np.inf
+        u = np.linspace(0.0, self.config.ss_slip_max, 200)
+        self.ss_k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))
+        self.params = pack_config(PARAMS, self.config, tire=self.tire.record[0], method=self.method,
+                                  k_lambda1=b.k_lambda1, k_lambda2=b.k_lambda2, initial_slope=b.initial_slope,
+                                  p_slip=b.p_slip, b_lambda=b.b_lambda, k_lambda=b.k_lambda, k_mu=b.k_mu,
+                                  k_excitation=k_excitation, ss_k0=self.ss_k0)
 
     def mu_from_point(self, lam_eq, mu_util):
-        """Eq. 48-50: mu_max of a point (lambda', mu'_utilize); returns (mu, block) with block in {1,2,3},
-        and 0 where the ray is steeper than the baseline's initial slope (no intersection)."""
-        b = self.baseline
-        lam_eq = np.asarray(lam_eq, dtype=float)
-        mu_util = np.asarray(mu_util, dtype=float)
-        k = mu_util / np.maximum(lam_eq, 1e-9)                                    # Eq. 48
-        block = np.where(k >= b.k_lambda1, 1, np.where(k > b.k_lambda2, 2, 3))
-        block = np.where(k >= b.initial_slope, 0, block)
-        _, mu_a = ray_intersection_block1(self.tire, b, np.clip(k, b.k_lambda1, b.initial_slope), self.rays)
-        _, mu_b = ray_intersection_block2(b, np.clip(k, b.k_lambda2, b.k_lambda1))
-        if self.config.block3_rule == "paper":
-            mu_c = b.k_mu * mu_util
-        else:
-            mu_c = block3_curve_mu(self.tire, k, mu_util, self.rays)
-        mu = np.where(block == 1, mu_util / mu_a, np.where(block == 2, mu_util / mu_b, mu_c))   # Eq. 50
-        return np.where(block == 0, np.nan, mu), block
+        """Eq. 48-50 for points (lambda', mu'_utilize) (floats or arrays): returns (mu_max, block), block 0
+        (and mu nan) where the ray is steeper than the baseline's initial slope."""
+        par, k, logu = self.params[0], self.rays.slopes, self.rays.log_slips
+        mu, block = np.vectorize(lambda le, mu_u: mu_from_point(par, k, logu, le, mu_u),
+                                 otypes=[float, int])(lam_eq, mu_util)
+        return (float(mu), int(block)) if np.ndim(mu) == 0 else (mu, block)
 
-    def raw_estimate(self, state, msg):
-        c = self.config
-        lam = _wheel(msg, "slip")
-        alpha = _wheel(msg, "alpha")
-        fx = _wheel(msg, "fx")
-        fz = _wheel(msg, "fz")
-        s, lam_eq, _, cos_eta, _ = self.tire.theoretical_slip(lam, alpha)          # Eq. 46
-        mu_util = np.abs(fx) / (np.maximum(cos_eta, 1e-6) * np.maximum(fz, 1.0))  # Eq. 47
-        mu, block = self.mu_from_point(lam_eq, mu_util)
-        k = mu_util / np.maximum(lam_eq, 1e-9)
-        masks = {"3 cos_eta": cos_eta >= c.cos_eta_min, "4 excitation": k <= self.k_excitation,
-                 "4 util_min": mu_util >= c.util_min, "4 slip_min": lam_eq >= c.slip_min,
-                 "4 on the curve": block > 0,
-                 # the force must act in the direction of the slip (driving force with driving slip)
-                 "4 force with slip": np.sign(fx) == np.sign(lam)}
-        return mu, masks, ()
+    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
+        """The state before the first sample (every wheel at ``initial_mu``, not yet seen), or with the mu
+        of a ``mu`` message to resume from (seen).
+
+        Parameters
+        ----------
+        from_outputs : mapping, optional
+            A ``mu`` message.
+
+        Returns
+        -------
+        numpy.ndarray
+            A :data:`STATE` record (shape (1,)).
+        """
+        st = new_record(STATE)
+        s = st[0]
+        s["mu"] = self.config.initial_mu
+        s["ss_K"] = self.ss_k0 * self.config.initial_mu
+        s["ss_P"] = 1e3
+        s["hold_until"] = -np.inf
+        if from_outputs is not None and all(f"mu_{w}" in from_outputs for w in _W):
+            s["mu"] = [float(from_outputs[f"mu_{w}"]) for w in _W]
+            s["seen"] = 1.0
+        return st
+
+    def step(self, state: np.ndarray, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
+        """One sample.
+
+        Parameters
+        ----------
+        state : numpy.ndarray
+            From :meth:`initial_state` or the previous step (not modified).
+        inputs : mapping
+            A ``state`` message (``cov`` optional).
+
+        Returns
+        -------
+        (numpy.ndarray, dict)
+            The new state and the ``mu`` message fields.
+        """
+        st = state.copy()
+        out = OUTPUTS.new()
+        friction_step(self.params[0], self.rays.slopes, self.rays.log_slips, as_kernel_arg(st)[0],
+                      INPUTS.pack(inputs)[0], out[0])
+        return st, OUTPUTS.unpack(out)
 
 
-class SlipSlopeFriction(_FrictionEstimator):
-    """Slip-slope baseline: mu'_utilize = K lambda in the low-slip region, mu_max = K / K_0, with K by a
-    per-wheel RLS (forgetting ``ss_forgetting``) over samples with ``ss_slip_min`` <= |lambda| <=
-    ``ss_slip_max`` and K_0 the baseline curve's slope fitted on [0, ss_slip_max]. Longitudinal only (the paper: "SS only considers the longitudinal slip")."""
+class SlipSlopeFriction(SimilarityPrincipleFriction):
+    """The slip-slope baseline (the paper's refs [22, 31]): mu'_utilize = K lambda in the low-slip region,
+    mu_max = K / K_0, with K by a per-wheel RLS (forgetting ``ss_forgetting``) over samples with
+    ``ss_slip_min`` <= |lambda| <= ``ss_slip_max`` and K_0 the baseline curve's slope fitted on
+    [0, ss_slip_max]. Longitudinal only (the paper: "SS only considers the longitudinal slip"). The same
+    validity rules 1, 2 and 5-9 as SP."""
 
     name = "ss"
-
-    def __init__(self, vehicle=None, config=None):
-        super().__init__(vehicle, config)
-        u = np.linspace(0.0, self.config.ss_slip_max, 200)
-        self.k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))
-
-    def _initial_aux(self):
-        return (np.full(4, self.k0 * self.config.initial_mu), np.full(4, 1e3))
-
-    def raw_estimate(self, state, msg):
-        c = self.config
-        lam = np.abs(_wheel(msg, "slip"))
-        util = np.abs(_wheel(msg, "fx")) / np.maximum(_wheel(msg, "fz"), 1.0)       # Eq. 37
-        K, P = state.aux
-        excited = (lam >= c.ss_slip_min) & (lam <= c.ss_slip_max)
-        lf = c.ss_forgetting
-        gain = P * lam / (lf + lam * P * lam)
-        K_new = np.where(excited, K + gain * (util - lam * K), K)
-        P_new = np.where(excited, (1.0 - gain * lam) * P / lf, P)
-        return K_new / self.k0, {"ss excited": excited}, (K_new, P_new)
+    method = METHOD_SS
 
 
 FRICTION_ESTIMATORS = {"sp": SimilarityPrincipleFriction, "ss": SlipSlopeFriction}
 
 
 def make_friction_estimator(kind: str = "sp", vehicle: VehicleConfig | None = None,
-                            config: FrictionConfig | None = None, backend: str = "numpy") -> _FrictionEstimator:
-    from services.state_ckf.core import _check_backend
-    _check_backend(backend)
+                            config: FrictionConfig | None = None) -> SimilarityPrincipleFriction:
+    """The friction estimator ``kind`` ("sp" or "ss").
+
+    Parameters
+    ----------
+    kind : str
+    vehicle : VehicleConfig, optional
+    config : FrictionConfig, optional
+
+    Returns
+    -------
+    SimilarityPrincipleFriction
+    """
     try:
         cls = FRICTION_ESTIMATORS[kind]
-        if backend == "numba":
-            from .fast import NUMBA_FRICTION_ESTIMATORS
-            cls = NUMBA_FRICTION_ESTIMATORS[kind]
     except KeyError:
         raise ValueError(f"unknown friction method {kind!r} (choose from {', '.join(FRICTION_ESTIMATORS)})") from None
     return cls(vehicle, config)

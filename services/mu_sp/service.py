@@ -28,8 +28,7 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
     else:
         from .core import FrictionConfig, make_friction_estimator
         cfg = load_stage_config(FrictionConfig, "friction", args.vehicle)
-        backend = getattr(args, "backend", "numpy")
-        make = lambda vid: make_friction_estimator(method, veh, cfg, backend)  # noqa: E731
+        make = lambda vid: make_friction_estimator(method, veh, cfg)  # noqa: E731
         impl = f"{STAGE}:{method}"
     return StageSpec(STAGE, impl, ("state",), "mu", make)
 

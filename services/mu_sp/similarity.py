@@ -25,13 +25,17 @@ lambda'/mu = 1, which is the same principle applied to the curve itself; ``"pape
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
-from services.common.tire import MagicFormulaTire
+from services.common.jit import njit
+from services.common.tire import MagicFormulaTire, mu_x0
 
+#: ``FrictionConfig.block3_rule`` codes in the parameter record (the index of the choice).
+BLOCK3_CURVE, BLOCK3_PAPER = 0.0, 1.0
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,8 @@ class RayTable:
 
     k(u) decreases strictly in u > 0 (concave rising branch, then a falling branch), so the ray
     mu' = k lambda' (Eq. 49) meets the curve exactly once. The inverse is tabulated once at start-up
-    on a log-spaced grid (relative interpolation error < 1e-8) so each sample costs one binary search.
+    on a log-spaced grid (relative interpolation error < 1e-8) so each sample costs one binary search
+    (:func:`ray_slip`). ``slopes`` (increasing) and ``log_slips`` are the table.
     """
 
     def __init__(self, tire: MagicFormulaTire, u_min: float = 1e-6, u_max: float = 50.0, n: int = 200_001):
@@ -82,29 +87,86 @@ class RayTable:
         k = tire.mu_x0(u) / u
         if not np.all(np.diff(k) < 0):
             raise ValueError("baseline curve: mu'_0(u)/u is not strictly decreasing; the similarity rays are ambiguous")
-        self._k = k[::-1].copy()
-        self._logu = np.log(u)[::-1].copy()
+        self.slopes = np.ascontiguousarray(k[::-1])
+        self.log_slips = np.ascontiguousarray(np.log(u)[::-1])
 
     def slip(self, k):
-        """u with mu'_0(u)/u = k (clipped to the table's range)."""
-        return np.exp(np.interp(k, self._k, self._logu))
+        """u with mu'_0(u)/u = k (clipped to the table's range), for arrays."""
+        return np.exp(np.interp(k, self.slopes, self.log_slips))
 
 
-def ray_intersection_block1(tire: MagicFormulaTire, base: SimilarityBaseline, k, table: RayTable):
-    """Intersection A of the ray mu' = k lambda' (Eq. 49) with the baseline curve in block I (Eq. 44).
-    Returns (lambda'_A, mu'_A)."""
-    u = np.minimum(table.slip(k), base.p_slip)
-    return u, np.asarray(k) * u
+@njit
+def table_interp(x, xp, fp):
+    """np.interp(x, xp, fp) for one x and increasing xp, as numpy computes it (binary search for the last
+    xp[j] <= x, then slope (x - xp[j]) + fp[j]; clamped outside; nan passes)."""
+    n = xp.shape[0]
+    if math.isnan(x):
+        return x
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    if x < xp[0]:
+        return fp[0]
+    lo = 0
+    hi = n
+    while lo < hi:                       # last j with xp[j] <= x
+        mid = lo + ((hi - lo) >> 1)
+        if x >= xp[mid]:
+            lo = mid + 1
+        else:
+            hi = mid
+    j = lo - 1
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    res = slope * (x - xp[j]) + fp[j]
+    if math.isnan(res):
+        res = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(res) and fp[j] == fp[j + 1]:
+            res = fp[j]
+    return res
 
 
-def ray_intersection_block2(base: SimilarityBaseline, k):
-    """Intersection B of the ray mu' = k lambda' with the block-II line (Eq. 45, 49)."""
-    u = base.b_lambda / (np.asarray(k, dtype=float) - base.k_lambda)
-    return u, k * u
+@njit
+def ray_slip(slopes, log_slips, k):
+    """The slip u where the ray mu' = k lambda' meets the baseline curve (the :class:`RayTable` inverse)."""
+    return math.exp(table_interp(k, slopes, log_slips))
 
 
-def block3_curve_mu(tire: MagicFormulaTire, k, mu_util, table: RayTable):
-    """Block III by the similarity relation itself: mu mu'_0(lambda'/mu) = mu'_util means the ray of slope
-    k = mu'_util/lambda' meets the baseline curve at u = lambda'/mu (>= 1 in block III); mu = mu'_util / mu'_0(u)."""
-    u = table.slip(k)
-    return np.asarray(mu_util) / tire.mu_x0(u)
+@njit
+def similarity_block(par, k):
+    """The block of Fig. 4 that the ray of slope k falls in: 1 (linear, above l1), 2 (between l1 and l2),
+    3 (beyond full sliding), or 0 when the ray is steeper than the baseline's initial slope (no intersection)."""
+    if k >= par.initial_slope:
+        return 0
+    if k >= par.k_lambda1:
+        return 1
+    if k > par.k_lambda2:
+        return 2
+    return 3
+
+
+@njit
+def mu_from_point(par, slopes, log_slips, lam_eq, mu_util):
+    """Eq. 48-50: mu_max of a measured point (lambda', mu'_utilize) and its block (nan in block 0).
+
+    The ray k = mu'_utilize / lambda' (Eq. 48) meets the baseline in A (block I, the curve itself below P,
+    Eq. 44 and 49) or B (block II, the fitted line, Eq. 45 and 49); mu_max = mu'_utilize / mu'_A or / mu'_B
+    (Eq. 50). Block III: the paper's k_mu mu'_utilize (``block3_rule = "paper"``) or the similarity relation
+    on the curve's descending branch (``"curve"``, the default; module docstring).
+    """
+    k = mu_util / max(lam_eq, 1e-9)
+    block = similarity_block(par, k)
+    if block == 0:
+        return math.nan, block
+    if block == 1:
+        kc = min(max(k, par.k_lambda1), par.initial_slope)
+        u = min(ray_slip(slopes, log_slips, kc), par.p_slip)
+        return mu_util / (kc * u), block
+    if block == 2:
+        kc = min(max(k, par.k_lambda2), par.k_lambda1)
+        u = par.b_lambda / (kc - par.k_lambda)
+        return mu_util / (kc * u), block
+    if par.block3_rule == BLOCK3_PAPER:
+        return par.k_mu * mu_util, block
+    return mu_util / mu_x0(par.tire, ray_slip(slopes, log_slips, k)), block
+

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.logformat import MEASURED, TRUTH
-from services.common.vehicle import slip_angles, slip_ratio
+from services.common.vehicle import slip_angle_of, slip_ratio_of
 from services.common.params import WHEELS, ConfigError, VehicleConfig, VehicleParams, load_vehicle
 
 from .driver import Driver, ReferencePath
@@ -162,8 +162,8 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
         rec4["tcmd"][k] = tcmd
         rec4["fx"][k], rec4["fy"][k], rec4["fz"][k] = aux["fx"], aux["fy"], aux["fz"]
         vxw, vyw = aux["vxw"], aux["vyw"]
-        rec4["slip"][k] = slip_ratio(om, vxw, R)          # project convention (vdse/vehicle.py)
-        rec4["alpha"][k] = slip_angles(vxw, vyw)
+        rec4["slip"][k] = slip_ratio_of(om, vxw, R)       # project convention (services/common/vehicle.py)
+        rec4["alpha"][k] = slip_angle_of(vxw, vyw)
         rec4["mu"][k] = mu
         rec4["t_applied"][k] = aux["t_applied"]
         rec4["frr"][k] = aux["frr"]

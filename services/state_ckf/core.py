@@ -48,18 +48,22 @@ the friction stage saturates the modelled F_y below the measured a_Y and the fil
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
 
-from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
-from services.common.vehicle import vertical_loads, wheel_velocities
+from services.common.jit import njit
+from services.common.layout import WireLayout, as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
+from services.common.params import GRAVITY, VehicleConfig, load_vehicle
+from services.common.srckf import cubature_points_into, measurement_update, time_update
+from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
+from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load, wheel_velocity
 
-from . import srckf
-from .model import ModelInputs, VehicleModel, relaxation_gain, relaxed_slip_angle
+from .model import (MODEL_INPUTS, body_accelerations, measurement_model, process_model, relaxation_gain,
+                    relaxed_slip_angle)
 
-_W = WHEELS
 _pos = {"lo": 0.0, "lo_open": True}
 
 
@@ -126,189 +130,351 @@ class StateFilterConfig:
     mu_max: float = field(default=1.5, metadata=_pos)
 
 
-def adaptive_noise(cfg: StateFilterConfig, z_q: np.ndarray, z_r: np.ndarray, mu_max: float):
-    """Eq. 20-22 with the Eq. 35 bounds. ``z_q`` = |measurement| for Q, ``z_r`` for R; returns (Q, R) diagonals."""
-    a = np.abs(np.asarray(z_q, dtype=float))
-    cq = np.asarray(cfg.c_q).reshape(3, 3)
-    Q = (cq @ a + np.asarray(cfg.d_q)) / (np.asarray(cfg.kappa) * mu_max + np.asarray(cfg.rho))
-    ax, ay, r = np.abs(np.asarray(z_r, dtype=float))
-    R = np.array([cfg.c_r1 * (cfg.d_r1 - ax),
-                  cfg.c_r21 * (cfg.d_r21 - ay) + cfg.c_r22 * (cfg.d_r22 - r),
-                  cfg.c_r3 * (cfg.d_r3 - r)])
-    return (np.clip(Q, cfg.q_min, cfg.q_max), np.clip(R, cfg.r_min, cfg.r_max))
+
+#: The filter's parameters: the vehicle, its tire, the config and two derived values.
+PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "slip_stiffness",
+                                                "adaptive_noise"))
+
+#: The filter's state: x = [v_X, v_Y, r], its square root S, and what the next step needs of this one.
+STATE = np.dtype([
+    ("started", "f8"),            # 1 once x holds an estimate
+    ("has_inputs", "f8"),         # 1 once u(k-1) and z(k-1) below are known (0 after a restart from outputs)
+    ("t_prev", "f8"),             # time of x [s]
+    ("x", "f8", (3,)),
+    ("S", "f8", (3, 3)),          # lower-triangular square root of P
+    ("u_prev", MODEL_INPUTS),     # u(k-1)
+    ("u", MODEL_INPUTS),          # u(k), while a step builds it (kernels allocate no record of their own)
+    ("z_prev", "f8", (3,)),       # z(k-1): a_X, a_Y, r (the adaptive Q(k-1) of Eq. 21)
+    ("has_lag", "f8"),            # 1 once the relaxed slip angles are known
+    ("alpha_lag", "f8", (4,)),    # relaxed slip angle per wheel [rad] (Eq. R1)
+])
+
+#: Inputs: the sensors, the RLS forces and (optional) the latest mu of each wheel.
+INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *(f"omega_{w}" for w in "fl fr rl rr".split()),
+                               *(f"fx_{w}" for w in "fl fr rl rr".split()),
+                               *(f"mu_{w}" for w in "fl fr rl rr".split())), optional={"mu": 1.0})
+#: Outputs: the ``state`` topic.
+OUTPUTS = topic_layout("state")
 
 
-def low_speed_noise(cfg: StateFilterConfig, Q: np.ndarray, vx: float) -> np.ndarray:
-    """Q with the low-speed v_X term (``low_speed``, ``low_speed_q_vx``) added; ``vx`` = the prior estimate."""
-    if cfg.low_speed <= 0.0:
-        return Q
-    Q = np.array(Q, dtype=float)
-    Q[0] += cfg.low_speed_q_vx * max(0.0, 1.0 - abs(vx) / cfg.low_speed)
-    return Q
+# ---------------------------------------------------------------------------------------------- noise
+@njit
+def process_noise(par, z_prev, mu_max, vx_prior, Q):
+    """Q(k-1), diagonal: Eq. 21 (adaptive) or the fixed ``q_fixed``, bounded by Eq. 35, plus the low-speed
+    term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior estimate)."""
+    if par.adaptive_noise == 0.0:
+        for i in range(3):
+            Q[i] = par.q_fixed[i]
+    else:
+        a0, a1, a2 = abs(z_prev[0]), abs(z_prev[1]), abs(z_prev[2])
+        for i in range(3):
+            v = par.c_q[3 * i] * a0 + par.c_q[3 * i + 1] * a1 + par.c_q[3 * i + 2] * a2
+            v = (v + par.d_q[i]) / (par.kappa[i] * mu_max + par.rho[i])
+            Q[i] = min(max(v, par.q_min[i]), par.q_max[i])
+    if par.low_speed > 0.0:
+        Q[0] += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
 
 
-@dataclass(frozen=True)
-class StateFilterState:
-    x: np.ndarray | None          # [v_X, v_Y, r]
-    S: np.ndarray | None          # lower-triangular square root of P
-    u_prev: ModelInputs | None
-    z_prev: np.ndarray | None
-    t_prev: float | None
-    alpha_lag: np.ndarray | None = None   # relaxed slip angles (lateral_relaxation > 0)
+@njit
+def measurement_noise(par, z, R):
+    """R(k) of a_X, a_Y, r, diagonal: Eq. 22 (adaptive) or the fixed ``r_fixed``, bounded by Eq. 35."""
+    if par.adaptive_noise == 0.0:
+        for i in range(3):
+            R[i] = par.r_fixed[i]
+        return
+    ax, ay, r = abs(z[0]), abs(z[1]), abs(z[2])
+    R[0] = par.c_r1 * (par.d_r1 - ax)
+    R[1] = par.c_r21 * (par.d_r21 - ay) + par.c_r22 * (par.d_r22 - r)
+    R[2] = par.c_r3 * (par.d_r3 - r)
+    for i in range(3):
+        R[i] = min(max(R[i], par.r_min[i]), par.r_max[i])
 
 
-def _wheel(inputs: Mapping[str, float], prefix: str) -> np.ndarray:
-    return np.array([float(inputs[f"{prefix}_{w}"]) for w in _W])
+# ---------------------------------------------------------------------------------------------- inputs
+@njit
+def model_inputs(par, inp, u):
+    """u(k) from the sample's inputs: loads (Eq. 8), the lateral curves at those loads, the mu used for F_y
+    (the latest estimate clipped to [mu_min, mu_max], or ``initial_mu`` before the first; at least
+    ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g: the road carries at least the measured acceleration)."""
+    veh = par.vehicle
+    u.steer = inp.steer
+    u.cos_d = math.cos(inp.steer)
+    u.sin_d = math.sin(inp.steer)
+    u.yaw_rate_meas = inp.yaw_rate
+    floor = par.mu_floor_margin * math.hypot(inp.ax, inp.ay) / GRAVITY
+    for i in range(4):
+        u.omega[i] = inp.omega[i]
+        u.fx[i] = inp.fx[i]
+        u.fz[i] = vertical_load(veh, i, inp.ax, inp.ay)
+        m = min(max(inp.mu[i], par.mu_min), par.mu_max) if inp.has_mu != 0.0 else par.initial_mu
+        u.mu[i] = max(m, floor)
+        B, C, D, E = lateral_shape(par.tire.b, u.fz[i])
+        u.lateral[i, 0] = B
+        u.lateral[i, 1] = C
+        u.lateral[i, 2] = D
+        u.lateral[i, 3] = E
+    u.speed_wheels[0] = -1.0
+    u.speed_wheels[1] = -1.0
+    u.relax = 0.0
+
+
+@njit
+def wheel_speed_measurement(par, st, u):
+    """z_4 and its variance (our extension, module docstring): the mean of the two middle values of
+    omega_i R / (1 + lambda_i) mapped to the CG, lambda_i = F_X,i / (C_0 F_z,i) clipped to +-5 %; its standard
+    deviation ``wheel_speed_std`` + ``wheel_slip_std_gain`` |v| max|lambda_i| + the two wheels' spread, or at
+    least ``wheel_gate_std`` when either uses more than ``wheel_gate_util`` of max(mu, ``wheel_gate_mu_floor``)
+    (not below ``low_speed`` of the prior v_X). Sets ``u.speed_wheels``; returns (z_4, variance)."""
+    veh = par.vehicle
+    v = np.empty(4)
+    lam_max = 0.0
+    for i in range(4):
+        lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
+        lam_max = max(lam_max, abs(lam)) if i > 0 else abs(lam)
+        v[i] = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+    w1 = -1
+    w2 = -1
+    for i in range(4):          # the wheels of rank 1 and 2 (a stable sort: ties by wheel index)
+        rank = 0
+        for j in range(4):
+            if v[j] < v[i] or (v[j] == v[i] and j < i):
+                rank += 1
+        if rank == 1:
+            w1 = i
+        elif rank == 2:
+            w2 = i
+    v4 = 0.5 * (v[w1] + v[w2])
+    sd = par.wheel_speed_std + par.wheel_slip_std_gain * abs(v4) * lam_max + (v[w2] - v[w1])
+    u1 = abs(u.fx[w1]) / (max(u.fz[w1], 1.0) * max(u.mu[w1], par.wheel_gate_mu_floor))
+    u2 = abs(u.fx[w2]) / (max(u.fz[w2], 1.0) * max(u.mu[w2], par.wheel_gate_mu_floor))
+    slow = par.low_speed > 0.0 and st.started != 0.0 and abs(st.x[0]) < par.low_speed
+    if max(u1, u2) > par.wheel_gate_util and not slow:
+        sd = max(sd, par.wheel_gate_std)
+    u.speed_wheels[0] = w1
+    u.speed_wheels[1] = w2
+    return v4, sd * sd
+
+
+# ---------------------------------------------------------------------------------------------- steps
+@njit
+def predict(par, st, t, x, S):
+    """Table 2, steps 2-7: the prior (x, S) at t from the state at t_prev with u(k-1) and Q(k-1)."""
+    u = st.u_prev
+    u.dt = t - st.t_prev
+    u.relax = st.has_lag            # F_y at the relaxed slip angles of k-1 (gain 0 over the predict)
+    for i in range(4):
+        u.alpha_lag[i] = st.alpha_lag[i]
+        u.relax_gain[i] = 0.0
+    Q = np.empty(3)
+    process_noise(par, st.z_prev, (u.mu[0] + u.mu[1] + u.mu[2] + u.mu[3]) / 4.0, st.x[0], Q)
+    X = np.empty((6, 3))
+    cubature_points_into(st.x, st.S, X)
+    Xp = np.empty((6, 3))
+    process_model(par, u, X, Xp)
+    time_update(Xp, np.sqrt(Q), x, S)
+
+
+@njit
+def update(par, st, t, u, z, R, x, S, x_new, S_new, innovation, S_z):
+    """Table 2, steps 8-18: the posterior from the prior (x, S) with z(k), u(k), R(k); F_y at the relaxed
+    slip angles with the gain of the prior mean's wheel speeds (Eq. R1)."""
+    if st.has_lag != 0.0:
+        dt = max(t - st.t_prev, 0.0)
+        for i in range(4):
+            v_xw, _ = wheel_velocity(par.vehicle, i, x[0], x[1], x[2], u.cos_d, u.sin_d)
+            u.alpha_lag[i] = st.alpha_lag[i]
+            u.relax_gain[i] = relaxation_gain(dt, v_xw, par.lateral_relaxation)
+        u.relax = 1.0
+    X = np.empty((6, 3))
+    cubature_points_into(x, S, X)
+    Z = np.empty((6, z.shape[0]))
+    measurement_model(par, u, X, Z)
+    measurement_update(x, X, Z, z, np.sqrt(R), x_new, S_new, innovation, S_z)
+
+
+@njit
+def write_outputs(par, st, t, u, out):
+    """The state message at the posterior st.x: body states, sideslip, per-wheel forces, slip ratio and
+    kinematic slip angle, the covariance; the relaxed slip angles of Eq. R1 at the posterior into st."""
+    x = st.x
+    w = np.empty((4, 4))
+    body_accelerations(par, u, x[0], x[1], x[2], w[0], w[1], w[2], w[3])
+    for i in range(4):
+        alpha = math.atan(w[2, i])
+        if par.lateral_relaxation > 0.0:
+            st.alpha_lag[i] = relaxed_slip_angle(u.alpha_lag[i], u.relax_gain[i], alpha) if u.relax != 0.0 else alpha
+        else:
+            st.alpha_lag[i] = 0.0
+        out.fx[i] = u.fx[i]
+        out.fy[i] = w[3, i]
+        out.fz[i] = u.fz[i]
+        out.slip[i] = w[1, i]
+        out.alpha[i] = alpha
+    st.has_lag = 1.0 if par.lateral_relaxation > 0.0 else 0.0
+    out.t = t
+    out.vx = x[0]
+    out.vy = x[1]
+    out.yaw_rate = x[2]
+    out.beta = math.atan2(x[1], max(abs(x[0]), 1e-3))
+    S = st.S
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += S[i, m] * S[j, m]
+            out.cov[3 * i + j] = acc
+
+
+@njit
+def filter_step(par, st, inp, out):
+    """One SRCKF/ASRCKF step, in place on the state record ``st``: inputs, predict, update, outputs.
+
+    Timing (Table 2): the predict goes from k-1 to k with u(k-1) and Q(k-1) (from |z(k-1)|); the update
+    uses z(k), u(k) and R(k) (from |z(k)|). The first sample (no estimate yet) starts from v_X = the mean
+    wheel speed, v_Y = 0, r = measured, S = diag(``initial_std``), and is only updated; so is a state
+    restarted from outputs (no u(k-1)).
+    """
+    t = inp.t
+    u = st.u
+    model_inputs(par, inp, u)
+    m = 4 if par.wheel_speed_measurement != 0.0 else 3
+    z = np.empty(m)
+    z[0] = inp.ax
+    z[1] = inp.ay
+    z[2] = inp.yaw_rate
+    R = np.empty(m)
+    if m == 4:
+        z[3], R[3] = wheel_speed_measurement(par, st, u)
+    measurement_noise(par, z, R)
+    x = np.empty(3)
+    S = np.zeros((3, 3))
+    if st.started == 0.0:
+        x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
+        x[1] = 0.0
+        x[2] = inp.yaw_rate
+        for i in range(3):
+            S[i, i] = par.initial_std[i]
+    elif st.has_inputs == 0.0:
+        x[:] = st.x
+        S[:, :] = st.S
+    else:
+        predict(par, st, t, x, S)
+    innovation = np.empty(m)
+    S_z = np.empty((m, m))
+    update(par, st, t, u, z, R, x, S, st.x, st.S, innovation, S_z)
+    write_outputs(par, st, t, u, out)
+    st.started = 1.0
+    st.has_inputs = 1.0
+    st.t_prev = t
+    for i in range(3):
+        st.z_prev[i] = z[i]
+    st.u_prev = u
+
+
+# ---------------------------------------------------------------------------------------------- stage core
+def slip_stiffness(tire_rec) -> float:
+    """C_0 = d mu'_0 / d lambda at 0 [1/unit slip], by a forward difference over 1e-6."""
+    h = 1e-6
+    return float(mu_x0(tire_rec[0], h)) / h
 
 
 class SRCKFStateFilter:
-    """Square-root CKF with the fixed Q and R of the paper's baseline."""
+    """The state-filter role with the fixed Q and R of the paper's baseline (``q_fixed``, ``r_fixed``).
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car (default: the paper car).
+    config : StateFilterConfig, optional
+        The ``[state_filter]`` settings (default: the shipped ones).
+    """
 
     name = "srckf"
+    adaptive = False
 
     def __init__(self, vehicle: VehicleConfig | None = None, config: StateFilterConfig | None = None):
         self.vehicle = vehicle or load_vehicle()
         self.config = config or StateFilterConfig()
-        self.model = VehicleModel(self.vehicle)
-        self.xi = srckf.unit_cubature_points(3)
-        h = 1e-6
-        self.slip_stiffness = float(self.model.tire.mu_x0(h)) / h          # C_0 [1/unit slip]
+        tire = tire_record(self.vehicle.tire)
+        self.slip_stiffness = slip_stiffness(tire)
+        self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0],
+                                  tire=tire[0], slip_stiffness=self.slip_stiffness,
+                                  adaptive_noise=1.0 if (self.adaptive and self.config.adaptive) else 0.0)
 
-    # --- noise model (overridden by the adaptive variant) ---
-    def noise(self, z_q, z_r, mu_max):
-        return np.asarray(self.config.q_fixed, dtype=float), np.asarray(self.config.r_fixed, dtype=float)
+    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
+        """The state before the first sample, or restarted from the filter's own last outputs.
 
-    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> StateFilterState:
+        Parameters
+        ----------
+        from_outputs : mapping, optional
+            A ``state`` message (vx, vy, yaw_rate, t and optionally cov): the filter resumes from it.
+
+        Returns
+        -------
+        numpy.ndarray
+            A :data:`STATE` record (shape (1,)).
+        """
+        st = new_record(STATE)
         if from_outputs is not None and all(k in from_outputs for k in ("vx", "vy", "yaw_rate")):
-            x = np.array([float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")])
+            s = st[0]
+            s["started"] = 1.0
+            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")]
             cov = from_outputs.get("cov")
             if cov is not None and len(cov) == 9:
                 P = np.asarray(cov, dtype=float).reshape(3, 3)
-                P = 0.5 * (P + P.T) + 1e-12 * np.eye(3)
-                S = np.linalg.cholesky(P)
+                s["S"] = np.linalg.cholesky(0.5 * (P + P.T) + 1e-12 * np.eye(3))
             else:
-                S = np.diag(self.config.initial_std)
-            return StateFilterState(x=x, S=S, u_prev=None, z_prev=None, t_prev=float(from_outputs.get("t", np.nan)))
-        return StateFilterState(x=None, S=None, u_prev=None, z_prev=None, t_prev=None)
+                s["S"] = np.diag(self.config.initial_std)
+            s["t_prev"] = float(from_outputs.get("t", np.nan))
+        return st
 
-    def inputs_of(self, inputs: Mapping[str, float], dt: float,
-                  vx_prior: float | None = None) -> tuple[ModelInputs, np.ndarray]:
-        c = self.config
-        ax, ay = float(inputs["ax"]), float(inputs["ay"])
-        if all(f"mu_{w}" in inputs for w in _W):
-            mu = np.clip(_wheel(inputs, "mu"), c.mu_min, c.mu_max)
-        else:
-            mu = np.full(4, c.initial_mu)
-        mu = np.maximum(mu, c.mu_floor_margin * np.hypot(ax, ay) / GRAVITY)
-        omega, fx = _wheel(inputs, "omega"), _wheel(inputs, "fx")
-        fz = vertical_loads(ax, ay, self.vehicle.vehicle)
-        z = [ax, ay, float(inputs["yaw_rate"])]
-        wheels, r4 = (), None
-        if c.wheel_speed_measurement:
-            lam = np.clip(fx / (self.slip_stiffness * np.maximum(fz, 1.0)), -0.05, 0.05)
-            v = self._to_cg(omega * self.vehicle.vehicle.wheel_radius / (1.0 + lam), float(inputs["steer"]), z[2])
-            order = np.argsort(v, kind="stable")
-            wheels = (int(order[1]), int(order[2]))
-            v4 = 0.5 * (v[order[1]] + v[order[2]])
-            sd = c.wheel_speed_std + c.wheel_slip_std_gain * abs(v4) * float(np.max(np.abs(lam))) + (v[order[2]] - v[order[1]])
-            util = np.abs(fx) / (np.maximum(fz, 1.0) * np.maximum(mu, c.wheel_gate_mu_floor))
-            slow = c.low_speed > 0.0 and vx_prior is not None and abs(vx_prior) < c.low_speed
-            if max(util[order[1]], util[order[2]]) > c.wheel_gate_util and not slow:
-                sd = max(sd, c.wheel_gate_std)
-            z.append(v4)
-            r4 = sd * sd
-        u = ModelInputs(dt=dt, steer=float(inputs["steer"]), omega=omega, fx=fx, fz=fz, mu=mu, speed_wheels=wheels,
-                        to_cg=self._to_cg, yaw_rate_meas=z[2])
-        return u, np.array(z), r4
+    def step(self, state: np.ndarray, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
+        """One sample: predict from the previous one, update with this one's measurements.
 
-    def _to_cg(self, v_xw, steer, r):
-        """Map wheel-frame longitudinal speeds to the CG's v_X by Eq. 6 with the measured yaw rate
-        (v_Y sin(delta) neglected): the affine map applied to both z_4 and h_4."""
-        p = self.vehicle.vehicle
-        side = np.array([1.0, -1.0, 1.0, -1.0]) * 0.5 * p.track * r
-        c, s = np.cos(steer), np.sin(steer)
-        front = (v_xw[..., :2] - r * p.lf * s) / c + side[:2]
-        rear = v_xw[..., 2:] + side[2:]
-        return np.concatenate([front, rear], axis=-1)
+        Parameters
+        ----------
+        state : numpy.ndarray
+            From :meth:`initial_state` or the previous step (not modified).
+        inputs : mapping
+            ``t``, ``ax``, ``ay``, ``yaw_rate``, ``steer``, ``omega_*``, ``fx_*`` and optionally ``mu_*``.
 
-    def step(self, state: StateFilterState, inputs: Mapping[str, float]) -> tuple[StateFilterState, dict]:
-        t = float(inputs["t"])
-        u, z, r4 = self.inputs_of(inputs, 0.0, None if state.x is None else float(state.x[0]))
-        mu_max = float(np.mean(u.mu))
-        if state.x is None:
-            # first sample: v_X from the mean wheel speed, v_Y = 0, r measured; update only
-            x = np.array([float(np.mean(u.omega)) * self.vehicle.vehicle.wheel_radius, 0.0, z[2]])
-            S = np.diag(self.config.initial_std)
-        elif state.u_prev is None:          # re-initialised from outputs on the bus: no u(k-1)
-            x, S = state.x, state.S
-        else:
-            u_prev = replace(state.u_prev, dt=t - state.t_prev)
-            Q, _ = self.noise(state.z_prev[:3], z[:3], float(np.mean(state.u_prev.mu)))
-            Q = low_speed_noise(self.config, Q, float(state.x[0]))
-            x, S = srckf.predict(state.x, state.S, self.model.f, np.diag(np.sqrt(Q)), u_prev, self.xi)
-        _, R = self.noise(state.z_prev[:3] if state.z_prev is not None else z[:3], z[:3], mu_max)
-        if r4 is not None:
-            R = np.append(R, r4)
-        sigma = self.config.lateral_relaxation
-        if state.alpha_lag is not None:          # set only with sigma > 0, after a first update
-            v_xw, _ = wheel_velocities(x[0], x[1], x[2], u.steer, self.vehicle.vehicle)
-            u = replace(u, alpha_lag=state.alpha_lag, relax_gain=relaxation_gain(t - state.t_prev, v_xw, sigma))
-        x, S, _, _, _ = srckf.update(x, S, z, self.model.h, np.diag(np.sqrt(R)), u, self.xi)
-        alpha_lag = None
-        if sigma > 0.0:
-            _, alpha = self.model.wheel_kinematics(x, u)
-            alpha_lag = relaxed_slip_angle(alpha, u)
-            u = replace(u, alpha_lag=alpha_lag, relax_gain=0.0)
-        # u(k) with alpha_r(k) and gain 0: the next predict (and the outputs) take F_y at alpha_r(k)
-        new = StateFilterState(x=x, S=S, u_prev=u, z_prev=z, t_prev=t, alpha_lag=alpha_lag)
-        return new, self.outputs(t, x, S, u)
-
-    def outputs(self, t, x, S, u: ModelInputs) -> dict:
-        lam, alpha = self.model.wheel_kinematics(x, u)
-        _, fy = self.model.tire_forces(x, u)
-        out = {"t": t, "vx": float(x[0]), "vy": float(x[1]), "yaw_rate": float(x[2]),
-               "beta": float(np.arctan2(x[1], max(abs(x[0]), 1e-3)))}
-        for i, w in enumerate(_W):
-            out[f"fx_{w}"] = float(u.fx[i])
-            out[f"fy_{w}"] = float(fy[i])
-            out[f"fz_{w}"] = float(u.fz[i])
-            out[f"slip_{w}"] = float(lam[i])
-            out[f"alpha_{w}"] = float(alpha[i])
-        out["cov"] = [float(v) for v in (S @ S.T).ravel()]
-        return out
+        Returns
+        -------
+        (numpy.ndarray, dict)
+            The new state and the ``state`` message fields.
+        """
+        st = state.copy()
+        out = OUTPUTS.new()
+        filter_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
+        return st, OUTPUTS.unpack(out)
 
 
 class ASRCKFStateFilter(SRCKFStateFilter):
     """SRCKF whose Q and R adapt to |a_X|, |a_Y|, |r| and mu_max (Eq. 20-22), bounded (Eq. 35)."""
 
     name = "asrckf"
-
-    def noise(self, z_q, z_r, mu_max):
-        if not self.config.adaptive:
-            return super().noise(z_q, z_r, mu_max)
-        return adaptive_noise(self.config, z_q, z_r, mu_max)
+    adaptive = True
 
 
 STATE_FILTERS = {"asrckf": ASRCKFStateFilter, "srckf": SRCKFStateFilter}
 
 
-#: Implementations of the same numerics: "numpy" (this module, the reference) and "numba" (fast.py).
-BACKENDS = ("numpy", "numba")
-
-
-def _check_backend(backend: str) -> None:
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
-
-
 def make_state_filter(kind: str = "asrckf", vehicle: VehicleConfig | None = None,
-                      config: StateFilterConfig | None = None, backend: str = "numpy") -> SRCKFStateFilter:
-    _check_backend(backend)
+                      config: StateFilterConfig | None = None) -> SRCKFStateFilter:
+    """The state filter ``kind`` ("asrckf" or "srckf").
+
+    Parameters
+    ----------
+    kind : str
+    vehicle : VehicleConfig, optional
+    config : StateFilterConfig, optional
+
+    Returns
+    -------
+    SRCKFStateFilter
+    """
     try:
         cls = STATE_FILTERS[kind]
-        if backend == "numba":
-            from .fast import NUMBA_STATE_FILTERS
-            cls = NUMBA_STATE_FILTERS[kind]
     except KeyError:
         raise ValueError(f"unknown state filter {kind!r} (choose from {', '.join(STATE_FILTERS)})") from None
     return cls(vehicle, config)

@@ -1,96 +1,120 @@
-"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r], Z = [a_X, a_Y, r].
+"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r], Z = [a_X, a_Y, r]
+(and the wheel-speed row z_4 of our extension), as compiled kernels at one state.
 
-The longitudinal tire forces come from the RLS stage (inputs); the lateral forces are computed at
-each cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip angles
-of Eq. 7 and slip ratios of Eq. 5 at that point, the vertical loads of Eq. 8 and the latest mu_max
-of each wheel (Eq. 17-18: "Fy from the lateral MF with the latest mu_max").
-All functions are vectorised over a leading axis of points.
+The longitudinal tire forces come from the RLS stage (inputs); the lateral forces are computed at each
+cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip angles of Eq. 7 and
+slip ratios of Eq. 5 at that point, the vertical loads of Eq. 8 and the latest mu_max of each wheel (Eq. 17-18:
+"Fy from the lateral MF with the latest mu_max"), taken at the relaxed slip angle of Eq. R1 when the tire's
+lateral relaxation is on.
+
+Everything a model evaluation needs besides the state is the record :data:`MODEL_INPUTS` (u(k)).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import numpy as np
 
-from services.common.params import VehicleConfig
-from services.common.tire import MagicFormulaTire
-from services.common.vehicle import body_forces, slip_angles, slip_ratio, wheel_velocities, yaw_moment
+from services.common.jit import njit
+from services.common.tire import lateral_force
+from services.common.vehicle import (cg_speed, force_in_body, slip_angle_tangent, slip_ratio, wheel_velocity,
+                                     yaw_moment)
+
+#: u(k): the inputs of one sample as the models read them.
+MODEL_INPUTS = np.dtype([
+    ("dt", "f8"),                 # time step of the process model [s]
+    ("steer", "f8"), ("cos_d", "f8"), ("sin_d", "f8"),   # front road-wheel angle [rad], its cos and sin
+    ("omega", "f8", (4,)),        # measured wheel speeds [rad/s]
+    ("fx", "f8", (4,)),           # RLS longitudinal forces [N]
+    ("fz", "f8", (4,)),           # vertical loads, Eq. 8 [N]
+    ("mu", "f8", (4,)),           # peak friction per wheel used for F_y (clipped, floored) [-]
+    ("lateral", "f8", (4, 4)),    # lateral Magic Formula (B, C, D, E) of each wheel at its F_z
+    ("yaw_rate_meas", "f8"),      # measured yaw rate [rad/s] (the wheel-speed row's affine map)
+    ("speed_wheels", "f8", (2,)),  # the two wheels of the wheel-speed row z_4 (-1: no z_4)
+    ("relax", "f8"),              # 1: F_y at the relaxed slip angle of Eq. R1
+    ("alpha_lag", "f8", (4,)),    # relaxed slip angles of the previous sample [rad]
+    ("relax_gain", "f8", (4,)),   # share of the kinematic slip angle taken this step (Eq. R1)
+])
 
 
-@dataclass(frozen=True)
-class ModelInputs:
-    """u(k): everything the models need besides the state, for one sample."""
-
-    dt: float
-    steer: float
-    omega: np.ndarray   # (4,) measured wheel speeds [rad/s]
-    fx: np.ndarray      # (4,) RLS longitudinal forces [N]
-    fz: np.ndarray      # (4,) vertical loads, Eq. 8 [N]
-    mu: np.ndarray      # (4,) latest peak friction per wheel [-]
-    speed_wheels: tuple = ()   # wheels whose speeds form the v_X measurement (empty: Eq. 18 only)
-    to_cg: object = None       # affine map of wheel speeds to the CG (see state_ckf.core)
-    yaw_rate_meas: float = 0.0
-    alpha_lag: np.ndarray | None = None   # (4,) relaxed slip angles of the previous sample (None: no relaxation)
-    relax_gain: np.ndarray | float = 0.0  # (4,) share of the kinematic slip angle taken this step (Eq. R1)
-
-
-def relaxation_gain(dt: float, v_xw, relaxation_length: float):
+@njit
+def relaxation_gain(dt, v_xw, relaxation_length):
     """Eq. R1's gain: the share of the kinematic slip angle a tire of relaxation length sigma takes over
     dt at wheel speed v_xw, g = 1 - exp(-|v_xw| dt / sigma) (first-order lag in travelled distance); in
-    [0, 1) (a time step that is not positive takes nothing)."""
-    return 1.0 - np.exp(-np.abs(v_xw) * max(dt, 0.0) / relaxation_length)
+    [0, 1) (a step that is not positive takes nothing)."""
+    return 1.0 - math.exp(-abs(v_xw) * max(dt, 0.0) / relaxation_length)
 
 
-def relaxed_slip_angle(alpha, u: ModelInputs):
+@njit
+def relaxed_slip_angle(alpha_lag, gain, alpha):
     """Eq. R1 (our extension, beyond the paper): the slip angle the contact patch carries,
-    alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1)); with no relaxation, alpha itself."""
-    if u.alpha_lag is None:
-        return alpha
-    return u.alpha_lag + u.relax_gain * (alpha - u.alpha_lag)
+    alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1))."""
+    return alpha_lag + gain * (alpha - alpha_lag)
 
 
-class VehicleModel:
-    def __init__(self, vehicle: VehicleConfig):
-        self.p = vehicle.vehicle
-        self.tire = MagicFormulaTire(vehicle.tire)
+@njit
+def wheel_lateral_force(par, u, i, slip, tan_alpha):
+    """F_y of wheel i [N] (Eq. 9 with Eq. 4) at its kinematic slip angle, or at the relaxed one when
+    ``u.relax`` (Eq. R1)."""
+    if u.relax != 0.0:
+        tan_alpha = math.tan(relaxed_slip_angle(u.alpha_lag[i], u.relax_gain[i], math.atan(tan_alpha)))
+    lat = u.lateral[i]
+    return lateral_force(par.tire.theta, lat[0], lat[1], lat[2], lat[3], slip, tan_alpha, u.mu[i])
 
-    def wheel_kinematics(self, X: np.ndarray, u: ModelInputs):
-        """Slip ratio (Eq. 5), slip angle (Eq. 7) and wheel-frame velocities (Eq. 6) at states X (..., 3)."""
-        v_xw, v_yw = wheel_velocities(X[..., 0], X[..., 1], X[..., 2], u.steer, self.p)
-        return slip_ratio(u.omega, v_xw, self.p.wheel_radius), slip_angles(v_xw, v_yw)
 
-    def tire_forces(self, X: np.ndarray, u: ModelInputs):
-        """(F_x, F_y) per wheel at states X: F_x from the RLS, F_y from the combined lateral MF."""
-        lam, alpha = self.wheel_kinematics(X, u)
-        fy = self.tire.lateral_force(lam, relaxed_slip_angle(alpha, u), u.fz, u.mu)
-        fx = np.broadcast_to(u.fx, fy.shape)
-        return fx, fy
+@njit
+def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
+    """Eq. 1 as Eq. 17-18 use it: (a_X, a_Y, r') at the state (vx, vy, r) from the RLS F_x and the modelled
+    F_y; per wheel, v_xw (Eq. 6), the slip ratio (Eq. 5), tan of the kinematic slip angle (Eq. 7) and F_y
+    are written into the (4,) arrays given."""
+    veh = par.vehicle
+    FX = 0.0
+    FY = 0.0
+    MZ = 0.0
+    for i in range(4):
+        vxw_i, vyw_i = wheel_velocity(veh, i, vx, vy, r, u.cos_d, u.sin_d)
+        s = slip_ratio(u.omega[i], vxw_i, veh.wheel_radius)
+        q = slip_angle_tangent(vxw_i, vyw_i)
+        f = wheel_lateral_force(par, u, i, s, q)
+        fbx, fby = force_in_body(i, u.fx[i], f, u.cos_d, u.sin_d)
+        FX += fbx
+        FY += fby
+        MZ += yaw_moment(veh, i, fbx, fby)
+        v_xw[i] = vxw_i
+        slip[i] = s
+        tan_alpha[i] = q
+        fy[i] = f
+    return FX / veh.mass, FY / veh.mass, MZ / veh.yaw_inertia
 
-    def accelerations(self, X: np.ndarray, u: ModelInputs):
-        """(a_X, a_Y, r') of Eq. 18 and the yaw line of Eq. 17."""
-        return self._accelerations(X, u)[:3]
 
-    def _accelerations(self, X, u):
-        v_xw, v_yw = wheel_velocities(X[..., 0], X[..., 1], X[..., 2], u.steer, self.p)
-        lam, alpha = slip_ratio(u.omega, v_xw, self.p.wheel_radius), slip_angles(v_xw, v_yw)
-        fy = self.tire.lateral_force(lam, relaxed_slip_angle(alpha, u), u.fz, u.mu)
-        fx = np.broadcast_to(u.fx, fy.shape)
-        FX, FY, _, _ = body_forces(fx, fy, u.steer)
-        return FX / self.p.mass, FY / self.p.mass, yaw_moment(fx, fy, u.steer, self.p) / self.p.yaw_inertia, v_xw
+@njit
+def process_model(par, u, X, Xp):
+    """Eq. 17 (explicit Euler over T = u.dt) at every point: X(k+1) = X(k) + T [r v_Y + a_X, -r v_X + a_Y,
+    M_z/I_z]; points as rows of X and Xp (p, 3)."""
+    w = np.empty((4, 4))
+    T = u.dt
+    for p in range(X.shape[0]):
+        vx, vy, r = X[p, 0], X[p, 1], X[p, 2]
+        ax, ay, rdot = body_accelerations(par, u, vx, vy, r, w[0], w[1], w[2], w[3])
+        Xp[p, 0] = vx + T * (r * vy + ax)
+        Xp[p, 1] = vy + T * (-r * vx + ay)
+        Xp[p, 2] = r + T * rdot
 
-    def f(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
-        """Eq. 17 (explicit Euler over T = dt): X(k+1) = X(k) + T [r v_Y + a_X, -r v_X + a_Y, M_z/I_z]."""
-        ax, ay, rdot, _ = self._accelerations(X, u)
-        vx, vy, r = X[..., 0], X[..., 1], X[..., 2]
-        T = u.dt
-        return np.stack([vx + T * (r * vy + ax), vy + T * (-r * vx + ay), r + T * rdot], axis=-1)
 
-    def h(self, X: np.ndarray, u: ModelInputs) -> np.ndarray:
-        """Eq. 18: Z = [a_X, a_Y, r], and with ``u.speed_wheels`` a fourth row: the mean longitudinal
-        velocity (Eq. 6) of those wheels (our extension, see core.py)."""
-        ax, ay, _, v_xw = self._accelerations(X, u)
-        rows = [ax, ay, X[..., 2]]
-        if u.speed_wheels:
-            v = u.to_cg(v_xw, u.steer, u.yaw_rate_meas)
-            rows.append(v[..., list(u.speed_wheels)].mean(axis=-1))
-        return np.stack(rows, axis=-1)
+@njit
+def measurement_model(par, u, X, Z):
+    """Eq. 18 at every point: Z = [a_X, a_Y, r], and with ``u.speed_wheels`` a fourth column, the mean of
+    those two wheels' v_xw (Eq. 6) mapped to the CG (our extension, see core.py); points as rows (p, m)."""
+    w = np.empty((4, 4))
+    veh = par.vehicle
+    w1 = int(u.speed_wheels[0])
+    w2 = int(u.speed_wheels[1])
+    for p in range(X.shape[0]):
+        ax, ay, _ = body_accelerations(par, u, X[p, 0], X[p, 1], X[p, 2], w[0], w[1], w[2], w[3])
+        Z[p, 0] = ax
+        Z[p, 1] = ay
+        Z[p, 2] = X[p, 2]
+        if w1 >= 0:
+            v1 = cg_speed(veh, w1, w[0, w1], u.cos_d, u.sin_d, u.yaw_rate_meas)
+            v2 = cg_speed(veh, w2, w[0, w2], u.cos_d, u.sin_d, u.yaw_rate_meas)
+            Z[p, 3] = (v1 + v2) / 2.0

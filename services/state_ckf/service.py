@@ -29,8 +29,7 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
     else:
         from .core import StateFilterConfig, make_state_filter
         cfg = load_stage_config(StateFilterConfig, "state_filter", args.vehicle)
-        backend = getattr(args, "backend", "numpy")
-        make = lambda vid: make_state_filter(kind, veh, cfg, backend)  # noqa: E731
+        make = lambda vid: make_state_filter(kind, veh, cfg)  # noqa: E731
         impl = f"{STAGE}:{kind}"
     return StageSpec(STAGE, impl, ("sensors", "tire_force"), "state", make, feedback="mu",
                      feedback_fields=tuple(f"mu_{w}" for w in WHEELS))

@@ -37,18 +37,18 @@ and the RLS of that wheel restarts from there.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
 
+from services.common.jit import njit
+from services.common.layout import as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
-from services.common.vehicle import rolling_resistance_force, vertical_loads
+from services.common.vehicle import VEHICLE, rolling_resistance_force, vehicle_record, vertical_load
 
 FX_KEYS = tuple(f"fx_{w}" for w in WHEELS)
-FZ_KEYS = tuple(f"fz_{w}" for w in WHEELS)
-OMEGA_KEYS = tuple(f"omega_{w}" for w in WHEELS)
-TORQUE_KEYS = tuple(f"torque_{w}" for w in WHEELS)
 
 
 @dataclass(frozen=True)
@@ -64,97 +64,178 @@ class RLSConfig:
     lock_speed: float = field(default=2.0, metadata={"lo": 0.0})                       # [m/s]
 
 
-@dataclass(frozen=True)
-class RLSState:
-    theta: np.ndarray          # F_X estimate per wheel [N]
-    P: np.ndarray              # per-wheel covariance
-    omega_prev: np.ndarray     # last wheel speeds [rad/s]
-    domega: np.ndarray         # filtered wheel acceleration [rad/s^2]
-    t_prev: float | None
-    torque_act: np.ndarray | None = None   # lag-filtered torque [N m]
+#: The estimator's parameters: the vehicle and the config.
+PARAMS = config_dtype(RLSConfig, extra=(("vehicle", VEHICLE),))
+
+#: Per wheel: the force estimate and its RLS covariance, and the differentiator and torque-lag memories.
+STATE = np.dtype([
+    ("started", "f8"),            # 1 once t_prev and the memories below hold a sample
+    ("t_prev", "f8"),             # [s]
+    ("theta", "f8", (4,)),        # F_X estimate per wheel [N]
+    ("P", "f8", (4,)),            # its RLS covariance (Eq. 15) [1/m^2 per unit noise]
+    ("omega_prev", "f8", (4,)),   # last wheel speeds [rad/s]
+    ("domega", "f8", (4,)),       # filtered wheel acceleration [rad/s^2]
+    ("torque_act", "f8", (4,)),   # lag-filtered torque [N m]
+])
+
+#: Inputs: the ``sensors`` topic; outputs: the ``tire_force`` topic.
+INPUTS = topic_layout("sensors")
+OUTPUTS = topic_layout("tire_force")
 
 
+@njit
+def forgetting_factor(cfg, dt):
+    """lambda_y for a step of dt (module docstring): ``forgetting`` per ``forgetting_dt``, or per sample."""
+    if cfg.forgetting_dt <= 0.0:
+        return cfg.forgetting
+    return cfg.forgetting ** (dt / cfg.forgetting_dt)
+
+
+@njit
+def wheel_acceleration(omega, omega_prev, domega_prev, tau, dt):
+    """The band-limited derivative of the wheel speed: backward Euler of s/(tau s + 1) (module docstring)."""
+    return (omega - omega_prev + tau * domega_prev) / (tau + dt)
+
+
+@njit
+def torque_at_wheel(torque_prev, torque, lag, dt):
+    """The reported torque through the motor's first-order lag of ``lag`` seconds (module docstring)."""
+    return torque_prev + dt / (lag + dt) * (torque - torque_prev)
+
+
+@njit
 def rls_update(theta, P, y, psi, forgetting):
-    """Eq. 12-15 for decoupled scalar regressors: returns (theta, P, K, e)."""
+    """Eq. 12-15 for a scalar regressor: returns (theta, P) after the measurement y = psi theta + e."""
     e = y - psi * theta                                  # Eq. 12
     K = P * psi / (forgetting + psi * P * psi)           # Eq. 14
-    theta = theta + K * e                                # Eq. 13
-    P = (1.0 - K * psi) * P / forgetting                 # Eq. 15
-    return theta, P, K, e
+    return theta + K * e, (1.0 - K * psi) * P / forgetting   # Eq. 13, 15
+
+
+@njit
+def locked_wheel_forces(par, omega, torque, fz, ax, theta):
+    """Replace the force of locked, braked wheels by the body's share (module docstring), in theta (4,)."""
+    Rw = par.vehicle.wheel_radius
+    v_ref = omega[0] * Rw
+    for i in range(1, 4):
+        v_ref = max(v_ref, omega[i] * Rw)
+    locked = np.zeros(4, dtype=np.bool_)
+    n_locked = 0
+    for i in range(4):
+        locked[i] = omega[i] * Rw < par.lock_ratio * v_ref and torque[i] < 0.0 and v_ref > par.lock_speed
+        n_locked += 1 if locked[i] else 0
+    if n_locked == 0 or n_locked == 4:
+        return
+    rest_sum = 0.0
+    fz_sum = 0.0
+    for i in range(4):
+        if locked[i]:
+            fz_sum += fz[i]
+        else:
+            rest_sum += theta[i]
+    rest = min(par.vehicle.mass * ax - rest_sum, 0.0)
+    for i in range(4):
+        if locked[i]:
+            theta[i] = rest * (fz[i] / fz_sum)
+
+
+@njit
+def rls_step(par, st, inp, out):
+    """One sample, in place on the state record ``st``: Eq. 10 per wheel, then Eq. 12-15, then the locked-
+    wheel rule; the ``tire_force`` message into ``out``."""
+    veh = par.vehicle
+    Rw = veh.wheel_radius
+    first = st.started == 0.0
+    dt = 0.0 if first else inp.t - st.t_prev
+    lam = par.forgetting if first else forgetting_factor(par, dt)
+    lag = not first and par.torque_lag > 0.0
+    out.t = inp.t
+    for i in range(4):
+        fz = vertical_load(veh, i, inp.ax, inp.ay)
+        out.fz[i] = fz
+        omega = inp.omega[i]
+        domega = 0.0 if first else wheel_acceleration(omega, st.omega_prev[i], st.domega[i], par.accel_filter_tau, dt)
+        torque = torque_at_wheel(st.torque_act[i], inp.torque[i], par.torque_lag, dt) if lag else inp.torque[i]
+        y = torque - rolling_resistance_force(veh.rolling_resistance, fz, omega) * Rw - veh.wheel_inertia * domega  # Eq. 10
+        out.fx[i], st.P[i] = rls_update(st.theta[i], st.P[i], y, Rw, lam)
+        st.omega_prev[i] = omega
+        st.domega[i] = domega
+        st.torque_act[i] = torque
+    locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx)
+    for i in range(4):
+        st.theta[i] = out.fx[i]
+    st.started = 1.0
+    st.t_prev = inp.t
 
 
 class TireForceRLS:
-    """The tire-force estimator role: sensors in, per-wheel F_X (and the F_z it used) out."""
+    """The tire-force estimator role: sensors in, per-wheel F_X (and the F_z it used) out.
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car (default: the paper car).
+    config : RLSConfig, optional
+        The ``[rls]`` settings.
+    """
 
     name = "tire_force_rls"
 
     def __init__(self, vehicle: VehicleConfig | None = None, config: RLSConfig | None = None):
         self.vehicle = vehicle or load_vehicle()
         self.config = config or RLSConfig()
+        self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0])
 
-    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> RLSState:
-        theta = np.zeros(4)
+    def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
+        """The state before the first sample (forces 0, covariance ``initial_covariance``), or with the forces
+        of a ``tire_force`` message to resume from.
+
+        Parameters
+        ----------
+        from_outputs : mapping, optional
+            A ``tire_force`` message.
+
+        Returns
+        -------
+        numpy.ndarray
+            A :data:`STATE` record (shape (1,)).
+        """
+        st = new_record(STATE)
+        st[0]["P"] = self.config.initial_covariance
         if from_outputs is not None and all(k in from_outputs for k in FX_KEYS):
-            theta = np.array([float(from_outputs[k]) for k in FX_KEYS])
-        return RLSState(theta=theta, P=np.full(4, self.config.initial_covariance),
-                        omega_prev=np.zeros(4), domega=np.zeros(4), t_prev=None)
+            st[0]["theta"] = [float(from_outputs[k]) for k in FX_KEYS]
+        return st
 
-    def wheel_acceleration(self, state: RLSState, omega: np.ndarray, t: float) -> np.ndarray:
-        """Band-limited derivative of the measured wheel speeds (module docstring)."""
-        if state.t_prev is None:
-            return np.zeros(4)
-        dt = t - state.t_prev
-        tau = self.config.accel_filter_tau
-        return (omega - state.omega_prev + tau * state.domega) / (tau + dt)
+    def step(self, state: np.ndarray, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
+        """One sample.
 
-    def forgetting(self, state: RLSState, t: float) -> float:
-        """lambda_y for this step (module docstring)."""
-        c = self.config
-        if c.forgetting_dt <= 0.0 or state.t_prev is None:
-            return c.forgetting
-        return c.forgetting ** ((t - state.t_prev) / c.forgetting_dt)
+        Parameters
+        ----------
+        state : numpy.ndarray
+            From :meth:`initial_state` or the previous step (not modified).
+        inputs : mapping
+            The ``sensors`` fields.
 
-    def locked_wheel_forces(self, theta, omega, torque, fz, ax):
-        """Replace the force of locked, braked wheels by the body's share (module docstring)."""
-        c = self.config
-        p = self.vehicle.vehicle
-        v = omega * p.wheel_radius
-        v_ref = float(np.max(v))
-        locked = (v < c.lock_ratio * v_ref) & (torque < 0.0) & (v_ref > c.lock_speed)
-        if not locked.any() or locked.all():
-            return theta
-        rest = p.mass * ax - float(np.sum(theta[~locked]))
-        share = fz * locked / float(np.sum(fz[locked]))
-        return np.where(locked, np.minimum(rest, 0.0) * share, theta)
-
-    def step(self, state: RLSState, inputs: Mapping[str, float]) -> tuple[RLSState, dict]:
-        p = self.vehicle.vehicle
-        t = float(inputs["t"])
-        omega = np.array([float(inputs[k]) for k in OMEGA_KEYS])
-        torque = np.array([float(inputs[k]) for k in TORQUE_KEYS])
-        fz = vertical_loads(float(inputs["ax"]), float(inputs["ay"]), p)
-        domega = self.wheel_acceleration(state, omega, t)
-        if state.torque_act is None or self.config.torque_lag <= 0.0:
-            torque_act = torque
-        else:
-            dt = t - state.t_prev
-            torque_act = state.torque_act + dt / (self.config.torque_lag + dt) * (torque - state.torque_act)
-        y = torque_act - rolling_resistance_force(omega, fz, p) * p.wheel_radius - p.wheel_inertia * domega   # Eq. 10
-        theta, P, _, _ = rls_update(state.theta, state.P, y, p.wheel_radius, self.forgetting(state, t))
-        theta = self.locked_wheel_forces(theta, omega, torque, fz, float(inputs["ax"]))
-        new = RLSState(theta=theta, P=P, omega_prev=omega, domega=domega, t_prev=t, torque_act=torque_act)
-        out = {"t": t}
-        out.update({k: float(v) for k, v in zip(FX_KEYS, theta)})
-        out.update({k: float(v) for k, v in zip(FZ_KEYS, fz)})
-        return new, out
+        Returns
+        -------
+        (numpy.ndarray, dict)
+            The new state and the ``tire_force`` message fields.
+        """
+        st = state.copy()
+        out = OUTPUTS.new()
+        rls_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
+        return st, OUTPUTS.unpack(out)
 
 
-def make_tire_force_estimator(vehicle: VehicleConfig | None = None, config: RLSConfig | None = None,
-                              backend: str = "numpy") -> TireForceRLS:
-    """The RLS in the chosen implementation ("numpy": this module; "numba": fast.py, same numerics)."""
-    from services.state_ckf.core import _check_backend
-    _check_backend(backend)
-    if backend == "numba":
-        from .fast import NumbaTireForceRLS
-        return NumbaTireForceRLS(vehicle, config)
+def make_tire_force_estimator(vehicle: VehicleConfig | None = None, config: RLSConfig | None = None) -> TireForceRLS:
+    """The tire-force RLS.
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+    config : RLSConfig, optional
+
+    Returns
+    -------
+    TireForceRLS
+    """
     return TireForceRLS(vehicle, config)

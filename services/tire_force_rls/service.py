@@ -22,8 +22,7 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
     else:
         from .core import RLSConfig, make_tire_force_estimator
         cfg = load_stage_config(RLSConfig, "rls", args.vehicle)
-        backend = getattr(args, "backend", "numpy")
-        make = lambda vid: make_tire_force_estimator(veh, cfg, backend)  # noqa: E731
+        make = lambda vid: make_tire_force_estimator(veh, cfg)  # noqa: E731
         impl = f"{STAGE}:rls"
     return StageSpec(STAGE, impl, ("sensors",), "tire_force", make)
 

@@ -42,11 +42,6 @@ def _sf_config_cls():
 
 
 # ------------------------------------------------------------------------------------ parametrisation
-def full_names():
-    return ([f"c_q[{i}]" for i in range(9)] + [f"d_q[{i}]" for i in range(3)] + [f"kappa[{i}]" for i in range(3)]
-            + [f"rho[{i}]" for i in range(3)] + list(R_KEYS))
-
-
 GROUPED_NAMES = ("q_scale[0]", "q_scale[1]", "q_scale[2]", "r_scale[1]", "r_scale[2]", "r_scale[3]",
                  "d_r1", "d_r21", "d_r22", "d_r3")
 

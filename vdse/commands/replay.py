@@ -44,18 +44,18 @@ class Progress:
 
 
 def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="sp", progress=None,
-               backend="numpy") -> dict:
-    """Run the estimator over every row of ``log``; returns the estimate columns."""
-    est = Estimator(state_filter=state_filter, mu_method=mu_method, vehicle_file=vehicle_file, backend=backend)
+               backend=None) -> dict:
+    """Run the estimator over every row of ``log``; returns the estimate columns (``backend`` is ignored:
+    the compiled kernels always run)."""
+    est = Estimator(state_filter=state_filter, mu_method=mu_method, vehicle_file=vehicle_file)
     n = len(log["t"])
-    cols = {c: np.empty(n) for c in ESTIMATES}
-    for k in range(n):
-        row = est.step({c: float(log[c][k]) for c in MEASURED})
-        for c in ESTIMATES:
-            cols[c][k] = row[c]
+    chunk = max(1, n // 100) if progress is not None else n
+    parts = []
+    for k0 in range(0, n, chunk):
+        parts.append(est.replay({c: log[c][k0:k0 + chunk] for c in MEASURED}))
         if progress is not None:
-            progress.update(k)
-    return cols
+            progress.update(min(k0 + chunk, n) - 1)
+    return {c: np.concatenate([p[c] for p in parts]) for c in ESTIMATES}
 
 
 def run(args) -> int:
