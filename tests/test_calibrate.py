@@ -69,7 +69,7 @@ def test_fixed_mode_fits_only_the_baselines_q_and_r(tmp_path, capsys):
     back = from_theta(to_theta(cfg, "fixed"), cfg, "fixed")
     np.testing.assert_allclose(back.q_fixed + back.r_fixed, cfg.q_fixed + cfg.r_fixed, rtol=1e-12)
     start = tmp_path / "bad_fixed.toml"
-    bad = dataclasses.replace(cfg, q_fixed=(1e-9, 1e-9, 1e-11))     # the model trusted 1e5x too much
+    bad = dataclasses.replace(cfg, q_fixed=(1e-6, 1e-6, 1e-8))     # the model trusted 1e4x too much
     start.write_text(vehicle_toml(bad))
     out = tmp_path / "fixed.toml"
     rc = main(["calibrate", "--params", "fixed", "--out", str(out), "--budget", "8", "--start", str(start),

@@ -88,63 +88,161 @@ def test_other_tire_gives_other_constants():
 
 
 def _msg(tire, lam, alpha, mu, t, vx=15.0, fz=2100.0):
+    """A state message of four equal wheels on a road of peak friction mu, by the estimator's own Eq. 9
+    (so the similarity relation holds exactly), with a well-known v_X."""
     fx, _ = tire.combined_forces(np.full(4, lam), np.full(4, alpha), fz, mu)
-    m = {"t": t, "vx": vx}
+    m = {"t": t, "vx": vx, "cov": [1e-6, 0, 0, 0, 1e-6, 0, 0, 0, 1e-8]}
     for i, w in enumerate(("fl", "fr", "rl", "rr")):
-        m.update({f"slip_{w}": lam, f"alpha_{w}": alpha, f"fx_{w}": float(fx[i]), f"fz_{w}": fz})
+        m.update({f"slip_{w}": lam, f"alpha_{w}": alpha, f"fx_{w}": float(fx[i]), f"fz_{w}": fz,
+                  f"fx_std_{w}": 10.0, f"fy_{w}": 0.0})
     return m
 
 
-def test_validity_flag_and_hold():
+def _run(est, msgs, st=None):
+    st = est.initial_state() if st is None else st
+    out = None
+    for m in msgs:
+        st, out = est.step(st, m)
+    return st, out
+
+
+def test_no_information_gives_the_prior():
+    """Before any informative sample the interval is the configured prior, and not valid."""
     sp = SimilarityPrincipleFriction(load_vehicle())
-    st = sp.initial_state()
-    out = {}
-    persist = int(sp.config.persist)
-    for k in range(persist):
-        assert k == 0 or out["mu_valid_fl"] == 0.0     # not valid before `persist` samples in a row
-        st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.5, 0.01 * k))
-    assert out["mu_valid_fl"] == 1.0 and abs(out["mu_fl"] - 0.5) < 0.005
-    # linear region (tiny slip): unobservable -> flag 0, value held
-    st, out = sp.step(st, _msg(sp.tire, 0.002, 0.0, 0.9, 0.1))
-    assert out["mu_valid_fl"] == 0.0 and out["mu_fl"] == pytest.approx(0.5, abs=0.005)
-    # standstill: not valid
-    st, out = sp.step(st, _msg(sp.tire, 0.10, 0.0, 0.9, 0.2, vx=0.5))
+    _, out = sp.step(sp.initial_state(), _msg(sp.tire, 0.0, 0.0, 0.9, 0.0, vx=0.0))
+    assert out["mu_lo_fl"] == pytest.approx(0.1, rel=0.02) and out["mu_hi_fl"] == pytest.approx(1.2, rel=0.02)
     assert out["mu_valid_fl"] == 0.0
+
+
+@pytest.mark.parametrize("mu", (0.2, 0.5, 0.85))
+def test_interval_narrows_where_the_curves_separate(mu):
+    """Beyond the linear region (slip 2.5 x mu: blocks II-III) the similarity relation tells mu: within a
+    second the interval holds the true mu, is valid (+-5 %) and its median is within 2 %."""
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    lam = min(0.9, 0.25 * mu)
+    _, out = _run(sp, [_msg(sp.tire, lam, 0.0, mu, 0.01 * k) for k in range(100)])
+    assert out["mu_lo_fl"] <= mu <= out["mu_hi_fl"]
+    assert out["mu_valid_fl"] == 1.0
+    assert abs(out["mu_fl"] / mu - 1.0) < 0.02
+
+
+def test_linear_region_claims_only_the_lower_bound():
+    """In the linear region (slip 0.4 %) every mu explains the point: the interval stays wide (not valid),
+    holds the true mu, and its lower end rises to about the friction the tire uses."""
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    _, out = _run(sp, [_msg(sp.tire, 0.004, 0.0, 0.9, 0.01 * k) for k in range(300)])
+    use = _msg(sp.tire, 0.004, 0.0, 0.9, 0.0)["fx_fl"] / 2100.0
+    assert out["mu_valid_fl"] == 0.0 and out["mu_lo_fl"] <= 0.9 <= out["mu_hi_fl"]
+    assert out["mu_lo_fl"] > use * 0.9, (use, out["mu_lo_fl"])      # the road carries what the tire uses
+    assert out["mu_hi_fl"] > 1.1
+
+
+def test_standstill_tells_nothing_and_distance_widens_a_held_interval():
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    st, out = _run(sp, [_msg(sp.tire, 0.125, 0.0, 0.5, 0.01 * k) for k in range(100)])
+    narrow = out["mu_hi_fl"] - out["mu_lo_fl"]
+    # 10 s at rest: nothing changes
+    st, out = _run(sp, [_msg(sp.tire, 0.0, 0.0, 0.5, 1.0 + 0.01 * k, vx=0.0) for k in range(1000)], st)
+    assert out["mu_hi_fl"] - out["mu_lo_fl"] == pytest.approx(narrow, rel=1e-6)
+    # then 150 m of uninformative rolling (10 s at 15 m/s): the interval widens towards the prior
+    st, out = _run(sp, [_msg(sp.tire, 0.0, 0.0, 0.5, 11.0 + 0.01 * k) for k in range(1000)], st)
+    assert out["mu_hi_fl"] - out["mu_lo_fl"] > 4 * narrow and out["mu_lo_fl"] <= 0.5 <= out["mu_hi_fl"]
+
+
+def test_a_drop_is_detected_within_0_3_s():
+    """0.85 -> 0.2 under a wheel that then uses more than half of the new mu: the interval excludes 0.85
+    within 0.3 s."""
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    st, out = _run(sp, [_msg(sp.tire, 0.2, 0.0, 0.85, 0.01 * k) for k in range(100)])
+    assert out["mu_hi_fl"] < 0.95
+    k_hit = None
+    for k in range(100):
+        st, out = sp.step(st, _msg(sp.tire, 0.2, 0.0, 0.2, 1.0 + 0.01 * k))
+        if out["mu_hi_fl"] < 0.85:
+            k_hit = k
+            break
+    assert k_hit is not None and k_hit * 0.01 <= 0.3, k_hit
+
+
+def test_same_answer_at_100_hz_and_1_khz():
+    """The interval narrows per second, not per sample."""
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    outs = {}
+    for rate in (100, 1000):
+        _, outs[rate] = _run(sp, [_msg(sp.tire, 0.06, 0.0, 0.5, k / rate) for k in range(int(0.5 * rate))])
+    for q in ("mu_lo_fl", "mu_fl", "mu_hi_fl"):
+        assert outs[1000][q] == pytest.approx(outs[100][q], rel=0.03), q
 
 
 def test_slip_slope_baseline_in_linear_region():
     ss = SlipSlopeFriction(load_vehicle())
-    st = ss.initial_state()
-    for k in range(200):
-        st, out = ss.step(st, _msg(ss.tire, 0.02, 0.0, 1.0, 0.01 * k))
-    assert out["mu_valid_fl"] == 1.0
+    _, out = _run(ss, [_msg(ss.tire, 0.02, 0.0, 1.0, 0.01 * k) for k in range(200)])
+    assert out["mu_lo_fl"] <= 1.0 <= out["mu_hi_fl"]
     assert 0.8 < out["mu_fl"] < 1.2
 
 
-def test_force_transient_holds_every_wheel():
-    """Rule 9: a jump of the total F_X (brake onset) makes every wheel invalid for transient_hold s, also
-    the wheel whose own force is steady (its slip carries the state filter's v_X lag); with the rule
-    off, that wheel stays valid."""
+def test_force_transient_keeps_the_relation_out():
+    """Gate 6: after a jump of the total F_X (brake onset) no wheel's relation counts for transient_hold s,
+    also the wheel whose own force is steady (its slip carries the state filter's v_X lag); with the gate
+    off, that wheel follows its new data at once. (The new data say 0.3: the lower bound, which counts
+    throughout, does not move a posterior at 0.5 down.)"""
     import dataclasses
     from services.mu_sp.core import make_friction_estimator
     veh = load_vehicle()
-    flags = {}
+    med = {}
     for rate in (1.0, 0.0):
         cfg = dataclasses.replace(FrictionConfig(), transient_rate=rate, transient_hold=0.3)
         sp = make_friction_estimator("sp", veh, cfg)
-        st = sp.initial_state()
+        st, _ = _run(sp, [_msg(sp.tire, 0.125, 0.0, 0.5, 0.01 * k) for k in range(100)])
         seen = []
-        for k in range(100):
-            t = 0.01 * k
-            m = _msg(sp.tire, 0.10, 0.0, 0.5, t)
-            if k >= 20:
-                m["fx_fl"] = m["fx_fl"] - 2100.0 * 2.0      # fl's force jumps (one sample: 200 F_z/s)
+        for k in range(25):                           # 0.25 s: within the hold
+            m = _msg(sp.tire, 0.125, 0.0, 0.3, 1.0 + 0.01 * k)      # the data now say 0.3 ...
+            if k == 0:
+                m["fx_fl"] -= 2100.0 * 2.0            # ... and fl's force jumps (one sample: 200 F_z/s)
             st, out = sp.step(st, m)
-            seen.append((t, out["mu_valid_rr"], out["mu_valid_fl"]))
-        flags[rate] = seen
-    on = {round(t, 2): v for t, v, _ in flags[1.0]}
-    off = {round(t, 2): v for t, v, _ in flags[0.0]}
-    assert on[0.19] == 1.0 and off[0.19] == 1.0           # rr valid before the jump
-    assert all(on[round(0.2 + 0.01 * k, 2)] == 0.0 for k in range(30))   # held for 0.3 s
-    assert on[0.6] == 1.0                                  # valid again (after the hold and `persist`)
-    assert all(off[round(0.2 + 0.01 * k, 2)] == 1.0 for k in range(30))  # rule off: rr never held
+            seen.append(out["mu_rr"])
+        med[rate] = seen
+    assert max(abs(v - 0.5) for v in med[1.0]) < 0.05     # held: rr's relation is out
+    assert med[0.0][-1] < 0.4                             # gate off: rr moved towards 0.3
+
+
+def test_rear_wheel_takes_the_front_wheels_change_at_the_same_place():
+    """Split mu stays split, and a rear wheel that is not excited itself expects the change its front wheel
+    detected, where the front saw it (the wheelbase later); with the track off it keeps the old road."""
+    import dataclasses
+    veh = load_vehicle()
+    L = veh.vehicle.wheelbase
+    res = {}
+    for length in (2.0, 0.0):
+        sp = SimilarityPrincipleFriction(veh, dataclasses.replace(FrictionConfig(), track_length=length))
+        st, _ = _run(sp, [_msg(sp.tire, 0.2, 0.0, 0.85, 0.01 * k, vx=10.0) for k in range(100)])
+        out = None
+        for k in range(200):                          # 2 s at 10 m/s
+            t = 1.0 + 0.01 * k
+            m = _msg(sp.tire, 0.2, 0.0, 0.85, t, vx=10.0)
+            front_on_patch = k >= 10                  # the front left reaches the 0.2 patch at 0.1 s ...
+            if front_on_patch:
+                f, _ = sp.tire.combined_forces(0.2, 0.0, 2100.0, 0.2)
+                m["fx_fl"] = float(f)
+            for w in ("rl", "rr"):                    # ... the rear wheels roll freely: no evidence of their own
+                m[f"slip_{w}"], m[f"fx_{w}"] = 0.0005, 20.0
+            st, out = sp.step(st, m)
+        res[length] = out
+    # the front left knew the patch within ~0.5 s of reaching it; the rear left reached those places the
+    # wheelbase later, well within the 2 s; the rear right's road did not change
+    assert res[2.0]["mu_fl"] == pytest.approx(0.2, rel=0.1)
+    assert res[2.0]["mu_hi_rl"] < 0.5 and res[2.0]["mu_lo_rl"] <= 0.2 + 0.05
+    assert res[2.0]["mu_hi_rr"] > 0.8
+    assert res[0.0]["mu_hi_rl"] > 0.8
+    assert L / 10.0 < 1.0
+
+
+def test_resume_from_a_mu_message_keeps_its_interval():
+    """A restarted friction stage seeded from its last message reports that message's interval again, to
+    within the grid's cell (3.7 %: the summary does not say where in its cell each quantile's mass lies)."""
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    st, out = _run(sp, [_msg(sp.tire, 0.08, 0.0, 0.6, 0.01 * k) for k in range(60)])
+    st2 = sp.initial_state(from_outputs=out)
+    _, again = sp.step(st2, _msg(sp.tire, 0.0, 0.0, 0.6, 0.61, vx=0.0))     # at rest: nothing new
+    for q in ("mu_lo_fl", "mu_fl", "mu_hi_fl"):
+        assert again[q] == pytest.approx(out[q], rel=0.04), q

@@ -94,7 +94,7 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
     from services.state_ckf.core import make_state_filter
     from services.tire_force_rls.core import TireForceRLS
     from services.common.logformat import per_wheel
-    MU_KEYS = per_wheel("mu")
+    MU_KEYS = per_wheel("mu") + per_wheel("mu_hi")
     from services.common.params import load_vehicle
 
     mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp", "mu_ss", "sensor_sim"])
@@ -133,8 +133,9 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
     rls, ckf = TireForceRLS(veh), make_state_filter("asrckf", veh)
     sp, ss = make_friction_estimator("sp", veh), make_friction_estimator("ss", veh)
     rs, cs, ms = rls.initial_state(), ckf.initial_state(), sp.initial_state()
+    from vdse.estimator import estimates_from_messages
     last = None
-    ref = {c: [] for c in ESTIMATES}
+    states, mus = [], []
     for k in range(n):
         sensors = {c: float(log[c][k]) for c in MEASURED}
         rs, f = rls.step(rs, sensors)
@@ -144,8 +145,9 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
             ms = ss.initial_state()
         ms, mu = (sp if k < s else ss).step(ms, st)
         last = mu
-        for c in ESTIMATES:
-            ref[c].append({**st, **mu}[c])
+        states.append(st)
+        mus.append(mu)
+    ref = estimates_from_messages(states, mus)
     diff = max_abs_diff(est, {c: np.array(v) for c, v in ref.items()})
     first = int(np.argmax(np.abs(est["vx"] - np.array(ref["vx"])) > TOL))
     assert max(diff.values()) <= TOL, (s, first, {k: v for k, v in diff.items() if v > TOL})

@@ -123,7 +123,8 @@ def test_fuzz_every_input_key_changes_nothing(tmp_path):
             assert all(np.all(np.isfinite(v)) for v in pb.values())
     # and equal the in-process replay of the same samples
     ref = replay_columns({c: log[c][:N] for c in log})
+    from vdse.estimator import estimates_from_messages
+    got = estimates_from_messages([out["state"][("fuzz", k)] for k in range(N)],
+                                  [out["mu"][("fuzz", k)] for k in range(N)])
     for c in ESTIMATES:
-        topic = "mu" if c.startswith("mu") else "state"
-        got = np.array([out[topic][("fuzz", k)][c] for k in range(N)])
-        assert np.max(np.abs(got - ref[c])) <= 1e-9, c
+        assert np.max(np.abs(got[c] - ref[c])) <= 1e-9, c

@@ -168,7 +168,7 @@ def test_fast_path_agrees_with_the_full_check():
     import random
     rng = random.Random(7)
     bases = {"sensors": good_msg(),
-             "state": schema.make_message("state", {**{c: 0.5 for c in ESTIMATES if not c.startswith("mu")},
+             "state": schema.make_message("state", {**{f.name: 0.5 for f in schema.FIELDS["state"]},
                                                     **{f"fy_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")},
                                                     "t": 1.0, "cov": [0.1] * 9}, seq=1, stage="state_ckf"),
              "mu": schema.make_message("mu", {**{f"mu_{w}": 0.8 for w in ("fl", "fr", "rl", "rr")},

@@ -128,7 +128,7 @@ def _model_functions(par):
         return Xp
 
     def h(X, u):
-        Z = np.empty((X.shape[0], 4 if u["speed_wheels"][0] >= 0 else 3))
+        Z = np.empty((X.shape[0], 3 + int(u["speed_row"]) + int(u["rest_row"])))
         measurement_model(par, u, np.ascontiguousarray(X), Z)
         return Z
     return f, h
@@ -149,14 +149,19 @@ def _random_inputs(rng, t, mu=True):
 @pytest.mark.parametrize("kind", ["asrckf", "srckf"])
 def test_compiled_filter_step_equals_oracle(kind):
     """filter_step against the oracle predict/update with the same model, noise and inputs, one step from
-    each of 200 random states (x, S) and input pairs."""
+    each of 200 random states (x, S) and input pairs (the rows z_4 and z_5 as the kernel chose them)."""
+    from services.common.vehicle import wheel_velocity
     rng = np.random.default_rng(11)
     filt = ckf_core.make_state_filter(kind, load_vehicle())
     par = filt.params[0]
     f, h = _model_functions(par)
+    xi = srckf.unit_cubature_points(3)
     worst = 0.0
     for trial in range(200):
         prev, cur = _random_inputs(rng, 1.0), _random_inputs(rng, 1.01, mu=trial % 3 != 0)
+        if trial % 5 == 0:                            # now and then a car at walking pace (the z_5 row)
+            for w in ("fl", "fr", "rl", "rr"):
+                prev[f"omega_{w}"] = cur[f"omega_{w}"] = rng.uniform(0.0, 4.0)
         st = filt.initial_state()
         st, _ = filt.step(st, prev)                   # u(k-1), z(k-1) and t_prev of a real step
         s = st[0]
@@ -164,32 +169,39 @@ def test_compiled_filter_step_equals_oracle(kind):
         s["S"] = np.linalg.cholesky(A @ A.T + np.diag([1e-4, 1e-4, 1e-6]))
         s["x"] = s["x"] + rng.normal(0, [0.3, 0.1, 0.02])
         x0, S0 = s["x"].copy(), s["S"].copy()
-        # oracle
+        T = 0.01
+        # oracle: predict
         u_prev = new_record(MODEL_INPUTS)
         u_prev[0] = s["u_prev"]
-        u_prev[0]["dt"] = 0.01
+        u_prev[0]["dt"] = T
         u_prev[0]["relax"] = s["has_lag"]
         u_prev[0]["alpha_lag"] = s["alpha_lag"]
         u_prev[0]["relax_gain"] = 0.0
         Q = np.empty(3)
-        ckf_core.process_noise(par, s["z_prev"], float(np.mean(s["u_prev"]["mu"])), float(x0[0]), Q)
-        x_p, S_p = srckf.predict(x0, S0, f, np.diag(np.sqrt(Q)), u_prev[0], srckf.unit_cubature_points(3))
+        ckf_core.process_noise(par, s["z_prev"], float(np.mean(s["u_prev"]["mu"])), float(x0[0]), T, Q)
+        x_p, S_p = srckf.predict(x0, S0, f, np.diag(np.sqrt(Q)), u_prev[0], xi)
+        # the kernel's step; its u(k) holds the rows it chose
         new, _ = filt.step(st, cur)
-        u = new[0]["u_prev"].copy()                   # u(k) as the kernel built it (gain of the prior mean)
+        u = new[0]["u_prev"].copy()
         z = [cur["ax"], cur["ay"], cur["yaw_rate"]]
-        m = 4 if u["speed_wheels"][0] >= 0 else 3
-        R = np.empty(m)
-        if m == 4:
-            z4, R4 = ckf_core.wheel_speed_measurement(par, st[0], u)     # from the prior state, as the kernel
-            z, R[3] = z + [z4], R4
-        ckf_core.measurement_noise(par, np.array(z), R)
-        # the update's relaxation gain from the oracle's prior mean (the kernel uses its own prior mean)
-        if s["has_lag"]:
-            from services.common.vehicle import wheel_velocity
+        R3 = np.empty(3)
+        ckf_core.measurement_noise(par, np.array(z), T, R3)
+        R = list(R3)
+        if u["speed_row"]:
+            u2 = new_record(MODEL_INPUTS)
+            u2[0] = u
+            z4, r4 = ckf_core.wheel_speed_measurement(par, u2[0], x_p[0], float((S_p @ S_p.T)[0, 0]), T)
+            z.append(z4)
+            R.append(r4)
+        if u["rest_row"]:
+            sd = par["rest_vy_std"] / (1.0 - abs(x_p[0]) / par["low_speed"])
+            z.append(0.0)
+            R.append(ckf_core.per_sample_variance(par, sd * sd, 0.0, T))
+        if s["has_lag"]:      # the update's relaxation gain from the oracle's prior mean
             for i in range(4):
                 v_xw, _ = wheel_velocity(par["vehicle"], i, x_p[0], x_p[1], x_p[2], u["cos_d"], u["sin_d"])
-                u["relax_gain"][i] = relaxation_gain(0.01, v_xw, par["lateral_relaxation"])
-        x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, srckf.unit_cubature_points(3))
+                u["relax_gain"][i] = relaxation_gain(T, v_xw, par["lateral_relaxation"])
+        x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, xi)
         x_c, S_c = new[0]["x"], new[0]["S"]
         worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
                     np.max(np.abs(S_c - S_o)) / np.max(np.abs(S_o)))
@@ -279,8 +291,8 @@ def test_asrckf_adapts_and_differs_from_srckf():
 def _noise(cfg, z_q, z_r, mu):
     par = ASRCKFStateFilter(load_vehicle(), cfg).params[0]
     Q, R = np.empty(3), np.empty(3)
-    ckf_core.process_noise(par, np.asarray(z_q, float), mu, 100.0, Q)    # far above low_speed
-    ckf_core.measurement_noise(par, np.asarray(z_r, float), R)
+    ckf_core.process_noise(par, np.asarray(z_q, float), mu, 100.0, 1.0, Q)    # far above low_speed; Q per 1 s
+    ckf_core.measurement_noise(par, np.asarray(z_r, float), par["measurement_correlation_time"], R)
     return Q, R
 
 
@@ -295,8 +307,8 @@ def test_adaptive_noise_bounded_positive_definite():
     # Eq. 21-22 directions: Q grows with excitation and falls with mu; R falls with excitation. The shipped
     # (calibrated) constants put R at the Eq. 35 bounds in every state and Q_r at q_max already at moderate
     # excitation, so the directions are checked with hand-set constants inside the bounds
-    cfg = dataclasses.replace(cfg, c_q=(1e-6,) * 9, d_q=(1e-5, 1e-5, 1e-7), c_r1=1e-4, d_r1=10.0,
-                              c_r21=1e-5, d_r21=10.0, c_r22=1e-4, d_r22=1.0, c_r3=1e-6, d_r3=1.0)
+    cfg = dataclasses.replace(cfg, c_q=(1e-4,) * 9, d_q=(1e-3, 1e-3, 1e-5), c_r1=1e-2, d_r1=10.0,
+                              c_r21=1e-3, d_r21=10.0, c_r22=1e-2, d_r22=1.0, c_r3=1e-4, d_r3=1.0)
     Q0, R0 = adaptive_noise(cfg, [0, 0, 0], [0, 0, 0], 1.0)
     Q1, R1 = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 1.0)
     Q2, _ = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 0.3)

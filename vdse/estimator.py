@@ -12,6 +12,7 @@ a lockstep run of the pipeline equals a replay bit for bit.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Mapping
 
@@ -28,7 +29,7 @@ from services.tire_force_rls import core as rls
 #: The chain's state: each stage's, the last mu fed back, and the messages between the stages of a step
 #: (kernels allocate no record of their own: a record must live in an array its caller holds).
 CHAIN_STATE = np.dtype([("rls", rls.STATE), ("ckf", state_ckf.STATE), ("mu", mu_sp.STATE),
-                        ("has_mu", "f8"), ("last_mu", "f8", (4,)),
+                        ("has_mu", "f8"), ("last_mu", "f8", (4,)), ("last_mu_hi", "f8", (4,)),
                         ("force", rls.OUTPUTS.dtype), ("ckf_in", state_ckf.INPUTS.dtype),
                         ("state", state_ckf.OUTPUTS.dtype), ("mu_in", mu_sp.INPUTS.dtype),
                         ("mu_out", mu_sp.OUTPUTS.dtype)])
@@ -47,6 +48,10 @@ def estimate_row(state, mu, row):
     row.vy = state.vy
     row.yaw_rate = state.yaw_rate
     row.beta = state.beta
+    row.vx_std = math.sqrt(max(state.cov[0], 0.0))
+    row.vy_std = math.sqrt(max(state.cov[4], 0.0))
+    row.yaw_rate_std = math.sqrt(max(state.cov[8], 0.0))
+    row.low_speed = state.low_speed
     for i in range(4):
         row.fx[i] = state.fx[i]
         row.fz[i] = state.fz[i]
@@ -54,11 +59,42 @@ def estimate_row(state, mu, row):
         row.alpha[i] = state.alpha[i]
         row.fy[i] = state.fy[i]
         row.mu[i] = mu.mu[i]
+        row.mu_lo[i] = mu.mu_lo[i]
+        row.mu_hi[i] = mu.mu_hi[i]
         row.mu_valid[i] = mu.mu_valid[i]
+        row.fx_std[i] = state.fx_std[i]
 
 
 @njit
-def chain_step(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors, row):
+def estimate_rows(states, mus, rows):
+    """:func:`estimate_row` over arrays of state and mu messages (n,)."""
+    for k in range(states.shape[0]):
+        estimate_row(states[k], mus[k], rows[k])
+
+
+def estimates_from_messages(states: list[Mapping], mus: list[Mapping]) -> dict[str, np.ndarray]:
+    """The estimates.csv columns of state and mu messages of the same samples (what a pipeline run records).
+
+    Parameters
+    ----------
+    states, mus : lists of mappings
+        The ``state`` and ``mu`` messages, sample by sample.
+
+    Returns
+    -------
+    dict of str to (n,) arrays
+    """
+    s_lay, m_lay = state_ckf.OUTPUTS, mu_sp.OUTPUTS
+    nan = float("nan")          # an optional field that another implementation of a stage did not send
+    s = columns_to_records(s_lay, {k: [m.get(k, nan) for m in states] for k in s_lay.names})
+    m = columns_to_records(m_lay, {k: [x.get(k, nan) for x in mus] for k in m_lay.names})
+    rows = new_record(ESTIMATE_ROW.dtype, len(states))
+    estimate_rows(s, m, rows)
+    return records_to_columns(ESTIMATE_ROW, rows)
+
+
+@njit
+def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
     """One sample through RLS, state filter and friction, in place on the chain state ``cs``; the estimates
     into ``row``. The state filter takes the friction's mu of the previous sample."""
     force = cs.force
@@ -72,34 +108,49 @@ def chain_step(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors, row):
     for i in range(4):
         ckf_in.omega[i] = sensors.omega[i]
         ckf_in.fx[i] = force.fx[i]
+        ckf_in.fx_std[i] = force.fx_std[i]
         ckf_in.mu[i] = cs.last_mu[i]
+        ckf_in.mu_hi[i] = cs.last_mu_hi[i]
+    ckf_in.has_fx_std = 1.0
     ckf_in.has_mu = cs.has_mu
+    ckf_in.has_mu_hi = cs.has_mu
     state = cs.state
     state_ckf.filter_step(ckf_par, cs.ckf, ckf_in, state)
     mu_in = cs.mu_in
     mu_in.t = state.t
     mu_in.vx = state.vx
+    mu_in.yaw_rate = state.yaw_rate
+    mu_in.low_speed = state.low_speed
+    mu_in.recovering = state.recovering
     for i in range(4):
         mu_in.fx[i] = state.fx[i]
+        mu_in.fy[i] = state.fy[i]
+        mu_in.fx_std[i] = state.fx_std[i]
         mu_in.fz[i] = state.fz[i]
         mu_in.slip[i] = state.slip[i]
         mu_in.alpha[i] = state.alpha[i]
     for j in range(9):
         mu_in.cov[j] = state.cov[j]
     mu_in.has_cov = 1.0
+    mu_in.has_yaw_rate = 1.0
+    mu_in.has_fy = 1.0
+    mu_in.has_fx_std = 1.0
+    mu_in.has_low_speed = 1.0
+    mu_in.has_recovering = 1.0
     mu = cs.mu_out
-    mu_sp.friction_step(mu_par, slopes, log_slips, cs.mu, mu_in, mu)
+    mu_sp.friction_step(mu_par, cs.mu, mu_in, mu)
     for i in range(4):
         cs.last_mu[i] = mu.mu[i]
+        cs.last_mu_hi[i] = mu.mu_hi[i]
     cs.has_mu = 1.0
     estimate_row(state, mu, row)
 
 
 @njit
-def replay_records(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors, rows):
+def replay_records(rls_par, ckf_par, mu_par, cs, sensors, rows):
     """:func:`chain_step` over every sample of ``sensors`` (n,), the estimates into ``rows`` (n,)."""
     for k in range(sensors.shape[0]):
-        chain_step(rls_par, ckf_par, mu_par, slopes, log_slips, cs, sensors[k], rows[k])
+        chain_step(rls_par, ckf_par, mu_par, cs, sensors[k], rows[k])
 
 
 class Estimator:
@@ -136,8 +187,7 @@ class Estimator:
         self.state = cs
 
     def _args(self):
-        return (self.rls.params[0], self.ckf.params[0], self.friction.params[0], self.friction.rays.slopes,
-                self.friction.rays.log_slips, self.state[0])
+        return self.rls.params[0], self.ckf.params[0], self.friction.params[0], self.state[0]
 
     def step(self, sensors: Mapping[str, float]) -> dict:
         """One sample of sensor fields -> one row of estimates.

@@ -2,10 +2,22 @@
 
 * state: RMSE over all samples of vx, vy [m/s] and yaw rate [rad/s]; sideslip beta [deg] over the samples
   where the car moves (true vx >= ``BETA_MIN_SPEED`` = 1 m/s: beta = atan(vy/vx) is undefined at standstill);
-* mu, per wheel: relative errors |mu_est - mu_true| / mu_true over the samples flagged valid that lie
-  more than ``settle`` (0.5 s) after the last change of the true mu under that wheel: max, 95th
-  percentile and mean; coverage = fraction of *all* samples flagged valid. With no counted sample the
-  error statistics are null;
+* mu, per wheel, over the samples that lie more than ``settle`` (0.5 s) after the last change of the true mu
+  under that wheel and where the car moves (true vx >= ``MU_MIN_SPEED``):
+
+  - ``interval_coverage``: the share whose true mu lies in [mu_lo, mu_hi] (the interval is a 90 % one);
+  - ``width``: the mean relative width (mu_hi - mu_lo) / mu_true, and ``width_observable`` on the
+    observable samples;
+  - ``observable``: the share of *observable* samples: those where the similarity principle fed the
+    plant's truth (true slip, slip angle, F_x, F_z; Eq. 46-50, no rule) is within 3 % of the true mu
+    (:func:`observable_mask`): what any estimator built on the similarity relation could see;
+  - ``recall``: the share of observable samples that are valid and within 5 %; ``precision``: the share of
+    valid samples within 5 %, and ``valid_max_err``, the largest error of a valid sample;
+  - ``detection``: per change of the true mu under the wheel, the time from the wheel's arrival on the new
+    surface to the first sample whose interval excludes the old mu, and whether the wheel carried more
+    than half of the new mu within 0.1 s of arriving (the target counts those);
+  - for comparison with the paper: ``max_rel_err``, ``p95_rel_err``, ``mean_rel_err`` of the valid samples
+    and ``coverage`` = fraction of all samples flagged valid (null statistics without a counted sample);
 * fx, per wheel: RMSE of the RLS force against the plant's tire force [N].
 """
 from __future__ import annotations
@@ -18,6 +30,15 @@ from services.common.params import WHEELS
 
 SETTLE_S = 0.5
 BETA_MIN_SPEED = 1.0
+#: Friction metrics count samples from this true speed [m/s] (below it the friction stage claims nothing).
+MU_MIN_SPEED = 3.0
+#: A sample is observable when SP on the truth is within this; valid estimates are judged within MU_TOL.
+OBSERVABLE_TOL = 0.03
+MU_TOL = 0.05
+#: A wheel "carries more than half of the new mu" when its true use exceeds this share within
+#: DETECT_WINDOW s of arriving on the new surface.
+DETECT_USE = 0.5
+DETECT_WINDOW = 0.1
 
 
 def _rmse(a, b) -> float:
@@ -42,7 +63,74 @@ def settled_mask(t: np.ndarray, mu_true: np.ndarray, settle: float = SETTLE_S) -
     return (t - change_t) > settle
 
 
-def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray], settle: float = SETTLE_S) -> dict:
+def observable_mask(log: Mapping[str, np.ndarray], vehicle=None) -> dict[str, np.ndarray]:
+    """Per wheel: True where the similarity principle fed the plant's truth (true slip, slip angle, F_x and
+    F_z; Eq. 46-50 without any validity rule) gives the true mu within ``OBSERVABLE_TOL``.
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+        A simulated log with the ``true_*`` columns.
+    vehicle : VehicleConfig, optional
+        The estimator's car (its tire gives the similarity curve); default the paper car.
+
+    Returns
+    -------
+    dict of wheel to bool array
+    """
+    from services.mu_sp.core import SimilarityPrincipleFriction
+
+    sp = SimilarityPrincipleFriction(vehicle)
+    out = {}
+    for w in WHEELS:
+        slip, alpha = np.asarray(log[f"true_slip_{w}"]), np.asarray(log[f"true_alpha_{w}"])
+        fx, fz = np.asarray(log[f"true_fx_{w}"]), np.asarray(log[f"true_fz_{w}"])
+        lam_eq = sp.tire.equivalent_slip(slip, alpha)
+        util = sp.tire.equivalent_utilization(slip, alpha, fx, fz)
+        mu, _ = sp.mu_from_point(lam_eq, util)
+        err = np.abs(np.asarray(mu) / np.asarray(log[f"true_mu_{w}"]) - 1.0)
+        out[w] = np.isfinite(err) & (err <= OBSERVABLE_TOL) & (np.sign(fx) == np.sign(slip))
+    return out
+
+
+def detection_events(t, mu_true, lo, hi, use):
+    """Each change of the true mu: (time of the change, delay until the interval first excludes the old mu
+    (None when it never does before the next change), whether the wheel carried more than DETECT_USE of the
+    new mu within DETECT_WINDOW of arriving)."""
+    change = np.nonzero(np.diff(mu_true) != 0)[0] + 1
+    bounds = list(change) + [len(t)]
+    events = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        old = mu_true[a - 1]
+        excluded = (old < lo[a:b]) | (old > hi[a:b])
+        k = int(np.argmax(excluded)) if excluded.any() else None
+        near = (t[a:b] - t[a]) <= DETECT_WINDOW
+        excited = bool(np.any(use[a:b][near] > DETECT_USE))
+        events.append({"t": float(t[a]), "from": float(old), "to": float(mu_true[a]),
+                       "delay": None if k is None else float(t[a + k] - t[a]), "excited": excited})
+    return events
+
+
+def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray], settle: float = SETTLE_S,
+                    observable: Mapping[str, np.ndarray] | None = None) -> dict:
+    """The metrics of the module docstring.
+
+    Parameters
+    ----------
+    est : mapping of str to arrays
+        The estimates.csv columns.
+    log : mapping of str to arrays
+        The log with its truth columns.
+    settle : float
+        Friction samples count this long after a change of the true mu [s].
+    observable : mapping of wheel to bool array, optional
+        From :func:`observable_mask`; without it the observability statistics are null.
+
+    Returns
+    -------
+    dict
+        ``state``, ``mu`` (per wheel) and ``fx`` (per wheel).
+    """
     n = min(len(est["t"]), len(log["t"]))
     e = {k: np.asarray(v, dtype=float)[:n] for k, v in est.items()}
     g = {k: np.asarray(v, dtype=float)[:n] for k, v in log.items()}
@@ -55,16 +143,37 @@ def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]
     t = g["t"]
     for w in WHEELS:
         if f"true_mu_{w}" in g:
+            mu_t = g[f"true_mu_{w}"]
             valid = e[f"mu_valid_{w}"] > 0.5
-            mask = valid & settled_mask(t, g[f"true_mu_{w}"], settle)
-            rel = np.abs(e[f"mu_{w}"][mask] - g[f"true_mu_{w}"][mask]) / g[f"true_mu_{w}"][mask]
-            out["mu"][w] = {
-                "max_rel_err": float(rel.max()) if rel.size else None,
-                "p95_rel_err": float(np.percentile(rel, 95)) if rel.size else None,
-                "mean_rel_err": float(rel.mean()) if rel.size else None,
-                "coverage": float(valid.mean()),
-                "counted": int(rel.size),
-            }
+            counted = settled_mask(t, mu_t, settle) & (np.abs(g["true_vx"]) >= MU_MIN_SPEED)
+            mask = valid & counted
+            rel_all = np.abs(e[f"mu_{w}"] - mu_t) / mu_t
+            rel = rel_all[mask]
+            d = {"max_rel_err": float(rel.max()) if rel.size else None,
+                 "p95_rel_err": float(np.percentile(rel, 95)) if rel.size else None,
+                 "mean_rel_err": float(rel.mean()) if rel.size else None,
+                 "coverage": float(valid.mean()),
+                 "counted": int(rel.size)}
+            if f"mu_lo_{w}" in e:
+                lo, hi = e[f"mu_lo_{w}"], e[f"mu_hi_{w}"]
+                inside = (lo <= mu_t) & (mu_t <= hi)
+                width = (hi - lo) / mu_t
+                good = rel_all <= MU_TOL
+                d["samples"] = int(counted.sum())
+                d["interval_coverage"] = float(inside[counted].mean()) if counted.any() else None
+                d["width"] = float(width[counted].mean()) if counted.any() else None
+                d["valid_share"] = float(valid[counted].mean()) if counted.any() else None
+                d["precision"] = float(good[mask].mean()) if mask.any() else None
+                d["valid_max_err"] = float(rel_all[mask].max()) if mask.any() else None
+                if observable is not None:
+                    obs = observable[w][:n] & counted
+                    d["observable"] = float(obs.sum() / max(counted.sum(), 1))
+                    d["recall"] = float((valid & good)[obs].mean()) if obs.any() else None
+                    d["width_observable"] = float(width[obs].mean()) if obs.any() else None
+                if all(f"true_{q}_{w}" in g for q in ("fx", "fy", "fz")):
+                    use = np.hypot(g[f"true_fx_{w}"], g[f"true_fy_{w}"]) / (mu_t * g[f"true_fz_{w}"])
+                    d["detection"] = detection_events(t, mu_t, lo, hi, use)
+            out["mu"][w] = d
         if f"true_fx_{w}" in g:
             out["fx"][w] = {"rmse": _rmse(e[f"fx_{w}"], g[f"true_fx_{w}"])}
     return out

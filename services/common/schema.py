@@ -64,6 +64,12 @@ def _f(name, lo=None, hi=None, unit="", doc=""):
     return Field(name, "float", lo, hi, True, unit, doc)
 
 
+def _opt(name, lo=None, hi=None, unit="", doc=""):
+    """An optional float field: what a stage adds to its topic beyond the first schema, so that another
+    implementation of the stage that does not send it stays compatible (consumers fall back)."""
+    return Field(name, "float", lo, hi, False, unit, doc)
+
+
 _BIG = 1e6  # generous sanity bound for estimates that have no physical limit worth checking
 
 _SENSOR_RANGES = {
@@ -82,9 +88,13 @@ SENSORS = tuple(_f(n, *_SENSOR_RANGES[n]) for n in MEASURED)
 
 TRUTH_FIELDS = (_f("t", unit="s"),) + tuple(_f(n, doc="simulator truth") for n in TRUTH)
 
+_FLAG = (0.0, 1.0)
+
 TIRE_FORCE = (_f("t", unit="s"),
               *(_f(n, -_BIG, _BIG, "N", "longitudinal tire force (RLS)") for n in per_wheel("fx")),
-              *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")))
+              *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")),
+              *(_opt(n, 0.0, _BIG, "N", "standard deviation of the longitudinal tire force") for n in per_wheel("fx_std")),
+              _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
 
 STATE = (_f("t", unit="s"),
          _f("vx", -150.0, 150.0, "m/s", "longitudinal velocity"),
@@ -96,11 +106,17 @@ STATE = (_f("t", unit="s"),
          *(_f(n, -_BIG, _BIG, "N", "vertical load") for n in per_wheel("fz")),
          *(_f(n, -_BIG, _BIG, "-", "slip ratio") for n in per_wheel("slip")),
          *(_f(n, -_BIG, _BIG, "rad", "slip angle") for n in per_wheel("alpha")),
-         Field("cov", "floats9", -_BIG, _BIG, True, "", "row-major 3x3 covariance of [vx, vy, r]"))
+         Field("cov", "floats9", -_BIG, _BIG, True, "", "row-major 3x3 covariance of [vx, vy, r]"),
+         *(_opt(n, 0.0, _BIG, "N", "standard deviation of the longitudinal tire force") for n in per_wheel("fx_std")),
+         _opt("low_speed", *_FLAG, "-", "1.0 below the speed where v_y, beta, slips and slip angles are held"),
+         _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
 
 MU = (_f("t", unit="s"),
-      *(_f(n, 0.0, 5.0, "-", "peak friction coefficient") for n in per_wheel("mu")),
-      *(_f(n, 0.0, 1.0, "-", "1.0 when the mu estimate is valid, else 0.0") for n in per_wheel("mu_valid")))
+      *(_f(n, 0.0, 5.0, "-", "peak friction coefficient, best estimate") for n in per_wheel("mu")),
+      *(_opt(n, 0.0, 5.0, "-", "lower end of the 90 % interval of the peak friction") for n in per_wheel("mu_lo")),
+      *(_opt(n, 0.0, 5.0, "-", "upper end of the 90 % interval of the peak friction") for n in per_wheel("mu_hi")),
+      *(_f(n, *_FLAG, "-", "1.0 when the interval is narrower than the configured width") for n in per_wheel("mu_valid")),
+      _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
 
 ENVELOPE_FIELDS = (Field("seq", "int", 0, None, True, "", "sample index"),
                    Field("schema", "int", None, None, True, "", "schema version"),
@@ -205,13 +221,17 @@ def _bounds(f: Field) -> tuple[str, float, float]:
     return (f.name, -big if f.lo is None else float(f.lo), big if f.hi is None else float(f.hi))
 
 
-#: topic -> (float fields as (name, lo, hi), floats9 fields as (name, lo, hi)) for :func:`_fast_ok`
-_FAST = {t: (tuple(_bounds(f) for f in flds if f.kind == "float"),
-             tuple(_bounds(f) for f in flds if f.kind == "floats9"))
+#: topic -> (required float fields as (name, lo, hi), floats9 fields as (name, lo, hi), optional float fields
+#: as (name, lo, hi)) for :func:`_fast_ok`
+_FAST = {t: (tuple(_bounds(f) for f in flds if f.kind == "float" and f.required),
+             tuple(_bounds(f) for f in flds if f.kind == "floats9"),
+             tuple(_bounds(f) for f in flds if f.kind == "float" and not f.required))
          for t, flds in FIELDS.items()}
 assert all(f.kind in ("float", "floats9") for flds in FIELDS.values() for f in flds)
-#: topic -> (names of float fields, names of floats9 fields), for :func:`make_message`
-_NAMES = {t: (tuple(b[0] for b in fl), tuple(b[0] for b in ls)) for t, (fl, ls) in _FAST.items()}
+assert all(f.required for flds in FIELDS.values() for f in flds if f.kind == "floats9")
+#: topic -> (names of required float fields, names of floats9 fields, names of optional float fields), for
+#: :func:`make_message`
+_NAMES = {t: tuple(tuple(b[0] for b in part) for part in parts) for t, parts in _FAST.items()}
 
 
 def _typed_decoder(topic: str) -> msgspec.msgpack.Decoder:
@@ -220,18 +240,20 @@ def _typed_decoder(topic: str) -> msgspec.msgpack.Decoder:
     int >= 0, ``schema`` an int, ``stage`` a str, ``run``/``impl`` a str or absent, no other field. What
     it accepts, :func:`_full_validate` accepts with the same result (ints taken as floats, as there); what
     it refuses goes to the untyped path, which names the reason (and passes unknown fields through)."""
-    floats, lists = _FAST[topic]
+    floats, lists, optional = _FAST[topic]
     f64 = lambda lo, hi: Annotated[float, msgspec.Meta(ge=lo, le=hi)]  # noqa: E731
     fields = [(n, f64(lo, hi)) for n, lo, hi in floats]
     fields += [(n, Annotated[list[f64(lo, hi)], msgspec.Meta(min_length=9, max_length=9)]) for n, lo, hi in lists]
-    fields += [("seq", Annotated[int, msgspec.Meta(ge=0)]), ("schema", int), ("stage", str),
-               ("run", Union[str, msgspec.UnsetType], msgspec.UNSET),
+    fields += [("seq", Annotated[int, msgspec.Meta(ge=0)]), ("schema", int), ("stage", str)]
+    fields += [(n, Union[f64(lo, hi), msgspec.UnsetType], msgspec.UNSET) for n, lo, hi in optional]
+    fields += [("run", Union[str, msgspec.UnsetType], msgspec.UNSET),
                ("impl", Union[str, msgspec.UnsetType], msgspec.UNSET)]
     struct = msgspec.defstruct(f"{topic.title().replace('_', '')}Message", fields, forbid_unknown_fields=True)
     return msgspec.msgpack.Decoder(struct)
 
 
 _TYPED = {t: _typed_decoder(t) for t in FIELDS}
+_OPTIONAL = {t: _NAMES[t][2] for t in FIELDS}
 _asdict = msgspec.structs.asdict
 _UNSET = msgspec.UNSET
 
@@ -253,10 +275,14 @@ def _fast_ok(topic: str, msg: Any) -> bool:
     impl = get("impl", "")
     if type(run) is not str or type(impl) is not str:
         return False
-    floats, lists = _FAST[topic]
+    floats, lists, optional = _FAST[topic]
     try:
         for name, lo, hi in floats:
             v = msg[name]
+            if v.__class__ is not float or not lo <= v <= hi:
+                return False
+        for name, lo, hi in optional:
+            v = get(name, 0.0)
             if v.__class__ is not float or not lo <= v <= hi:
                 return False
         for name, lo, hi in lists:
@@ -294,6 +320,9 @@ def decode(topic: str, payload: bytes) -> dict:
                 del msg["run"]
             if obj.impl is _UNSET:
                 del msg["impl"]
+            for n in _OPTIONAL[topic]:
+                if msg[n] is _UNSET:
+                    del msg[n]
             return msg
     try:
         msg = _DECODER.decode(payload)
@@ -314,12 +343,16 @@ def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
                  run: str | None = None, impl: str | None = None) -> dict:
     """Build a message dict of ``topic`` from ``fields``.
 
-    Schema fields are required (KeyError otherwise); extra numeric fields a core outputs are passed
-    through unchecked (a downstream core may use them), other extras are dropped."""
-    floats, lists = _NAMES[topic]
+    Required schema fields must be there (KeyError otherwise), optional ones are taken when there; extra
+    numeric fields a core outputs are passed through unchecked (a downstream core may use them), other
+    extras are dropped."""
+    floats, lists, optional = _NAMES[topic]
     msg: dict[str, Any] = {n: float(fields[n]) for n in floats}
     for n in lists:
         msg[n] = [float(x) for x in fields[n]]
+    for n in optional:
+        if n in fields:
+            msg[n] = float(fields[n])
     if len(fields) > len(msg):
         for k in fields.keys() - msg.keys():
             v = fields[k]
@@ -353,8 +386,14 @@ def _benign(name: str) -> Any:
         return 10.0
     if name.startswith("mu_valid"):
         return 0.0
+    if name.startswith("mu_lo"):
+        return 0.1
+    if name.startswith("mu_hi"):
+        return 1.2
     if name.startswith("mu"):
         return 0.85
+    if name.startswith("fx_std"):
+        return 50.0
     return 0.0
 
 

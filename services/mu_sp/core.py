@@ -1,34 +1,76 @@
-"""The friction role: per-wheel tire-road peak friction mu_max from the state filter's outputs.
+"""The friction role: per wheel, the tire-road peak friction mu_max as a best estimate and a 90 % interval,
+from the state filter's outputs.
 
-Variants (same interface): :class:`SimilarityPrincipleFriction` (partitioned SP, Eq. 37-50, the paper's
-method) and :class:`SlipSlopeFriction` (the paper's slip-slope baseline, refs [22, 31]).
+Variants (same interface): :class:`SimilarityPrincipleFriction` (the partitioned similarity principle,
+Eq. 37-50, the paper's method) and :class:`SlipSlopeFriction` (the paper's slip-slope baseline,
+refs [22, 31]). Both keep, per wheel, a posterior over mu on a fixed grid (a grid Bayesian filter); they
+differ only in the relation that ties a measured point to mu.
 
-Validity and hold (the paper is silent; our rule). A wheel's sample is *valid* when
- 1. the vehicle moves: v_X >= ``v_min``;
+What the data says about mu, per sample (docs/decisions.md, "Friction as an interval"):
+
+* **The road carries what the tire transmits**: mu >= sqrt(F_x^2 + F_y,min^2) / F_z, up to the uncertainty
+  of the forces (F_x from the RLS with its ``fx_std``, F_z from the loads with ``load_std``). This lower bound
+  is observable at every sample; the likelihood of a mu below it is the normal probability that the forces
+  exceed it. F_y,min is what the wheel must carry at least of its axle's lateral force: the state filter's
+  F_y summed over the axle (that sum is held to the measured a_Y and yaw rate by the filter's update) less
+  what the other wheel of the axle can carry at most (its own mu_hi x F_z). The filter's F_y of one wheel
+  is not used on its own: how it splits the axle's force depends on the mu fed back to it (with the prior's
+  1.2 on a wheel on ice it gives that wheel a side force the ice cannot carry, and the bound would then
+  contradict the ice).
+* **The similarity principle** (SP): a tire on a road of peak friction mu uses
+  mu'_utilize = mu psi(lambda'/mu) of its load at the equivalent slip lambda' (Eq. 44-50, psi the
+  partitioned baseline of Fig. 4; :func:`services.mu_sp.similarity.partitioned_baseline`), so the measured
+  point (lambda' of Eq. 46, mu'_utilize of Eq. 47) has the likelihood
+  N(mu'_meas; mu psi(lambda'/mu), sigma^2) with sigma^2 from the force and load uncertainties, the slip's
+  (the filter's P_vx: sigma_lambda = sqrt(P_vx) / v_X, through dpsi/dx), and ``model_std`` x mu'_utilize
+  for what the estimator's tire model does not know of the real tire. Where the curves of all mu coincide
+  (small slip, the linear region) this likelihood is flat and the interval stays as it was: nothing is
+  claimed that the data does not show. Inverting the relation for one point is Eq. 48-50 exactly, so the
+  grid's single-sample maximum is the paper's SP estimate.
+* **The slip-slope baseline** (SS): mu'_utilize = mu K_0 |lambda| in the low-slip region
+  ``ss_slip_min`` <= |lambda| <= ``ss_slip_max`` (K_0 the baseline's slope there; the SS premise that the
+  initial slope scales with mu), with the same uncertainties.
+
+Samples of one event are not independent: the errors of the tire model, of the load and of the slip (the
+state filter's v_X error) stay for about ``information_time``. A sample's log-likelihood therefore counts
+with the weight w = min(1, dt / ``information_time``): the samples within that time carry what one
+observation does, and the interval narrows at the same rate per second at any sample rate. (Inflating
+each sample's variance by 1/w instead would give the same mean but over-count the likelihood's
+normalisation, which depends on mu through the slope of the curve: it pulled the posterior to the lowest
+mu in the linear region.)
+
+The road changes with the distance travelled, not with time. Before each sample the posterior p is mixed
+with the prior g by h = 1 - exp(-ds / ``road_length``) (ds = |v_X| dt): a held interval widens towards the
+prior at that rate per metre. The mixture is also the change detector: when a sample contradicts the held
+mu (a friction use that it cannot carry, a slip jump at a constant force), the prior's share explains it and
+takes over, and the interval falls back to what the sample allows (down to the lower bound).
+
+The track. A rear wheel runs over the road its front wheel saw L = l_f + l_r earlier (in distance; the
+rear's off-tracking L^2 |kappa| / 2 in a turn of curvature kappa = r / v_X is allowed up to
+``track_offset_max``, beyond which the front's evidence is not used). Each front wheel keeps, per
+``track_bin`` of distance, its posterior's 5 %, 50 % and 95 % quantiles; the rear wheel on the same side,
+on reaching that place, mixes towards a distribution with those quantiles at h_rear = max(h,
+1 - exp(-ds / ``track_length``)). So what the front wheel learnt of a place is what the rear expects there
+within a track_length of it, its own evidence still counting; split mu stays split (left follows left).
+
+Gates (the relation does not hold, so the sample tells nothing of mu beyond the lower bound):
+ 1. the vehicle moves: v_X >= ``v_min`` (the state filter's ``low_speed`` flag is off);
  2. the wheel carries load: F_z >= ``fz_min``;
- 3. the longitudinal force carries the information: cos(eta) = |lambda| / s >= ``cos_eta_min``
-    (Eq. 47 divides |F_X| by cos eta; at small cos eta noise in F_X is amplified);
- 4. the excitation leaves the linear region, where the similarity curves of all mu coincide and mu is
-    unobservable: the ray slope k = mu'/lambda' must be <= the slope of the baseline's secant at
-    ``excitation`` x lambda'_P (block I), mu'_utilize >= ``util_min`` and lambda' >= ``slip_min`` (well
-    above the slip error that a v_X error of a few cm/s makes);
- 5. the raw estimate lies in [mu_lo, mu_hi];
- 6. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
+ 3. SP only: the longitudinal force carries the information, cos(eta) = |lambda| / s >= ``cos_eta_min``
+    (Eq. 47 divides |F_X| by cos eta);
+ 4. the force acts in the direction of the slip (driving force with driving slip);
+ 5. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
     change, and a lagging force read against the current slip gives a wrong mu);
- 7. the slip is well above its own uncertainty: |lambda| >= ``slip_sigma_factor`` x sigma_lambda, with
-    sigma_lambda = sqrt(P_vx)/v_X from the state filter's covariance (``cov`` in the state message). During
-    hard braking the filter's v_X is least certain, and a v_X error of 0.1 m/s at 10 m/s is a fake slip of 1 %;
- 8. conditions 1-7 have held for ``persist`` consecutive samples (force and slip transients are shorter);
- 9. the vehicle is not in a longitudinal force transient: no sample within the last ``transient_hold`` s
+ 6. the vehicle is not in a longitudinal force transient: no sample within the last ``transient_hold`` s
     had |d(sum F_X)/dt| > ``transient_rate`` x sum F_z per second (0: off). The state filter integrates
     v_X from the RLS forces, which lag a fast change of the total force (brake onset); until the wheel
-    speeds have pulled v_X back, every wheel's slip carries that v_X error, which rule 7 cannot see (the
-    filter's P_vx does not know the lag). On split_accel_brake the rear right, on 0.85, read 0.21-0.28 at
-    brake onset (v_X 0.14 m/s high, 1.9 % of fake slip against 0.7 % true). The RLS noise in sum F_X is
-    0.03-0.06 sum F_z/s (median), that brake onset 5.
-A valid raw estimate enters a first-order low-pass filter (time constant ``tau``; the first valid sample
-of a wheel initialises it). When a sample is not valid, the wheel's last good value is held and its
-flag is 0. Until a wheel has had a valid sample it reports ``initial_mu`` with flag 0.
+    speeds have pulled v_X back, every wheel's slip carries that v_X error, which P_vx does not know
+    (split_accel_brake: the rear right, on 0.85, read 0.21-0.28 at brake onset without this gate);
+ 7. the inputs are not recovering from a gap (``recovering``).
+
+Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles: a 90 %
+interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
+interval is the configured prior [``prior_lo``, ``prior_hi``] and ``mu_valid`` is 0.
 """
 from __future__ import annotations
 
@@ -44,101 +86,274 @@ from services.common.logformat import per_wheel
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
 
-from .similarity import RayTable, SimilarityBaseline, derive_baseline, mu_from_point
+from .similarity import RayTable, SimilarityBaseline, derive_baseline, mu_from_point, partitioned_baseline
 
 _W = WHEELS
+_nonneg = {"lo": 0.0}
+_pos = {"lo": 0.0, "lo_open": True}
+
+#: Points of the grid over mu (log-spaced over the prior's support).
+GRID_SIZE = 96
+#: Distance bins of each front wheel's track memory.
+TRACK_BINS = 16
 
 
 @dataclass(frozen=True)
 class FrictionConfig:
-    """TOML section ``[friction]``."""
+    """TOML section ``[friction]``; physical units (seconds, metres, newtons), the same at any sample rate.
 
-    v_min: float = field(default=3.0, metadata={"lo": 0.0})
-    fz_min: float = field(default=300.0, metadata={"lo": 0.0})
+    Parameters
+    ----------
+    prior_lo, prior_hi : float
+        The 90 % interval with no information [-] (the prior is uniform over the range whose 5 % and 95 %
+        quantiles these are).
+    valid_width : float
+        ``mu_valid`` is 1 when the interval's half width is at most this share of the estimate [-].
+    model_std : float
+        Relative error of the similarity relation (the estimator's tire against the real one) [-].
+    load_std : float
+        Relative error of the vertical load of Eq. 8 [-].
+    lateral_force_std : float
+        Relative error of the state filter's axle F_y (the lower bound) [-].
+    information_time : float
+        Correlation time of the tire model's, the load's and the slip's errors [s].
+    road_length : float
+        A held posterior relaxes towards the prior with this e-folding distance [m].
+    track_length : float
+        A rear wheel takes its front wheel's posterior at the same place over this distance [m] (0: off).
+    track_bin : float
+        Distance resolution of the front wheels' track memory [m].
+    track_offset_max : float
+        The rear's off-tracking up to which the front's evidence is used [m].
+    v_min : float
+        Gate 1 [m/s].
+    fz_min : float
+        Gate 2 [N].
+    cos_eta_min : float
+        Gate 3 [-].
+    max_force_rate : float
+        Gate 5 [F_z per s].
+    transient_rate : float
+        Gate 6 [sum F_z per s] (0: off).
+    transient_hold : float
+        Gate 6 [s].
+    gap_time : float
+        A longer step (or one back in time) restarts the gates' memories and flags the outputs
+        ``recovering`` for ``recovery_time`` [s].
+    recovery_time : float
+        [s].
+    block3_rule : str
+        "curve" (default) or "paper" (Eq. 50's k_mu) beyond full sliding (similarity.py).
+    ss_slip_min, ss_slip_max : float
+        The slip-slope baseline's low-slip region [-].
+    """
+
+    prior_lo: float = field(default=0.1, metadata={"lo": 0.02, "hi": 1.0})
+    prior_hi: float = field(default=1.2, metadata={"lo": 0.2, "hi": 2.0})
+    valid_width: float = field(default=0.05, metadata=_pos)
+    model_std: float = field(default=0.03, metadata=_nonneg)
+    load_std: float = field(default=0.03, metadata=_nonneg)
+    lateral_force_std: float = field(default=0.15, metadata=_nonneg)
+    information_time: float = field(default=0.25, metadata=_pos)
+    road_length: float = field(default=30.0, metadata=_pos)
+    track_length: float = field(default=2.0, metadata=_nonneg)
+    track_bin: float = field(default=0.5, metadata=_pos)
+    track_offset_max: float = field(default=0.2, metadata=_nonneg)
+    v_min: float = field(default=3.0, metadata=_nonneg)
+    fz_min: float = field(default=300.0, metadata=_nonneg)
     cos_eta_min: float = field(default=0.5, metadata={"lo": 0.0, "hi": 1.0})
-    excitation: float = field(default=0.5, metadata={"lo": 0.0, "hi": 1.0})
-    util_min: float = field(default=0.05, metadata={"lo": 0.0})
-    slip_min: float = field(default=0.01, metadata={"lo": 0.0})
-    mu_lo: float = field(default=0.05, metadata={"lo": 0.0})
-    mu_hi: float = field(default=1.5, metadata={"lo": 0.0})
-    tau: float = field(default=0.05, metadata={"lo": 0.0})
-    max_force_rate: float = field(default=1.0, metadata={"lo": 0.0})     # [F_z per s]
-    slip_sigma_factor: float = field(default=3.0, metadata={"lo": 0.0})
-    persist: float = field(default=5.0, metadata={"lo": 1.0, "hi": 1000.0})
-    initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
-    transient_rate: float = field(default=1.0, metadata={"lo": 0.0})    # [sum F_z per s]; 0: off
-    transient_hold: float = field(default=0.3, metadata={"lo": 0.0})    # [s]
+    max_force_rate: float = field(default=1.0, metadata=_nonneg)
+    transient_rate: float = field(default=1.0, metadata=_nonneg)
+    transient_hold: float = field(default=0.3, metadata=_nonneg)
+    gap_time: float = field(default=0.25, metadata=_pos)
+    recovery_time: float = field(default=0.5, metadata=_nonneg)
     block3_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
-    # slip-slope baseline
-    ss_forgetting: float = field(default=0.98, metadata={"lo": 0.5, "hi": 1.0})
-    ss_slip_min: float = field(default=0.005, metadata={"lo": 0.0})
-    ss_slip_max: float = field(default=0.03, metadata={"lo": 0.0})
+    ss_slip_min: float = field(default=0.005, metadata=_nonneg)
+    ss_slip_max: float = field(default=0.03, metadata=_nonneg)
 
 
 #: Method codes in the parameter record.
 METHOD_SP, METHOD_SS = 0.0, 1.0
 
-#: The estimator's parameters: the config, the tire, the method and the baseline constants derived from it.
+#: The estimator's parameters: the config, the tire, the method, the baseline constants derived from the tire
+#: and the grid.
 PARAMS = config_dtype(FrictionConfig, extra=(
     ("tire", TIRE), "method", "k_lambda1", "k_lambda2", "initial_slope", "p_slip", "b_lambda", "k_lambda",
-    "k_mu", "k_excitation", "ss_k0"))
+    "k_mu", "ss_k0", "wheelbase", ("grid", (GRID_SIZE,)), ("log_grid", (GRID_SIZE,)), ("prior", (GRID_SIZE,))))
 
-#: Per wheel: the output mu, whether it has had a valid sample, the persistence counter and the last force;
-#: the slip-slope RLS (K, P); the vehicle force-transient hold.
+#: Per wheel: the posterior over the grid; the gates' memories; each front wheel's track memory.
 STATE = np.dtype([
-    ("started", "f8"), ("t_prev", "f8"),
-    ("mu", "f8", (4,)), ("seen", "f8", (4,)), ("run", "f8", (4,)),
+    ("started", "f8"), ("t_prev", "f8"), ("recover_until", "f8"),
+    ("odometer", "f8"),                     # distance travelled [m]
+    ("posterior", "f8", (4, GRID_SIZE)),
     ("has_fx", "f8"), ("fx_prev", "f8", (4,)),
-    ("ss_K", "f8", (4,)), ("ss_P", "f8", (4,)),
-    ("hold_until", "f8"),          # [s] rule 9: every wheel invalid until then
+    ("hold_until", "f8"),                   # [s] gate 6: every wheel's relation unused until then
+    ("change", "f8", (4,)),                 # this sample's probability that the road changed under the wheel
+    ("mu_hi", "f8", (4,)),                  # the last upper bound (the axle's lateral lower bound)
+    ("track_s", "f8", (2, TRACK_BINS)),     # front wheels: odometer of each bin (-inf: empty)
+    ("track_post", "f8", (2, TRACK_BINS, 3)),  # ... the posterior's 5 %, 50 %, 95 % quantiles at its end
+    ("track_head", "f8", (2,)),             # ... index of the newest bin
 ])
 
-#: Inputs: the fields of the ``state`` topic that the friction uses (its covariance optional); outputs: the
-#: ``mu`` topic.
-INPUTS = WireLayout.of_fields(("t", "vx", *per_wheel("slip"), *per_wheel("alpha"), *per_wheel("fx"),
-                               *per_wheel("fz"), "cov:9"), optional={"cov": 0.0})
+#: Inputs: the fields of the ``state`` topic that the friction uses (``cov``, ``fx_std``, ``fy``,
+#: ``low_speed`` and ``recovering`` optional); outputs: the ``mu`` topic.
+INPUTS = WireLayout.of_fields(("t", "vx", "yaw_rate", *per_wheel("slip"), *per_wheel("alpha"), *per_wheel("fx"),
+                               *per_wheel("fz"), *per_wheel("fy"), *per_wheel("fx_std"), "cov:9", "low_speed",
+                               "recovering"),
+                              optional={"yaw_rate": 0.0, "fy": 0.0, "fx_std": 0.0, "cov": 0.0, "low_speed": 0.0,
+                                        "recovering": 0.0})
 OUTPUTS = topic_layout("mu")
 
 
-@njit
-def sp_estimate(par, slopes, log_slips, slip, alpha, fx, fz):
-    """The partitioned similarity principle for one wheel (Eq. 46-50) and its own validity rules 3 and 4
-    (module docstring): returns (raw mu, rules met)."""
-    s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, math.tan(alpha))   # Eq. 46
-    mu_util = equivalent_utilization(cos_eta, fx, fz)                                    # Eq. 47
-    mu, block = mu_from_point(par, slopes, log_slips, lam_eq, mu_util)                   # Eq. 48-50
-    k = mu_util / max(lam_eq, 1e-9)
-    ok = (cos_eta >= par.cos_eta_min and k <= par.k_excitation and mu_util >= par.util_min
-          and lam_eq >= par.slip_min and block > 0)
-    return mu, ok and sign(fx) == sign(slip)       # the force acts in the direction of the slip
-
 
 @njit
-def ss_estimate(par, st, i, slip, fx, fz):
-    """The slip-slope baseline for wheel i: one RLS step of K in mu'_utilize = K lambda over
-    ``ss_slip_min`` <= |lambda| <= ``ss_slip_max``; returns (raw mu = K / K_0, excited)."""
-    lam = abs(slip)
-    util = abs(fx) / max(fz, 1.0)                  # Eq. 37
-    excited = par.ss_slip_min <= lam <= par.ss_slip_max
-    if excited:
-        lf = par.ss_forgetting
-        K, P = st.ss_K[i], st.ss_P[i]
-        gain = P * lam / (lf + lam * P * lam)
-        st.ss_K[i] = K + gain * (util - lam * K)
-        st.ss_P[i] = (1.0 - gain * lam) * P / lf
-    return st.ss_K[i] / par.ss_k0, excited
+def normal_cdf(x):
+    """Phi(x), the standard normal distribution function."""
+    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+
+# ---------------------------------------------------------------------------------------------- likelihoods
+@njit
+def lower_bound_loglik(par, mu, use, use_std):
+    """log P(forces <= mu F_z): the road carries what the tire transmits (module docstring)."""
+    return math.log(max(normal_cdf((mu - use) / max(use_std, 1e-6)), 1e-300))
 
 
 @njit
-def friction_step(par, slopes, log_slips, st, inp, out):
-    """One sample, in place on the state record ``st``: each wheel's raw estimate, the validity rules 1-9
-    (module docstring), the low-pass filter of valid samples and the hold of invalid ones; the ``mu``
+def gaussian_loglik(d, var):
+    """log N(d; 0, var) up to a constant."""
+    return -0.5 * d * d / var - 0.5 * math.log(var)
+
+
+@njit
+def similarity_model(par, mu, lam_eq):
+    """The SP prediction mu psi(lambda'/mu) and its slope d/d lambda' (module docstring)."""
+    x = lam_eq / mu
+    h = 1e-4
+    lo = max(x - h, 0.0)
+    slope = (partitioned_baseline(par, x + h) - partitioned_baseline(par, lo)) / (x + h - lo)
+    return mu * partitioned_baseline(par, x), slope
+
+
+# ---------------------------------------------------------------------------------------------- posterior
+@njit
+def quantile(par, p, q):
+    """The q-quantile of the grid posterior p: point j's mass spread uniformly in log mu over its cell, the
+    cells bounded by the midpoints between the (log-spaced) points."""
+    n = p.shape[0]
+    d = par.log_grid[1] - par.log_grid[0]
+    acc = 0.0
+    for j in range(n):
+        nxt = acc + p[j]
+        if nxt >= q:
+            frac = (q - acc) / max(p[j], 1e-300)
+            return math.exp(par.log_grid[j] - 0.5 * d + frac * d)
+        acc = nxt
+    return math.exp(par.log_grid[n - 1] + 0.5 * d)
+
+
+@njit
+def mix_towards(p, g, h):
+    """p <- (1 - h) p + h g."""
+    for j in range(p.shape[0]):
+        p[j] = (1.0 - h) * p[j] + h * g[j]
+
+
+@njit
+def quantiles_on_grid(par, lo, med, hi, g):
+    """A distribution on the grid with these 5 %, 50 % and 95 % quantiles (a posterior's summary: the track
+    memory, a resume from a ``mu`` message): mass 5 %, 45 %, 45 %, 5 % spread uniformly in log mu below lo,
+    between lo and med, between med and hi and above hi (within the grid's cells, :func:`quantile`)."""
+    d = par.log_grid[1] - par.log_grid[0]
+    a = par.log_grid[0] - 0.5 * d
+    b = par.log_grid[GRID_SIZE - 1] + 0.5 * d
+    cuts = np.array([a, min(max(math.log(lo), a), b), min(max(math.log(med), a), b), min(max(math.log(hi), a), b), b])
+    mass = np.array([0.05, 0.45, 0.45, 0.05])
+    tot = 0.0
+    for j in range(GRID_SIZE):
+        c0 = par.log_grid[j] - 0.5 * d
+        c1 = c0 + d
+        v = 0.0
+        for s in range(4):
+            width = cuts[s + 1] - cuts[s]
+            if width <= 0.0:
+                continue
+            ov = min(c1, cuts[s + 1]) - max(c0, cuts[s])
+            if ov > 0.0:
+                v += mass[s] * ov / width
+        g[j] = v + 1e-9 * par.prior[j]
+        tot += g[j]
+    for j in range(GRID_SIZE):
+        g[j] /= tot
+
+
+@njit
+def update_posterior(p, loglik, g, h):
+    """Bayes with the change mixture: p <- ((1 - h) p + h g) exp(loglik), normalised; returns the posterior
+    probability that the road changed (the prior g's share of the evidence)."""
+    mx = -math.inf
+    for j in range(p.shape[0]):
+        mx = max(mx, loglik[j])
+    held = 0.0
+    new = 0.0
+    for j in range(p.shape[0]):
+        lj = math.exp(loglik[j] - mx)
+        held += (1.0 - h) * p[j] * lj
+        new += h * g[j] * lj
+        p[j] = ((1.0 - h) * p[j] + h * g[j]) * lj
+    tot = held + new
+    if not (tot > 0.0):               # nothing on the grid explains the sample: start from the prior
+        for j in range(p.shape[0]):
+            p[j] = g[j]
+        return 1.0
+    for j in range(p.shape[0]):
+        p[j] /= tot
+    return new / tot
+
+
+# ---------------------------------------------------------------------------------------------- track
+@njit
+def track_record(par, st, i):
+    """Front wheel i (0, 1): note its posterior's quantiles at the odometer."""
+    b = int(st.track_head[i])
+    if st.odometer - st.track_s[i, b] >= par.track_bin or st.track_s[i, b] == -math.inf:
+        b = (b + 1) % TRACK_BINS
+        st.track_head[i] = b
+        st.track_s[i, b] = st.odometer
+    st.track_post[i, b, 0] = quantile(par, st.posterior[i], 0.05)
+    st.track_post[i, b, 1] = quantile(par, st.posterior[i], 0.5)
+    st.track_post[i, b, 2] = quantile(par, st.posterior[i], 0.95)
+
+
+@njit
+def track_lookup(par, st, i, s):
+    """Front wheel i's bin at odometer s: its index, or -1 when the memory has no bin there."""
+    best = -1
+    for b in range(TRACK_BINS):
+        if st.track_s[i, b] <= s < st.track_s[i, b] + par.track_bin:
+            best = b
+    return best
+
+
+# ---------------------------------------------------------------------------------------------- step
+@njit
+def friction_step(par, st, inp, out):
+    """One sample, in place on the state record ``st``: per wheel, the change mixture (distance and track),
+    the lower bound, the method's relation when its gates hold, the posterior's quantiles; the ``mu``
     message into ``out``."""
     t = inp.t
     vx = inp.vx
-    dt = 0.0 if st.started == 0.0 else max(t - st.t_prev, 0.0)
-    a = dt / (par.tau + dt) if par.tau > 0 else 1.0
-    if par.transient_rate > 0.0 and st.has_fx != 0.0 and dt > 0.0:      # rule 9
+    dt = t - st.t_prev if st.started != 0.0 else 0.0
+    if st.started != 0.0 and (dt <= 0.0 or dt > par.gap_time):
+        st.recover_until = t + par.recovery_time
+        st.has_fx = 0.0
+        st.hold_until = -math.inf
+    dt = max(dt, 0.0)
+    ds = abs(vx) * dt
+    st.odometer += ds
+    h = 1.0 - math.exp(-ds / par.road_length)
+    w = min(1.0, dt / par.information_time)
+    if par.transient_rate > 0.0 and st.has_fx != 0.0 and dt > 0.0:      # gate 6
         dsum = 0.0
         fzsum = 0.0
         for i in range(4):
@@ -146,42 +361,118 @@ def friction_step(par, slopes, log_slips, st, inp, out):
             fzsum += inp.fz[i]
         if abs(dsum) > par.transient_rate * fzsum * dt:
             st.hold_until = t + par.transient_hold
+    recovering = t < st.recover_until or inp.recovering != 0.0
+    moving = vx >= par.v_min and inp.low_speed == 0.0 and not recovering
     held = t < st.hold_until
-    var_vx = max(inp.cov[0], 0.0) if inp.has_cov != 0.0 else -1.0
-    out.t = t
+    slip_std = math.sqrt(max(inp.cov[0], 0.0)) / max(vx, par.v_min) if inp.has_cov != 0.0 else 0.0
+    curvature = abs(inp.yaw_rate) / max(abs(vx), par.v_min)
+    track_ok = par.track_length > 0.0 and 0.5 * par.wheelbase * par.wheelbase * curvature <= par.track_offset_max
+    h_track = 1.0 - math.exp(-ds / par.track_length) if par.track_length > 0.0 else 0.0
+    loglik = np.empty(GRID_SIZE)
+    g = np.empty(GRID_SIZE)
     for i in range(4):
-        slip, fx, fz = inp.slip[i], inp.fx[i], inp.fz[i]
-        if par.method == METHOD_SS:
-            raw, valid = ss_estimate(par, st, i, slip, fx, fz)
-        else:
-            raw, valid = sp_estimate(par, slopes, log_slips, slip, inp.alpha[i], fx, fz)
-        valid = valid and vx >= par.v_min and fz >= par.fz_min                       # rules 1, 2
-        valid = valid and math.isfinite(raw) and par.mu_lo <= raw <= par.mu_hi        # rule 5
-        if par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0:              # rule 6
-            valid = valid and abs(fx - st.fx_prev[i]) <= par.max_force_rate * fz * dt
-        if var_vx >= 0.0:                                                            # rule 7
-            valid = valid and abs(slip) >= par.slip_sigma_factor * (math.sqrt(var_vx) / max(vx, par.v_min, 1e-3))
-        valid = valid and not held                                                   # rule 9
-        st.run[i] = st.run[i] + 1.0 if valid else 0.0                                # rule 8
-        valid = valid and st.run[i] >= par.persist
+        fx, fz, slip = inp.fx[i], inp.fz[i], inp.slip[i]
+        # the change target and rate: the prior, or the front wheel's posterior where it saw a change
+        hi_ = h
+        for j in range(GRID_SIZE):
+            g[j] = par.prior[j]
+        if i >= 2 and track_ok and moving:
+            b = track_lookup(par, st, i - 2, st.odometer - par.wheelbase)
+            if b >= 0 and h_track > hi_:
+                hi_ = h_track
+                quantiles_on_grid(par, st.track_post[i - 2, b, 0], st.track_post[i - 2, b, 1],
+                                  st.track_post[i - 2, b, 2], g)
+        for j in range(GRID_SIZE):
+            loglik[j] = 0.0
+        if fz >= par.fz_min and moving:
+            # the lower bound
+            fy = 0.0
+            if inp.has_fy != 0.0:
+                other = i ^ 1                        # the other wheel of the axle
+                axle = abs(inp.fy[i] + inp.fy[other])
+                fy = max(0.0, axle - st.mu_hi[other] * inp.fz[other])
+            use = math.sqrt(fx * fx + fy * fy) / fz
+            var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
+            use_std = math.sqrt(var_f) / fz + par.load_std * use
+            # the method's relation
+            settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
+                           and abs(fx - st.fx_prev[i]) > par.max_force_rate * fz * dt)
+            direction = sign(fx) == sign(slip) and fx != 0.0
+            s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, math.tan(inp.alpha[i]))
+            relation = settled and direction and not held
+            if par.method == METHOD_SP:
+                relation = relation and cos_eta >= par.cos_eta_min
+                util = equivalent_utilization(cos_eta, fx, fz)
+                force_var = (inp.fx_std[i] / (max(cos_eta, 1e-6) * fz)) ** 2
+            else:
+                relation = relation and par.ss_slip_min <= abs(slip) <= par.ss_slip_max
+                util = abs(fx) / fz
+                force_var = (inp.fx_std[i] / fz) ** 2
+            for j in range(GRID_SIZE):
+                mu = par.grid[j]
+                ll = lower_bound_loglik(par, mu, use, use_std)
+                if relation:
+                    if par.method == METHOD_SP:
+                        model, slope = similarity_model(par, mu, lam_eq)
+                    else:
+                        model, slope = mu * par.ss_k0 * abs(slip), mu * par.ss_k0
+                    var = force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2 + (slope * slip_std) ** 2
+                    ll += gaussian_loglik(util - model, var)
+                loglik[j] = w * ll
+        st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
+        if i < 2 and moving:
+            track_record(par, st, i)
+        lo = quantile(par, st.posterior[i], 0.05)
+        med = quantile(par, st.posterior[i], 0.5)
+        hi = quantile(par, st.posterior[i], 0.95)
+        out.mu[i] = med
+        out.mu_lo[i] = lo
+        out.mu_hi[i] = hi
+        st.mu_hi[i] = hi
+        out.mu_valid[i] = 1.0 if 0.5 * (hi - lo) <= par.valid_width * med else 0.0
         st.fx_prev[i] = fx
-        if valid:
-            st.mu[i] = st.mu[i] + a * (raw - st.mu[i]) if st.seen[i] != 0.0 else raw
-            st.seen[i] = 1.0
-        out.mu[i] = st.mu[i]
-        out.mu_valid[i] = 1.0 if valid else 0.0
+    out.t = t
+    out.recovering = 1.0 if recovering else 0.0
     st.started = 1.0
     st.t_prev = t
     st.has_fx = 1.0
 
 
+# ---------------------------------------------------------------------------------------------- stage core
+def prior_grid(lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """The grid over mu and the uniform prior whose 5 % and 95 % quantiles are [lo, hi].
+
+    The prior is uniform on [a, b] = [lo - (hi - lo)/18, hi + (hi - lo)/18]; GRID_SIZE log-spaced points
+    whose cells (bounded by the geometric midpoints) tile [a, b] carry its mass in proportion to each
+    cell's width.
+
+    Parameters
+    ----------
+    lo, hi : float
+        The prior's 90 % interval.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        The grid points and the prior's masses (summing to 1).
+    """
+    pad = (hi - lo) / 18.0
+    a, b = max(lo - pad, 1e-3), hi + pad
+    r = (b / a) ** (1.0 / GRID_SIZE)                  # cell ratio: GRID_SIZE cells tile [a, b]
+    edges = a * r ** np.arange(GRID_SIZE + 1)
+    grid = np.sqrt(edges[1:] * edges[:-1])
+    prior = np.diff(edges)
+    return grid, prior / prior.sum()
+
+
 class SimilarityPrincipleFriction:
-    """The friction role by the partitioned similarity principle, Eq. 46-50 (the paper's method).
+    """The friction role by the partitioned similarity principle, Eq. 46-50 (the paper's method), with a 90 %
+    interval.
 
     Parameters
     ----------
     vehicle : VehicleConfig, optional
-        The car (its tire gives the baseline curve).
+        The car (its tire gives the baseline curve, its wheelbase the track delay).
     config : FrictionConfig, optional
         The ``[friction]`` settings.
     """
@@ -192,18 +483,21 @@ class SimilarityPrincipleFriction:
     def __init__(self, vehicle: VehicleConfig | None = None, config: FrictionConfig | None = None):
         self.vehicle = vehicle or load_vehicle()
         self.config = config or FrictionConfig()
+        c = self.config
+        if not c.prior_lo < c.prior_hi:
+            raise ValueError(f"friction prior [{c.prior_lo}, {c.prior_hi}] is empty")
         self.tire = MagicFormulaTire(self.vehicle.tire)
         self.baseline: SimilarityBaseline = derive_baseline(self.tire)
         self.rays = RayTable(self.tire)
         b = self.baseline
-        u_exc = self.config.excitation * b.p_slip
-        k_excitation = float(self.tire.mu_x0(u_exc)) / u_exc if u_exc > 0 else np.inf
-        u = np.linspace(0.0, self.config.ss_slip_max, 200)
+        u = np.linspace(0.0, c.ss_slip_max, 200)
         self.ss_k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))
-        self.params = pack_config(PARAMS, self.config, tire=self.tire.record[0], method=self.method,
+        self.grid, self.prior = prior_grid(c.prior_lo, c.prior_hi)
+        self.params = pack_config(PARAMS, c, tire=self.tire.record[0], method=self.method,
                                   k_lambda1=b.k_lambda1, k_lambda2=b.k_lambda2, initial_slope=b.initial_slope,
                                   p_slip=b.p_slip, b_lambda=b.b_lambda, k_lambda=b.k_lambda, k_mu=b.k_mu,
-                                  k_excitation=k_excitation, ss_k0=self.ss_k0)
+                                  ss_k0=self.ss_k0, wheelbase=self.vehicle.vehicle.wheelbase, grid=self.grid,
+                                  log_grid=np.log(self.grid), prior=self.prior)
 
     def mu_from_point(self, lam_eq, mu_util):
         """Eq. 48-50 for points (lambda', mu'_utilize) (floats or arrays): returns (mu_max, block), block 0
@@ -214,8 +508,8 @@ class SimilarityPrincipleFriction:
         return (float(mu), int(block)) if np.ndim(mu) == 0 else (mu, block)
 
     def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
-        """The state before the first sample (every wheel at ``initial_mu``, not yet seen), or with the mu
-        of a ``mu`` message to resume from (seen).
+        """The state before the first sample (every wheel at the prior), or resumed from a ``mu`` message
+        (each wheel's posterior one with its median and interval).
 
         Parameters
         ----------
@@ -229,13 +523,18 @@ class SimilarityPrincipleFriction:
         """
         st = new_record(STATE)
         s = st[0]
-        s["mu"] = self.config.initial_mu
-        s["ss_K"] = self.ss_k0 * self.config.initial_mu
-        s["ss_P"] = 1e3
+        s["posterior"] = self.prior
         s["hold_until"] = -np.inf
-        if from_outputs is not None and all(f"mu_{w}" in from_outputs for w in _W):
-            s["mu"] = [float(from_outputs[f"mu_{w}"]) for w in _W]
-            s["seen"] = 1.0
+        s["recover_until"] = -np.inf
+        s["track_s"] = -np.inf
+        s["mu_hi"] = self.config.prior_hi
+        keys = [f"mu_{w}" for w in _W] + [f"mu_lo_{w}" for w in _W] + [f"mu_hi_{w}" for w in _W]
+        if from_outputs is not None and all(k in from_outputs for k in keys):
+            g = np.empty(GRID_SIZE)
+            for i, w in enumerate(_W):
+                quantiles_on_grid(self.params[0], float(from_outputs[f"mu_lo_{w}"]), float(from_outputs[f"mu_{w}"]),
+                                  float(from_outputs[f"mu_hi_{w}"]), g)
+                s["posterior"][i] = g
         return st
 
     def step(self, state: np.ndarray, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
@@ -246,7 +545,7 @@ class SimilarityPrincipleFriction:
         state : numpy.ndarray
             From :meth:`initial_state` or the previous step (not modified).
         inputs : mapping
-            A ``state`` message (``cov`` optional).
+            A ``state`` message (``cov``, ``fy_*``, ``fx_std_*``, ``low_speed``, ``recovering`` optional).
 
         Returns
         -------
@@ -255,17 +554,14 @@ class SimilarityPrincipleFriction:
         """
         st = state.copy()
         out = OUTPUTS.new()
-        friction_step(self.params[0], self.rays.slopes, self.rays.log_slips, as_kernel_arg(st)[0],
-                      INPUTS.pack(inputs)[0], out[0])
+        friction_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
         return st, OUTPUTS.unpack(out)
 
 
 class SlipSlopeFriction(SimilarityPrincipleFriction):
-    """The slip-slope baseline (the paper's refs [22, 31]): mu'_utilize = K lambda in the low-slip region,
-    mu_max = K / K_0, with K by a per-wheel RLS (forgetting ``ss_forgetting``) over samples with
-    ``ss_slip_min`` <= |lambda| <= ``ss_slip_max`` and K_0 the baseline curve's slope fitted on
-    [0, ss_slip_max]. Longitudinal only (the paper: "SS only considers the longitudinal slip"). The same
-    validity rules 1, 2 and 5-9 as SP."""
+    """The slip-slope baseline (the paper's refs [22, 31]) with a 90 % interval: mu'_utilize = mu K_0 |lambda|
+    in the low-slip region (module docstring); longitudinal only (the paper: "SS only considers the
+    longitudinal slip"). The same lower bound, gates, track and change mixture as SP."""
 
     name = "ss"
     method = METHOD_SS

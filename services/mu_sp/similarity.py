@@ -170,3 +170,19 @@ def mu_from_point(par, slopes, log_slips, lam_eq, mu_util):
         return par.k_mu * mu_util, block
     return mu_util / mu_x0(par.tire, ray_slip(slopes, log_slips, k)), block
 
+
+
+@njit
+def partitioned_baseline(par, x):
+    """The partitioned baseline psi(x) of Fig. 4 at the normalised slip x = lambda' / mu (x >= 0): the curve
+    mu'_0 in block I (x <= lambda'_P), the fitted line of Eq. 45 in block II (up to full sliding, x = 1), and
+    beyond it the curve itself (``block3_rule = "curve"``) or the line's value at 1 (``"paper"``: Eq. 50's
+    k_mu = 1 / psi(1)). mu psi(lambda'/mu) is the utilisation the similarity principle predicts on a road of
+    peak friction mu; inverting it for one point is Eq. 48-50 (:func:`mu_from_point`)."""
+    if x <= par.p_slip:
+        return mu_x0(par.tire, x)
+    if x <= 1.0:
+        return par.k_lambda * x + par.b_lambda
+    if par.block3_rule == BLOCK3_PAPER:
+        return par.k_lambda2
+    return mu_x0(par.tire, x)

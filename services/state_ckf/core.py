@@ -3,48 +3,72 @@ model of Eq. 16-18.
 
 Timing (Table 2): processing sample k predicts from k-1 with u(k-1) and Q(k-1), then updates with
 z(k), u(k) and R(k). The adaptive Q(k-1) uses |a_X|, |a_Y|, |r| measured at k-1, R(k) those measured
-at k; mu_max in Eq. 21 is the mean of the four wheels' latest estimates (the paper has one mu_max).
-Q and R are clipped to [min, max] per diagonal entry: the bounds of Eq. 35 that keep both positive
-definite and bounded (Sec. 3.3).
+at k; mu_max in Eq. 21 is the mean of the four wheels' friction as the filter uses it (see "Friction
+feedback"). Q and R are clipped to [min, max] per diagonal entry: the bounds of Eq. 35 that keep both
+positive definite and bounded (Sec. 3.3).
+
+Tuning in physical units, the same at any sample rate. The paper's Q and R are per step at a rate it
+does not give. Here the process noise is a spectral density [(m/s)^2/s, (rad/s)^2/s]: Q(k) = q T for a step
+of T seconds (Eq. 21 and its Eq. 35 bounds give q). A measurement's error has a variance sigma^2 (Eq. 22,
+the wheel-speed row's sigma_4^2, ...) and a correlation time ``measurement_correlation_time`` tau_m: what
+limits these measurements is the model's error, which does not become independent faster because the bus
+samples faster, so the per-sample variance is R(k) = sigma^2 tau_m / T, and never below the sensor's own
+noise variance (``accel_noise_std``, ``yaw_rate_noise_std``, ``wheel_speed_noise_std``). At T = tau_m =
+10 ms (the rate the constants were calibrated at) this is the previous per-step tuning; at 1 kHz ten
+times as many samples carry the same information per second. Non-uniform steps are fine (T is each
+step's own). A step longer than ``max_step`` is predicted in sub-steps of at most that; a step longer than
+``gap_time``, or one back in time, restarts the filter from the current sample (as the first sample) and
+flags the outputs ``recovering`` for ``recovery_time``.
 
 Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
-integrated open loop and drifts with any force bias (drag, rolling resistance, torque gain error). We
-add z_4 = the mean of the two middle values of omega_i R / (1 + lambda_i) (the two extremes dropped, so
-one spinning or locked wheel does not enter), lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio with
-C_0 the tire's initial slip stiffness, and h_4(X) = the mean of those wheels' v_X,w (Eq. 6). Its
-standard deviation grows with the slip: sigma_4 = ``wheel_speed_std`` + ``wheel_slip_std_gain`` v max|lambda_i|
-+ the spread of the two wheels, and is ``wheel_gate_std`` (measurement off in effect) when a wheel uses
-more than ``wheel_gate_util`` of its friction (|F_X|/F_z > that x max(mu, ``wheel_gate_mu_floor``)), where
-the small-slip correction fails (the floor keeps one wrong low mu from closing the gate, letting v_X drift,
-which fakes slip and confirms the low mu: on split_accel_brake v_X RMSE 0.84 m/s without it, 0.24 with it); so under hard traction or braking the filter falls back on Eq. 17.
-``wheel_speed_measurement = false``, ``low_speed = 0`` and ``lateral_relaxation = 0`` give the paper's
-filter exactly.
+integrated open loop and drifts with any force bias (drag, rolling resistance, torque gain error). We add
+z_4, the wheels' speeds omega_i R / (1 + lambda_i) mapped to the CG (Eq. 6 with the measured yaw rate),
+lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio of the force the wheel carries (C_0 the tire's initial
+slip stiffness; clipped to +-5 %), and h_4(X) = the same map of the wheels' v_X,w. Which wheels, by the
+wheels' own evidence (not by an assumed friction): a wheel enters when its corrected speed agrees with the
+prior v_X, |v_i - v_X-| <= ``wheel_gate_sigmas`` sqrt(P_vx- + sigma_i^2), with
+sigma_i = ``wheel_speed_noise_std`` + ``wheel_slip_std_gain`` |v_i| |lambda_i|. The prior is Eq. 17's
+integration of the forces, corrected by a_X: so a wheel whose slip the force it carries does not explain
+(a wheel held by ABS at -8 % slip on ice, a spinning wheel, a locked one) stays out, and a wheel that rolls
+freely (an in-wheel motor at zero torque: lambda_i ~ 0) counts most. z_4 is the mean of the wheels that
+enter, weighted by 1/sigma_i^2, with sigma_4 = the smallest sigma_i (the wheels' errors share the tire
+model, so averaging does not make them independent). It fails where every wheel slips more than its force
+explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
+enters, z_4 is left out, and v_X follows Eq. 17 (forces from the RLS and the measured torques, corrected by
+a_X) until a wheel rolls freely again; P_vx grows meanwhile, which widens the gate, so a prior that drifted
+is caught up with. ``wheel_speed_measurement = false``, ``low_speed = 0`` and ``lateral_relaxation = 0``
+give the paper's filter exactly.
 
 Extension: tire lateral relaxation (``lateral_relaxation`` = sigma_alpha, 0.45 m by default). A tire
 builds up its side force over about sigma of travel, so F_y lags the kinematic slip angle of Eq. 7 by
 ~sigma/v_X (46 ms at 35 km/h). Eq. 17-18 take F_y at the kinematic angle; the a_Y measurement then pulls
 v_Y to the angle that explains the lagged force, and that lag was the sideslip error left with
-noise-free sensors (serpentine: beta RMSE 0.123 deg clean, 0.021 with a plant without relaxation;
-bench/beta_floor.py). Eq. R1 (ours): the contact patch carries the relaxed angle
+noise-free sensors (serpentine: beta RMSE 0.123 deg clean, 0.021 with a plant without relaxation).
+Eq. R1 (ours): the contact patch carries the relaxed angle
 alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1)), g = 1 - exp(-|v_xw| T / sigma), and F_y is taken at
 alpha_r. The filter keeps alpha_r(k-1) per wheel next to its state (not estimated: the 3-state filter of
 the paper stays): the predict uses alpha_r(k-1) at every cubature point, the update alpha_r(k) of each
 point (g from the predicted mean's wheel speeds), and after the update alpha_r(k) is taken at the
 posterior mean. The first sample (and a restart from outputs) starts it at the kinematic angle.
 
-Extension: low-speed process noise on v_X (``low_speed``, ``low_speed_q_vx``). Below ~1.5 m/s the model's
-v_X rate is wrong: a brake torque held while the car stops reads as a braking force (the RLS sees
-T = F_X R with the wheel at rest), so Eq. 16 drives v_X below zero while the wheel speeds read 0
-(split_accel_brake: -1.6 m/s at standstill). Q_vx grows linearly from 0 at ``low_speed`` to
-``low_speed_q_vx`` at standstill (of the prior v_X estimate, so a car sliding on four locked wheels at
-speed is not affected), and z_4 holds v_X there; below ``low_speed`` the friction-use gate of z_4 is off
-too (the held brake torque reads as a force near the friction limit; at that speed a wheel's slip can
-move z_4 by less than the speed itself, and the two extreme wheels are dropped anyway).
+Extension: low speed and standstill (``low_speed``). Below it the model's v_X rate is wrong (a brake
+torque held while the car stops reads as a braking force: the RLS sees T = F_X R with the wheel at rest, so
+Eq. 16 drove v_X to -1.6 m/s at standstill) and the lateral model is singular (slip angles of Eq. 7 divide
+by the speed). Below ``low_speed`` of the prior v_X: Q_vx grows linearly to ``low_speed_q_vx`` at
+standstill, so the wheel speeds hold v_X; a row z_5: v_Y = 0 is measured with a standard deviation of
+``rest_vy_std`` / (1 - |v_X|/low_speed), which holds v_Y at 0 at rest and fades out towards ``low_speed``
+(no step when the car leaves that regime); beta is atan2(v_Y, max(|v_X|, low_speed)), 0 at rest and
+continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
+there: the friction stage ignores them).
 
-Safeguard on the mu input: the road under the car must carry at least the measured acceleration, so the
-mu used for F_y is at least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g. Without it one wrong low mu from
-the friction stage saturates the modelled F_y below the measured a_Y and the filter diverges.
+Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21. Near the
+limit a mu that is too low saturates the modelled F_y below the real one and drags v_Y; one too high only
+loses what the feedback could add. So by default ("upper") the filter takes each wheel's upper bound
+``mu_hi`` of the friction stage's interval: the estimate itself where the interval is narrow, the prior's
+top where nothing is known; "estimate" takes ``mu`` (the paper), "off" always ``initial_mu``. A
+safeguard in every mode: the road under the car carries at least the measured acceleration, so mu is at
+least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g.
 """
 from __future__ import annotations
 
@@ -55,7 +79,9 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import WireLayout, as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
+from services.common.layout import (WireLayout, as_kernel_arg, choice_index, config_dtype, new_record, pack_config,
+                                    topic_layout)
+from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, VehicleConfig, load_vehicle
 from services.common.srckf import cubature_points_into, measurement_update, time_update
 from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
@@ -65,81 +91,147 @@ from .model import (MODEL_INPUTS, body_accelerations, measurement_model, process
                     relaxed_slip_angle)
 
 _pos = {"lo": 0.0, "lo_open": True}
+_nonneg = {"lo": 0.0}
+#: The step (s) the shipped constants were calibrated at (per-step values / this = the densities here).
+CALIBRATION_STEP = 0.01
 
 
 @dataclass(frozen=True)
 class StateFilterConfig:
-    """TOML section ``[state_filter]``. Q, R entries in (m/s)^2, (m/s)^2, (rad/s)^2 per step and
-    (m/s^2)^2, (m/s^2)^2, (rad/s)^2."""
+    """TOML section ``[state_filter]``; physical units throughout, the same at any sample rate.
 
-    # Fixed-noise SRCKF baseline (Sec. 5.1): Q = diag(1e-4, 1e-4, 1e-6), R = diag(1e-4, 1e-4, 1e-6)
-    q_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
+    Process noise is a spectral density q (Q = q T for a step of T s): [(m/s)^2/s] for v_X and v_Y,
+    [(rad/s)^2/s] for r. Measurement variances are those of the measurement's error, whose correlation time
+    is ``measurement_correlation_time`` (R = sigma^2 tau_m / T, at least the sensor's noise variance):
+    [(m/s^2)^2] for a_X, a_Y, [(rad/s)^2] for r.
+
+    The adaptive constants come from a ``vdse calibrate --start START --budget 300 --jobs 2`` run (grouped
+    parameters, START = vdse/data/calibration_start.toml, Nelder-Mead, seed 0) on the calibration set at
+    10 ms steps, converted to densities (x 1/10 ms). With them R_1 and R_2 sit at their upper bound (sigma 1
+    m/s^2: the model carries v_Y and a_Y corrects it slowly) and R_3 adapts.
+
+    Parameters
+    ----------
+    q_fixed : (3,) float
+        The fixed-noise SRCKF baseline's process noise density (the paper's Q = diag(1e-4, 1e-4, 1e-6) per
+        step, read at 10 ms steps).
+    r_fixed : (3,) float
+        The baseline's measurement variances (the paper's R = diag(1e-4, 1e-4, 1e-6)).
+    c_q : (9,) float
+        Eq. 21: q_i = (c_q[3i] |a_X| + c_q[3i+1] |a_Y| + c_q[3i+2] |r| + d_q[i]) / (kappa_i mu_max + rho_i),
+        row-major, density per unit of |a| [m/s^2] or |r| [rad/s].
+    d_q : (3,) float
+        Eq. 21's constant density.
+    kappa, rho : (3,) float
+        Eq. 21's friction terms [-].
+    c_r1, d_r1, c_r21, d_r21, c_r22, d_r22, c_r3, d_r3 : float
+        Eq. 22: R_1 = c_r1 (d_r1 - |a_X|), R_2 = c_r21 (d_r21 - |a_Y|) + c_r22 (d_r22 - |r|),
+        R_3 = c_r3 (d_r3 - |r|) (variances; d in the unit of the measurement).
+    q_min, q_max : (3,) float
+        Eq. 35 bounds of the density q.
+    r_min, r_max : (3,) float
+        Eq. 35 bounds of the variances R_1..3.
+    adaptive : bool
+        False: the ASRCKF uses q_fixed / r_fixed (the SRCKF).
+    measurement_correlation_time : float
+        tau_m [s] of the measurement errors (module docstring).
+    accel_noise_std : float
+        The accelerometer's noise [m/s^2], the floor of R_1, R_2.
+    yaw_rate_noise_std : float
+        The gyro's noise [rad/s], the floor of R_3.
+    initial_mu : float
+        Friction used before the friction stage's first value, and always with ``mu_feedback = "off"``.
+    initial_std : (3,) float
+        Standard deviation of the first estimate [m/s, m/s, rad/s].
+    mu_feedback : str
+        "upper" (mu_hi of the friction interval), "estimate" (mu) or "off" (module docstring).
+    mu_floor_margin : float
+        mu is at least this x the measured acceleration / g [-].
+    mu_min, mu_max : float
+        The friction input is clipped to this range [-].
+    wheel_speed_measurement : bool
+        The z_4 row (module docstring).
+    wheel_speed_noise_std : float
+        sigma of one wheel's speed reference at zero slip [m/s] (sensor noise and the slip model at rest).
+    wheel_slip_std_gain : float
+        sigma_i grows by this x |v| |lambda_i| [-].
+    wheel_gate_sigmas : float
+        A wheel enters z_4 when its speed is within this many standard deviations of the prior [-].
+    low_speed : float
+        Below this prior |v_X| [m/s] the low-speed terms apply (0: off, the paper).
+    low_speed_q_vx : float
+        Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``).
+    rest_vy_std : float
+        sigma of the z_5 row (v_Y = 0) at standstill [m/s].
+    lateral_relaxation : float
+        The tire's lateral relaxation length sigma_alpha [m] (Eq. R1; 0: off, the paper's Eq. 17-18).
+    max_step : float
+        A longer step is predicted in sub-steps of at most this [s].
+    gap_time : float
+        A longer step (or one back in time) restarts the filter [s].
+    recovery_time : float
+        Outputs are flagged ``recovering`` this long after a restart [s].
+    """
+
+    q_fixed: tuple[float, float, float] = (1e-2, 1e-2, 1e-4)
     r_fixed: tuple[float, float, float] = (1e-4, 1e-4, 1e-6)
-    # Eq. 21: Q_i = (cQ_i1 |a_X| + cQ_i2 |a_Y| + cQ_i3 |r| + dQ_i) / (kappa_i mu_max + rho_i)
-    # Eq. 22: R_1 = cR1 (dR1 - |a_X|), R_2 = cR21 (dR21 - |a_Y|) + cR22 (dR22 - |r|), R_3 = cR3 (dR3 - |r|)
-    # The defaults come from `vdse calibrate --start START --budget 300 --jobs 2` (grouped parameters,
-    # START = vdse/data/calibration_start.toml; the run reproduces these constants bit for bit;
-    # Nelder-Mead, seed 0) on the calibration set, with the tire relaxation of the model on
-    # (lateral_relaxation = 0.45 m). START: the previous defaults with R constants of the order of the
-    # sensor noise (c_r1 = c_r21 = c_r22 = 0.0025, d_r1 = d_r21 = 10, d_r22 = 1, c_r3 = 5e-5, d_r3 = 1), since from
-    # the previous defaults (R_2 at r_min: a_Y trusted ~80x beyond its noise) the relaxed model diverged on
-    # split_accel_brake. J 13.8484 -> 6.5191 there (the previous defaults without relaxation: 7.7743); on
-    # the evaluation set J 11.0372 -> 1.7836 (beta RMSE clothoid 0.011, serpentine 0.031, split_accel_brake
-    # 0.034 deg; without relaxation 0.037 / 0.128 / 0.092). With these constants R_1 and R_2 sit at r_max
-    # (sigma 1 m/s^2, the model carries v_Y and a_Y corrects it slowly); R_3 adapts.
-    c_q: tuple[float, ...] = (4.40865568651925e-05, 4.40865568651925e-05, 0.00022043278432596253,
-                              4.3707054582765655e-08, 1.0926763645691412e-07, 4.370705458276565e-07,
-                              0.0038565471550196326, 0.007713094310039265, 0.07713094310039265)
-    d_q: tuple[float, float, float] = (0.00022043278432596253, 2.1853527291382824e-07, 0.03856547155019632)
+    c_q: tuple[float, ...] = (0.00440865568651925, 0.00440865568651925, 0.022043278432596253,
+                              4.3707054582765655e-06, 1.0926763645691412e-05, 4.370705458276565e-05,
+                              0.38565471550196326, 0.7713094310039265, 7.713094310039265)
+    d_q: tuple[float, float, float] = (0.022043278432596253, 2.1853527291382824e-05, 3.856547155019632)
     kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
     rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    c_r1: float = field(default=0.15269430265030284, metadata={"lo": 0.0})
-    d_r1: float = field(default=2652.7308130342244, metadata={"lo": 0.0})
-    c_r21: float = field(default=22.43577039303612, metadata={"lo": 0.0})
-    d_r21: float = field(default=6.519259122881789, metadata={"lo": 0.0})
-    c_r22: float = field(default=22.43577039303612, metadata={"lo": 0.0})
-    d_r22: float = field(default=0.3176003364636557, metadata={"lo": 0.0})
-    c_r3: float = field(default=0.0002519375558550821, metadata={"lo": 0.0})
-    d_r3: float = field(default=4.7693581832916125, metadata={"lo": 0.0})
-    # Eq. 35 bounds
-    q_min: tuple[float, float, float] = (1e-7, 1e-7, 1e-9)
-    q_max: tuple[float, float, float] = (1e-2, 1e-2, 1e-3)
+    c_r1: float = field(default=0.15269430265030284, metadata=_nonneg)
+    d_r1: float = field(default=2652.7308130342244, metadata=_nonneg)
+    c_r21: float = field(default=22.43577039303612, metadata=_nonneg)
+    d_r21: float = field(default=6.519259122881789, metadata=_nonneg)
+    c_r22: float = field(default=22.43577039303612, metadata=_nonneg)
+    d_r22: float = field(default=0.3176003364636557, metadata=_nonneg)
+    c_r3: float = field(default=0.0002519375558550821, metadata=_nonneg)
+    d_r3: float = field(default=4.7693581832916125, metadata=_nonneg)
+    q_min: tuple[float, float, float] = (1e-5, 1e-5, 1e-7)
+    q_max: tuple[float, float, float] = (1.0, 1.0, 0.1)
     r_min: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
     r_max: tuple[float, float, float] = (1.0, 1.0, 1e-2)
-    adaptive: bool = True                    # False: the ASRCKF uses q_fixed / r_fixed (= SRCKF)
+    adaptive: bool = True
+    measurement_correlation_time: float = field(default=0.01, metadata=_pos)
+    accel_noise_std: float = field(default=0.08, metadata=_nonneg)
+    yaw_rate_noise_std: float = field(default=0.0052, metadata=_nonneg)
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
-    wheel_speed_measurement: bool = True
-    wheel_speed_std: float = field(default=0.03, metadata=_pos)          # [m/s]
-    wheel_slip_std_gain: float = field(default=1.0, metadata={"lo": 0.0})
-    wheel_gate_util: float = field(default=0.5, metadata={"lo": 0.0})
-    wheel_gate_std: float = field(default=5.0, metadata=_pos)             # [m/s]
-    wheel_gate_mu_floor: float = field(default=0.85, metadata={"lo": 0.0, "hi": 1.5})
-    mu_floor_margin: float = field(default=1.2, metadata={"lo": 0.0})
-    # low speed: the model's v_X rate is unreliable (a brake torque held at standstill reads as a force, the
-    # slip quantities are singular): process noise on v_X grows linearly from 0 at low_speed to
-    # low_speed_q_vx at standstill, so the wheel speeds hold v_X there. low_speed = 0: off (the paper)
-    low_speed: float = field(default=1.5, metadata={"lo": 0.0})               # [m/s]
-    low_speed_q_vx: float = field(default=1e-2, metadata={"lo": 0.0})         # [(m/s)^2 per step]
-    # Extension (beyond the paper): the tire's lateral relaxation length sigma_alpha [m]. F_y of the model
-    # is taken at the relaxed slip angle of Eq. R1 (model.relaxed_slip_angle), not at the kinematic one
-    # of Eq. 7: a tire builds up its side force over ~sigma of travel (the plant's 0.45 m is a typical
-    # passenger-car value). 0: off (the paper's Eq. 17-18).
-    lateral_relaxation: float = field(default=0.45, metadata={"lo": 0.0, "hi": 5.0})
+    mu_feedback: str = field(default="upper", metadata={"choices": ("upper", "estimate", "off")})
+    mu_floor_margin: float = field(default=1.2, metadata=_nonneg)
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
+    wheel_speed_measurement: bool = True
+    wheel_speed_noise_std: float = field(default=0.03, metadata=_pos)
+    wheel_slip_std_gain: float = field(default=1.0, metadata=_nonneg)
+    wheel_gate_sigmas: float = field(default=3.0, metadata=_pos)
+    low_speed: float = field(default=1.5, metadata=_nonneg)
+    low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
+    rest_vy_std: float = field(default=0.02, metadata=_pos)
+    lateral_relaxation: float = field(default=0.45, metadata={"lo": 0.0, "hi": 5.0})
+    max_step: float = field(default=0.02, metadata=_pos)
+    gap_time: float = field(default=0.25, metadata=_pos)
+    recovery_time: float = field(default=1.0, metadata=_nonneg)
 
 
 
 #: The filter's parameters: the vehicle, its tire, the config and two derived values.
 PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "slip_stiffness",
                                                 "adaptive_noise"))
+FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
+FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
+
+#: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest).
+MAX_ROWS = 5
 
 #: The filter's state: x = [v_X, v_Y, r], its square root S, and what the next step needs of this one.
 STATE = np.dtype([
     ("started", "f8"),            # 1 once x holds an estimate
     ("has_inputs", "f8"),         # 1 once u(k-1) and z(k-1) below are known (0 after a restart from outputs)
     ("t_prev", "f8"),             # time of x [s]
+    ("recover_until", "f8"),      # [s] outputs flagged `recovering` until then
     ("x", "f8", (3,)),
     ("S", "f8", (3, 3)),          # lower-triangular square root of P
     ("u_prev", MODEL_INPUTS),     # u(k-1)
@@ -147,55 +239,66 @@ STATE = np.dtype([
     ("z_prev", "f8", (3,)),       # z(k-1): a_X, a_Y, r (the adaptive Q(k-1) of Eq. 21)
     ("has_lag", "f8"),            # 1 once the relaxed slip angles are known
     ("alpha_lag", "f8", (4,)),    # relaxed slip angle per wheel [rad] (Eq. R1)
+    ("innovation", "f8", (MAX_ROWS,)),   # z - z_pred of the last update (NIS), and its rows
+    ("innovation_std", "f8", (MAX_ROWS, MAX_ROWS)),   # square root of its covariance
+    ("rows", "f8"),
 ])
 
-#: Inputs: the sensors, the RLS forces and (optional) the latest mu of each wheel.
-INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *(f"omega_{w}" for w in "fl fr rl rr".split()),
-                               *(f"fx_{w}" for w in "fl fr rl rr".split()),
-                               *(f"mu_{w}" for w in "fl fr rl rr".split())), optional={"mu": 1.0})
+#: Inputs: the sensors, the RLS forces (with their std) and (optional) the friction stage's latest mu and its
+#: interval.
+INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *per_wheel("omega"), *per_wheel("fx"),
+                               *per_wheel("fx_std"), *per_wheel("mu"), *per_wheel("mu_hi")),
+                              optional={"fx_std": 0.0, "mu": 1.0, "mu_hi": 1.0})
 #: Outputs: the ``state`` topic.
 OUTPUTS = topic_layout("state")
 
 
 # ---------------------------------------------------------------------------------------------- noise
 @njit
-def process_noise(par, z_prev, mu_max, vx_prior, Q):
-    """Q(k-1), diagonal: Eq. 21 (adaptive) or the fixed ``q_fixed``, bounded by Eq. 35, plus the low-speed
-    term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior estimate)."""
-    if par.adaptive_noise == 0.0:
-        for i in range(3):
-            Q[i] = par.q_fixed[i]
-    else:
-        a0, a1, a2 = abs(z_prev[0]), abs(z_prev[1]), abs(z_prev[2])
-        for i in range(3):
-            v = par.c_q[3 * i] * a0 + par.c_q[3 * i + 1] * a1 + par.c_q[3 * i + 2] * a2
-            v = (v + par.d_q[i]) / (par.kappa[i] * mu_max + par.rho[i])
-            Q[i] = min(max(v, par.q_min[i]), par.q_max[i])
-    if par.low_speed > 0.0:
-        Q[0] += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
+def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
+    """Q(k-1) for a step of T s, diagonal: T x the density of Eq. 21 (adaptive) or ``q_fixed``, bounded by
+    Eq. 35, plus the low-speed term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior)."""
+    for i in range(3):
+        if par.adaptive_noise == 0.0:
+            q = par.q_fixed[i]
+        else:
+            v = (par.c_q[3 * i] * abs(z_prev[0]) + par.c_q[3 * i + 1] * abs(z_prev[1])
+                 + par.c_q[3 * i + 2] * abs(z_prev[2]))
+            q = min(max((v + par.d_q[i]) / (par.kappa[i] * mu_max + par.rho[i]), par.q_min[i]), par.q_max[i])
+        if i == 0 and par.low_speed > 0.0:
+            q += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
+        Q[i] = q * T
 
 
 @njit
-def measurement_noise(par, z, R):
-    """R(k) of a_X, a_Y, r, diagonal: Eq. 22 (adaptive) or the fixed ``r_fixed``, bounded by Eq. 35."""
+def per_sample_variance(par, variance, sensor_std, T):
+    """R(k) of a measurement error of ``variance`` over a step of T s: variance tau_m / T, at least the
+    sensor's own noise variance (module docstring)."""
+    return max(sensor_std * sensor_std, variance * par.measurement_correlation_time / max(T, 1e-9))
+
+
+@njit
+def measurement_noise(par, z, T, R):
+    """R(k) of a_X, a_Y, r, diagonal: the variances of Eq. 22 (adaptive) or ``r_fixed``, bounded by Eq. 35,
+    per sample (:func:`per_sample_variance`)."""
     if par.adaptive_noise == 0.0:
-        for i in range(3):
-            R[i] = par.r_fixed[i]
-        return
-    ax, ay, r = abs(z[0]), abs(z[1]), abs(z[2])
-    R[0] = par.c_r1 * (par.d_r1 - ax)
-    R[1] = par.c_r21 * (par.d_r21 - ay) + par.c_r22 * (par.d_r22 - r)
-    R[2] = par.c_r3 * (par.d_r3 - r)
-    for i in range(3):
-        R[i] = min(max(R[i], par.r_min[i]), par.r_max[i])
+        v0, v1, v2 = par.r_fixed[0], par.r_fixed[1], par.r_fixed[2]
+    else:
+        ax, ay, r = abs(z[0]), abs(z[1]), abs(z[2])
+        v0 = min(max(par.c_r1 * (par.d_r1 - ax), par.r_min[0]), par.r_max[0])
+        v1 = min(max(par.c_r21 * (par.d_r21 - ay) + par.c_r22 * (par.d_r22 - r), par.r_min[1]), par.r_max[1])
+        v2 = min(max(par.c_r3 * (par.d_r3 - r), par.r_min[2]), par.r_max[2])
+    R[0] = per_sample_variance(par, v0, par.accel_noise_std, T)
+    R[1] = per_sample_variance(par, v1, par.accel_noise_std, T)
+    R[2] = per_sample_variance(par, v2, par.yaw_rate_noise_std, T)
 
 
 # ---------------------------------------------------------------------------------------------- inputs
 @njit
 def model_inputs(par, inp, u):
     """u(k) from the sample's inputs: loads (Eq. 8), the lateral curves at those loads, the mu used for F_y
-    (the latest estimate clipped to [mu_min, mu_max], or ``initial_mu`` before the first; at least
-    ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g: the road carries at least the measured acceleration)."""
+    (``mu_feedback``, clipped to [mu_min, mu_max], at least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g:
+    the road carries at least the measured acceleration)."""
     veh = par.vehicle
     u.steer = inp.steer
     u.cos_d = math.cos(inp.steer)
@@ -206,72 +309,76 @@ def model_inputs(par, inp, u):
         u.omega[i] = inp.omega[i]
         u.fx[i] = inp.fx[i]
         u.fz[i] = vertical_load(veh, i, inp.ax, inp.ay)
-        m = min(max(inp.mu[i], par.mu_min), par.mu_max) if inp.has_mu != 0.0 else par.initial_mu
-        u.mu[i] = max(m, floor)
+        if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
+            m = par.initial_mu
+        elif par.mu_feedback == FEEDBACK_UPPER and inp.has_mu_hi != 0.0:
+            m = inp.mu_hi[i]
+        else:
+            m = inp.mu[i]
+        u.mu[i] = max(min(max(m, par.mu_min), par.mu_max), floor)
         B, C, D, E = lateral_shape(par.tire.b, u.fz[i])
         u.lateral[i, 0] = B
         u.lateral[i, 1] = C
         u.lateral[i, 2] = D
         u.lateral[i, 3] = E
-    u.speed_wheels[0] = -1.0
-    u.speed_wheels[1] = -1.0
+    u.speed_row = 0.0
+    u.rest_row = 0.0
     u.relax = 0.0
 
 
 @njit
-def wheel_speed_measurement(par, st, u):
-    """z_4 and its variance (our extension, module docstring): the mean of the two middle values of
-    omega_i R / (1 + lambda_i) mapped to the CG, lambda_i = F_X,i / (C_0 F_z,i) clipped to +-5 %; its standard
-    deviation ``wheel_speed_std`` + ``wheel_slip_std_gain`` |v| max|lambda_i| + the two wheels' spread, or at
-    least ``wheel_gate_std`` when either uses more than ``wheel_gate_util`` of max(mu, ``wheel_gate_mu_floor``)
-    (not below ``low_speed`` of the prior v_X). Sets ``u.speed_wheels``; returns (z_4, variance)."""
+def wheel_speed_measurement(par, u, vx_prior, var_vx_prior, T):
+    """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
+    the prior, weighted by 1/sigma_i^2. Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
+    (nan, nan) when no wheel agrees."""
     veh = par.vehicle
-    v = np.empty(4)
-    lam_max = 0.0
+    z = 0.0
+    wsum = 0.0
+    sd_min = math.inf
     for i in range(4):
         lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
-        lam_max = max(lam_max, abs(lam)) if i > 0 else abs(lam)
-        v[i] = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
-    w1 = -1
-    w2 = -1
-    for i in range(4):          # the wheels of rank 1 and 2 (a stable sort: ties by wheel index)
-        rank = 0
-        for j in range(4):
-            if v[j] < v[i] or (v[j] == v[i] and j < i):
-                rank += 1
-        if rank == 1:
-            w1 = i
-        elif rank == 2:
-            w2 = i
-    v4 = 0.5 * (v[w1] + v[w2])
-    sd = par.wheel_speed_std + par.wheel_slip_std_gain * abs(v4) * lam_max + (v[w2] - v[w1])
-    u1 = abs(u.fx[w1]) / (max(u.fz[w1], 1.0) * max(u.mu[w1], par.wheel_gate_mu_floor))
-    u2 = abs(u.fx[w2]) / (max(u.fz[w2], 1.0) * max(u.mu[w2], par.wheel_gate_mu_floor))
-    slow = par.low_speed > 0.0 and st.started != 0.0 and abs(st.x[0]) < par.low_speed
-    if max(u1, u2) > par.wheel_gate_util and not slow:
-        sd = max(sd, par.wheel_gate_std)
-    u.speed_wheels[0] = w1
-    u.speed_wheels[1] = w2
-    return v4, sd * sd
+        v = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
+        u.speed_weights[i] = 0.0
+        if abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + sd * sd):
+            w = 1.0 / (sd * sd)
+            u.speed_weights[i] = w
+            z += w * v
+            wsum += w
+            sd_min = min(sd_min, sd)
+    if wsum == 0.0:
+        return math.nan, math.nan
+    for i in range(4):
+        u.speed_weights[i] /= wsum
+    u.speed_row = 1.0
+    sensor = par.wheel_speed_noise_std * 0.5
+    return z / wsum, per_sample_variance(par, sd_min * sd_min, sensor, T)
 
 
 # ---------------------------------------------------------------------------------------------- steps
 @njit
 def predict(par, st, t, x, S):
-    """Table 2, steps 2-7: the prior (x, S) at t from the state at t_prev with u(k-1) and Q(k-1)."""
+    """Table 2, steps 2-7: the prior (x, S) at t from the state at t_prev with u(k-1) and Q(k-1), in
+    sub-steps of at most ``max_step``."""
     u = st.u_prev
-    u.dt = t - st.t_prev
+    T = t - st.t_prev
+    n = max(1, int(math.ceil(T / par.max_step - 1e-9)))
+    u.dt = T / n
     u.relax = st.has_lag            # F_y at the relaxed slip angles of k-1 (gain 0 over the predict)
     for i in range(4):
         u.alpha_lag[i] = st.alpha_lag[i]
         u.relax_gain[i] = 0.0
     Q = np.empty(3)
-    process_noise(par, st.z_prev, (u.mu[0] + u.mu[1] + u.mu[2] + u.mu[3]) / 4.0, st.x[0], Q)
+    process_noise(par, st.z_prev, (u.mu[0] + u.mu[1] + u.mu[2] + u.mu[3]) / 4.0, st.x[0], u.dt, Q)
+    sqrt_q = np.sqrt(Q)
     X = np.empty((6, 3))
-    cubature_points_into(st.x, st.S, X)
     Xp = np.empty((6, 3))
-    process_model(par, u, X, Xp)
-    time_update(Xp, np.sqrt(Q), x, S)
+    x[:] = st.x
+    S[:, :] = st.S
+    for _ in range(n):
+        cubature_points_into(x, S, X)
+        process_model(par, u, X, Xp)
+        time_update(Xp, sqrt_q, x, S)
 
 
 @njit
@@ -293,7 +400,7 @@ def update(par, st, t, u, z, R, x, S, x_new, S_new, innovation, S_z):
 
 
 @njit
-def write_outputs(par, st, t, u, out):
+def write_outputs(par, st, t, u, inp, out):
     """The state message at the posterior st.x: body states, sideslip, per-wheel forces, slip ratio and
     kinematic slip angle, the covariance; the relaxed slip angles of Eq. R1 at the posterior into st."""
     x = st.x
@@ -306,16 +413,20 @@ def write_outputs(par, st, t, u, out):
         else:
             st.alpha_lag[i] = 0.0
         out.fx[i] = u.fx[i]
+        out.fx_std[i] = inp.fx_std[i]
         out.fy[i] = w[3, i]
         out.fz[i] = u.fz[i]
         out.slip[i] = w[1, i]
         out.alpha[i] = alpha
     st.has_lag = 1.0 if par.lateral_relaxation > 0.0 else 0.0
+    slow = par.low_speed > 0.0 and abs(x[0]) < par.low_speed
     out.t = t
     out.vx = x[0]
     out.vy = x[1]
     out.yaw_rate = x[2]
-    out.beta = math.atan2(x[1], max(abs(x[0]), 1e-3))
+    out.beta = math.atan2(x[1], max(abs(x[0]), par.low_speed if slow else 1e-3))
+    out.low_speed = 1.0 if slow else 0.0
+    out.recovering = 1.0 if t < st.recover_until else 0.0
     S = st.S
     for i in range(3):
         for j in range(3):
@@ -332,20 +443,17 @@ def filter_step(par, st, inp, out):
     Timing (Table 2): the predict goes from k-1 to k with u(k-1) and Q(k-1) (from |z(k-1)|); the update
     uses z(k), u(k) and R(k) (from |z(k)|). The first sample (no estimate yet) starts from v_X = the mean
     wheel speed, v_Y = 0, r = measured, S = diag(``initial_std``), and is only updated; so is a state
-    restarted from outputs (no u(k-1)).
+    restarted from outputs (no u(k-1)) and a step after a gap (module docstring).
     """
     t = inp.t
+    T = t - st.t_prev
+    gap = st.started != 0.0 and (T <= 0.0 or T > par.gap_time)
+    if gap:
+        st.started = 0.0
+        st.has_lag = 0.0
+        st.recover_until = t + par.recovery_time
     u = st.u
     model_inputs(par, inp, u)
-    m = 4 if par.wheel_speed_measurement != 0.0 else 3
-    z = np.empty(m)
-    z[0] = inp.ax
-    z[1] = inp.ay
-    z[2] = inp.yaw_rate
-    R = np.empty(m)
-    if m == 4:
-        z[3], R[3] = wheel_speed_measurement(par, st, u)
-    measurement_noise(par, z, R)
     x = np.empty(3)
     S = np.zeros((3, 3))
     if st.started == 0.0:
@@ -354,15 +462,37 @@ def filter_step(par, st, inp, out):
         x[2] = inp.yaw_rate
         for i in range(3):
             S[i, i] = par.initial_std[i]
+        T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:
         x[:] = st.x
         S[:, :] = st.S
+        T = par.measurement_correlation_time
     else:
         predict(par, st, t, x, S)
-    innovation = np.empty(m)
-    S_z = np.empty((m, m))
-    update(par, st, t, u, z, R, x, S, st.x, st.S, innovation, S_z)
-    write_outputs(par, st, t, u, out)
+    z = np.empty(MAX_ROWS)
+    R = np.empty(MAX_ROWS)
+    z[0] = inp.ax
+    z[1] = inp.ay
+    z[2] = inp.yaw_rate
+    measurement_noise(par, z, T, R)
+    m = 3
+    var_vx = S[0, 0] * S[0, 0] + S[0, 1] * S[0, 1] + S[0, 2] * S[0, 2]
+    if par.wheel_speed_measurement != 0.0:
+        z4, r4 = wheel_speed_measurement(par, u, x[0], var_vx, T)
+        if u.speed_row != 0.0:
+            z[m] = z4
+            R[m] = r4
+            m += 1
+    if par.low_speed > 0.0 and abs(x[0]) < par.low_speed:
+        fade = 1.0 - abs(x[0]) / par.low_speed
+        sd = par.rest_vy_std / fade
+        z[m] = 0.0
+        R[m] = per_sample_variance(par, sd * sd, 0.0, T)
+        u.rest_row = 1.0
+        m += 1
+    st.rows = m
+    update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
+    write_outputs(par, st, t, u, inp, out)
     st.started = 1.0
     st.has_inputs = 1.0
     st.t_prev = t
@@ -415,6 +545,7 @@ class SRCKFStateFilter:
             A :data:`STATE` record (shape (1,)).
         """
         st = new_record(STATE)
+        st[0]["recover_until"] = -np.inf
         if from_outputs is not None and all(k in from_outputs for k in ("vx", "vy", "yaw_rate")):
             s = st[0]
             s["started"] = 1.0

@@ -30,7 +30,9 @@ MODEL_INPUTS = np.dtype([
     ("mu", "f8", (4,)),           # peak friction per wheel used for F_y (clipped, floored) [-]
     ("lateral", "f8", (4, 4)),    # lateral Magic Formula (B, C, D, E) of each wheel at its F_z
     ("yaw_rate_meas", "f8"),      # measured yaw rate [rad/s] (the wheel-speed row's affine map)
-    ("speed_wheels", "f8", (2,)),  # the two wheels of the wheel-speed row z_4 (-1: no z_4)
+    ("speed_row", "f8"),          # 1: the wheel-speed row z_4 is measured (weights below)
+    ("speed_weights", "f8", (4,)),  # each wheel's weight in z_4 (they sum to 1)
+    ("rest_row", "f8"),           # 1: the low-speed row z_5 (v_Y = 0) is measured
     ("relax", "f8"),              # 1: F_y at the relaxed slip angle of Eq. R1
     ("alpha_lag", "f8", (4,)),    # relaxed slip angles of the previous sample [rad]
     ("relax_gain", "f8", (4,)),   # share of the kinematic slip angle taken this step (Eq. R1)
@@ -103,18 +105,23 @@ def process_model(par, u, X, Xp):
 
 @njit
 def measurement_model(par, u, X, Z):
-    """Eq. 18 at every point: Z = [a_X, a_Y, r], and with ``u.speed_wheels`` a fourth column, the mean of
-    those two wheels' v_xw (Eq. 6) mapped to the CG (our extension, see core.py); points as rows (p, m)."""
+    """Eq. 18 at every point: Z = [a_X, a_Y, r]; with ``u.speed_row`` a further column, the weighted mean of
+    the wheels' v_xw (Eq. 6) mapped to the CG (z_4, our extension, see core.py); with ``u.rest_row`` a last
+    column, v_Y (z_5, held to 0 at low speed). Points as rows (p, m)."""
     w = np.empty((4, 4))
     veh = par.vehicle
-    w1 = int(u.speed_wheels[0])
-    w2 = int(u.speed_wheels[1])
     for p in range(X.shape[0]):
         ax, ay, _ = body_accelerations(par, u, X[p, 0], X[p, 1], X[p, 2], w[0], w[1], w[2], w[3])
         Z[p, 0] = ax
         Z[p, 1] = ay
         Z[p, 2] = X[p, 2]
-        if w1 >= 0:
-            v1 = cg_speed(veh, w1, w[0, w1], u.cos_d, u.sin_d, u.yaw_rate_meas)
-            v2 = cg_speed(veh, w2, w[0, w2], u.cos_d, u.sin_d, u.yaw_rate_meas)
-            Z[p, 3] = (v1 + v2) / 2.0
+        j = 3
+        if u.speed_row != 0.0:
+            v = 0.0
+            for i in range(4):
+                if u.speed_weights[i] > 0.0:
+                    v += u.speed_weights[i] * cg_speed(veh, i, w[0, i], u.cos_d, u.sin_d, u.yaw_rate_meas)
+            Z[p, j] = v
+            j += 1
+        if u.rest_row != 0.0:
+            Z[p, j] = X[p, 1]

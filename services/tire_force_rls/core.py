@@ -4,12 +4,26 @@ The wheel-spin equation (Eq. 2) in identification form (Eq. 10-11):
 
     y_ij = T_ij - F_f,ij R - I_w omega'_ij = R * F_X,ij + e,     psi = R,  Theta = F_X.
 
-Forgetting factor. The paper's lambda_y = 0.95 is a per-sample factor at its sample rate, which it does
-not give; we take it as 0.95 per ``forgetting_dt`` = 1 ms (a 1 kHz controller, as the dSPACE
-MicroAutoBox of the paper's tests typically runs), i.e. a memory of ~20 ms, and apply it at any rate as
-lambda = 0.95^(dt / 1 ms) (0.60 at 100 Hz). Read literally at 100 Hz, 0.95 gives a 0.2 s memory, and the
-force lags every braking onset by that much (RMS force error 70 N instead of 24 N on clothoid_split_mu).
-Set ``forgetting_dt = 0`` for a plain per-sample factor.
+Forgetting as a time constant. The paper's lambda_y = 0.95 is a per-sample factor at its sample rate, which
+it does not give; we take it as 0.95 per 1 ms (a 1 kHz controller, as the dSPACE MicroAutoBox of the paper's
+tests typically runs), i.e. a memory of ``forgetting_time`` = -1 ms / ln 0.95 = 19.5 ms, and apply it at any
+step dt as lambda = exp(-dt / forgetting_time) (0.60 at 100 Hz, 0.95 at 1 kHz). Read literally at 100 Hz,
+0.95 gives a 0.2 s memory, and the force lags every braking onset by that much (RMS force error 70 N instead
+of 24 N on clothoid_split_mu).
+
+Any step, any gap. The covariance update of Eq. 15 is evaluated as P / (lambda + psi^2 P), which is the same
+algebra as (1 - K psi) P / lambda but neither divides by lambda nor cancels: after an input gap of any
+length (lambda -> 0) the estimate jumps to the current measurement and the covariance to 1/psi^2, instead
+of 0/0 (the form as printed froze the gain at zero for good after gaps of 0.8 s and more). A step of
+dt > ``gap_time`` (or dt <= 0: time went back) restarts the wheel-acceleration differentiator and the
+torque lag from the current sample (their memories belong to another time) and flags the outputs
+``recovering`` for ``recovery_time`` seconds, the time the differentiator and the RLS need to settle
+(5 tau and 5 forgetting times).
+
+Force uncertainty. Each output carries ``fx_std``: the RLS covariance times the variance of its a-priori
+residual (a running mean over ``noise_time``), var(F_X) = P sigma_e^2 / (1 + lambda) (the variance of the
+exponentially weighted mean that the RLS is), plus ``force_std_floor`` x |F_X| for what the residual does not
+show (the inverter's torque report error, the wheel inertia). The friction stage propagates it.
 
 Because psi = R diag(1,1,1,1) and the forgetting matrix is lambda_y I (Sec. 3.1), the 4-wheel RLS
 decouples exactly into four scalar RLS filters; we run them as one vectorised update.
@@ -53,15 +67,42 @@ FX_KEYS = tuple(f"fx_{w}" for w in WHEELS)
 
 @dataclass(frozen=True)
 class RLSConfig:
-    """Configuration of the tire-force RLS (TOML section ``[rls]`` of a vehicle file)."""
+    """Configuration of the tire-force RLS (TOML section ``[rls]`` of a vehicle file); every time in seconds.
 
-    forgetting: float = field(default=0.95, metadata={"lo": 0.5, "hi": 1.0})          # lambda_y, Sec. 3.1
-    forgetting_dt: float = field(default=0.001, metadata={"lo": 0.0, "hi": 1.0})       # [s] step lambda_y refers to
-    initial_covariance: float = field(default=1.0e4, metadata={"lo": 0.0, "hi": 1e12, "lo_open": True})  # P_y(0) [N^2 per N^2 m^2]
-    accel_filter_tau: float = field(default=0.02, metadata={"lo": 0.0, "hi": 1.0})     # tau of the differentiator [s]
-    torque_lag: float = field(default=0.015, metadata={"lo": 0.0, "hi": 1.0})           # [s]
+    Parameters
+    ----------
+    forgetting_time : float
+        Memory of the RLS [s]: lambda_y = exp(-dt / forgetting_time) at a step dt (the paper's 0.95 per 1 ms).
+    initial_covariance : float
+        P_y(0) per wheel [1/m^2 per unit residual variance].
+    accel_filter_tau : float
+        Time constant of the wheel-acceleration differentiator [s].
+    torque_lag : float
+        The motor's torque lag behind the reported torque [s] (0: the paper's Eq. 10 as printed).
+    lock_ratio : float
+        A braked wheel is locked when its omega R is below this share of the fastest wheel's.
+    lock_speed : float
+        ... and the fastest wheel's omega R is above this [m/s].
+    gap_time : float
+        A step longer than this [s] (or not positive) restarts the differentiator and the torque lag.
+    recovery_time : float
+        Outputs are flagged ``recovering`` this long after a gap [s].
+    noise_time : float
+        Averaging time of the residual variance behind ``fx_std`` [s].
+    force_std_floor : float
+        Relative force uncertainty added to ``fx_std`` (torque report, inertia) [-].
+    """
+
+    forgetting_time: float = field(default=0.0195, metadata={"lo": 0.0, "hi": 10.0, "lo_open": True})
+    initial_covariance: float = field(default=1.0e4, metadata={"lo": 0.0, "hi": 1e12, "lo_open": True})
+    accel_filter_tau: float = field(default=0.02, metadata={"lo": 0.0, "hi": 1.0})
+    torque_lag: float = field(default=0.015, metadata={"lo": 0.0, "hi": 1.0})
     lock_ratio: float = field(default=0.3, metadata={"lo": 0.0, "hi": 1.0})
-    lock_speed: float = field(default=2.0, metadata={"lo": 0.0})                       # [m/s]
+    lock_speed: float = field(default=2.0, metadata={"lo": 0.0})
+    gap_time: float = field(default=0.1, metadata={"lo": 0.0, "lo_open": True})
+    recovery_time: float = field(default=0.1, metadata={"lo": 0.0})
+    noise_time: float = field(default=0.2, metadata={"lo": 0.0, "lo_open": True})
+    force_std_floor: float = field(default=0.03, metadata={"lo": 0.0, "hi": 1.0})
 
 
 #: The estimator's parameters: the vehicle and the config.
@@ -71,8 +112,10 @@ PARAMS = config_dtype(RLSConfig, extra=(("vehicle", VEHICLE),))
 STATE = np.dtype([
     ("started", "f8"),            # 1 once t_prev and the memories below hold a sample
     ("t_prev", "f8"),             # [s]
+    ("recover_until", "f8"),      # [s] outputs flagged `recovering` until then (after a gap)
     ("theta", "f8", (4,)),        # F_X estimate per wheel [N]
     ("P", "f8", (4,)),            # its RLS covariance (Eq. 15) [1/m^2 per unit noise]
+    ("residual_var", "f8", (4,)),  # running mean of the a-priori residual's square [(N m)^2]
     ("omega_prev", "f8", (4,)),   # last wheel speeds [rad/s]
     ("domega", "f8", (4,)),       # filtered wheel acceleration [rad/s^2]
     ("torque_act", "f8", (4,)),   # lag-filtered torque [N m]
@@ -84,11 +127,9 @@ OUTPUTS = topic_layout("tire_force")
 
 
 @njit
-def forgetting_factor(cfg, dt):
-    """lambda_y for a step of dt (module docstring): ``forgetting`` per ``forgetting_dt``, or per sample."""
-    if cfg.forgetting_dt <= 0.0:
-        return cfg.forgetting
-    return cfg.forgetting ** (dt / cfg.forgetting_dt)
+def forgetting_factor(forgetting_time, dt):
+    """lambda_y = exp(-dt / forgetting_time) for a step of dt >= 0 (module docstring), in (0, 1]."""
+    return math.exp(-max(dt, 0.0) / forgetting_time)
 
 
 @njit
@@ -105,10 +146,14 @@ def torque_at_wheel(torque_prev, torque, lag, dt):
 
 @njit
 def rls_update(theta, P, y, psi, forgetting):
-    """Eq. 12-15 for a scalar regressor: returns (theta, P) after the measurement y = psi theta + e."""
+    """Eq. 12-15 for a scalar regressor: returns (theta, P) after the measurement y = psi theta + e.
+
+    Eq. 15's (1 - K psi) P / lambda is evaluated as P / (lambda + psi^2 P): the same value, without the
+    cancellation and the division by lambda that break it for lambda -> 0 (module docstring)."""
     e = y - psi * theta                                  # Eq. 12
-    K = P * psi / (forgetting + psi * P * psi)           # Eq. 14
-    return theta + K * e, (1.0 - K * psi) * P / forgetting   # Eq. 13, 15
+    d = forgetting + psi * P * psi
+    K = P * psi / d                                      # Eq. 14
+    return theta + K * e, P / d                          # Eq. 13, 15
 
 
 @njit
@@ -144,10 +189,14 @@ def rls_step(par, st, inp, out):
     wheel rule; the ``tire_force`` message into ``out``."""
     veh = par.vehicle
     Rw = veh.wheel_radius
-    first = st.started == 0.0
-    dt = 0.0 if first else inp.t - st.t_prev
-    lam = par.forgetting if first else forgetting_factor(par, dt)
+    dt = inp.t - st.t_prev
+    gap = st.started != 0.0 and (dt <= 0.0 or dt > par.gap_time)
+    first = st.started == 0.0 or gap            # the memories restart from this sample
+    if gap:
+        st.recover_until = inp.t + par.recovery_time
+    lam = forgetting_factor(par.forgetting_time, dt if st.started != 0.0 else 0.0)
     lag = not first and par.torque_lag > 0.0
+    w = min(1.0, max(dt, 0.0) / par.noise_time) if not first else 1.0
     out.t = inp.t
     for i in range(4):
         fz = vertical_load(veh, i, inp.ax, inp.ay)
@@ -156,6 +205,8 @@ def rls_step(par, st, inp, out):
         domega = 0.0 if first else wheel_acceleration(omega, st.omega_prev[i], st.domega[i], par.accel_filter_tau, dt)
         torque = torque_at_wheel(st.torque_act[i], inp.torque[i], par.torque_lag, dt) if lag else inp.torque[i]
         y = torque - rolling_resistance_force(veh.rolling_resistance, fz, omega) * Rw - veh.wheel_inertia * domega  # Eq. 10
+        e = y - Rw * st.theta[i]
+        st.residual_var[i] += w * (e * e - st.residual_var[i])
         out.fx[i], st.P[i] = rls_update(st.theta[i], st.P[i], y, Rw, lam)
         st.omega_prev[i] = omega
         st.domega[i] = domega
@@ -163,6 +214,9 @@ def rls_step(par, st, inp, out):
     locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx)
     for i in range(4):
         st.theta[i] = out.fx[i]
+        sd = math.sqrt(st.P[i] * st.residual_var[i] / (1.0 + lam))
+        out.fx_std[i] = sd + par.force_std_floor * abs(out.fx[i])
+    out.recovering = 1.0 if inp.t < st.recover_until else 0.0
     st.started = 1.0
     st.t_prev = inp.t
 
@@ -201,6 +255,7 @@ class TireForceRLS:
         """
         st = new_record(STATE)
         st[0]["P"] = self.config.initial_covariance
+        st[0]["recover_until"] = -np.inf
         if from_outputs is not None and all(k in from_outputs for k in FX_KEYS):
             st[0]["theta"] = [float(from_outputs[k]) for k in FX_KEYS]
         return st

@@ -94,8 +94,10 @@ class Recorder:
         with self._cv:
             if seqs is None:
                 seqs = sorted(set(self.data["state"]) & set(self.data["mu"]))
-            rows = [{**self.data["state"][k], **self.data["mu"][k]} for k in seqs]
-        cols = {c: np.array([float(r[c]) for r in rows]) for c in ESTIMATES}
+            states = [self.data["state"][k] for k in seqs]
+            mus = [self.data["mu"][k] for k in seqs]
+        from vdse.estimator import estimates_from_messages
+        cols = estimates_from_messages(states, mus) if seqs else {c: np.array([]) for c in ESTIMATES}
         cols["seq"] = np.array(seqs, dtype=float)
         return cols
 
