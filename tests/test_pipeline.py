@@ -1,5 +1,6 @@
 """The distributed pipeline as real processes over loopback Zenoh (no mocks). Every wait has a timeout."""
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -257,27 +258,40 @@ def test_run_scenario_through_the_simulator_service(tmp_path):
     assert max(max_abs_diff(est, replay_columns(log)).values()) <= TOL
     metrics = json.loads((out / "metrics.json").read_text())
     assert "state" in metrics and metrics["state"]["vx_rmse"] >= 0
-    assert "vx_rmse" in r.stdout
+    # the summary table, not the metrics JSON
+    assert "vx [m/s]" in r.stdout and f"{metrics['state']['vx_rmse']:.4g}" in r.stdout and "{" not in r.stdout
 
 
 def test_run_fails_loudly_naming_a_dead_stage(log2s, tmp_path):
-    veh = tmp_path / "veh.toml"
-    veh.write_text("[rls]\nforgetting = 5.0\n")     # only tire_force_rls reads [rls]: it exits at start
-    r = vdse("run", "--log", str(log2s), "--out", str(tmp_path / "run"), "--vehicle", str(veh), timeout=120)
-    assert r.returncode == 1
-    assert "stage tire_force_rls died (exit code 2)" in r.stderr and "rls.forgetting" in r.stderr
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "vdse.cli", "run", "--input", str(log2s), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: (out / "pids.json").exists(), 60), "the stages did not start"
+        pid = json.loads((out / "pids.json").read_text())["tire_force_rls"]
+        os.kill(pid, signal.SIGKILL)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 1
+    assert f"stage tire_force_rls died (exit code {-signal.SIGKILL})" in err, err
 
 
-def test_run_rejects_bad_vehicle_file_upfront(log2s, tmp_path):
+@pytest.mark.parametrize("toml,key", [("[vehicle]\nmass = -3\n", "vehicle.mass"),
+                                      ("[rls]\nforgetting = 5.0\n", "rls.forgetting")])
+def test_run_rejects_bad_vehicle_file_upfront(log2s, tmp_path, toml, key):
+    """Every section a stage reads is checked before any stage starts (no output folder, exit 2)."""
     veh = tmp_path / "veh.toml"
-    veh.write_text("[vehicle]\nmass = -3\n")
+    veh.write_text(toml)
     r = vdse("run", "--log", str(log2s), "--out", str(tmp_path / "run"), "--vehicle", str(veh), timeout=60)
-    assert r.returncode == 2 and "vehicle.mass" in r.stderr
+    assert r.returncode == 2 and key in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_vdse_run_stops_its_stages_when_asked(sig, tmp_path):
-    import os
     log = short_log(tmp_path / "long.csv", duration=20.0)
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "vdse.cli", "run", "--log", str(log), "--out", str(out)],

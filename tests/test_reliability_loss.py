@@ -157,15 +157,20 @@ def test_vdse_run_lockstep_has_no_gap_realtime_lists_them(tmp_path):
     # real time (a real run): the counters are printed per stage and the gaps are in run.json
     out = tmp_path / "rt"
     r = subprocess.run([sys.executable, "-m", "vdse.cli", "run", "--log", str(src), "--out", str(out),
-                        "--realtime", "--rate", "100"], capture_output=True, text=True, timeout=300)
+                        "--realtime", "--rate", "100", "--allow-loss"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     run = json.loads((out / "run.json").read_text())
     assert run["mode"] == "realtime" and isinstance(run["gaps"], list)
     assert run["estimated"] == n - len(run["gaps"])
-    for s in STAGES:
-        assert f"vdse run: {s}: processed" in r.stdout and "lost" in r.stdout
+    stats = json.loads((out / "stats.json").read_text())
+    header = next(ln for ln in r.stdout.splitlines() if ln.startswith("stage "))
+    assert "processed" in header and "lost" in header
+    for s in STAGES:       # one row per stage: its processed and lost counters
+        row = next(ln for ln in r.stdout.splitlines() if ln.startswith(s + " "))
+        assert row.split()[1] == str(stats[s]["processed"])
+        assert row.split()[3] == str(stats[s]["counters"].get("lost", 0))
     if run["gaps"]:
-        assert "realtime gaps" in r.stdout
+        assert f"{len(run['gaps'])} of {n} samples have no estimate" in r.stderr and "--allow-loss" in r.stderr
 
 
 class _FakeRecorder:
@@ -185,15 +190,29 @@ class _FakeRecorder:
 
 
 def test_run_output_lists_realtime_gaps_and_fails_lockstep_gaps(tmp_path, capsys):
+    """Lost samples: real time exits 1 naming them unless --allow-loss; lockstep gaps always exit 1;
+    an interrupted run writes what it has and exits 130."""
     from vdse.pipeline.run import write_outputs
     gaps = [3, 7, 8, 9, 15]
-    (tmp_path / "rt").mkdir()
-    (tmp_path / "ls").mkdir()
+    for d in ("rt", "ok", "ls", "int"):
+        (tmp_path / d).mkdir()
     rc = write_outputs(tmp_path / "rt", _FakeRecorder(20, gaps), 20, gaps, argparse.Namespace(realtime=True))
-    assert rc == 0
-    assert "realtime gaps (5 samples): 3, 7-9, 15" in capsys.readouterr().out
+    assert rc == 1
+    assert "5 of 20 samples have no estimate (3, 7-9, 15; run.json lists them)" in capsys.readouterr().err
     run = json.loads((tmp_path / "rt" / "run.json").read_text())
     assert run["gaps"] == gaps and run["estimated"] == 15
+    rc = write_outputs(tmp_path / "ok", _FakeRecorder(20, gaps), 20, gaps,
+                       argparse.Namespace(realtime=True, allow_loss=True))
+    assert rc == 0 and "accepted (--allow-loss)" in capsys.readouterr().err
     rc = write_outputs(tmp_path / "ls", _FakeRecorder(20, gaps), 20, gaps, argparse.Namespace(realtime=False))
     assert rc == 1
-    assert "lockstep run has gaps (missing seqs): 3, 7-9, 15" in capsys.readouterr().err
+    assert "lockstep run has gaps: 5 of 20 samples have no estimate (3, 7-9, 15" in capsys.readouterr().err
+    rc = write_outputs(tmp_path / "int", _FakeRecorder(20, [19]), 20, [19], argparse.Namespace(realtime=False),
+                       interrupted=True, planned=100)
+    out = capsys.readouterr()
+    assert rc == 130 and "interrupted after 20 of 100 samples" in out.out and "partial results" in out.err
+    assert json.loads((tmp_path / "int" / "run.json").read_text())["interrupted"] is True
+    # many stretches: the message names the first five, run.json all of them
+    many = list(range(0, 40, 2))
+    rc = write_outputs(tmp_path / "rt", _FakeRecorder(40, many), 40, many, argparse.Namespace(realtime=True))
+    assert rc == 1 and "20 stretches: 0, 2, 4, 6, 8, ..." in capsys.readouterr().err

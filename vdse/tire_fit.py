@@ -74,25 +74,29 @@ def read_samples(path: str | Path) -> dict[str, np.ndarray]:
         text = p.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{p}: file not found") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+    # (row number, line): row N is the file's N-th line, as in services/common/logformat.py (the header is
+    # row 1 when no comment line precedes it)
+    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
         raise ConfigError(f"{p}: empty file (need a header with columns {', '.join(COLUMNS)})")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in numbered[0][1].split(",")]
     missing = [c for c in COLUMNS if c not in header]
     if missing:
         raise ConfigError(f"{p}: missing column(s) {', '.join(missing)} (need {', '.join(COLUMNS)}; "
                           f"found {', '.join(header)})")
     idx = {c: header.index(c) for c in COLUMNS}
     cols = {c: [] for c in COLUMNS}
-    for ln_no, ln in enumerate(lines[1:], start=2):
+    for row, ln in numbered[1:]:
         cells = [x.strip() for x in ln.split(",")]
         for c, i in idx.items():
             try:
                 v = float(cells[i])
             except (IndexError, ValueError):
-                raise ConfigError(f"{p}: line {ln_no}: column '{c}' is not a number") from None
+                cell = cells[i] if i < len(cells) else "<missing>"
+                raise ConfigError(f"{p}: column '{c}', row {row}: not a number: {cell!r}") from None
             if not np.isfinite(v):
-                raise ConfigError(f"{p}: line {ln_no}: column '{c}' is not finite")
+                raise ConfigError(f"{p}: column '{c}', row {row}: not finite: {cells[i]!r}")
             cols[c].append(v)
     return {c: np.asarray(v, dtype=float) for c, v in cols.items()}
 

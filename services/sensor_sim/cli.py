@@ -4,23 +4,30 @@ from __future__ import annotations
 import sys
 import time
 
+from services.common import cliargs
 from services.common.logformat import MEASURED, TRUTH, write_csv
 
 
 def add_arguments(parser):
-    parser.add_argument("--scenario", required=True, help="shipped scenario name or scenario TOML file")
-    parser.add_argument("--out", required=True, help="output log CSV")
-    parser.add_argument("--rate", type=float, default=100.0, help="log rate [Hz] (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
+    parser.add_argument("--scenario", required=True, type=cliargs.scenario, metavar="NAME|FILE",
+                        help="shipped scenario name (see `vdse scenarios`) or scenario TOML file")
+    parser.add_argument("--out", required=True, type=cliargs.output_file, metavar="LOG.csv", help="output log CSV")
+    parser.add_argument("--rate", type=cliargs.rate, default=100.0, metavar="HZ", help="log rate [Hz]")
+    parser.add_argument("--seed", type=cliargs.seed, default=0, metavar="N", help="sensor-noise seed")
     parser.add_argument("--clean-sensors", action="store_true", help="no noise/offset/quantisation: measured = truth")
-    parser.add_argument("--vehicle", default=None, help="vehicle TOML overriding the paper car")
+    parser.add_argument("--vehicle", type=cliargs.input_file(True, "vehicle TOML file"), metavar="FILE",
+                        help="vehicle TOML overriding the paper car (default: the paper car)")
 
 
 def run(args) -> int:
+    from services.common.params import load_vehicle
     from .core import simulate, load_scenario
+    # every check before the simulation: the scenario, the vehicle file, then the output path
     sc = load_scenario(args.scenario)
+    veh = load_vehicle(args.vehicle)
+    cliargs.probe_file(args.out, "--out")
     t0 = time.perf_counter()
-    log = simulate(sc, rate_hz=args.rate, seed=args.seed, clean_sensors=args.clean_sensors, vehicle=args.vehicle)
+    log = simulate(sc, rate_hz=args.rate, seed=args.seed, clean_sensors=args.clean_sensors, vehicle=veh)
     write_csv(args.out, log, (*MEASURED, *TRUTH))
     n = len(log["t"])
     print(f"{sc.name}: {n} samples, {log['t'][-1]:.2f} s at {args.rate:g} Hz -> {args.out} "

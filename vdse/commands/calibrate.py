@@ -24,7 +24,6 @@ import math
 import os
 import sys
 import tempfile
-from pathlib import Path
 
 import numpy as np
 
@@ -217,26 +216,36 @@ def calibrate(start, logs: dict, budget: int, mode: str = "grouped", method: str
 
 # ---------------------------------------------------------------------------------------------- CLI
 def add_arguments(p):
-    p.add_argument("--out", required=True, metavar="FILE.toml", help="vehicle TOML with the fitted [state_filter]")
-    p.add_argument("--budget", type=int, default=40, help="objective evaluations (maxfev; default 40)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated logs (default 0)")
-    p.add_argument("--vehicle", metavar="FILE", help="base vehicle TOML (its sections are copied to --out)")
-    p.add_argument("--start", metavar="FILE", help="vehicle TOML whose [state_filter] is the start point "
-                                                   "(default: --vehicle's, else the defaults)")
+    import argparse
+    from services.common import cliargs
+    toml = cliargs.input_file(True, "vehicle TOML file")
+    p.add_argument("--out", required=True, type=cliargs.output_file, metavar="FILE.toml",
+                   help="vehicle TOML with the fitted [state_filter]")
+    p.add_argument("--budget", type=cliargs.integer(1), default=40, metavar="N", help="objective evaluations (maxfev)")
+    p.add_argument("--seed", type=cliargs.seed, default=0, metavar="N", help="sensor-noise seed of the simulated logs")
+    p.add_argument("--vehicle", type=toml, metavar="FILE",
+                   help="base vehicle TOML, its sections are copied to --out (default: the paper's car)")
+    p.add_argument("--start", type=toml, metavar="FILE", help="vehicle TOML whose [state_filter] is the start point "
+                                                               "(default: --vehicle's, else the defaults)")
     p.add_argument("--scenarios", default="calibration", metavar="SET|NAME,...",
-                   help="calibration scenarios (default: the calibration set)")
+                   help="calibration scenarios: a set or comma-separated names")
     p.add_argument("--eval-scenarios", default="evaluation", metavar="SET|NAME,...|none",
-                   help="scenarios for the before/after figures (default: the evaluation set)")
-    p.add_argument("--duration", type=float, metavar="S", help="truncate every scenario to its first S seconds")
+                   help="scenarios for the before/after comparison")
+    p.add_argument("--duration", type=cliargs.number(0.0, lo_open=True, unit="s"), metavar="S",
+                   help="truncate every scenario to its first S seconds (default: full length)")
     p.add_argument("--params", choices=("grouped", "full", "fixed"), default="grouped",
-                   help="parametrisation (default grouped; fixed: the SRCKF baseline's fixed Q and R)")
-    p.add_argument("--method", choices=("nelder-mead", "powell"), default="nelder-mead")
-    p.add_argument("--cache-dir", metavar="DIR", help=f"simulated-log cache (default: {ev.default_cache_dir()})")
-    p.add_argument("--jobs", type=int, default=1, help="parallel replays over scenarios (default 1)")
+                   help="parametrisation (fixed: the SRCKF baseline's fixed Q and R)")
+    p.add_argument("--optimizer", choices=("nelder-mead", "powell"), default="nelder-mead",
+                   help="scipy.optimize.minimize method")
+    p.add_argument("--method", dest="optimizer", choices=("nelder-mead", "powell"), default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)      # the old spelling of --optimizer
+    p.add_argument("--cache-dir", type=cliargs.output_dir, metavar="DIR",
+                   help=f"simulated-log cache (default: {ev.default_cache_dir()})")
+    p.add_argument("--jobs", type=cliargs.jobs, default=1, metavar="N", help="parallel replays over scenarios")
 
 
-def _logs(spec, seed, duration, cache_dir):
-    return {n: ev.simulate_cached(n, seed, 100.0, duration, cache_dir) for n in ev.select_scenarios(spec)}
+def _logs(names, seed, duration, cache_dir):
+    return {n: ev.simulate_cached(n, seed, 100.0, duration, cache_dir) for n in names}
 
 
 def _state_line(name, m):
@@ -246,36 +255,38 @@ def _state_line(name, m):
 
 
 def run(args) -> int:
+    from services.common import cliargs
+    from .common import check_vehicle_file
     cls = _sf_config_cls()
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    # every check before the first simulation: the TOML files, the scenarios, then the output paths
+    check_vehicle_file(args.vehicle)
     base = read_toml(args.vehicle) if args.vehicle else None
-    if args.vehicle:
-        from services.common.params import load_vehicle
-        load_vehicle(args.vehicle)  # validate
     start = load_stage_config(cls, "state_filter", args.start or args.vehicle)
     cal_names = ev.select_scenarios(args.scenarios)
+    eval_names = ([] if not args.eval_scenarios or args.eval_scenarios == "none"
+                  else ev.select_scenarios(args.eval_scenarios))
+    out = cliargs.probe_file(args.out)
+    cliargs.probe_dir(args.cache_dir if args.cache_dir is not None else ev.default_cache_dir(), "--cache-dir")
     non_cal = [n for n in cal_names if n in ev.select_scenarios("evaluation")]
     if non_cal:
         print(f"warning: calibrating on evaluation scenario(s) {', '.join(non_cal)}", file=sys.stderr)
-    logs = _logs(args.scenarios, args.seed, args.duration, args.cache_dir)
+    logs = _logs(cal_names, args.seed, args.duration, args.cache_dir)
     print(f"calibrating {args.params} parameters on {', '.join(logs)} "
-          f"({sum(len(l['t']) for l in logs.values())} samples), budget {args.budget}, {args.method}")
+          f"({sum(len(l['t']) for l in logs.values())} samples), budget {args.budget}, {args.optimizer}")
     print("objective J = sum over scenarios of beta_RMSE/0.15 deg + vx_RMSE/0.05 m/s + vy_RMSE/0.05 m/s "
           f"({objective_method(args.params)})")
-    best, j0, j1, nfev = calibrate(start, logs, args.budget, args.params, args.method, base, max(1, args.jobs),
+    best, j0, j1, nfev = calibrate(start, logs, args.budget, args.params, args.optimizer, base, args.jobs,
                                    log_fn=lambda s: print(s, file=sys.stderr))
     print(f"calibration set: J {j0:.4f} -> {j1:.4f} ({100 * (j1 - j0) / j0:+.1f} %) in {nfev} evaluations")
-    comment = (f"Written by `vdse calibrate` (budget {args.budget}, seed {args.seed}, {args.params}, {args.method}"
+    comment = (f"Written by `vdse calibrate` (budget {args.budget}, seed {args.seed}, {args.params}, {args.optimizer}"
                + (f", truncated to {args.duration:g} s" if args.duration else "") +
                f") on {', '.join(logs)}: J {j0:.4f} -> {j1:.4f}.")
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(vehicle_toml(best, base, comment))
     load_stage_config(cls, "state_filter", out)  # round-trip check
-    if args.eval_scenarios and args.eval_scenarios != "none":
-        elogs = _logs(args.eval_scenarios, args.seed, args.duration, args.cache_dir)
-        obj = Objective(elogs, base, max(1, args.jobs), objective_method(args.params))
+    if eval_names:
+        elogs = _logs(eval_names, args.seed, args.duration, args.cache_dir)
+        obj = Objective(elogs, base, args.jobs, objective_method(args.params))
         try:
             before, after = obj.metrics(start), obj.metrics(best)
         finally:

@@ -3,40 +3,60 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 from .. import evaluation as ev
+from services.common import cliargs
 from services.common.params import ConfigError
+from .common import check_vehicle_file
 
 
 def add_arguments(p):
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (report.md, metrics.json, *.png)")
+    p.add_argument("--out", required=True, type=cliargs.output_dir, metavar="DIR",
+                   help="output folder (report.md, metrics.json, *.png)")
     p.add_argument("--scenarios", default="evaluation", metavar="SET|NAME,...",
-                   help="a scenario set (evaluation, calibration, all) or comma-separated names (default: evaluation)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulation (default 0)")
-    p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="log rate (default 100 Hz)")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML for the estimator (e.g. from vdse calibrate)")
-    p.add_argument("--duration", type=float, metavar="S", help="truncate every scenario to its first S seconds")
+                   help="a scenario set (evaluation, calibration, all) or comma-separated names")
+    p.add_argument("--seed", type=cliargs.seed, default=0, metavar="N", help="sensor-noise seed of the simulation")
+    p.add_argument("--rate", type=cliargs.rate, default=100.0, metavar="HZ", help="log rate [Hz]")
+    p.add_argument("--vehicle", type=cliargs.input_file(True, "vehicle TOML file"), metavar="FILE",
+                   help="vehicle TOML for the estimator, e.g. from vdse calibrate (default: the paper's car)")
+    p.add_argument("--duration", type=cliargs.number(0.0, lo_open=True, unit="s"), metavar="S",
+                   help="truncate every scenario to its first S seconds (default: full length)")
     p.add_argument("--quick", action="store_true", help="shorthand for --duration 5")
-    p.add_argument("--methods", default=",".join(ev.METHODS), metavar="M,...",
-                   help=f"methods to run (default: {','.join(ev.METHODS)})")
+    p.add_argument("--methods", default=",".join(ev.METHODS), metavar="M,...", help="methods to run")
     p.add_argument("--no-figures", action="store_true", help="do not draw figures")
-    p.add_argument("--cache-dir", metavar="DIR", help=f"simulated-log cache (default: {ev.default_cache_dir()})")
-    p.add_argument("--jobs", type=int, default=1, help="parallel replays (processes; default 1)")
+    p.add_argument("--cache-dir", type=cliargs.output_dir, metavar="DIR",
+                   help=f"simulated-log cache (default: {ev.default_cache_dir()})")
+    p.add_argument("--jobs", type=cliargs.jobs, default=1, metavar="N", help="parallel replays (processes)")
+
+
+def output_names(names, figures: bool) -> list[str]:
+    """The files `vdse evaluate` writes into --out (the figure names are those of
+    :func:`vdse.evaluation.make_figures`)."""
+    out = ["report.md", "metrics.json"]
+    if figures:
+        out += [f"{n}_{kind}.png" for n in names for kind in ("states", "wheels")]
+    return out
 
 
 def run(args) -> int:
+    # every check before the first simulation: scenarios, methods, the vehicle file, then the output paths
     duration = args.duration if args.duration is not None else (5.0 if args.quick else None)
-    if duration is not None and not duration > 0:
-        raise ConfigError(f"--duration must be > 0 s, got {duration}")
     names = ev.select_scenarios(args.scenarios)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    unknown = [m for m in methods if m not in ev.METHODS]
+    if unknown or not methods:
+        raise ConfigError(f"--methods {args.methods!r}: unknown method(s) {', '.join(unknown) or '(none given)'} "
+                          f"(known: {', '.join(ev.METHODS)})")
+    check_vehicle_file(args.vehicle)
+    figures_wanted = not args.no_figures and ev.matplotlib_available()
+    out = cliargs.probe_dir(args.out)
+    cliargs.probe_files(out, output_names(names, figures_wanted))
+    cliargs.probe_dir(args.cache_dir if args.cache_dir is not None else ev.default_cache_dir(), "--cache-dir")
     results = ev.evaluate(names, methods, seed=args.seed, duration=duration, vehicle_file=args.vehicle,
-                          cache_dir=args.cache_dir, rate_hz=args.rate, jobs=max(1, args.jobs),
+                          cache_dir=args.cache_dir, rate_hz=args.rate, jobs=args.jobs,
                           log_fn=lambda s: print(s, file=sys.stderr))
     targets = ev.check_targets(results)
+    out.mkdir(parents=True, exist_ok=True)
     figures, note = None, ""
     if args.no_figures:
         note = "Figures were skipped (--no-figures)."

@@ -1,21 +1,22 @@
 """`vdse fit-tire`: fit the estimator tire's coefficients to pure-slip samples (see :mod:`vdse.tire_fit`)."""
 from __future__ import annotations
 
-from pathlib import Path
-
+from services.common import cliargs
 from services.common.params import load_vehicle
 from services.common.tire import MagicFormulaTire
 from ..tire_fit import fit_tire, read_samples, tire_toml
 
 
 def add_arguments(p):
-    p.add_argument("--input", required=True, metavar="TIRE.csv",
+    toml = cliargs.input_file(True, "vehicle TOML file")
+    p.add_argument("--input", required=True, type=cliargs.input_file(True, "CSV file"), metavar="TIRE.csv",
                    help="pure-slip samples, columns fz, slip, alpha, fx, fy (SI); alpha = 0 on longitudinal "
                         "rows, slip = 0 on lateral rows")
-    p.add_argument("--out", required=True, metavar="FILE.toml", help="vehicle TOML with the fitted [tire] section")
-    p.add_argument("--vehicle", metavar="FILE",
+    p.add_argument("--out", required=True, type=cliargs.output_file, metavar="FILE.toml",
+                   help="vehicle TOML with the fitted [tire] section")
+    p.add_argument("--vehicle", type=toml, metavar="FILE",
                    help="reference vehicle TOML: start values and the held a1, a3, a5, a6, a7 (default: paper car)")
-    p.add_argument("--nominal-load", type=float, metavar="N",
+    p.add_argument("--nominal-load", type=cliargs.number(0.0, lo_open=True, unit="N"), metavar="N",
                    help="load [N] at which the longitudinal curve is fitted (default: the reference's)")
     p.add_argument("--theta", choices=("reference", "peaks"), default="reference",
                    help="theta_x/theta_y: keep the reference values, or use the fitted peak slips")
@@ -24,8 +25,10 @@ def add_arguments(p):
 def run(args) -> int:
     from services.mu_sp.similarity import derive_baseline
 
+    # every check before the fit: the reference vehicle, the samples, then the output path
     ref = load_vehicle(args.vehicle).tire
     samples = read_samples(args.input)
+    out = cliargs.probe_file(args.out)
     res = fit_tire(samples, ref, args.nominal_load, args.theta, source=str(args.input))
     B, C, dn, E = res.long_shape
     print(f"longitudinal ({res.n_long} points, nominal load {res.tire.nominal_load:.0f} N): "
@@ -41,13 +44,12 @@ def run(args) -> int:
           f"peak_slip={bl.peak_slip:.4f} peak_mu={bl.peak_mu:.4f} k_lambda={bl.k_lambda:.4f} "
           f"b_lambda={bl.b_lambda:.4f} P=({bl.p_slip:.4f}, {bl.p_mu:.4f}) k_lambda1={bl.k_lambda1:.4f} "
           f"k_lambda2={bl.k_lambda2:.4f} k_mu={bl.k_mu:.4f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     comment = (f"Fitted by `vdse fit-tire --input {args.input}`: longitudinal RMS {res.long_rms:.4g} N "
                f"({100 * res.long_rel:.3f} % of peak), lateral RMS {res.lat_rms:.4g} N "
                f"({100 * res.lat_rel:.3f} % of peak).\n"
                f"Longitudinal shape at the nominal load: B={B:.6g} C={C:.6g} D/Fz={dn:.6g} E={E:.6g}; "
                f"a1, a3, a5, a6, a7 held at the reference (vdse/tire_fit.py).")
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(tire_toml(res.tire, comment))
     load_vehicle(out)  # round-trip check: the file must load
     print(f"wrote {out}")

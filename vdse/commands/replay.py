@@ -2,50 +2,68 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 
 from ..estimator import Estimator
+from services.common import cliargs
 from services.common.logformat import ESTIMATES, MEASURED, has_truth, read_log, write_csv
 from ..metrics import compute_metrics
+from .common import add_estimator_arguments, check_vehicle_file, metrics_summary, progress_bar, progress_enabled
+
+#: the files `vdse replay` writes into --out
+OUTPUTS = ("estimates.csv", "metrics.json")
 
 
 def add_arguments(p):
-    p.add_argument("--input", required=True, metavar="LOG.csv", help="log in the vdse log format")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (estimates.csv, metrics.json)")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the paper's car)")
-    p.add_argument("--state-filter", choices=("asrckf", "srckf"), default="asrckf")
-    p.add_argument("--mu-method", choices=("sp", "ss"), default="sp")
-    p.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
-                   help="numpy: the reference implementation; numba: the same numerics compiled (pip install -e '.[fast]')")
+    p.add_argument("--input", required=True, type=cliargs.input_file(True, "CSV log"), metavar="LOG.csv",
+                   help="log in the vdse log format")
+    p.add_argument("--out", required=True, type=cliargs.output_dir, metavar="DIR",
+                   help="output folder (estimates.csv, metrics.json)")
+    add_estimator_arguments(p)
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
-                   help="progress bar on stderr (auto: only when attached to a terminal)")
+                   help="progress bar on stderr (auto: only when stderr is a terminal)")
 
 
 class Progress:
-    """A minimal progress bar on a terminal; silent otherwise."""
+    """A progress bar (tqdm) on stderr; nothing when disabled. ``update(k)``: sample k is done."""
 
     def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled, self.last = total, enabled, -1
+        self.bar = progress_bar(total) if enabled else None
 
     def update(self, k: int):
-        if not self.enabled:
-            return
-        pct = int(100 * (k + 1) / self.total)
-        if pct != self.last:
-            self.last = pct
-            bar = "#" * (pct // 4)
-            sys.stderr.write(f"\r[{bar:<25}] {pct:3d}% ({k + 1}/{self.total})")
-            if k + 1 == self.total:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
+        if self.bar is not None:
+            self.bar.update(k + 1 - self.bar.n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="sp", progress=None,
                backend="numpy") -> dict:
-    """Run the estimator over every row of ``log``; returns the estimate columns."""
+    """Run the estimator over every row of ``log``; returns the estimate columns.
+
+    Parameters
+    ----------
+    log : dict
+        Columns of a log (at least MEASURED).
+    vehicle_file : str or Path or None
+        Vehicle TOML (None: the paper car).
+    state_filter : {"asrckf", "srckf"}
+        The state filter.
+    mu_method : {"sp", "ss"}
+        The friction estimator.
+    progress : Progress or None
+        Told of every sample.
+    backend : {"numpy", "numba"}
+        The cores' implementation (the CLI always asks for the compiled kernels, "numba").
+
+    Returns
+    -------
+    dict
+        Column name -> array, for every column of ESTIMATES.
+    """
     est = Estimator(state_filter=state_filter, mu_method=mu_method, vehicle_file=vehicle_file, backend=backend)
     n = len(log["t"])
     cols = {c: np.empty(n) for c in ESTIMATES}
@@ -59,15 +77,22 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
 
 
 def run(args) -> int:
+    # every check before the replay: the log, the vehicle file, then the output folder
     log = read_log(args.input)
-    enabled = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
-    cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, Progress(len(log["t"]), enabled),
-                      args.backend)
-    out = Path(args.out)
+    check_vehicle_file(args.vehicle)
+    out = cliargs.probe_dir(args.out)
+    cliargs.probe_files(out, OUTPUTS)
+    bar = Progress(len(log["t"]), progress_enabled(args.progress))
+    try:
+        cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, bar, backend="numba")
+    finally:
+        bar.close()
     write_csv(out / "estimates.csv", cols, ESTIMATES)
     if has_truth(log):
         metrics = compute_metrics(cols, log)
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        print(json.dumps(metrics["state"]))
-    print(f"wrote {out / 'estimates.csv'} ({len(log['t'])} samples)")
+        print(metrics_summary(metrics))
+        print()
+    print(f"wrote {out / 'estimates.csv'} ({len(log['t'])} samples)"
+          + (f" and {out / 'metrics.json'}" if has_truth(log) else " (the log has no truth: no metrics)"))
     return 0

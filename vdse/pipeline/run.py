@@ -1,16 +1,26 @@
 """`vdse run`: the distributed pipeline (one process per stage) on a scenario, on an embedded loopback Zenoh.
 
 Every process is a Zenoh peer listening on its own free port on 127.0.0.1 and connecting to every other
-one (multicast scouting off, no router). The estimator stages start first; once their liveliness tokens
-are seen the simulator starts (it waits for the stages and this recorder itself). Every estimate is
-recorded; DIR gets estimates.csv (columns ESTIMATES, the `vdse replay` format), log.csv (the published
-sensor + truth log, so `vdse replay --input DIR/log.csv` can be compared), provenance.csv (which
-implementation produced each sample), metrics.json, and logs/<stage>.log.
+one (multicast scouting off, no router). Every input is checked before any process starts. The estimator
+stages start first; once their liveliness tokens are seen the simulator starts (it waits for the stages
+and this recorder itself). Every estimate is recorded; DIR gets estimates.csv (columns ESTIMATES, the
+`vdse replay` format), log.csv (the published sensor + truth log, so `vdse replay --input DIR/log.csv` can
+be compared), provenance.csv (which implementation produced each sample), metrics.json, run.json,
+stats.json (each stage's counters), endpoints.json (each process's pid and Zenoh endpoints, for
+`vdse status --run DIR`), pids.json and logs/<stage>.log.
+
+On a terminal a progress bar shows the samples estimated, their rate and the samples lost; the run ends
+with a short summary table. Ctrl-C (or SIGTERM) stops the stages and writes what was estimated so far.
+Exit codes: 0 done; 1 a stage died, a lockstep gap, or samples lost in real time (unless --allow-loss);
+2 a bad input; 130 interrupted.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import json
+import math
+import os
 import signal
 import sys
 import time
@@ -18,34 +28,55 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.logformat import ESTIMATES, MEASURED, TRUTH, has_truth, write_csv
+from services.common import cliargs
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH, LogError, has_truth, write_csv
 from . import supervisor
 
 STAGES = supervisor.ESTIMATOR_STAGES
 
+#: the files `vdse run` writes into --out
+OUTPUTS = ("estimates.csv", "log.csv", "provenance.csv", "metrics.json", "run.json", "stats.json",
+           "endpoints.json", "pids.json")
+
 
 def add_arguments(p) -> None:
+    from ..commands.common import add_estimator_arguments
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--scenario", default="serpentine", help="scenario name or TOML path (default: serpentine)")
-    src.add_argument("--log", metavar="FILE", help="publish this CSV log instead of simulating a scenario")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--realtime", action="store_true", help="real-time mode (default: lockstep)")
-    p.add_argument("--rate", type=float, default=100.0, help="sample rate [Hz] (pacing in --realtime)")
-    p.add_argument("--filter", choices=("asrckf", "srckf"), default="asrckf", help="state filter")
-    p.add_argument("--method", choices=("sp", "ss"), default="sp", help="friction estimator")
-    p.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
-                   help="core implementation of the estimator stages (numba: pip install -e '.[fast]')")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the paper's car)")
-    p.add_argument("--vehicle-id", default="ego", help="vehicle id in the keys (default: ego)")
-    p.add_argument("--max-samples", type=int, default=None, help="only the first N samples")
-    p.add_argument("--timeout", type=float, default=900.0, help="give up after this many seconds")
-    p.add_argument("--resend-timeout", type=float, default=0.3,
+    src.add_argument("--scenario", default="serpentine", type=cliargs.scenario, metavar="NAME|FILE",
+                     help="shipped scenario name (see `vdse scenarios`) or scenario TOML file")
+    log_file = cliargs.input_file(True, "CSV log")
+    src.add_argument("--input", dest="log", type=log_file, metavar="LOG.csv",
+                     help="publish this CSV log instead of simulating a scenario")
+    src.add_argument("--log", dest="log", type=log_file, help=argparse.SUPPRESS)   # the old spelling of --input
+    p.add_argument("--out", required=True, type=cliargs.output_dir, metavar="DIR",
+                   help="output folder (estimates.csv, metrics.json, run.json, endpoints.json, logs/, ...)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the samples by the wall clock at --rate and never wait for the estimates "
+                        "(default: lockstep, sample k+1 is sent after the estimate of sample k)")
+    p.add_argument("--rate", type=cliargs.rate, default=100.0, metavar="HZ",
+                   help="sample rate [Hz]: the simulation's, and the pacing in --realtime")
+    add_estimator_arguments(p)
+    p.add_argument("--seed", type=cliargs.seed, default=0, metavar="N", help="sensor-noise seed")
+    p.add_argument("--vehicle-id", type=cliargs.vehicle_id, default="ego", metavar="ID",
+                   help="vehicle id in the keys vdse/<id>/...")
+    p.add_argument("--max-samples", type=cliargs.integer(1), default=None, metavar="N",
+                   help="only the first N samples (default: all)")
+    p.add_argument("--timeout", type=cliargs.number(0.0, lo_open=True, unit="s"), default=900.0, metavar="S",
+                   help="give up after this many seconds")
+    p.add_argument("--resend-timeout", type=cliargs.number(0.0, lo_open=True, unit="s"), default=0.3, metavar="S",
                    help="lockstep re-send timeout [s]: a restarted or swapped stage gets the pending sample within it")
+    p.add_argument("--allow-loss", action="store_true",
+                   help="exit 0 even when samples were lost in --realtime (default: exit 1)")
+    p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                   help="progress bar on stderr (auto: only when stderr is a terminal)")
 
 
 class StageDied(RuntimeError):
     pass
+
+
+def _say(msg: str) -> None:
+    print(f"vdse run: {msg}", file=sys.stderr)
 
 
 def _fail(msg: str) -> int:
@@ -76,12 +107,14 @@ def wait_alive(session, vehicle_id: str, stages, procs, timeout: float) -> None:
     raise StageDied(f"stages not alive after {timeout} s: {sorted(set(stages) - seen)}")
 
 
-def wait_drained(rec, n: int, idle: float, limit: float) -> bool:
+def wait_drained(rec, n: int, idle: float, limit: float, on_tick=None) -> bool:
     """Wait until state and mu of every seq < n are in, or no new one came for ``idle`` s."""
     end = time.monotonic() + limit
     last, last_change = -1, time.monotonic()
     while time.monotonic() < end:
         got = min(rec.count("state"), rec.count("mu"))
+        if on_tick:
+            on_tick()
         if got >= n and not rec.gaps(n):
             return True
         if got != last:
@@ -92,16 +125,94 @@ def wait_drained(rec, n: int, idle: float, limit: float) -> bool:
     return False
 
 
+# ------------------------------------------------------------------------------------------- checks
+def check_source(args) -> tuple[str, int]:
+    """Check the sample source before any process starts: the log (every cell, as the simulator will
+    publish it) or the scenario file. Returns (label, number of samples to publish).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``log``, ``scenario``, ``rate``, ``max_samples``.
+
+    Returns
+    -------
+    (str, int)
+        What is published and how many samples.
+    """
+    if args.log:
+        from services.common import schema
+        from services.common.logformat import read_log
+        log = read_log(args.log)
+        n = len(log["t"]) if args.max_samples is None else min(len(log["t"]), args.max_samples)
+        for k in range(n):       # the simulator's own check, here so that it fails before any process starts
+            msg = schema.make_message("sensors", {c: float(log[c][k]) for c in MEASURED}, seq=k, stage="sensor_sim")
+            try:
+                schema.validate("sensors", msg)
+            except schema.SchemaError as e:
+                raise LogError(f"{args.log}: row {k + 2}: does not fit the sensors schema: {e}") from None
+        return str(args.log), n
+    from services.sensor_sim.core import load_scenario
+    sc = load_scenario(args.scenario)
+    n = int(math.floor(sc.duration * args.rate + 1e-9)) + 1       # as services/sensor_sim/core.run_plant
+    return sc.name, n if args.max_samples is None else min(n, args.max_samples)
+
+
+# -------------------------------------------------------------------------------------------- run
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def write_endpoints(out: Path, procs, port: dict) -> list[dict]:
+    """endpoints.json: this recorder and every started stage, with pid and Zenoh endpoints."""
+    rows = [{"stage": "recorder", "pid": os.getpid(), "endpoints": [f"tcp/127.0.0.1:{port['recorder']}"]}]
+    rows += [{"stage": p.name, "pid": p.popen.pid, "endpoints": [f"tcp/127.0.0.1:{port[p.name]}"]} for p in procs]
+    _write_json(out / "endpoints.json", rows)
+    _write_json(out / "pids.json", {p.name: p.popen.pid for p in procs})
+    return rows
+
+
+class _Bar:
+    """The run's progress bar (tqdm): samples estimated, their rate, and samples lost so far. It appears at
+    the first tick (after the stages' endpoints are printed); nothing when disabled."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled, self.bar = total, enabled, None
+
+    def tick(self, rec) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from ..commands.common import progress_bar
+            self.bar = progress_bar(self.total, "vdse run")
+        done = rec.count("mu")
+        lost = max(0, rec.max_seq("mu") + 1 - done)
+        if done != self.bar.n:
+            self.bar.set_postfix(lost=lost, refresh=False)
+            self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.enabled, self.bar = False, None
+
+
 def run(args) -> int:
+    from ..commands.common import check_vehicle_file, progress_enabled
+    # every check before any process starts: the source, the vehicle file, then the output folder
+    label, total = check_source(args)
+    check_vehicle_file(args.vehicle)
+    out = cliargs.probe_dir(args.out)
+    cliargs.probe_files(out, OUTPUTS)
+    out.mkdir(parents=True, exist_ok=True)
+
     import zenoh
 
     from services.common.zconfig import free_ports, loopback_args, loopback_config, use_edge_runtime
     from .recorder import Recorder
 
-    from services.common.params import load_vehicle
-    load_vehicle(args.vehicle)          # a bad vehicle file is reported here (ConfigError), not per stage
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     vid = args.vehicle_id
     ports = free_ports(5)
@@ -113,75 +224,121 @@ def run(args) -> int:
 
     common = ["--vehicle-id", vid] + (["--vehicle", args.vehicle] if args.vehicle else []) \
         + (["--realtime"] if args.realtime else [])
-    be = ["--backend", getattr(args, "backend", "numpy")]
-    own = {"tire_force_rls": be, "state_ckf": ["--filter", args.filter, *be], "mu_sp": ["--method", args.method, *be]}
-    procs = []
-    rc = 0
+    be = ["--backend", "numba"]     # the compiled kernels (numba is a required dependency)
+    own = {"tire_force_rls": be, "state_ckf": ["--filter", args.state_filter, *be],
+           "mu_sp": ["--method", args.mu_method, *be]}
+    procs: list[supervisor.Proc] = []
     t_start = time.monotonic()
+    bar = _Bar(total, progress_enabled(args.progress))
 
     def on_term(signum, frame):     # SIGTERM: stop the stages like on Ctrl-C, never orphan them
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_term)
     use_edge_runtime()              # this process's recorder session, and inherited by every stage
     zenoh.init_log_from_env_or("error")
+    rc = 0
     try:
+        # the stages run in their own process group: a Ctrl-C on the terminal reaches this process only,
+        # which then writes what it has and stops them in order
         for s in STAGES:
-            procs.append(supervisor.start(s, zargs(s) + common + own[s], logs))
-        (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in procs}) + "\n")
+            procs.append(supervisor.start(s, zargs(s) + common + own[s], logs, own_group=True))
+        write_endpoints(out, procs, port)
         with zenoh.open(loopback_config(port["recorder"], [p for n, p in port.items() if n != "recorder"])) as session:
             rec = Recorder(session, vid)
+            interrupted = False
+            sim = None
             try:
-                wait_alive(session, vid, STAGES, procs, 60.0)
-                src = ["--log", args.log] if args.log else ["--scenario", args.scenario, "--seed", str(args.seed)]
-                sim_args = zargs("sensor_sim") + common + src + [
-                    "--rate", str(args.rate), "--resend-timeout", str(args.resend_timeout),
-                    "--wait-for", ",".join(STAGES + ("recorder",))]
-                if args.max_samples is not None:
-                    sim_args += ["--max-samples", str(args.max_samples)]
-                sim = supervisor.start("sensor_sim", sim_args, logs)
-                procs.append(sim)
-                (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in procs}) + "\n")
-                print(f"vdse run: {', '.join(STAGES)} alive; simulating "
-                      f"{args.log or args.scenario} ({'realtime' if args.realtime else 'lockstep'})",
-                      file=sys.stderr)
-                end = time.monotonic() + args.timeout
-                while sim.alive():
+                try:
+                    wait_alive(session, vid, STAGES, procs, 60.0)
+                    src = ["--log", str(args.log)] if args.log else ["--scenario", args.scenario, "--seed", str(args.seed)]
+                    sim_args = zargs("sensor_sim") + common + src + [
+                        "--rate", repr(args.rate), "--resend-timeout", repr(args.resend_timeout),
+                        "--wait-for", ",".join(STAGES + ("recorder",))]
+                    if args.max_samples is not None:
+                        sim_args += ["--max-samples", str(args.max_samples)]
+                    sim = supervisor.start("sensor_sim", sim_args, logs, own_group=True)
+                    procs.append(sim)
+                    rows = write_endpoints(out, procs, port)
+                    _say(f"{label}: {total} samples, {'real time' if args.realtime else 'lockstep'}, "
+                         f"{args.state_filter} + {args.mu_method}; stages (`vdse status --run {out}`):")
+                    for r in rows:
+                        print(f"  {r['stage']:<15} pid {r['pid']:<8} {' '.join(r['endpoints'])}", file=sys.stderr)
+                    end = time.monotonic() + args.timeout
+                    while sim.alive():
+                        _check(procs)
+                        bar.tick(rec)
+                        if time.monotonic() > end:
+                            bar.close()
+                            return _fail(f"timeout after {args.timeout:g} s (received {rec.count('mu')} mu)")
+                        time.sleep(0.1)
                     _check(procs)
-                    if time.monotonic() > end:
-                        return _fail(f"timeout after {args.timeout} s (received {rec.count('mu')} mu)")
-                    time.sleep(0.1)
-                _check(procs)
-                if sim.popen.returncode != 0:
-                    return _fail(f"stage sensor_sim failed (exit code {sim.popen.returncode}):\n{sim.tail()}")
+                    if sim.popen.returncode != 0:
+                        bar.close()
+                        return _fail(f"stage sensor_sim failed (exit code {sim.popen.returncode}):\n{sim.tail()}")
+                    n = rec.max_seq("sensors") + 1
+                    if n <= 0:
+                        bar.close()
+                        return _fail("no sample was published")
+                    wait_drained(rec, n, idle=3.0, limit=max(10.0, args.timeout - (time.monotonic() - t_start)),
+                                 on_tick=lambda: bar.tick(rec))
+                except KeyboardInterrupt:
+                    interrupted = True
+                    if sim is not None:             # no new sample; what is in flight has a moment to land
+                        supervisor.stop_all([sim], timeout=1.0)
+                        time.sleep(0.3)
+                bar.tick(rec)
+                bar.close()
                 n = rec.max_seq("sensors") + 1
-                if n <= 0:
-                    return _fail("no sample was published")
-                wait_drained(rec, n, idle=3.0, limit=max(10.0, args.timeout - (time.monotonic() - t_start)))
+                if interrupted and n <= 0:
+                    _say("interrupted before the first sample: nothing was estimated")
+                    return 130
                 gaps = rec.gaps(n)
+                if interrupted:
+                    gaps = [k for k in gaps if k < n]
                 from .status import collect
                 stats = collect(session, vid, 2.0).get(vid, {})
-                (out / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
-                rc = write_outputs(out, rec, n, gaps, args)
-                if args.realtime:
-                    for st in STAGES:
-                        c = stats.get(st, {}).get("counters", {})
-                        print(f"vdse run: {st}: processed {stats.get(st, {}).get('processed', '?')}, "
-                              f"lost {c.get('lost', 0)}, late {c.get('late', 0)}, "
-                              f"rejected {stats.get(st, {}).get('rejected', {})}")
+                _write_json(out / "stats.json", stats)
+                rc = write_outputs(out, rec, n, gaps, args, stats=stats, label=label,
+                                   elapsed=time.monotonic() - t_start, interrupted=interrupted, planned=total)
             finally:
                 rec.close()
     except StageDied as e:
+        bar.close()
         return _fail(str(e))
     finally:
+        bar.close()
         codes = supervisor.stop_all(procs)
         bad = {k: c for k, c in codes.items() if c not in (0, 130, -2)}
         if bad:
-            print(f"vdse run: warning: stage exit codes at stop: {bad}", file=sys.stderr)
+            _say(f"warning: stage exit codes at stop: {bad}")
     return rc
 
 
-def write_outputs(out: Path, rec, n: int, gaps: list[int], args) -> int:
-    seqs = [k for k in range(n) if k not in set(gaps)]
+# ------------------------------------------------------------------------------------------ outputs
+def stage_table(stats: dict) -> str:
+    """Each stage's counters from its stats reply: processed, published, lost, late, behind, rejected."""
+    from tabulate import tabulate
+    rows = []
+    for st in (*STAGES, "sensor_sim"):
+        s = stats.get(st)
+        if s is None:
+            if st != "sensor_sim":        # the simulator has usually exited by the time stats are asked
+                rows.append([st, "no answer", "", "", "", "", ""])
+            continue
+        c = s.get("counters") or {}
+        rej = s.get("rejected") or {}
+        rows.append([st, s.get("processed", ""), s.get("published", ""), c.get("lost", 0), c.get("late", 0),
+                     c.get("behind", 0), ", ".join(f"{k} {v}" for k, v in rej.items()) or 0])
+    return tabulate(rows, headers=["stage", "processed", "published", "lost", "late", "behind", "rejected"],
+                    colalign=("left", "right", "right", "right", "right", "right", "right"))
+
+
+def write_outputs(out: Path, rec, n: int, gaps: list[int], args, stats: dict | None = None, label: str = "",
+                  elapsed: float | None = None, interrupted: bool = False, planned: int | None = None) -> int:
+    """Write estimates.csv, log.csv, provenance.csv, run.json and metrics.json for samples 0..n-1 of which
+    ``gaps`` have no estimate; print the summary; return the exit code (0, 1 for a loss, 130 interrupted)."""
+    gapset = set(gaps)
+    seqs = [k for k in range(n) if k not in gapset]
     est = rec.estimates(seqs)
     write_csv(out / "estimates.csv", est, ESTIMATES)
     log = rec.log_columns()
@@ -191,27 +348,52 @@ def write_outputs(out: Path, rec, n: int, gaps: list[int], args) -> int:
         w = csv.DictWriter(fh, fieldnames=["seq", "state_impl", "mu_impl"])
         w.writeheader()
         w.writerows(rec.provenance(seqs))
-    summary = {"mode": "realtime" if args.realtime else "lockstep", "samples": n, "estimated": len(seqs),
-               "gaps": gaps, "rejected": dict(rec.rejected)}
-    (out / "run.json").write_text(json.dumps(summary, indent=2) + "\n")
+    realtime = bool(getattr(args, "realtime", False))
+    summary = {"mode": "realtime" if realtime else "lockstep", "samples": n, "estimated": len(seqs),
+               "gaps": gaps, "rejected": dict(rec.rejected), "interrupted": interrupted}
+    _write_json(out / "run.json", summary)
+    metrics = None
     if has_truth(log) and seqs:
         try:
             from vdse.metrics import compute_metrics
             idx = np.array(seqs)
             metrics = compute_metrics(est, {c: v[idx] for c, v in log.items()})
-            (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-            print(json.dumps(metrics, indent=None))
+            _write_json(out / "metrics.json", metrics)
         except ModuleNotFoundError:
             pass
-    print(f"vdse run: wrote {out / 'estimates.csv'} ({len(seqs)} of {n} samples)")
+    # ---- the summary ----
+    from ..commands.common import metrics_summary
+    head = f"{label + ': ' if label else ''}{len(seqs)} of {n} samples estimated, {len(gaps)} lost"
+    if elapsed:
+        head += f", {summary['mode']}, in {elapsed:.1f} s"
+    if interrupted:
+        head += f" (interrupted after {n}" + (f" of {planned}" if planned else "") + " samples)"
+    print(head)
+    if stats:
+        print()
+        print(stage_table(stats))
+    if metrics is not None:
+        print()
+        print(metrics_summary(metrics))
+    print()
+    written = ["estimates.csv", "log.csv", "provenance.csv", "run.json"] + (["metrics.json"] if metrics else [])
+    print(f"wrote {out}/: {', '.join(written)}" + (", stats.json, endpoints.json, logs/" if stats is not None else ""))
+    if interrupted:
+        _say(f"interrupted: wrote the {len(seqs)} samples estimated so far (partial results) to {out}")
+        return 130
     if gaps:
-        if not args.realtime:
-            return _fail(f"lockstep run has gaps (missing seqs): {_ranges(gaps)}")
-        print(f"vdse run: realtime gaps ({len(gaps)} samples): {_ranges(gaps)}")
+        where = f"{len(gaps)} of {n} samples have no estimate ({_ranges(gaps, 5)}; run.json lists them)"
+        if not realtime:
+            return _fail(f"lockstep run has gaps: {where}")
+        if getattr(args, "allow_loss", False):
+            _say(f"warning: {where}; accepted (--allow-loss)")
+            return 0
+        return _fail(f"{where}; pass --allow-loss to accept losses in real time")
     return 0
 
 
-def _ranges(seqs: list[int]) -> str:
+def _ranges(seqs: list[int], limit: int | None = None) -> str:
+    """``[3, 7, 8, 9, 15]`` -> ``"3, 7-9, 15"``; with ``limit``, only the first ``limit`` stretches."""
     parts, i = [], 0
     while i < len(seqs):
         j = i
@@ -219,4 +401,6 @@ def _ranges(seqs: list[int]) -> str:
             j += 1
         parts.append(str(seqs[i]) if i == j else f"{seqs[i]}-{seqs[j]}")
         i = j + 1
+    if limit is not None and len(parts) > limit:
+        return f"{len(parts)} stretches: {', '.join(parts[:limit])}, ..."
     return ", ".join(parts)

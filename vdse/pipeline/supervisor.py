@@ -33,8 +33,30 @@ class Proc:
 
 
 def start(name: str, args: list[str], log_dir: Path | None = None, module: str | None = None,
-          env: dict | None = None) -> Proc:
-    """Start stage ``name`` as ``python -m services.<name> ARGS``, output to ``log_dir/<name>.log``."""
+          env: dict | None = None, own_group: bool = False) -> Proc:
+    """Start stage ``name`` as ``python -m services.<name> ARGS``, output to ``log_dir/<name>.log``.
+
+    Parameters
+    ----------
+    name : str
+        The stage (a key of :data:`MODULES` unless ``module`` is given).
+    args : list of str
+        Its command-line arguments.
+    log_dir : Path or None
+        Folder of ``<name>.log`` (stdout and stderr); None: inherit this process's.
+    module : str or None
+        The module to run (default: the stage's).
+    env : dict or None
+        The environment (default: this process's).
+    own_group : bool
+        Start it in a process group of its own, so that a Ctrl-C on the terminal reaches only the parent,
+        which then stops it (`vdse run` does, to write its results first).
+
+    Returns
+    -------
+    Proc
+        The running process.
+    """
     argv = [sys.executable, "-m", module or MODULES[name], *args]
     penv = dict(os.environ if env is None else env)
     penv.setdefault("PYTHONUNBUFFERED", "1")
@@ -44,11 +66,14 @@ def start(name: str, args: list[str], log_dir: Path | None = None, module: str |
         log_dir.mkdir(parents=True, exist_ok=True)
         path = log_dir / f"{name}.log"
         fh = open(path, "ab")
-        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=penv)
-        fh.close()
+        try:
+            p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=penv,
+                                 process_group=0 if own_group else None)
+        finally:
+            fh.close()
     else:
         path = None
-        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=penv)
+        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=penv, process_group=0 if own_group else None)
     return Proc(name, p, path, argv)
 
 
