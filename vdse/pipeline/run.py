@@ -296,7 +296,7 @@ def run(args) -> int:
                 if interrupted:
                     gaps = [k for k in gaps if k < n]
                 from .status import collect
-                stats = collect(session, vid, 2.0).get(vid, {})
+                stats = collect(session, vid, 0.5 if interrupted else 2.0).get(vid, {})   # interrupted: be quick
                 _write_json(out / "stats.json", stats)
                 rc = write_outputs(out, rec, n, gaps, args, stats=stats, label=label,
                                    elapsed=time.monotonic() - t_start, interrupted=interrupted, planned=total)
