@@ -293,8 +293,6 @@ def run(args) -> int:
                     _say("interrupted before the first sample: nothing was estimated")
                     return 130
                 gaps = rec.gaps(n)
-                if interrupted:
-                    gaps = [k for k in gaps if k < n]
                 from .status import collect
                 stats = collect(session, vid, 0.5 if interrupted else 2.0).get(vid, {})   # interrupted: be quick
                 _write_json(out / "stats.json", stats)
