@@ -95,7 +95,7 @@ def test_swap_mu_sp_for_ss_mid_run(log2s, tmp_path):
     from services.state_ckf.core import make_state_filter
     from services.tire_force_rls.core import TireForceRLS
     from services.common.logformat import per_wheel
-    MU_KEYS = per_wheel("mu") + per_wheel("mu_hi")
+    MU_KEYS = per_wheel("mu") + per_wheel("mu_lo") + per_wheel("mu_hi")
     from services.common.params import load_vehicle
 
     mesh = Mesh(["test", "tire_force_rls", "state_ckf", "mu_sp", "mu_ss", "sensor_sim"])

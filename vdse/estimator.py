@@ -29,7 +29,8 @@ from services.tire_force_rls import core as rls
 #: The chain's state: each stage's, the last mu fed back, and the messages between the stages of a step
 #: (kernels allocate no record of their own: a record must live in an array its caller holds).
 CHAIN_STATE = np.dtype([("rls", rls.STATE), ("ckf", state_ckf.STATE), ("mu", mu_sp.STATE),
-                        ("has_mu", "f8"), ("last_mu", "f8", (4,)), ("last_mu_hi", "f8", (4,)),
+                        ("has_mu", "f8"), ("last_mu", "f8", (4,)), ("last_mu_lo", "f8", (4,)),
+                        ("last_mu_hi", "f8", (4,)),
                         ("force", rls.OUTPUTS.dtype), ("ckf_in", state_ckf.INPUTS.dtype),
                         ("state", state_ckf.OUTPUTS.dtype), ("mu_in", mu_sp.INPUTS.dtype),
                         ("mu_out", mu_sp.OUTPUTS.dtype)])
@@ -110,9 +111,11 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
         ckf_in.fx[i] = force.fx[i]
         ckf_in.fx_std[i] = force.fx_std[i]
         ckf_in.mu[i] = cs.last_mu[i]
+        ckf_in.mu_lo[i] = cs.last_mu_lo[i]
         ckf_in.mu_hi[i] = cs.last_mu_hi[i]
     ckf_in.has_fx_std = 1.0
     ckf_in.has_mu = cs.has_mu
+    ckf_in.has_mu_lo = cs.has_mu
     ckf_in.has_mu_hi = cs.has_mu
     state = cs.state
     state_ckf.filter_step(ckf_par, cs.ckf, ckf_in, state)
@@ -122,9 +125,9 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
     mu_in.yaw_rate = state.yaw_rate
     mu_in.low_speed = state.low_speed
     mu_in.recovering = state.recovering
+    mu_in.ay = state.ay
     for i in range(4):
         mu_in.fx[i] = state.fx[i]
-        mu_in.fy[i] = state.fy[i]
         mu_in.fx_std[i] = state.fx_std[i]
         mu_in.fz[i] = state.fz[i]
         mu_in.slip[i] = state.slip[i]
@@ -133,7 +136,7 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
         mu_in.cov[j] = state.cov[j]
     mu_in.has_cov = 1.0
     mu_in.has_yaw_rate = 1.0
-    mu_in.has_fy = 1.0
+    mu_in.has_ay = 1.0
     mu_in.has_fx_std = 1.0
     mu_in.has_low_speed = 1.0
     mu_in.has_recovering = 1.0
@@ -141,6 +144,7 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
     mu_sp.friction_step(mu_par, cs.mu, mu_in, mu)
     for i in range(4):
         cs.last_mu[i] = mu.mu[i]
+        cs.last_mu_lo[i] = mu.mu_lo[i]
         cs.last_mu_hi[i] = mu.mu_hi[i]
     cs.has_mu = 1.0
     estimate_row(state, mu, row)
@@ -150,6 +154,19 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
 def replay_records(rls_par, ckf_par, mu_par, cs, sensors, rows):
     """:func:`chain_step` over every sample of ``sensors`` (n,), the estimates into ``rows`` (n,)."""
     for k in range(sensors.shape[0]):
+        chain_step(rls_par, ckf_par, mu_par, cs, sensors[k], rows[k])
+
+
+@njit
+def replay_records_given_mu(rls_par, ckf_par, mu_par, cs, sensors, rows, mu):
+    """:func:`replay_records` with the state filter fed ``mu`` (n, 4) of the same sample instead of the
+    friction stage's (an evaluation method: the true mu as feedback)."""
+    for k in range(sensors.shape[0]):
+        for i in range(4):
+            cs.last_mu[i] = mu[k, i]
+            cs.last_mu_lo[i] = mu[k, i]
+            cs.last_mu_hi[i] = mu[k, i]
+        cs.has_mu = 1.0
         chain_step(rls_par, ckf_par, mu_par, cs, sensors[k], rows[k])
 
 
@@ -166,14 +183,19 @@ class Estimator:
         "sp" or "ss".
     vehicle_file : str or Path, optional
         A vehicle TOML; its [rls], [state_filter] and [friction] sections configure the stages.
+    mu_feedback : str, optional
+        Overrides the state filter's ``mu_feedback`` ("upper", "estimate" or "off").
     """
 
     def __init__(self, vehicle: VehicleConfig | None = None, state_filter: str = "asrckf", mu_method: str = "sp",
-                 vehicle_file: str | Path | None = None):
+                 vehicle_file: str | Path | None = None, mu_feedback: str | None = None):
+        import dataclasses
         self.vehicle = vehicle or load_vehicle(vehicle_file)
         self.rls = rls.make_tire_force_estimator(self.vehicle, load_stage_config(rls.RLSConfig, "rls", vehicle_file))
-        self.ckf = state_ckf.make_state_filter(
-            state_filter, self.vehicle, load_stage_config(state_ckf.StateFilterConfig, "state_filter", vehicle_file))
+        ckf_cfg = load_stage_config(state_ckf.StateFilterConfig, "state_filter", vehicle_file)
+        if mu_feedback is not None:
+            ckf_cfg = dataclasses.replace(ckf_cfg, mu_feedback=mu_feedback)
+        self.ckf = state_ckf.make_state_filter(state_filter, self.vehicle, ckf_cfg)
         self.friction = mu_sp.make_friction_estimator(
             mu_method, self.vehicle, load_stage_config(mu_sp.FrictionConfig, "friction", vehicle_file))
         self.reset()
@@ -206,13 +228,16 @@ class Estimator:
         chain_step(*self._args(), SENSORS.pack(sensors)[0], row[0])
         return ESTIMATE_ROW.unpack(row)
 
-    def replay(self, log: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def replay(self, log: Mapping[str, np.ndarray], given_mu: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Every sample of a log (columns), continuing from the current state.
 
         Parameters
         ----------
         log : mapping of str to (n,) arrays
             At least the measured columns.
+        given_mu : (n, 4) array, optional
+            Feed the state filter this mu per sample and wheel (fl, fr, rl, rr) instead of the friction
+            stage's (e.g. the log's true mu, to see what perfect friction feedback would give).
 
         Returns
         -------
@@ -221,5 +246,11 @@ class Estimator:
         """
         sensors = columns_to_records(SENSORS, log)
         rows = new_record(ESTIMATE_ROW.dtype, len(sensors))
-        replay_records(*self._args(), sensors, rows)
+        if given_mu is None:
+            replay_records(*self._args(), sensors, rows)
+        else:
+            mu = np.ascontiguousarray(given_mu, dtype=float)
+            if mu.shape != (len(sensors), 4):
+                raise ValueError(f"given_mu must have shape ({len(sensors)}, 4), got {mu.shape}")
+            replay_records_given_mu(*self._args(), sensors, rows, mu)
         return records_to_columns(ESTIMATE_ROW, rows)

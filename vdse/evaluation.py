@@ -1,59 +1,79 @@
 """Evaluation of the estimator on the simulated scenarios (``vdse evaluate``, ``vdse calibrate``).
 
-Pure functions: scenario selection, cached simulation, the methods compared, the issue's targets,
-the Markdown report and the figures. The metrics themselves are :mod:`vdse.metrics`.
+The estimator is judged as a customer's car would judge it: on every scenario of the evaluation set, on
+each shipped car, at 100 Hz, 300 Hz and 1 kHz, over 10 sensor-noise seeds, and a figure counts by its worst
+seed. ``--quick`` keeps one seed and one rate.
 
-Methods (state filter + friction estimator, each run with :func:`vdse.commands.replay.replay_log`):
+Methods (state filter + friction estimator + the friction fed back to the state filter), each run with
+:class:`vdse.estimator.Estimator`:
 
-* ``ASRCKF+SP`` - the paper's estimator (adaptive SRCKF, similarity principle);
-* ``SRCKF+SP``  - baseline with fixed Q and R (for the state targets);
-* ``ASRCKF+SS`` - baseline with the slip-slope friction estimator (for the mu targets).
+* ``ASRCKF+SP`` - the paper's estimator (adaptive SRCKF, similarity principle), mu fed back by its
+  interval (the default ``mu_feedback = "interval"``);
+* ``SRCKF+SP``  - the fixed-noise baseline with the paper's Q and R;
+* ``ASRCKF+SS`` - the slip-slope friction baseline;
+* ``ASRCKF no-fb`` - ASRCKF+SP with the friction feedback off (``initial_mu`` always);
+* ``ASRCKF true-mu`` - ASRCKF+SP fed the simulator's true mu: what perfect friction knowledge would give.
 
-Targets (checked on ``ASRCKF+SP`` unless stated):
+Targets (the issues' numbers; each is checked per scenario, car and rate on the worst seed):
 
-* ``mu_p95`` / ``mu_max``: per wheel p95 relative error <= 3 %, max <= 5 % on every scenario (the worst
-  wheel with counted samples is reported; wheels without any are named, and missed by the coverage);
-* ``mu_coverage``: per wheel coverage >= 60 % on clothoid_split_mu and serpentine (worst wheel);
-* ``mu_mean``: on serpentine, the mean mu estimate over all wheels' counted samples within 2 % of 0.85;
-* ``beta_rmse``: sideslip RMSE <= 0.15 deg on every scenario;
-* ``beta_ratio``: ASRCKF's beta RMSE <= 0.7 x SRCKF's (both with SP) on every scenario;
-* ``vx_rmse``: vx RMSE <= 0.05 m/s on every scenario;
-* ``sp_vs_ss``: SP better than SS on every scenario: the pooled (all wheels) p95 relative mu error over
-  counted samples of ASRCKF+SP is below ASRCKF+SS's (a method with no counted sample loses; both none: n/a).
-
-"Counted" samples are those of :mod:`vdse.metrics`: flagged valid and more than 0.5 s after the last
-change of the true mu under the wheel.
+* state (ASRCKF+SP): ``vx_rmse`` <= 0.05 m/s, ``beta_rmse`` <= 0.10 deg, ``yaw_rate_rmse`` below the gyro's
+  noise (0.3 deg/s RMS); ``rate_ratio``: the 1 kHz figures at most 1.25 x the 100 Hz ones; ``bounded``: no
+  method diverges (v_X RMSE <= 1 m/s and beta RMSE <= 5 deg, every method, the paper-constant SRCKF
+  included); ``feedback``: with its own mu the state is at most 5 % worse than with the feedback off (beta
+  and v_X RMSE, mean over the seeds);
+* friction (ASRCKF+SP; definitions in :mod:`vdse.metrics`): ``mu_coverage`` >= 90 % per wheel;
+  ``mu_precision`` >= 98 % of the valid samples within 5 % and ``mu_valid_max`` <= 8 %; ``mu_recall`` >= 70 % of
+  the observable samples on every wheel with >= 2 % observable samples; ``mu_detection`` <= 0.3 s for a drop
+  of the true mu to <= 0.35 x its value under a wheel that then carries more than half of the new mu;
+  ``sp_vs_ss``: SP's recall and precision at least SS's wherever either has observable samples.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
-from .metrics import SETTLE_S, compute_metrics, settled_mask
 from services.common.params import WHEELS, ConfigError
 
-#: method label -> (state filter, mu method)
-METHODS: dict[str, tuple[str, str]] = {
-    "ASRCKF+SP": ("asrckf", "sp"),
-    "SRCKF+SP": ("srckf", "sp"),
-    "ASRCKF+SS": ("asrckf", "ss"),
+from .metrics import compute_metrics, observable_mask
+
+
+@dataclass(frozen=True)
+class Method:
+    """An evaluation method: state filter, friction estimator, and what the state filter is fed."""
+
+    state_filter: str
+    mu_method: str
+    feedback: str = "interval"      # StateFilterConfig.mu_feedback, or "truth"
+
+
+METHODS: dict[str, Method] = {
+    "ASRCKF+SP": Method("asrckf", "sp"),
+    "SRCKF+SP": Method("srckf", "sp"),
+    "ASRCKF+SS": Method("asrckf", "ss"),
+    "ASRCKF no-fb": Method("asrckf", "sp", "off"),
+    "ASRCKF true-mu": Method("asrckf", "sp", "truth"),
 }
 MAIN = "ASRCKF+SP"
-MU_SCENARIOS = ("clothoid_split_mu", "serpentine")
-SERPENTINE_MU = 0.85
 
-# thresholds of the issue
-MU_P95, MU_MAX, MU_COVERAGE, MU_MEAN_TOL = 0.03, 0.05, 0.60, 0.02
-BETA_RMSE_DEG, BETA_RATIO, VX_RMSE = 0.15, 0.7, 0.05
+RATES = (100.0, 300.0, 1000.0)
+SEEDS = tuple(range(10))
+
+# thresholds of the issues
+VX_RMSE, BETA_RMSE_DEG, YAW_RATE_RMSE = 0.05, 0.10, math.radians(0.3)
+RATE_RATIO, FEEDBACK_RATIO = 1.25, 1.05
+BOUNDED_VX, BOUNDED_BETA = 1.0, 5.0
+MU_COVERAGE, MU_PRECISION, MU_VALID_MAX, MU_RECALL, MU_OBSERVABLE_MIN = 0.90, 0.98, 0.08, 0.70, 0.02
+DETECT_S, DROP_RATIO = 0.3, 0.35
 
 
-# ----------------------------------------------------------------------------------------- scenarios
+# ----------------------------------------------------------------------------------------- scenarios, cars
 def select_scenarios(spec: str | None = "evaluation") -> list[str]:
     """A set name ("evaluation", "calibration", "all") or comma-separated scenario names -> names."""
     from services.sensor_sim.core import list_scenarios, load_scenario
@@ -73,11 +93,35 @@ def select_scenarios(spec: str | None = "evaluation") -> list[str]:
     return names
 
 
-def _sim_fingerprint(scenario) -> str:
-    """Hash of the scenario definition and the simulator sources, so a changed simulator re-simulates."""
+def shipped_cars() -> dict[str, str | None]:
+    """Car name -> the estimator's vehicle file (None: the paper car's defaults), for every car the simulator
+    ships."""
+    from services.sensor_sim import core as sim
+
+    cars = getattr(sim, "list_cars", None)
+    if cars is None:
+        return {"paper": None}
+    return {name: (None if path is None else str(path)) for name, path in cars().items()}
+
+
+def select_cars(spec: str | None) -> dict[str, str | None]:
+    """"all" or comma-separated car names -> {name: vehicle file}."""
+    cars = shipped_cars()
+    if spec in (None, "", "all"):
+        return cars
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    unknown = [n for n in names if n not in cars]
+    if unknown or not names:
+        raise ConfigError(f"--cars {spec!r}: unknown car(s) {', '.join(unknown) or '(none)'} "
+                          f"(known: {', '.join(cars)})")
+    return {n: cars[n] for n in names}
+
+
+def _sim_fingerprint(scenario, car) -> str:
+    """Hash of the scenario definition, the car and the simulator sources, so a changed simulator re-simulates."""
     import services.sensor_sim as ss
 
-    h = hashlib.sha256(repr(scenario).encode())
+    h = hashlib.sha256(repr(scenario).encode() + repr(car).encode())
     for p in sorted(Path(ss.__file__).parent.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
@@ -90,18 +134,40 @@ def default_cache_dir() -> Path:
 
 
 def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: float | None = None,
-                    cache_dir: str | Path | None = None) -> dict[str, np.ndarray]:
-    """The simulated log of scenario ``name`` (truncated to ``duration`` s), cached as .npz keyed by
-    scenario, seed, rate, duration and a fingerprint of the scenario and simulator."""
-    from services.sensor_sim.core import load_scenario, simulate
+                    cache_dir: str | Path | None = None, car: str | None = None) -> dict[str, np.ndarray]:
+    """The simulated log of scenario ``name`` on ``car`` (None: the paper car), truncated to ``duration`` s,
+    cached as .npz keyed by scenario, car, seed, rate, duration and a fingerprint of the simulator.
 
-    sc = load_scenario(name)
+    Parameters
+    ----------
+    name : str
+        A shipped scenario.
+    seed : int
+        The sensor-noise seed.
+    rate_hz : float
+        The log rate.
+    duration : float, optional
+        Truncate the scenario [s].
+    cache_dir : path, optional
+        Default :func:`default_cache_dir`.
+    car : str, optional
+        A car of :func:`shipped_cars`.
+
+    Returns
+    -------
+    dict of str to arrays
+        The log with its truth columns.
+    """
+    from services.sensor_sim import core as sim
+
+    sc = sim.load_scenario(name)
     if duration is not None:
         if not duration > 0:
             raise ConfigError(f"duration must be > 0 s, got {duration}")
         sc = dataclasses.replace(sc, duration=min(float(duration), sc.duration))
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = f"{sc.name}_seed{seed}_rate{rate_hz:g}_dur{sc.duration:g}_{_sim_fingerprint(sc)}.npz"
+    key = (f"{sc.name}_{car or 'paper'}_seed{seed}_rate{rate_hz:g}_dur{sc.duration:g}_"
+           f"{_sim_fingerprint(sc, car)}.npz")
     path = cache / key
     if path.exists():
         try:
@@ -109,7 +175,8 @@ def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: 
                 return {k: z[k] for k in z.files}
         except Exception:   # a corrupt cache entry: re-simulate
             pass
-    log = simulate(sc, rate_hz=rate_hz, seed=seed)
+    kw = {} if car in (None, "paper") else {"car": car}
+    log = sim.simulate(sc, rate_hz=rate_hz, seed=seed, **kw)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
     np.savez(tmp, **log)
@@ -118,83 +185,185 @@ def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: 
 
 
 # ------------------------------------------------------------------------------------------ running
+def true_mu(log: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The log's true mu per sample and wheel, (n, 4)."""
+    return np.stack([np.asarray(log[f"true_mu_{w}"], dtype=float) for w in WHEELS], axis=-1)
+
+
 def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None) -> dict[str, np.ndarray]:
     """The estimate columns of ``method`` (a key of :data:`METHODS`) replayed on ``log``."""
     from .estimator import Estimator
 
-    sf, mu = METHODS[method]
-    return Estimator(state_filter=sf, mu_method=mu, vehicle_file=vehicle_file).replay(log)
+    m = METHODS[method]
+    fb = None if m.feedback in ("interval", "truth") else m.feedback
+    est = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file, mu_feedback=fb)
+    return est.replay(log, given_mu=true_mu(log) if m.feedback == "truth" else None)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One simulated log: scenario, car, rate and sensor-noise seed."""
+
+    scenario: str
+    car: str
+    rate: float
+    seed: int
 
 
 @dataclass
-class ScenarioResult:
-    name: str
-    log: dict[str, np.ndarray]
-    estimates: dict[str, dict[str, np.ndarray]]     # method -> estimate columns
-    metrics: dict[str, dict]                          # method -> compute_metrics(...)
+class Results:
+    """What an evaluation gives: per case and method the metrics; for the figures, the logs and estimates of
+    the first seed at the first rate."""
+
+    metrics: dict[Case, dict[str, dict]] = field(default_factory=dict)
+    logs: dict[tuple[str, str], dict[str, np.ndarray]] = field(default_factory=dict)
+    estimates: dict[tuple[str, str], dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+
+    def groups(self) -> list[tuple[str, str, float]]:
+        """The (scenario, car, rate) combinations, in order."""
+        return list(dict.fromkeys((c.scenario, c.car, c.rate) for c in self.metrics))
+
+    def runs(self, scenario: str, car: str, rate: float, method: str) -> list[dict]:
+        """The metrics of every seed of one combination and method."""
+        return [m[method] for c, m in self.metrics.items()
+                if (c.scenario, c.car, c.rate) == (scenario, car, rate) and method in m]
 
 
-def _run_one(job):
-    name, method, log, vehicle_file = job
-    return name, method, run_method(log, method, vehicle_file)
+def _run_case(job):
+    case, methods, vehicle_file, duration, cache_dir, keep = job
+    log = simulate_cached(case.scenario, case.seed, case.rate, duration, cache_dir, case.car)
+    from services.common.params import load_vehicle
+
+    obs = observable_mask(log, load_vehicle(vehicle_file))
+    metrics, kept = {}, {}
+    for m in methods:
+        est = run_method(log, m, vehicle_file)
+        metrics[m] = compute_metrics(est, log, observable=obs)
+        if keep:
+            kept[m] = est
+    return case, metrics, (log if keep else None), kept
 
 
-def evaluate(scenarios: Iterable[str], methods: Iterable[str] = tuple(METHODS), seed: int = 0,
-             duration: float | None = None, vehicle_file=None, cache_dir=None, rate_hz: float = 100.0,
-             jobs: int = 1, log_fn: Callable[[str], None] | None = None) -> list[ScenarioResult]:
-    """Simulate (cached) each scenario and run each method on it."""
+def evaluate(scenarios: Iterable[str], methods: Iterable[str] = tuple(METHODS), seeds: Iterable[int] = SEEDS,
+             rates: Iterable[float] = RATES, cars: Mapping[str, str | None] | None = None,
+             duration: float | None = None, vehicle_file=None, cache_dir=None, jobs: int = 1,
+             log_fn: Callable[[str], None] | None = None) -> Results:
+    """Simulate (cached) every case and run every method on it.
+
+    Parameters
+    ----------
+    scenarios : iterable of str
+    methods : iterable of str
+        Keys of :data:`METHODS`.
+    seeds, rates : iterables
+        Sensor-noise seeds and log rates [Hz].
+    cars : mapping of car name to its vehicle file, optional
+        Default: every shipped car (:func:`shipped_cars`). ``vehicle_file`` overrides the car's file for the
+        estimator (e.g. a calibrated paper car).
+    duration : float, optional
+        Truncate every scenario [s].
+    vehicle_file : path, optional
+    cache_dir : path, optional
+    jobs : int
+        Worker processes.
+    log_fn : callable, optional
+        Progress lines.
+
+    Returns
+    -------
+    Results
+    """
     methods = list(methods)
     for m in methods:
         if m not in METHODS:
             raise ConfigError(f"unknown method {m!r} (known: {', '.join(METHODS)})")
-    logs = {}
+    cars = dict(cars) if cars is not None else shipped_cars()
+    seeds, rates = list(seeds), list(rates)
+    work = []
     for name in scenarios:
-        logs[name] = simulate_cached(name, seed, rate_hz, duration, cache_dir)
-        if log_fn:
-            log_fn(f"{name}: {len(logs[name]['t'])} samples")
-    work = [(n, m, logs[n], vehicle_file) for n in logs for m in methods]
+        for car, car_file in cars.items():
+            for rate in rates:
+                for seed in seeds:
+                    keep = seed == seeds[0] and rate == rates[0]
+                    work.append((Case(name, car, float(rate), int(seed)), methods,
+                                 vehicle_file if vehicle_file is not None else car_file, duration, cache_dir, keep))
+    res = Results()
     if jobs > 1 and len(work) > 1:
         from concurrent.futures import ProcessPoolExecutor
         with ProcessPoolExecutor(max_workers=jobs) as ex:
-            outs = list(ex.map(_run_one, work))
+            outs = ex.map(_run_case, work)
+            for out in outs:
+                _collect(res, out, log_fn)
     else:
-        outs = [_run_one(w) for w in work]
-    results = {n: ScenarioResult(n, logs[n], {}, {}) for n in logs}
-    for name, method, est in outs:
-        results[name].estimates[method] = est
-        results[name].metrics[method] = compute_metrics(est, logs[name])
-        if log_fn:
-            s = results[name].metrics[method]["state"]
-            log_fn(f"{name} {method}: beta {s['beta_rmse_deg']:.3f} deg, vx {s['vx_rmse']:.4f} m/s")
-    return list(results.values())
+        for w in work:
+            _collect(res, _run_case(w), log_fn)
+    return res
 
 
-# ------------------------------------------------------------------------------------------ targets
-def mu_counted(est: Mapping, log: Mapping, settle: float = SETTLE_S):
-    """Per wheel (estimate, truth) of the counted samples (as in :mod:`vdse.metrics`)."""
-    n = min(len(est["t"]), len(log["t"]))
-    t = np.asarray(log["t"])[:n]
-    out = {}
-    for w in WHEELS:
-        if f"true_mu_{w}" not in log:
+def _collect(res: Results, out, log_fn) -> None:
+    case, metrics, log, kept = out
+    res.metrics[case] = metrics
+    if log is not None:
+        res.logs[(case.scenario, case.car)] = log
+        res.estimates[(case.scenario, case.car)] = kept
+    if log_fn and MAIN in metrics:
+        s = metrics[MAIN]["state"]
+        log_fn(f"{case.scenario} {case.car} {case.rate:g} Hz seed {case.seed}: beta {s['beta_rmse_deg']:.3f} deg, "
+               f"vx {s['vx_rmse']:.4f} m/s")
+
+
+# ------------------------------------------------------------------------------------------ statistics
+def _worst(values, worst_is_max=True):
+    vals = [v for v in values if v is not None and np.isfinite(v)]
+    if not vals:
+        return None
+    return max(vals) if worst_is_max else min(vals)
+
+
+def _mean(values):
+    vals = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(vals)) if vals else None
+
+
+def state_stat(runs: list[dict], key: str, how: str = "worst"):
+    """A state figure over seeds: "worst" or "mean"."""
+    vals = [r["state"][key] for r in runs]
+    return _worst(vals) if how == "worst" else _mean(vals)
+
+
+def mu_stat(runs: list[dict], wheel: str, key: str, how: str = "worst", worst_is_max: bool = True):
+    """A friction figure of one wheel over seeds (None where no seed has it)."""
+    vals = [r["mu"].get(wheel, {}).get(key) for r in runs]
+    return _worst(vals, worst_is_max) if how == "worst" else _mean(vals)
+
+
+def pooled_precision(run: dict) -> tuple[float | None, int]:
+    """Precision (valid within 5 %) pooled over the wheels of one run, weighted by their valid samples."""
+    num = den = 0.0
+    for d in run["mu"].values():
+        if d.get("precision") is None:
             continue
-        tm = np.asarray(log[f"true_mu_{w}"])[:n]
-        mask = (np.asarray(est[f"mu_valid_{w}"])[:n] > 0.5) & settled_mask(t, tm, settle)
-        out[w] = (np.asarray(est[f"mu_{w}"])[:n][mask], tm[mask])
+        n = d["valid_share"] * d["samples"]
+        num += d["precision"] * n
+        den += n
+    return (num / den if den else None), int(den)
+
+
+def detection_delays(run: dict) -> list[tuple[str, dict]]:
+    """The drops of a run that the detection target counts: (wheel, event)."""
+    out = []
+    for w, d in run["mu"].items():
+        for e in d.get("detection", []):
+            if e["to"] <= DROP_RATIO * e["from"] and e["excited"]:
+                out.append((w, e))
     return out
 
 
-def pooled_mu_p95(est, log) -> float | None:
-    rel = [np.abs(e - g) / g for e, g in mu_counted(est, log).values() if e.size]
-    if not rel:
-        return None
-    return float(np.percentile(np.concatenate(rel), 95))
-
-
+# ------------------------------------------------------------------------------------------ targets
 @dataclass
 class Target:
     key: str
-    scenario: str
+    where: str
     description: str
     value: float | None
     threshold: float
@@ -208,255 +377,228 @@ class Target:
             return None
         return self.value <= self.threshold if self.sense == "<=" else self.value >= self.threshold
 
-    @property
-    def margin(self) -> float | None:
-        """Positive = better than the threshold by that much (same unit as value)."""
-        if self.value is None:
-            return None
-        return self.threshold - self.value if self.sense == "<=" else self.value - self.threshold
 
-
-def _worst(metrics, key, worst_is_max=True):
-    """(detail, value) of the worst wheel among those where the statistic exists; the detail also names
-    the wheels without it (no counted sample), so a wheel with data that misses is never hidden behind
-    one without (``None`` only when no wheel has the statistic)."""
-    vals = [(w, m[key]) for w, m in metrics["mu"].items() if m[key] is not None]
-    none = [w for w, m in metrics["mu"].items() if m[key] is None]
-    tail = f"; no counted sample: {', '.join(none)}" if none else ""
-    if not vals:
-        return ("no counted sample" if none else "no wheel"), None
-    w, v = (max if worst_is_max else min)(vals, key=lambda x: x[1])
-    return f"wheel {w}{tail}", v
-
-
-def check_targets(results: list[ScenarioResult]) -> list[Target]:
+def check_targets(res: Results) -> list[Target]:
+    """Every target of the module docstring, per (scenario, car, rate) on the worst seed."""
     out: list[Target] = []
-    for r in results:
-        m = r.metrics.get(MAIN)
-        if m is None:
+    groups = res.groups()
+    for scenario, car, rate in groups:
+        where = f"{scenario} / {car} / {rate:g} Hz"
+        main = res.runs(scenario, car, rate, MAIN)
+        if not main:
             continue
-        if m["mu"]:
-            d, v = _worst(m, "p95_rel_err")
-            out.append(Target("mu_p95", r.name, "mu p95 rel. err (worst wheel)", v, MU_P95, "<=", "", d))
-            d, v = _worst(m, "max_rel_err")
-            out.append(Target("mu_max", r.name, "mu max rel. err (worst wheel)", v, MU_MAX, "<=", "", d))
-        if r.name in MU_SCENARIOS:
-            d, v = _worst(m, "coverage", worst_is_max=False)
-            out.append(Target("mu_coverage", r.name, "mu coverage (worst wheel)", v, MU_COVERAGE, ">=", "", d))
-        if r.name == "serpentine":
-            pairs = mu_counted(r.estimates[MAIN], r.log)
-            est = np.concatenate([e for e, _ in pairs.values()]) if pairs else np.array([])
-            dev = float(abs(est.mean() / SERPENTINE_MU - 1.0)) if est.size else None
-            det = f"mean {est.mean():.4f}" if est.size else "no counted sample"
-            out.append(Target("mu_mean", r.name, "|mean mu / 0.85 - 1|", dev, MU_MEAN_TOL, "<=", "", det))
-        s = m["state"]
-        out.append(Target("beta_rmse", r.name, "beta RMSE", s["beta_rmse_deg"], BETA_RMSE_DEG, "<=", "deg"))
-        if "SRCKF+SP" in r.metrics:
-            ref = r.metrics["SRCKF+SP"]["state"]["beta_rmse_deg"]
-            ratio = s["beta_rmse_deg"] / ref if ref > 0 else None
-            out.append(Target("beta_ratio", r.name, "beta RMSE ASRCKF / SRCKF", ratio, BETA_RATIO, "<=", "",
-                              f"SRCKF {ref:.4f} deg"))
-        out.append(Target("vx_rmse", r.name, "vx RMSE", s["vx_rmse"], VX_RMSE, "<=", "m/s"))
-        if "ASRCKF+SS" in r.metrics:
-            sp = pooled_mu_p95(r.estimates[MAIN], r.log)
-            ss = pooled_mu_p95(r.estimates["ASRCKF+SS"], r.log)
-            if sp is None and ss is None:
-                v, det = None, "no counted mu sample for either method"
-            elif ss is None:
-                v, det = 0.0, f"SP p95 {sp:.4f}, SS no counted sample"
-            elif sp is None:
-                v, det = float("inf"), f"SP no counted sample, SS p95 {ss:.4f}"
-            else:
-                v, det = sp / ss if ss > 0 else (0.0 if sp == 0 else float("inf")), f"SP p95 {sp:.4f}, SS p95 {ss:.4f}"
-            out.append(Target("sp_vs_ss", r.name, "pooled mu p95: SP / SS (< 1: SP better)", v, 1.0, "<=", "", det))
-    # strict "<" for SP vs SS
-    for t in out:
-        if t.key == "sp_vs_ss" and t.value is not None and t.value == 1.0:
-            t.threshold = 1.0 - 1e-12
+        n = len(main)
+        out.append(Target("vx_rmse", where, "vx RMSE, worst seed", state_stat(main, "vx_rmse"), VX_RMSE, "<=", "m/s",
+                          f"{n} seeds"))
+        out.append(Target("beta_rmse", where, "beta RMSE, worst seed", state_stat(main, "beta_rmse_deg"),
+                          BETA_RMSE_DEG, "<=", "deg"))
+        out.append(Target("yaw_rate_rmse", where, "yaw rate RMSE, worst seed", state_stat(main, "yaw_rate_rmse"),
+                          YAW_RATE_RMSE, "<=", "rad/s", "below the gyro's 0.3 deg/s"))
+        for m in METHODS:
+            runs = res.runs(scenario, car, rate, m)
+            if not runs:
+                continue
+            vx, beta = state_stat(runs, "vx_rmse"), state_stat(runs, "beta_rmse_deg")
+            bad = max(vx / BOUNDED_VX, beta / BOUNDED_BETA) if vx is not None and beta is not None else None
+            out.append(Target("bounded", where, f"{m}: max(vx RMSE / 1 m/s, beta RMSE / 5 deg)", bad, 1.0, "<=", "",
+                              f"vx {vx:.3f} m/s, beta {beta:.3f} deg"))
+        off = res.runs(scenario, car, rate, "ASRCKF no-fb")
+        if off:
+            for key, label in (("beta_rmse_deg", "beta"), ("vx_rmse", "vx")):
+                a, b = state_stat(main, key, "mean"), state_stat(off, key, "mean")
+                truth = res.runs(scenario, car, rate, "ASRCKF true-mu")
+                tv = state_stat(truth, key, "mean") if truth else None
+                out.append(Target("feedback", where, f"{label} RMSE with own mu / feedback off (seed mean)",
+                                  a / b if b else None, FEEDBACK_RATIO, "<=", "",
+                                  f"own {a:.4f}, off {b:.4f}" + (f", true mu {tv:.4f}" if tv is not None else "")))
+        for w in WHEELS:
+            if not any(w in r["mu"] and r["mu"][w].get("interval_coverage") is not None for r in main):
+                continue
+            cov = mu_stat(main, w, "interval_coverage", worst_is_max=False)
+            out.append(Target("mu_coverage", where, f"{w}: interval coverage, worst seed", cov, MU_COVERAGE, ">="))
+            obs = mu_stat(main, w, "observable", "mean")
+            if obs is not None and obs >= MU_OBSERVABLE_MIN:
+                rec = mu_stat(main, w, "recall", worst_is_max=False)
+                out.append(Target("mu_recall", where, f"{w}: recall of observable samples, worst seed", rec,
+                                  MU_RECALL, ">=", "", f"observable {100 * obs:.1f} %"))
+        precs = [pooled_precision(r) for r in main]
+        vals = [p for p, k in precs if p is not None]
+        nvalid = sum(k for _, k in precs)
+        out.append(Target("mu_precision", where, "valid samples within 5 %, worst seed",
+                          min(vals) if vals else None, MU_PRECISION, ">=", "", f"{nvalid} valid samples"))
+        vmax = _worst([mu_stat(main, w, "valid_max_err") for w in WHEELS])
+        out.append(Target("mu_valid_max", where, "largest error of a valid sample", vmax, MU_VALID_MAX, "<="))
+        delays = [(w, e) for r in main for w, e in detection_delays(r)]
+        if delays:
+            worst = max((math.inf if e["delay"] is None else e["delay"]) for _, e in delays)
+            w, e = max(delays, key=lambda d: math.inf if d[1]["delay"] is None else d[1]["delay"])
+            out.append(Target("mu_detection", where, "drop detected, worst", worst, DETECT_S, "<=", "s",
+                              f"{len(delays)} drops; worst {w} at {e['t']:.2f} s {e['from']:g} -> {e['to']:g}"))
+        ss = res.runs(scenario, car, rate, "ASRCKF+SS")
+        if ss:
+            def pooled(runs, key):
+                vals = [mu_stat(runs, w, key, "mean") for w in WHEELS]
+                vals = [v for v in vals if v is not None]
+                return float(np.mean(vals)) if vals else None
+            has_obs = any((mu_stat(main, w, "observable", "mean") or 0.0) > 0.0 for w in WHEELS)
+            if has_obs:
+                sp_r, ss_r = pooled(main, "recall"), pooled(ss, "recall")
+                sp_p = _mean([pooled_precision(r)[0] for r in main])
+                ss_p = _mean([pooled_precision(r)[0] for r in ss])
+                worse = []
+                if (ss_r or 0.0) > (sp_r or 0.0):
+                    worse.append("recall")
+                if ss_p is not None and (sp_p is None or ss_p > sp_p):
+                    worse.append("precision")
+                out.append(Target("sp_vs_ss", where, "SP at least SS in recall and precision (0 = yes)",
+                                  float(len(worse)), 0.0, "<=", "",
+                                  f"recall SP {_pct(sp_r)} SS {_pct(ss_r)}; precision SP {_pct(sp_p)} SS {_pct(ss_p)}"
+                                  + (f"; SS better in {', '.join(worse)}" if worse else "")))
+    # the rate ratio: per scenario and car, 1 kHz against 100 Hz
+    for scenario, car in dict.fromkeys((s, c) for s, c, _ in groups):
+        lo, hi = res.runs(scenario, car, 100.0, MAIN), res.runs(scenario, car, 1000.0, MAIN)
+        if not lo or not hi:
+            continue
+        for key, label in (("vx_rmse", "vx"), ("beta_rmse_deg", "beta"), ("yaw_rate_rmse", "yaw rate")):
+            a, b = state_stat(hi, key), state_stat(lo, key)
+            out.append(Target("rate_ratio", f"{scenario} / {car}", f"{label} RMSE 1 kHz / 100 Hz, worst seeds",
+                              a / b if b else None, RATE_RATIO, "<=", "", f"1 kHz {a:.4f}, 100 Hz {b:.4f}"))
     return out
 
 
 # ------------------------------------------------------------------------------------------- report
-def _f(v, nd=4, pct=False):
+def _pct(v, nd: int = 1) -> str:
+    return "n/a" if v is None else f"{100 * v:.{nd}f} %"
+
+
+def _f(v, nd=4):
     if v is None:
         return "n/a"
     if isinstance(v, float) and not np.isfinite(v):
         return "inf"
-    return f"{100 * v:.2f} %" if pct else f"{v:.{nd}f}"
+    return f"{v:.{nd}f}"
 
 
-def state_table(results: list[ScenarioResult]) -> str:
-    methods = [m for m in METHODS if any(m in r.metrics for r in results)]
-    lines = ["| scenario | method | vx RMSE [m/s] | vy RMSE [m/s] | yaw rate RMSE [rad/s] | beta RMSE [deg] |",
-             "|---|---|---|---|---|---|"]
-    for r in results:
-        for m in methods:
-            if m in r.metrics:
-                s = r.metrics[m]["state"]
-                lines.append(f"| {r.name} | {m} | {s['vx_rmse']:.4f} | {s['vy_rmse']:.4f} | "
-                             f"{s['yaw_rate_rmse']:.5f} | {s['beta_rmse_deg']:.4f} |")
-    return "\n".join(lines)
-
-
-def mu_table(results: list[ScenarioResult]) -> str:
-    lines = ["| scenario | method | wheel | mean rel err | p95 rel err | max rel err | coverage | counted |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in results:
-        for m in METHODS:
-            if m not in r.metrics or m == "SRCKF+SP":
-                continue
-            for w, s in r.metrics[m]["mu"].items():
-                lines.append(f"| {r.name} | {m} | {w} | {_f(s['mean_rel_err'], pct=True)} | "
-                             f"{_f(s['p95_rel_err'], pct=True)} | {_f(s['max_rel_err'], pct=True)} | "
-                             f"{_f(s['coverage'], pct=True)} | {s['counted']} |")
-    return "\n".join(lines)
-
-
-def fx_table(results: list[ScenarioResult]) -> str:
-    lines = ["| scenario | " + " | ".join(f"Fx RMSE {w} [N]" for w in WHEELS) + " |",
-             "|---|" + "---|" * len(WHEELS)]
-    for r in results:
-        m = r.metrics.get(MAIN) or next(iter(r.metrics.values()))
-        lines.append(f"| {r.name} | " + " | ".join(f"{m['fx'][w]['rmse']:.1f}" if w in m["fx"] else "n/a"
-                                                  for w in WHEELS) + " |")
-    return "\n".join(lines)
+PCT_KEYS = ("mu_coverage", "mu_recall", "mu_precision", "mu_valid_max")
 
 
 def targets_table(targets: list[Target]) -> str:
-    lines = ["| target | scenario | value | threshold | result | margin | detail |", "|---|---|---|---|---|---|---|"]
+    lines = ["| target | where | value | threshold | result | detail |", "|---|---|---|---|---|---|"]
     for t in targets:
-        pct = t.key in ("mu_p95", "mu_max", "mu_coverage", "mu_mean")
+        pct = t.key in PCT_KEYS
         res = {True: "pass", False: "**MISS**", None: "n/a"}[t.passed]
-        if t.margin is None:
-            margin = "n/a"
-        elif not np.isfinite(t.margin):
-            margin = "-inf"
-        elif pct:
-            margin = f"{100 * t.margin:+.2f} pp"
-        else:
-            margin = f"{t.margin:+.4f} {t.unit}".strip()
-        thr = f"{t.sense} {100 * t.threshold:.0f} %" if pct else f"{t.sense} {t.threshold:g} {t.unit}".strip()
-        val = _f(t.value, pct=pct) + (f" {t.unit}" if t.unit and t.value is not None else "")
-        lines.append(f"| {t.description} | {t.scenario} | {val} | {thr} | {res} | {margin} | {t.detail} |")
+        thr = f"{t.sense} {100 * t.threshold:g} %" if pct else f"{t.sense} {t.threshold:g} {t.unit}".strip()
+        val = _pct(t.value) if pct else (_f(t.value) + (f" {t.unit}" if t.unit and t.value is not None else ""))
+        lines.append(f"| {t.description} | {t.where} | {val} | {thr} | {res} | {t.detail} |")
     return "\n".join(lines)
 
 
-#: target key -> (why it is missed, what would reach it): the analysis behind the misses of the shipped
-#: estimator on the shipped scenarios (docs/evaluation.md); printed in the report for each missed key.
-MISS_NOTES: dict[str, tuple[str, str]] = {
-    "mu_coverage": (
-        "mu_max is observable only where a tire leaves its linear region: there the similarity curves of "
-        "every mu coincide, so SP is flagged invalid (and holds its last good value). The serpentine "
-        "(a_y ~4 m/s^2 on mu 0.85, no longitudinal force) and most of the clothoid never get there; the "
-        "Fx-based SP also ignores lateral-only excitation (cos eta >= 0.5 rule). Even fed the plant's exact "
-        "truth (bench/mu_oracle.py: no noise, no RLS, no filter) the raw SP estimate is within 3 % on at "
-        "most 21 % of the clothoid's samples and 5 % of the serpentine's: a rule that flags only right "
-        "estimates cannot reach 60 %.",
-        "Not the paper's method on these scenarios. Scenarios with more friction use; or a friction "
-        "estimator whose information does not come from the force-slip curve (e.g. a road-surface sensor)."),
-    "mu_p95": (
-        "Where SP is valid outside force transients the errors are 1-3 %; the tail came from samples "
-        "read at a brake onset, where the state filter's v_X lags the RLS forces by ~0.14 m/s and fakes "
-        "~1 % of slip on every wheel (the filter's P_vx does not know the lag). mu_sp's transient rule "
-        "(rule 9, friction.transient_rate) now rejects those; where the p95 is still missed, the "
-        "remaining samples are of that kind.",
-        "An honest P_vx in hard braking (process noise that grows with the RLS lag), or an "
-        "independent v_X reference (GNSS, optical) during braking."),
-    "mu_max": (
-        "As for the p95: a few samples of fake slip around a force transient.",
-        "As for the p95."),
-    "mu_mean": (
-        "No counted sample (see coverage): the mean of the held value is not an estimate.",
-        "As for the coverage."),
-    "beta_ratio": (
-        "The adaptive Q/R of Eq. 21-22 add little once both filters share a good model and tuned noise: a "
-        "fixed-noise SRCKF whose Q and R are fitted on the calibration set (vdse calibrate --params fixed) "
-        "is within ~15 % of the ASRCKF on every evaluation scenario (docs/evaluation.md). The ratio is met "
-        "only against the paper's fixed Q = R = diag(1e-4, 1e-4, 1e-6), which trusts a_Y 8x beyond its noise (sigma 0.01 m/s^2, the sensor's is 0.08).",
-        "A baseline with the paper's constants (the default); beyond that, driving states where a fixed Q/R "
-        "cannot serve both (e.g. sensors whose noise changes with the manoeuvre)."),
-    "sp_vs_ss": (
-        "A method without any counted sample loses. On clothoid_split_mu, SP fed the plant's exact truth "
-        "(bench/mu_oracle.py) reads only the front right over 25.5-27.7 s, a locked wheel (slip -0.96 on mu "
-        "0.30). tire_force_rls takes a locked wheel's force from the IMU (m a_X minus the rolling wheels), and "
-        "the accelerometer's noise (0.08 m/s^2) and per-run offset (0.05 m/s^2) make that force 14 % noisy "
-        "and 9 % biased (seed 0); the noise also trips rule 9 (force transient). The slip-slope method, which "
-        "reads the linear region, has samples (pooled p95 error over 100 %).",
-        "An a_X offset estimate (e.g. from the wheel speeds while all wheels roll) and a longer average of "
-        "locked-wheel readings; or scenarios with friction use on rolling wheels."),
-    "beta_rmse": (
-        "The lateral tire model of the filter (the paper's combined slip) differs from the plant's "
-        "(MF-Tyre cosine weighting).",
-        "A combined-slip model in Eq. 47 closer to the plant's, or fitting the tire (vdse fit-tire)."),
-    "vx_rmse": (
-        "v_X is observed only through the wheel speeds, which are gated off when a wheel uses more than "
-        "half of its friction; then v_X runs open loop on the RLS forces, which lag a brake onset "
-        "(split_accel_brake: +0.14 m/s at 3.1 s, 0.17-0.21 m/s RMS over 3.0-4.0 s). Before mu_sp's transient rule "
-        "a wrong low mu on the rear right (0.21-0.28 on 0.85), fed back into the filter (Q of Eq. 21, that "
-        "wheel's modelled F_y), happened to pull v_X back sooner (0.040 m/s RMSE); with the right mu and "
-        "the old constants it was 0.068, after recalibrating (budget 300) 0.030.",
-        "An independent v_X reference, a slip-aware z_4 model that stays usable near the friction limit, "
-        "or a process model for v_X driven by the measured a_X (no RLS lag)."),
-}
-
-
-#: target key -> what to know about a MET target (printed in the report for each key that passed)
-PASS_NOTES: dict[str, str] = {
-    "beta_ratio": (
-        "Met against the paper's fixed-noise SRCKF (Q = R = diag(1e-4, 1e-4, 1e-6), the same model as the "
-        "ASRCKF, relaxed tire included). Those constants trust a_Y 8x beyond its noise (sigma 0.01 m/s^2, the sensor's is 0.08), which the relaxed "
-        "tire (whose force lags the slip angle) turns into a slow, noisy v_Y and, on split_accel_brake, a "
-        "divergence. It is the tuning that wins, not the adaptation: a fixed-noise SRCKF with Q and R fitted "
-        "on the calibration set (`vdse calibrate --params fixed --out F.toml`, then `vdse evaluate --vehicle "
-        "F.toml`) is within ~15 % of the ASRCKF in beta (docs/evaluation.md)."),
-}
-
-
-def pass_notes_section(targets: list[Target]) -> str:
-    """What to know about met targets (PASS_NOTES), one entry per key that passed somewhere."""
-    keys = dict.fromkeys(t.key for t in targets if t.passed is True and t.key in PASS_NOTES)
-    return "\n".join(f"- **{k}**: {PASS_NOTES[k]}" for k in keys) or "None."
-
-
-def misses_section(targets: list[Target]) -> str:
-    """Why each missed target is missed and what would reach it (MISS_NOTES), one entry per target key."""
-    seen: dict[str, list[str]] = {}
-    for t in targets:
-        if t.passed is False:
-            seen.setdefault(t.key, []).append(t.scenario)
-    if not seen:
-        return "Every target with data is met."
-    lines = []
-    for key, scenarios in seen.items():
-        why, reach = MISS_NOTES.get(key, ("(no analysis recorded)", "(no analysis recorded)"))
-        lines += [f"- **{key}** ({', '.join(scenarios)}): {why} *What would reach it:* {reach}"]
+def target_summary(targets: list[Target]) -> str:
+    """Per target key: pass / miss / n/a counts."""
+    keys = list(dict.fromkeys(t.key for t in targets))
+    lines = ["| target | pass | miss | n/a |", "|---|---|---|---|"]
+    for k in keys:
+        ts = [t for t in targets if t.key == k]
+        lines.append(f"| {k} | {sum(t.passed is True for t in ts)} | {sum(t.passed is False for t in ts)} | "
+                     f"{sum(t.passed is None for t in ts)} |")
     return "\n".join(lines)
 
 
-def render_report(results: list[ScenarioResult], targets: list[Target], figures: list[str] | None,
-                  figures_note: str = "", header: str = "") -> str:
+def state_table(res: Results) -> str:
+    lines = ["| scenario | car | rate | method | vx RMSE [m/s] mean / worst | beta RMSE [deg] mean / worst | "
+             "yaw rate RMSE [rad/s] worst | vx p95 / max abs [m/s] | beta p95 / max abs [deg] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for scenario, car, rate in res.groups():
+        for m in METHODS:
+            runs = res.runs(scenario, car, rate, m)
+            if not runs:
+                continue
+            e = runs[0]["errors"]
+            lines.append(f"| {scenario} | {car} | {rate:g} | {m} | {_f(state_stat(runs, 'vx_rmse', 'mean'))} / "
+                         f"{_f(state_stat(runs, 'vx_rmse'))} | {_f(state_stat(runs, 'beta_rmse_deg', 'mean'))} / "
+                         f"{_f(state_stat(runs, 'beta_rmse_deg'))} | {_f(state_stat(runs, 'yaw_rate_rmse'), 5)} | "
+                         f"{_f(e['vx']['p95'])} / {_f(e['vx']['max'])} | {_f(e['beta']['p95'])} / {_f(e['beta']['max'])} |")
+    return "\n".join(lines)
+
+
+def mu_table(res: Results) -> str:
+    lines = ["| scenario | car | rate | method | wheel | coverage (worst) | width | observable | recall (worst) | "
+             "valid | precision (worst) | valid max err | paper: p95 / max err of valid |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for scenario, car, rate in res.groups():
+        for m in ("ASRCKF+SP", "ASRCKF+SS"):
+            runs = res.runs(scenario, car, rate, m)
+            if not runs:
+                continue
+            for w in WHEELS:
+                if w not in runs[0]["mu"]:
+                    continue
+                lines.append(
+                    f"| {scenario} | {car} | {rate:g} | {m} | {w} | "
+                    f"{_pct(mu_stat(runs, w, 'interval_coverage', worst_is_max=False))} | "
+                    f"{_pct(mu_stat(runs, w, 'width', 'mean'), 0)} | {_pct(mu_stat(runs, w, 'observable', 'mean'))} | "
+                    f"{_pct(mu_stat(runs, w, 'recall', worst_is_max=False))} | "
+                    f"{_pct(mu_stat(runs, w, 'valid_share', 'mean'))} | "
+                    f"{_pct(mu_stat(runs, w, 'precision', worst_is_max=False))} | "
+                    f"{_pct(mu_stat(runs, w, 'valid_max_err'))} | "
+                    f"{_pct(mu_stat(runs, w, 'p95_rel_err'))} / {_pct(mu_stat(runs, w, 'max_rel_err'))} |")
+    return "\n".join(lines)
+
+
+def render_report(res: Results, targets: list[Target], figures: list[str] | None, figures_note: str = "",
+                  header: str = "", notes: str = "") -> str:
     n_pass = sum(1 for t in targets if t.passed)
     n_miss = sum(1 for t in targets if t.passed is False)
     parts = ["# vdse evaluation report", ""]
     if header:
         parts += [header, ""]
     parts += [f"Targets: {n_pass} pass, {n_miss} miss, {len(targets) - n_pass - n_miss} n/a "
-              f"(definitions: docs/evaluation.md, vdse/evaluation.py). Margin: positive = better than the "
-              f"threshold (pp = percentage points).", "",
-              "## Targets", "", targets_table(targets), "",
-              "## Missed targets: why, and what would reach them", "", misses_section(targets), "",
-              "## Met targets: what to know", "", pass_notes_section(targets), "",
-              "## State RMSE (methods side by side)", "", state_table(results), "",
-              "## Friction coefficient per wheel", "",
-              "Relative error |mu_est - mu_true| / mu_true over counted samples (valid, > 0.5 s after a change "
-              "of the true mu); coverage = fraction of all samples flagged valid.", "", mu_table(results), "",
-              "## RLS longitudinal force", "", fx_table(results), "", "## Figures", ""]
+              "(definitions: vdse/evaluation.py, vdse/metrics.py, docs/evaluation.md).", "",
+              "## Targets by kind", "", target_summary(targets), ""]
+    if notes:
+        parts += ["## What the misses mean", "", notes, ""]
+    parts += ["## Missed targets", "", targets_table([t for t in targets if t.passed is False]) or "None.", "",
+              "## State errors", "", state_table(res), "",
+              "## Friction per wheel", "",
+              "Over the samples more than 0.5 s after a change of the true mu and at >= 3 m/s (vdse/metrics.py).",
+              "", mu_table(res), "", "## Every target", "", targets_table(targets), "", "## Figures", ""]
     if figures:
         parts += [f"![{Path(f).stem}]({Path(f).name})" for f in figures]
     else:
         parts.append(figures_note or "Figures were skipped.")
     parts.append("")
     return "\n".join(parts)
+
+
+def summary_lines(res: Results, targets: list[Target]) -> list[str]:
+    """A short plain-text summary (printed by ``vdse evaluate``)."""
+    lines = [f"{'scenario':<22} {'car':<6} {'rate':>5} {'method':<15} {'vx worst':>8} {'beta worst':>10} "
+             f"{'cover min':>9} {'recall min':>10}"]
+    for scenario, car, rate in res.groups():
+        for m in METHODS:
+            runs = res.runs(scenario, car, rate, m)
+            if not runs:
+                continue
+            cov = _worst([mu_stat(runs, w, "interval_coverage", worst_is_max=False) for w in WHEELS], False)
+            rec = _worst([mu_stat(runs, w, "recall", worst_is_max=False) for w in WHEELS], False)
+            lines.append(f"{scenario:<22} {car:<6} {rate:5g} {m:<15} {_f(state_stat(runs, 'vx_rmse')):>8} "
+                         f"{_f(state_stat(runs, 'beta_rmse_deg')):>10} {_pct(cov, 0):>9} {_pct(rec, 0):>10}")
+    n_pass = sum(1 for t in targets if t.passed)
+    n_miss = sum(1 for t in targets if t.passed is False)
+    lines.append(f"targets: {n_pass} pass, {n_miss} miss, {len(targets) - n_pass - n_miss} n/a")
+    for t in targets:
+        if t.passed is False:
+            v = _pct(t.value) if t.key in PCT_KEYS else _f(t.value)
+            lines.append(f"  MISS {t.key} {t.where}: {t.description} {v} vs {t.sense} {t.threshold:g} {t.detail}")
+    return lines
+
+
+def metrics_json(res: Results) -> dict:
+    """metrics.json: per scenario, car, rate, seed and method."""
+    out: dict = {}
+    for c, m in res.metrics.items():
+        out.setdefault(c.scenario, {}).setdefault(c.car, {}).setdefault(f"{c.rate:g}", {})[str(c.seed)] = m
+    return out
 
 
 # ------------------------------------------------------------------------------------------ figures
@@ -468,99 +610,111 @@ def matplotlib_available() -> bool:
         return False
 
 
-def make_figures(results: list[ScenarioResult], outdir: str | Path) -> list[str]:
-    """Per scenario: vehicle states against truth (Figs. 6, 13) and per-wheel slip ratio, slip angle,
-    forces and mu against truth (Figs. 7, 8, 11, 12, 14, 15). Returns the PNG paths."""
+def _shade_low_speed(ax, t, vx, limit=1.0):
+    """Shade where the true speed is below the metrics' limit (those samples are not counted)."""
+    slow = np.abs(vx) < limit
+    if slow.any():
+        ax.fill_between(t, 0, 1, where=slow, transform=ax.get_xaxis_transform(), color="0.85", lw=0,
+                        label="not counted (v < 1 m/s)")
+
+
+def make_figures(res: Results, outdir: str | Path) -> list[str]:
+    """Per scenario and car (first seed, first rate): the states with +-2 sigma bands against the truth
+    (drawn last, on top) with the uncounted low-speed stretches shaded and the axes scaled to the counted
+    samples; per wheel the friction interval as a band around the estimate with the truth, the observable
+    samples marked; and one summary figure of coverage, recall and precision per wheel and method."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    styles = {"ASRCKF+SP": dict(color="tab:red", lw=1.0), "SRCKF+SP": dict(color="tab:blue", lw=0.8, ls="--"),
-              "ASRCKF+SS": dict(color="tab:green", lw=0.8, ls=":")}
+    colors = {"ASRCKF+SP": "tab:red", "SRCKF+SP": "tab:blue", "ASRCKF+SS": "tab:green"}
     paths = []
-    for r in results:
-        g, t = r.log, r.log["t"]
+    for (scenario, car), log in res.logs.items():
+        ests = res.estimates[(scenario, car)]
+        t = log["t"]
+        counted = np.abs(log["true_vx"]) >= 1.0
+        stem = f"{scenario}_{car}"
         # ---- states ----
         fig, axs = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-        rows = [("vx", "true_vx", 1.0, "v_x [m/s]"), ("beta", "true_beta", np.degrees(1.0), "beta [deg]"),
-                ("yaw_rate", "true_yaw_rate", np.degrees(1.0), "yaw rate [deg/s]")]
-        for ax, (c, tc, k, lab) in zip(axs, rows):
-            ax.plot(t, k * g[tc], color="k", lw=1.4, label="truth")
-            for m in ("ASRCKF+SP", "SRCKF+SP"):
-                if m in r.estimates:
-                    e = r.estimates[m]
-                    ax.plot(e["t"], k * e[c], label=m.split("+")[0], **styles[m])
+        rows = [("vx", "true_vx", "vx_std", 1.0, "v_x [m/s]"), ("beta", "true_beta", None, np.degrees(1.0), "beta [deg]"),
+                ("yaw_rate", "true_yaw_rate", "yaw_rate_std", np.degrees(1.0), "yaw rate [deg/s]")]
+        for ax, (c, tc, sd, k, lab) in zip(axs, rows):
+            _shade_low_speed(ax, t, log["true_vx"])
+            for m in ("SRCKF+SP", "ASRCKF+SP"):
+                if m in ests:
+                    e = ests[m]
+                    ax.plot(e["t"], k * e[c], color=colors[m], lw=0.9, alpha=0.8, label=m)
+                    if sd is not None and m == MAIN:
+                        ax.fill_between(e["t"], k * (e[c] - 2 * e[sd]), k * (e[c] + 2 * e[sd]), color=colors[m],
+                                        alpha=0.2, lw=0, label="ASRCKF +-2 sigma")
+            ax.plot(t, k * log[tc], color="k", lw=1.2, label="truth", zorder=5)
+            y = k * log[tc][counted]
+            if y.size:
+                pad = 0.15 * max(np.ptp(y), 1e-3)
+                ax.set_ylim(y.min() - pad, y.max() + pad)
             ax.set_ylabel(lab)
             ax.grid(alpha=0.3)
-        axs[0].legend(loc="best", fontsize=8)
-        axs[0].set_title(f"{r.name}: vehicle states")
+        axs[0].legend(loc="best", fontsize=7)
+        axs[0].set_title(f"{scenario} ({car}): vehicle states")
         axs[-1].set_xlabel("t [s]")
         fig.tight_layout()
-        p = outdir / f"{r.name}_states.png"
+        p = outdir / f"{stem}_states.png"
         fig.savefig(p, dpi=90)
         plt.close(fig)
         paths.append(str(p))
-        # ---- per wheel ----
-        e0 = r.estimates.get(MAIN) or next(iter(r.estimates.values()))
-        quantities = [("slip", "true_slip", 1.0, "slip ratio [-]"), ("alpha", "true_alpha", np.degrees(1.0), "slip angle [deg]"),
-                      ("fx", "true_fx", 1.0, "F_x [N]")]
-        if "fy_fl" in e0:
-            quantities.append(("fy", "true_fy", 1.0, "F_y [N]"))
-        quantities.append(("mu", "true_mu", 1.0, "mu [-]"))
-        fig, axs = plt.subplots(len(quantities), 4, figsize=(16, 2.6 * len(quantities)), sharex=True, squeeze=False)
-        for j, w in enumerate(WHEELS):
-            for i, (c, tc, k, lab) in enumerate(quantities):
-                ax = axs[i][j]
-                if f"{tc}_{w}" in g:
-                    ax.plot(t, k * g[f"{tc}_{w}"], color="k", lw=1.2, label="truth")
-                if c == "mu":
-                    for m in ("ASRCKF+SP", "ASRCKF+SS"):
-                        if m in r.estimates:
-                            e = r.estimates[m]
-                            y = np.where(e[f"mu_valid_{w}"] > 0.5, e[f"mu_{w}"], np.nan)
-                            ax.plot(e["t"], y, label=m.split("+")[1] + " (valid)", marker=".", ms=1.5, **styles[m])
-                    ax.set_ylim(0.0, 1.3)
-                else:
-                    ax.plot(e0["t"], k * e0[f"{c}_{w}"], label="estimate", **styles[MAIN])
-                if j == 0:
-                    ax.set_ylabel(lab)
-                if i == 0:
-                    ax.set_title(w)
-                ax.grid(alpha=0.3)
+        # ---- friction per wheel ----
+        fig, axs = plt.subplots(2, 2, figsize=(14, 7), sharex=True, sharey=True)
+        from services.common.params import load_vehicle
+        obs = observable_mask(log, load_vehicle(None if car == "paper" else shipped_cars().get(car)))
+        for ax, w in zip(axs.ravel(), WHEELS):
+            for m in ("ASRCKF+SS", "ASRCKF+SP"):
+                if m not in ests:
+                    continue
+                e = ests[m]
+                ax.fill_between(e["t"], e[f"mu_lo_{w}"], e[f"mu_hi_{w}"], color=colors[m], alpha=0.2, lw=0,
+                                label=f"{m.split('+')[1]} 90 % interval")
+                ax.plot(e["t"], e[f"mu_{w}"], color=colors[m], lw=0.8)
+                v = np.where(e[f"mu_valid_{w}"] > 0.5, e[f"mu_{w}"], np.nan)
+                ax.plot(e["t"], v, color=colors[m], lw=2.0, label=f"{m.split('+')[1]} valid")
+            ax.plot(t, log[f"true_mu_{w}"], color="k", lw=1.2, label="truth", zorder=5)
+            o = obs[w]
+            ax.plot(t[o], np.full(o.sum(), 0.02), "|", color="tab:purple", ms=4, label="observable")
+            ax.set_title(w)
+            ax.set_ylim(0.0, 1.35)
+            ax.grid(alpha=0.3)
+        axs[0][0].legend(fontsize=7, loc="upper right")
         for ax in axs[-1]:
             ax.set_xlabel("t [s]")
-        axs[0][0].legend(fontsize=7)
-        axs[-1][0].legend(fontsize=7)
-        fig.suptitle(f"{r.name}: per-wheel slip, forces and friction ({MAIN})")
+        fig.suptitle(f"{scenario} ({car}): peak friction per wheel")
         fig.tight_layout()
-        p = outdir / f"{r.name}_wheels.png"
+        p = outdir / f"{stem}_mu.png"
+        fig.savefig(p, dpi=80)
+        plt.close(fig)
+        paths.append(str(p))
+        # ---- summary: coverage, recall, precision per wheel and method ----
+        rate = min(r for s, c, r in res.groups() if (s, c) == (scenario, car))
+        fig, axs = plt.subplots(1, 3, figsize=(12, 3.2), sharey=True)
+        x = np.arange(len(WHEELS))
+        for j, (key, label) in enumerate((("interval_coverage", "coverage"), ("recall", "recall"),
+                                          ("precision", "precision"))):
+            for k, m in enumerate(("ASRCKF+SP", "ASRCKF+SS")):
+                runs = res.runs(scenario, car, rate, m)
+                if not runs:
+                    continue
+                vals = [mu_stat(runs, w, key, worst_is_max=False) for w in WHEELS]
+                axs[j].bar(x + 0.35 * k, [np.nan if v is None else 100 * v for v in vals], 0.35, color=colors[m],
+                           label=m)
+            axs[j].set_xticks(x + 0.17, WHEELS)
+            axs[j].set_title(f"{label} (worst seed) [%]")
+            axs[j].set_ylim(0, 105)
+            axs[j].grid(alpha=0.3, axis="y")
+        axs[0].legend(fontsize=7)
+        fig.suptitle(f"{scenario} ({car}), {rate:g} Hz")
+        fig.tight_layout()
+        p = outdir / f"{stem}_mu_summary.png"
         fig.savefig(p, dpi=80)
         plt.close(fig)
         paths.append(str(p))
     return paths
-
-
-def _pct(v, nd: int) -> str:
-    return "n/a" if v is None else f"{100 * v:.{nd}f}%"
-
-
-def summary_lines(results: list[ScenarioResult], targets: list[Target]) -> list[str]:
-    """A short plain-text summary (printed by ``vdse evaluate``)."""
-    lines = [f"{'scenario':<20} {'method':<10} {'vx[m/s]':>8} {'vy[m/s]':>8} {'r[rad/s]':>9} {'beta[deg]':>9} "
-             f"{'mu p95':>8} {'mu max':>8} {'cover':>6}"]
-    for r in results:
-        for m, met in r.metrics.items():
-            s = met["state"]
-            p95, mx = _worst(met, "p95_rel_err")[1], _worst(met, "max_rel_err")[1]
-            cov = _worst(met, "coverage", worst_is_max=False)[1]
-            lines.append(f"{r.name:<20} {m:<10} {s['vx_rmse']:8.4f} {s['vy_rmse']:8.4f} {s['yaw_rate_rmse']:9.5f} "
-                         f"{s['beta_rmse_deg']:9.4f} {_pct(p95, 2):>8} {_pct(mx, 2):>8} {_pct(cov, 0):>6}")
-    n_pass = sum(1 for t in targets if t.passed)
-    n_miss = sum(1 for t in targets if t.passed is False)
-    lines.append(f"targets: {n_pass} pass, {n_miss} miss, {len(targets) - n_pass - n_miss} n/a")
-    for t in targets:
-        if t.passed is False:
-            lines.append(f"  MISS {t.key} {t.scenario}: {_f(t.value)} vs {t.sense} {t.threshold:g} ({t.detail})")
-    return lines

@@ -45,6 +45,15 @@ def _rmse(a, b) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
+def _abs_stats(err) -> dict:
+    """Mean, median, 95th percentile and maximum of |err| (NaN-free input)."""
+    a = np.abs(np.asarray(err, dtype=float))
+    if not a.size:
+        return {"mean": None, "median": None, "p95": None, "max": None}
+    return {"mean": float(a.mean()), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max())}
+
+
 def _beta_rmse_deg(e, g) -> float:
     moving = np.abs(g["true_vx"]) >= BETA_MIN_SPEED
     if not moving.any():
@@ -139,7 +148,12 @@ def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]
         "vy_rmse": _rmse(e["vy"], g["true_vy"]),
         "yaw_rate_rmse": _rmse(e["yaw_rate"], g["true_yaw_rate"]),
         "beta_rmse_deg": _beta_rmse_deg(e, g),
-    }, "mu": {}, "fx": {}}
+    }, "errors": {}, "mu": {}, "fx": {}}
+    moving = np.abs(g["true_vx"]) >= BETA_MIN_SPEED
+    for c, tc, k, mask in (("vx", "true_vx", 1.0, None), ("vy", "true_vy", 1.0, None),
+                           ("yaw_rate", "true_yaw_rate", 1.0, None), ("beta", "true_beta", 180.0 / np.pi, moving)):
+        err = k * (e[c] - g[tc])
+        out["errors"][c] = _abs_stats(err if mask is None else err[mask])
     t = g["t"]
     for w in WHEELS:
         if f"true_mu_{w}" in g:

@@ -109,6 +109,7 @@ STATE = (_f("t", unit="s"),
          Field("cov", "floats9", -_BIG, _BIG, True, "", "row-major 3x3 covariance of [vx, vy, r]"),
          *(_opt(n, 0.0, _BIG, "N", "standard deviation of the longitudinal tire force") for n in per_wheel("fx_std")),
          _opt("low_speed", *_FLAG, "-", "1.0 below the speed where v_y, beta, slips and slip angles are held"),
+         _opt("ay", -50.0, 50.0, "m/s^2", "the measured lateral acceleration of this sample (the axles' side force)"),
          _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
 
 MU = (_f("t", unit="s"),

@@ -11,19 +11,21 @@ What the data says about mu, per sample (docs/decisions.md, "Friction as an inte
 * **The road carries what the tire transmits**: mu >= sqrt(F_x^2 + F_y,min^2) / F_z, up to the uncertainty
   of the forces (F_x from the RLS with its ``fx_std``, F_z from the loads with ``load_std``). This lower bound
   is observable at every sample; the likelihood of a mu below it is the normal probability that the forces
-  exceed it. F_y,min is what the wheel must carry at least of its axle's lateral force: the state filter's
-  F_y summed over the axle (that sum is held to the measured a_Y and yaw rate by the filter's update) less
-  what the other wheel of the axle can carry at most (its own mu_hi x F_z). The filter's F_y of one wheel
-  is not used on its own: how it splits the axle's force depends on the mu fed back to it (with the prior's
-  1.2 on a wheel on ice it gives that wheel a side force the ice cannot carry, and the bound would then
-  contradict the ice).
+  exceed it. F_y,min is what the wheel must carry at least of its axle's lateral force, m a_Y l_r / L on the
+  front axle and m a_Y l_f / L on the rear (the measured a_Y; the yaw acceleration's share is left to
+  ``lateral_force_std``), less what the other wheel of the axle can carry at most (its own mu_hi x F_z).
+  The state filter's F_y is not used: its split between the wheels, and with the adaptive R even the
+  axles' sum, follow the tire model at the mu fed back to it, not the measurement (with the prior's 1.2 on a
+  wheel on ice it gives that wheel a side force the ice cannot carry, and the bound would then contradict
+  the ice).
 * **The similarity principle** (SP): a tire on a road of peak friction mu uses
   mu'_utilize = mu psi(lambda'/mu) of its load at the equivalent slip lambda' (Eq. 44-50, psi the
   partitioned baseline of Fig. 4; :func:`services.mu_sp.similarity.partitioned_baseline`), so the measured
   point (lambda' of Eq. 46, mu'_utilize of Eq. 47) has the likelihood
   N(mu'_meas; mu psi(lambda'/mu), sigma^2) with sigma^2 from the force and load uncertainties, the slip's
-  (the filter's P_vx: sigma_lambda = sqrt(P_vx) / v_X, through dpsi/dx), and ``model_std`` x mu'_utilize
-  for what the estimator's tire model does not know of the real tire. Where the curves of all mu coincide
+  (sigma_lambda = sqrt(P_vx + ``speed_std_floor``^2) / v_X through dpsi/dx: the filter's P_vx does not hold
+  the systematic part of its v_X error, a few cm/s, which at small slip is most of the slip), and
+  ``model_std`` x mu'_utilize for what the estimator's tire model does not know of the real tire. Where the curves of all mu coincide
   (small slip, the linear region) this likelihood is flat and the interval stays as it was: nothing is
   claimed that the data does not show. Inverting the relation for one point is Eq. 48-50 exactly, so the
   grid's single-sample maximum is the paper's SP estimate.
@@ -37,7 +39,12 @@ with the weight w = min(1, dt / ``information_time``): the samples within that t
 observation does, and the interval narrows at the same rate per second at any sample rate. (Inflating
 each sample's variance by 1/w instead would give the same mean but over-count the likelihood's
 normalisation, which depends on mu through the slope of the curve: it pulled the posterior to the lowest
-mu in the linear region.)
+mu in the linear region.) For the same reason the slip's share of sigma^2 takes the curve's slope at the
+previous posterior median, not at each mu of the grid: that slope differs across the grid by a factor of
+up to 30 (the flat block III against the steep linear region), and the normalisation would otherwise prefer
+the flat curves of the low mu whenever the slip is uncertain. The RLS force's own noise does average out within that time (it is independent
+beyond ``force_noise_time``, the RLS memory): its variance enters x max(dt, force_noise_time) /
+information_time, so that the window's observation carries the noise of the window's mean force.
 
 The road changes with the distance travelled, not with time. Before each sample the posterior p is mixed
 with the prior g by h = 1 - exp(-ds / ``road_length``) (ds = |v_X| dt): a held interval widens towards the
@@ -114,9 +121,13 @@ class FrictionConfig:
     load_std : float
         Relative error of the vertical load of Eq. 8 [-].
     lateral_force_std : float
-        Relative error of the state filter's axle F_y (the lower bound) [-].
+        Relative error of the axle side force m a_Y l / L (the lower bound; the yaw acceleration's share) [-].
+    speed_std_floor : float
+        The systematic part of the state filter's v_X error [m/s], added to its P_vx for the slip's error.
     information_time : float
         Correlation time of the tire model's, the load's and the slip's errors [s].
+    force_noise_time : float
+        Correlation time of the RLS force's noise [s] (its memory).
     road_length : float
         A held posterior relaxes towards the prior with this e-folding distance [m].
     track_length : float
@@ -151,10 +162,12 @@ class FrictionConfig:
     prior_lo: float = field(default=0.1, metadata={"lo": 0.02, "hi": 1.0})
     prior_hi: float = field(default=1.2, metadata={"lo": 0.2, "hi": 2.0})
     valid_width: float = field(default=0.05, metadata=_pos)
-    model_std: float = field(default=0.03, metadata=_nonneg)
-    load_std: float = field(default=0.03, metadata=_nonneg)
+    model_std: float = field(default=0.02, metadata=_nonneg)
+    load_std: float = field(default=0.02, metadata=_nonneg)
     lateral_force_std: float = field(default=0.15, metadata=_nonneg)
+    speed_std_floor: float = field(default=0.05, metadata=_nonneg)
     information_time: float = field(default=0.25, metadata=_pos)
+    force_noise_time: float = field(default=0.02, metadata=_pos)
     road_length: float = field(default=30.0, metadata=_pos)
     track_length: float = field(default=2.0, metadata=_nonneg)
     track_bin: float = field(default=0.5, metadata=_pos)
@@ -179,7 +192,7 @@ METHOD_SP, METHOD_SS = 0.0, 1.0
 #: and the grid.
 PARAMS = config_dtype(FrictionConfig, extra=(
     ("tire", TIRE), "method", "k_lambda1", "k_lambda2", "initial_slope", "p_slip", "b_lambda", "k_lambda",
-    "k_mu", "ss_k0", "wheelbase", ("grid", (GRID_SIZE,)), ("log_grid", (GRID_SIZE,)), ("prior", (GRID_SIZE,))))
+    "k_mu", "ss_k0", "wheelbase", "lf", "lr", "mass", ("grid", (GRID_SIZE,)), ("log_grid", (GRID_SIZE,)), ("prior", (GRID_SIZE,))))
 
 #: Per wheel: the posterior over the grid; the gates' memories; each front wheel's track memory.
 STATE = np.dtype([
@@ -197,10 +210,10 @@ STATE = np.dtype([
 
 #: Inputs: the fields of the ``state`` topic that the friction uses (``cov``, ``fx_std``, ``fy``,
 #: ``low_speed`` and ``recovering`` optional); outputs: the ``mu`` topic.
-INPUTS = WireLayout.of_fields(("t", "vx", "yaw_rate", *per_wheel("slip"), *per_wheel("alpha"), *per_wheel("fx"),
-                               *per_wheel("fz"), *per_wheel("fy"), *per_wheel("fx_std"), "cov:9", "low_speed",
+INPUTS = WireLayout.of_fields(("t", "vx", "yaw_rate", "ay", *per_wheel("slip"), *per_wheel("alpha"),
+                               *per_wheel("fx"), *per_wheel("fz"), *per_wheel("fx_std"), "cov:9", "low_speed",
                                "recovering"),
-                              optional={"yaw_rate": 0.0, "fy": 0.0, "fx_std": 0.0, "cov": 0.0, "low_speed": 0.0,
+                              optional={"yaw_rate": 0.0, "ay": 0.0, "fx_std": 0.0, "cov": 0.0, "low_speed": 0.0,
                                         "recovering": 0.0})
 OUTPUTS = topic_layout("mu")
 
@@ -353,6 +366,7 @@ def friction_step(par, st, inp, out):
     st.odometer += ds
     h = 1.0 - math.exp(-ds / par.road_length)
     w = min(1.0, dt / par.information_time)
+    force_share = min(1.0, max(dt, par.force_noise_time) / par.information_time)
     if par.transient_rate > 0.0 and st.has_fx != 0.0 and dt > 0.0:      # gate 6
         dsum = 0.0
         fzsum = 0.0
@@ -364,7 +378,8 @@ def friction_step(par, st, inp, out):
     recovering = t < st.recover_until or inp.recovering != 0.0
     moving = vx >= par.v_min and inp.low_speed == 0.0 and not recovering
     held = t < st.hold_until
-    slip_std = math.sqrt(max(inp.cov[0], 0.0)) / max(vx, par.v_min) if inp.has_cov != 0.0 else 0.0
+    var_vx = max(inp.cov[0], 0.0) if inp.has_cov != 0.0 else 0.0
+    slip_std = math.sqrt(var_vx + par.speed_std_floor ** 2) / max(vx, par.v_min)
     curvature = abs(inp.yaw_rate) / max(abs(vx), par.v_min)
     track_ok = par.track_length > 0.0 and 0.5 * par.wheelbase * par.wheelbase * curvature <= par.track_offset_max
     h_track = 1.0 - math.exp(-ds / par.track_length) if par.track_length > 0.0 else 0.0
@@ -387,9 +402,10 @@ def friction_step(par, st, inp, out):
         if fz >= par.fz_min and moving:
             # the lower bound
             fy = 0.0
-            if inp.has_fy != 0.0:
+            if inp.has_ay != 0.0:
                 other = i ^ 1                        # the other wheel of the axle
-                axle = abs(inp.fy[i] + inp.fy[other])
+                share = par.lr if i < 2 else par.lf
+                axle = par.mass * abs(inp.ay) * share / par.wheelbase
                 fy = max(0.0, axle - st.mu_hi[other] * inp.fz[other])
             use = math.sqrt(fx * fx + fy * fy) / fz
             var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
@@ -408,15 +424,21 @@ def friction_step(par, st, inp, out):
                 relation = relation and par.ss_slip_min <= abs(slip) <= par.ss_slip_max
                 util = abs(fx) / fz
                 force_var = (inp.fx_std[i] / fz) ** 2
+            slip_var = 0.0
+            if relation:                              # the slope at the previous posterior median (docstring)
+                med0 = quantile(par, st.posterior[i], 0.5)
+                slope = similarity_model(par, med0, lam_eq)[1] if par.method == METHOD_SP else med0 * par.ss_k0
+                slip_var = (slope * slip_std) ** 2
             for j in range(GRID_SIZE):
                 mu = par.grid[j]
                 ll = lower_bound_loglik(par, mu, use, use_std)
                 if relation:
                     if par.method == METHOD_SP:
-                        model, slope = similarity_model(par, mu, lam_eq)
+                        model = similarity_model(par, mu, lam_eq)[0]
                     else:
-                        model, slope = mu * par.ss_k0 * abs(slip), mu * par.ss_k0
-                    var = force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2 + (slope * slip_std) ** 2
+                        model = mu * par.ss_k0 * abs(slip)
+                    var = (force_share * force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
+                           + slip_var)
                     ll += gaussian_loglik(util - model, var)
                 loglik[j] = w * ll
         st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
@@ -496,7 +518,9 @@ class SimilarityPrincipleFriction:
         self.params = pack_config(PARAMS, c, tire=self.tire.record[0], method=self.method,
                                   k_lambda1=b.k_lambda1, k_lambda2=b.k_lambda2, initial_slope=b.initial_slope,
                                   p_slip=b.p_slip, b_lambda=b.b_lambda, k_lambda=b.k_lambda, k_mu=b.k_mu,
-                                  ss_k0=self.ss_k0, wheelbase=self.vehicle.vehicle.wheelbase, grid=self.grid,
+                                  ss_k0=self.ss_k0, wheelbase=self.vehicle.vehicle.wheelbase,
+                                  lf=self.vehicle.vehicle.lf, lr=self.vehicle.vehicle.lr,
+                                  mass=self.vehicle.vehicle.mass, grid=self.grid,
                                   log_grid=np.log(self.grid), prior=self.prior)
 
     def mu_from_point(self, lam_eq, mu_util):

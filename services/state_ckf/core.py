@@ -62,11 +62,14 @@ standstill, so the wheel speeds hold v_X; a row z_5: v_Y = 0 is measured with a 
 continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
 there: the friction stage ignores them).
 
-Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21. Near the
-limit a mu that is too low saturates the modelled F_y below the real one and drags v_Y; one too high only
-loses what the feedback could add. So by default ("upper") the filter takes each wheel's upper bound
-``mu_hi`` of the friction stage's interval: the estimate itself where the interval is narrow, the prior's
-top where nothing is known; "estimate" takes ``mu`` (the paper), "off" always ``initial_mu``. A
+Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21. The tire's
+Magic Formula describes it on its reference road (mu_0 = ``initial_mu`` = 1, Table 1); the similarity
+scaling of Eq. 4 moves the curve to another road, and that changes the force well below the limit too
+(F_y = mu Y_0(alpha/mu)). A wrong mu therefore biases F_y at every slip angle, whichever way it errs. By
+default ("interval") the filter takes mu_0 clipped to the friction stage's 90 % interval [mu_lo, mu_hi]: the
+reference road as long as the data allow it (then the feedback changes nothing), the nearest end of the
+interval once the data exclude it (a road known to be icy, or one known to be better). "estimate" takes
+the stage's best estimate ``mu`` (the paper's feedback), "upper" its ``mu_hi``, "off" always mu_0. A
 safeguard in every mode: the road under the car carries at least the measured acceleration, so mu is at
 least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g.
 """
@@ -144,7 +147,8 @@ class StateFilterConfig:
     initial_std : (3,) float
         Standard deviation of the first estimate [m/s, m/s, rad/s].
     mu_feedback : str
-        "upper" (mu_hi of the friction interval), "estimate" (mu) or "off" (module docstring).
+        "interval" (mu_0 clipped to the friction interval), "estimate" (mu), "upper" (mu_hi) or "off"
+        (module docstring).
     mu_floor_margin : float
         mu is at least this x the measured acceleration / g [-].
     mu_min, mu_max : float
@@ -199,7 +203,7 @@ class StateFilterConfig:
     yaw_rate_noise_std: float = field(default=0.0052, metadata=_nonneg)
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
-    mu_feedback: str = field(default="upper", metadata={"choices": ("upper", "estimate", "off")})
+    mu_feedback: str = field(default="interval", metadata={"choices": ("interval", "estimate", "upper", "off")})
     mu_floor_margin: float = field(default=1.2, metadata=_nonneg)
     mu_min: float = field(default=0.05, metadata=_pos)
     mu_max: float = field(default=1.5, metadata=_pos)
@@ -220,6 +224,7 @@ class StateFilterConfig:
 #: The filter's parameters: the vehicle, its tire, the config and two derived values.
 PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "slip_stiffness",
                                                 "adaptive_noise"))
+FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
 
@@ -247,8 +252,8 @@ STATE = np.dtype([
 #: Inputs: the sensors, the RLS forces (with their std) and (optional) the friction stage's latest mu and its
 #: interval.
 INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *per_wheel("omega"), *per_wheel("fx"),
-                               *per_wheel("fx_std"), *per_wheel("mu"), *per_wheel("mu_hi")),
-                              optional={"fx_std": 0.0, "mu": 1.0, "mu_hi": 1.0})
+                               *per_wheel("fx_std"), *per_wheel("mu"), *per_wheel("mu_lo"), *per_wheel("mu_hi")),
+                              optional={"fx_std": 0.0, "mu": 1.0, "mu_lo": 1.0, "mu_hi": 1.0})
 #: Outputs: the ``state`` topic.
 OUTPUTS = topic_layout("state")
 
@@ -311,6 +316,8 @@ def model_inputs(par, inp, u):
         u.fz[i] = vertical_load(veh, i, inp.ax, inp.ay)
         if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
             m = par.initial_mu
+        elif par.mu_feedback == FEEDBACK_INTERVAL and inp.has_mu_lo != 0.0 and inp.has_mu_hi != 0.0:
+            m = min(max(par.initial_mu, inp.mu_lo[i]), inp.mu_hi[i])
         elif par.mu_feedback == FEEDBACK_UPPER and inp.has_mu_hi != 0.0:
             m = inp.mu_hi[i]
         else:
@@ -426,6 +433,7 @@ def write_outputs(par, st, t, u, inp, out):
     out.yaw_rate = x[2]
     out.beta = math.atan2(x[1], max(abs(x[0]), par.low_speed if slow else 1e-3))
     out.low_speed = 1.0 if slow else 0.0
+    out.ay = inp.ay
     out.recovering = 1.0 if t < st.recover_until else 0.0
     S = st.S
     for i in range(3):

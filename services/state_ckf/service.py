@@ -32,7 +32,7 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
         make = lambda vid: make_state_filter(kind, veh, cfg)  # noqa: E731
         impl = f"{STAGE}:{kind}"
     return StageSpec(STAGE, impl, ("sensors", "tire_force"), "state", make, feedback="mu",
-                     feedback_fields=tuple(f"{q}_{w}" for q in ("mu", "mu_hi") for w in WHEELS))
+                     feedback_fields=tuple(f"{q}_{w}" for q in ("mu", "mu_lo", "mu_hi") for w in WHEELS))
 
 
 def main(conf: zenoh.Config, args: argparse.Namespace, stop: threading.Event | None = None) -> int:
