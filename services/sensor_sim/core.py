@@ -5,6 +5,8 @@
 * :func:`simulate` -> ``dict[str, np.ndarray]`` with every column of ``MEASURED`` and ``TRUTH`` plus ``seq``
 * :func:`run_plant` -> :class:`SimResult` with the log *and* plant internals (actual torque, applied
   torque, rolling resistance, aero force, pose, roll/pitch) for invariant checks.
+* :func:`list_cars` -> the shipped cars (``.name``, ``.description``, ``.estimator_vehicle_file``: the
+  estimator's vehicle file for that car); ``car=`` of :func:`simulate` / :func:`run_plant` picks one.
 """
 from __future__ import annotations
 
@@ -20,7 +22,9 @@ from services.common.logformat import MEASURED, TRUTH
 from services.common.vehicle import slip_angles, slip_ratio
 from services.common.params import WHEELS, ConfigError, VehicleConfig, VehicleParams, load_vehicle
 
+from .cars import DEFAULT_CAR, Car, apply_car, list_cars, load_car  # noqa: F401  (list_cars: public API)
 from .driver import Driver, ReferencePath
+from .ecu import Ecu
 from .plant import ODO, OMEGA, TORQUE, Plant
 from .scenario import Scenario, read_scenario
 from .sensors import SensorParams, measure
@@ -66,17 +70,56 @@ def _vehicle_config(vehicle) -> VehicleConfig:
 class SimResult:
     log: dict[str, np.ndarray]          # MEASURED + TRUTH (+ seq)
     internals: dict[str, np.ndarray]    # plant internals at the same instants
-    scenario: Scenario
-    config: VehicleConfig
+    scenario: Scenario                  # as simulated (made for the car: torques scaled)
+    config: VehicleConfig               # the plant's vehicle data and plant-tire coefficients
+    car: Car | None = None
+
+
+def _plant_car(car, vehicle) -> tuple[Car, VehicleConfig]:
+    """The car and the plant's VehicleConfig. ``vehicle`` (legacy) replaces the paper car's vehicle data and
+    plant-tire coefficients by a vehicle file's; it cannot be combined with another car."""
+    c = load_car(car)
+    if vehicle is not None:
+        if c.name != DEFAULT_CAR:
+            raise ConfigError(f"give either a car ({c.name}) or a vehicle file for the plant, not both")
+        return c, _vehicle_config(vehicle)
+    return c, VehicleConfig(vehicle=c.vehicle, tire=c.tire, source=c.source)
 
 
 def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bool = False, vehicle=None,
-              substep_hz: float | None = None, sensors: SensorParams | None = None) -> SimResult:
-    """Simulate ``scenario``; output every 1/rate_hz s from t = 0, plant sub-stepped at >= substep_hz."""
+              substep_hz: float | None = None, sensors: SensorParams | None = None, car=None) -> SimResult:
+    """Simulate ``scenario``; output every 1/rate_hz s from t = 0, plant sub-stepped at >= substep_hz.
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        Shipped scenario name, scenario file, or a parsed Scenario.
+    rate_hz : float
+        Log rate [Hz], in [1, 10000].
+    seed : int
+        Sensor-noise seed (the plant does not depend on it).
+    clean_sensors : bool
+        Measured = truth.
+    vehicle : None, str, Path, VehicleConfig or VehicleParams
+        Legacy: the paper car with the vehicle data (and plant-tire coefficients) of this file.
+    substep_hz : float, optional
+        Minimum plant sub-step rate [Hz] (default: the scenario's ``plant.substep_hz``).
+    sensors : SensorParams, optional
+        Sensor models (default: :class:`SensorParams`).
+    car : None, str, Path or Car
+        The simulated car (default: the paper car), see :mod:`services.sensor_sim.cars`.
+
+    Returns
+    -------
+    SimResult
+        The log and the plant internals (plus, with an ECU, ``ecu_vref``, ``abs_phase``, ``tcs_active``,
+        ``abs_cycles`` and the driver's ``demand``).
+    """
     sc = load_scenario(scenario)
     if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and 1.0 <= rate_hz <= 10000.0):
         raise ConfigError(f"rate {rate_hz!r} Hz is out of range [1, 10000]")
-    cfg = _vehicle_config(vehicle)
+    the_car, cfg = _plant_car(car, vehicle)
+    sc = apply_car(sc, the_car)
     veh = cfg.vehicle
     pp = sc.plant
     tire = PlantTire(cfg.tire, sc.plant_tire)
@@ -88,6 +131,9 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     # (its eigenvalue is T_brake / (I_w omega_b); keep |lambda h| <= 2, RK4's real-axis limit is 2.78)
     t_brake = max([sc.driver.max_brake_torque] + [abs(min(0.0, *o.torque)) for o in sc.overrides])
     h_max = min(1.0 / (substep_hz or pp.substep_hz), 2.0 * veh.wheel_inertia * pp.brake_omega / max(t_brake, 1e-9))
+    use_ecu = sc.has_ecu
+    if use_ecu:                       # the ECU runs once per sub-step: sub-steps of at most its period
+        h_max = min(h_max, sc.ecu.period)
     nsub = max(1, int(math.ceil(dt / h_max - 1e-9)))
     h = dt / nsub
     n = int(math.floor(sc.duration * rate_hz + 1e-9)) + 1
@@ -102,6 +148,14 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     rec = {k: np.empty(n) for k in ("vx", "vy", "r", "steer", "ax", "ay", "X", "Y", "psi", "phi", "theta", "odo")}
     rec4 = {k: np.empty((n, 4)) for k in ("omega", "torque", "tcmd", "fx", "fy", "fz", "slip", "alpha", "mu",
                                           "t_applied", "frr", "omega_dot", "s", "d")}
+    ecu = None
+    if use_ecu:
+        ecu = Ecu(sc.ecu, sc.abs, sc.tcs, veh.wheel_radius, the_car.torque_scale, x[OMEGA])
+        rec_ecu = {"ecu_vref": np.empty(n), "demand": np.empty((n, 4)), "abs_phase": np.empty((n, 4)),
+                   "tcs_active": np.empty((n, 4)), "ecu_slip": np.empty((n, 4)),
+                   "torque_command": np.empty((n, 4)), "ecu_wheel_accel": np.empty((n, 4))}
+        report_command = sc.ecu.torque_report == "command"
+        legacy_tcs = sc.tcs is None           # the driver's limiter applies only without a [tcs] section
     R = veh.wheel_radius
 
     road = sc.road
@@ -144,7 +198,11 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
         # driver (zero-order hold over the output interval)
         swa = driver.steering_wheel(t, x[0], x[1], x[2], x[3], dt)
         delta = swa / veh.steering_ratio
-        tcmd = driver.torques(t, x[3], x[ODO], dt, slip=rec4["slip"][k - 1] if k else None)
+        if ecu is None:
+            tcmd = driver.torques(t, x[3], x[ODO], dt, slip=rec4["slip"][k - 1] if k else None)
+        else:
+            demand = driver.torques(t, x[3], x[ODO], dt, slip=rec4["slip"][k - 1] if (k and legacy_tcs) else None)
+            tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h)
         plant.set_steer(delta)
         # truth at this instant
         aux = {}
@@ -169,9 +227,19 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
         rec4["frr"][k] = aux["frr"]
         rec4["omega_dot"][k] = aux["omega_dot"]
         rec4["s"][k], rec4["d"][k] = s_w, d_w
+        if ecu is not None:
+            rec_ecu["torque_command"][k] = tcmd
+            rec_ecu["ecu_vref"][k] = ecu.v_ref
+            rec_ecu["demand"][k] = demand
+            rec_ecu["abs_phase"][k] = ecu.phase
+            rec_ecu["tcs_active"][k] = ecu.tcs_active
+            rec_ecu["ecu_slip"][k] = ecu.slip
+            rec_ecu["ecu_wheel_accel"][k] = ecu.aw
         if k == n - 1:
             break
         for j in range(nsub):
+            if ecu is not None and j > 0:
+                tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h)
             x = plant.step(x, tcmd, mu, h)
             if j == nsub - 1 or j % 10 == 9:      # exact projection at each output and every 10 sub-steps
                 reproject(x)
@@ -181,9 +249,11 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
 
     t = np.arange(n) * dt
     truth_meas = {"steer": rec["steer"], "ax": rec["ax"], "ay": rec["ay"], "yaw_rate": rec["r"]}
+    # the bus's torque: the actuator's actual torque, or with an ECU (torque_report = "command") its command
+    tq_log = rec_ecu["torque_command"] if ecu is not None and report_command else rec4["torque"]
     for i, w in enumerate(WHEELS):
         truth_meas[f"omega_{w}"] = rec4["omega"][:, i]
-        truth_meas[f"torque_{w}"] = rec4["torque"][:, i]
+        truth_meas[f"torque_{w}"] = tq_log[:, i]
     meas = measure(truth_meas, veh.steering_ratio, seed=seed, clean=clean_sensors, params=sensors)
     log: dict[str, np.ndarray] = {"t": t}
     log.update(meas)
@@ -200,17 +270,37 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     internals.update(rec4)
     internals["dt"] = np.array(dt)
     internals["substep"] = np.array(h)
+    if ecu is not None:
+        internals.update(rec_ecu)
+        internals["abs_cycles"] = np.array(ecu.cycles)
     missing = [c for c in (*MEASURED, *TRUTH) if c not in log]
     assert not missing, missing
-    return SimResult(log, internals, sc, cfg)
+    return SimResult(log, internals, sc, cfg, the_car)
 
 
 def simulate(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bool = False,
-             vehicle=None) -> dict[str, np.ndarray]:
+             vehicle=None, car=None) -> dict[str, np.ndarray]:
     """Simulate a scenario (name, path or Scenario): every MEASURED and TRUTH column plus ``seq``.
 
-    Time starts at 0 with uniform dt = 1/rate_hz. ``vehicle``: None (paper car), a VehicleConfig,
-    VehicleParams or a vehicle TOML path. ``seed`` drives the sensor noise only (the plant is
-    deterministic); ``clean_sensors`` gives measured = truth.
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        Shipped scenario name, scenario file or parsed Scenario.
+    rate_hz : float
+        Log rate [Hz]; time starts at 0 with uniform dt = 1/rate_hz.
+    seed : int
+        Drives the sensor noise only (the plant is deterministic).
+    clean_sensors : bool
+        Measured = truth.
+    vehicle : None, str, Path, VehicleConfig or VehicleParams
+        Legacy: the paper car with this vehicle data (and plant-tire coefficients).
+    car : None, str, Path or Car
+        The simulated car: a shipped name (``list_cars()``: "paper_car", "suv"), a car file or a Car.
+        The estimator's vehicle file for it is ``load_car(car).estimator_vehicle_file``.
+
+    Returns
+    -------
+    dict[str, np.ndarray]
+        Every column of MEASURED and TRUTH, plus ``seq``.
     """
-    return run_plant(scenario, rate_hz, seed, clean_sensors, vehicle).log
+    return run_plant(scenario, rate_hz, seed, clean_sensors, vehicle, car=car).log

@@ -47,6 +47,15 @@ Format (all SI unless the key says otherwise; see docs/sensor_sim.md for a full 
     [plant]                        # optional overrides of PlantParams (services/sensor_sim/plant.py)
     [plant_tire]                   # optional overrides of PlantTireParams (services/sensor_sim/tire.py)
 
+    [abs]                          # optional: the ECU's ABS (AbsParams, services/sensor_sim/ecu.py); present = on
+    enabled = true                 #   unless enabled = false
+    [tcs]                          # optional: the ECU's traction control (TcsParams); present = on unless
+                                   #   enabled = false; replaces the driver's legacy limiter (driver.tcs_slip)
+    [ecu]                          # optional: control period, speed reference, torque report (EcuParams)
+
+Torques (``torque_override``, ``driver.max_*_torque``) and the ABS/TCS torque rates are stated for the
+paper car; another car scales them by its ``torque_scale`` (:mod:`services.sensor_sim.cars`).
+
 Every problem raises :class:`services.common.params.ConfigError` naming the file and the key.
 """
 from __future__ import annotations
@@ -61,12 +70,15 @@ import numpy as np
 from services.common.params import ConfigError, build_section, read_toml
 
 from .driver import DriverParams
+from .ecu import AbsParams, EcuParams, TcsParams
 from .plant import PlantParams
 from .tire import PlantTireParams
 
 SETS = ("calibration", "evaluation")
 _TOP_KEYS = {"name", "description", "set", "duration", "initial", "road", "path", "speed",
-             "torque_override", "steering", "driver", "plant", "plant_tire"}
+             "torque_override", "steering", "driver", "plant", "plant_tire", "abs", "tcs", "ecu"}
+#: sections a car (services/sensor_sim/cars.py) provides the base of; the scenario's keys go on top
+CAR_SECTIONS = ("driver", "plant", "plant_tire")
 
 
 @dataclass(frozen=True)
@@ -168,6 +180,17 @@ class Scenario:
     plant: PlantParams = field(default_factory=PlantParams)
     plant_tire: PlantTireParams = field(default_factory=PlantTireParams)
     source: str = "<built-in>"
+    abs: AbsParams | None = None         # None: no ABS
+    tcs: TcsParams | None = None         # None: no [tcs] section (the driver's legacy limiter applies)
+    ecu: EcuParams = field(default_factory=EcuParams)
+    car: str = "paper_car"               # the car the torques and plant parameters are for (set by cars.apply_car)
+    #: the scenario's own [driver], [plant], [plant_tire] keys, to re-apply over another car's base
+    tables: tuple = field(default=(), repr=False, compare=False)
+
+    @property
+    def has_ecu(self) -> bool:
+        """True if the ABS or the [tcs] traction control is on (the plant then runs the ECU)."""
+        return (self.abs is not None and self.abs.enabled) or (self.tcs is not None and self.tcs.enabled)
 
     def override_torque(self, t: float):
         """Per-wheel torque override at time t and its blend weight in [0, 1] (weight 0: driver)."""
@@ -363,8 +386,18 @@ def parse_scenario(data: dict, path: str) -> Scenario:
     drv = build_section(DriverParams, data.get("driver", {}), "driver", path)
     plant = build_section(PlantParams, data.get("plant", {}), "plant", path)
     ptire = build_section(PlantTireParams, data.get("plant_tire", {}), "plant_tire", path)
+    abs_ = build_section(AbsParams, data["abs"], "abs", path) if "abs" in data else None
+    tcs = build_section(TcsParams, data["tcs"], "tcs", path) if "tcs" in data else None
+    ecu = build_section(EcuParams, data.get("ecu", {}), "ecu", path)
+    if abs_ is not None and abs_.slip_deep <= abs_.slip_threshold:
+        raise ConfigError(f"{path}: 'abs.slip_deep' ({abs_.slip_deep}) must be greater than "
+                          f"'abs.slip_threshold' ({abs_.slip_threshold})")
+    if tcs is not None and (tcs.slip_target >= tcs.slip_on or tcs.dv_target >= tcs.dv_on):
+        raise ConfigError(f"{path}: 'tcs.slip_target' and 'tcs.dv_target' must be below 'tcs.slip_on' and "
+                          f"'tcs.dv_on' (the controlled target lies below the intervention threshold)")
+    tables = tuple((sec, dict(data[sec])) for sec in CAR_SECTIONS if sec in data)
     return Scenario(name, description, set_, duration, v0, road, tuple(segs), speed, tuple(ovs),
-                    steering, drv, plant, ptire, path)
+                    steering, drv, plant, ptire, path, abs_, tcs, ecu, tables=tables)
 
 
 def read_scenario(path: str | Path) -> Scenario:

@@ -29,16 +29,20 @@ STAGE = "sensor_sim"
 
 
 def load_source(args: argparse.Namespace) -> dict[str, np.ndarray]:
-    """The log to publish: ``--log FILE`` or ``--scenario NAME`` simulated at ``--rate``."""
+    """The log to publish: ``--log FILE`` or ``--scenario NAME`` simulated at ``--rate`` (on ``--car``)."""
     if args.log:
         from services.common.logformat import read_log
         log = read_log(args.log)
     else:
         from services.sensor_sim import core as sim
         from services.common.params import load_vehicle
-        veh = load_vehicle(args.vehicle)
-        log = sim.simulate(sim.load_scenario(args.scenario), rate_hz=args.rate, seed=args.seed,
-                           clean_sensors=args.clean_sensors, vehicle=veh)
+        if getattr(args, "car", None):       # the car is the plant; --vehicle is the estimator stages' file
+            log = sim.simulate(sim.load_scenario(args.scenario), rate_hz=args.rate, seed=args.seed,
+                               clean_sensors=args.clean_sensors, car=args.car)
+        else:
+            veh = load_vehicle(args.vehicle)
+            log = sim.simulate(sim.load_scenario(args.scenario), rate_hz=args.rate, seed=args.seed,
+                               clean_sensors=args.clean_sensors, vehicle=veh)
     if args.max_samples is not None:
         log = {k: np.asarray(v)[: args.max_samples] for k, v in log.items()}
     return log
@@ -173,7 +177,10 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--vehicle-id", default="ego", help="vehicle id in the keys vdse/<id>/... (default: ego)")
-    parser.add_argument("--vehicle", metavar="FILE", default=None, help="vehicle TOML file")
+    parser.add_argument("--vehicle", metavar="FILE", default=None,
+                        help="vehicle TOML file (without --car: the plant's vehicle data; with --car: not used here)")
+    parser.add_argument("--car", metavar="NAME|FILE", default=None,
+                        help="simulated car (services/sensor_sim/cars: paper_car, suv; or a car file)")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--scenario", default="serpentine", help="scenario name or TOML path (default: serpentine)")
     src.add_argument("--log", metavar="FILE", default=None, help="publish this CSV log instead of simulating")
