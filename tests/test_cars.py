@@ -1,0 +1,151 @@
+"""The simulated cars (services/sensor_sim/cars.py), the SUV and its estimator file, the tire rig."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from services.common.params import WHEELS, ConfigError, load_vehicle
+from services.sensor_sim.cars import apply_car, list_cars, load_car
+from services.sensor_sim.core import load_scenario, run_plant, simulate
+from services.sensor_sim.tire import PlantTire
+from services.sensor_sim.tire_rig import main as rig_main
+from services.sensor_sim.tire_rig import pure_slip_samples
+from vdse.cli import main as vdse_main
+
+
+def test_shipped_cars_and_their_estimator_files():
+    cars = {c.name: c for c in list_cars()}
+    assert list(cars)[0] == "paper_car" and "suv" in cars
+    for c in cars.values():
+        cfg = load_vehicle(c.estimator_vehicle_file)          # exists and loads
+        assert cfg.vehicle == c.vehicle, c.name                # the estimator's [vehicle] is the data sheet
+    paper = cars["paper_car"]
+    assert paper.vehicle == load_vehicle().vehicle and paper.tire == load_vehicle().tire
+    assert paper.torque_scale == 1.0
+
+
+def test_suv_is_a_different_car():
+    suv, paper = load_car("suv"), load_car("paper_car")
+    v = suv.vehicle
+    assert 1800 <= v.mass <= 2200 and 0.36 <= v.wheel_radius <= 0.38
+    assert v.wheel_inertia > 2 * paper.vehicle.wheel_inertia and v.yaw_inertia > 3 * paper.vehicle.yaw_inertia
+    assert v.cg_height > 2 * paper.vehicle.cg_height
+    assert suv.torque_scale == pytest.approx(v.mass * v.wheel_radius / (812.0 * 0.29), rel=0.02)
+    # its own tire: peak slip and shape differ from the paper car's
+    fz = suv.tire.nominal_load
+
+    def peak(tire, fz, lateral):
+        f = (lambda x: -abs(tire.forces(0.0, x, fz, 1.0)[1])) if lateral else (lambda x: -tire.forces(x, 0.0, fz, 1.0)[0])
+        x = minimize_scalar(f, bounds=(1e-4, 1.0), method="bounded").x
+        return x, -f(x) / fz, -f(1.0 if not lateral else 0.5) / -f(x)
+
+    ts, tp = PlantTire(suv.tire, suv.plant_tire), PlantTire(paper.tire, paper.plant_tire)
+    s_suv, mu_suv, slide_suv = peak(ts, fz, False)
+    s_pap, _, slide_pap = peak(tp, 2000.0, False)
+    assert s_suv == pytest.approx(0.10, abs=0.003) and s_pap == pytest.approx(0.158, abs=0.003)
+    assert mu_suv == pytest.approx(0.95, abs=0.005) and slide_suv < slide_pap - 0.1
+    a_suv, _, _ = peak(ts, fz, True)
+    a_pap, _, _ = peak(tp, 2000.0, True)
+    assert a_suv == pytest.approx(0.127, abs=0.003) and a_pap > a_suv + 0.02
+
+
+def test_suv_estimator_tire_is_what_the_documented_commands_make(tmp_path, capsys):
+    """The committed services/common/vehicles/suv.toml is reproduced by the commands in its header."""
+    csv, sheet, out = tmp_path / "suv_tire.csv", tmp_path / "suv_datasheet.toml", tmp_path / "suv.toml"
+    assert rig_main(["--car", "suv", "--out", str(csv), "--datasheet", str(sheet), "--noise", "20", "--seed", "1"]) == 0
+    assert vdse_main(["fit-tire", "--input", str(csv), "--vehicle", str(sheet), "--nominal-load", "5000",
+                      "--theta", "peaks", "--out", str(out)]) == 0
+    made, shipped = load_vehicle(out), load_vehicle(load_car("suv").estimator_vehicle_file)
+    assert made.vehicle == shipped.vehicle == load_car("suv").vehicle
+    for k in ("a", "b"):
+        np.testing.assert_allclose(getattr(made.tire, k), getattr(shipped.tire, k), rtol=1e-6)
+    for k in ("nominal_load", "theta_x", "theta_y"):
+        assert getattr(made.tire, k) == pytest.approx(getattr(shipped.tire, k), rel=1e-6)
+    text = capsys.readouterr().out
+    assert "fitted peaks" in text and "vdse convention" in text
+
+
+def test_apply_car_scales_torques_and_layers_plant_parameters():
+    sc = load_scenario("split_accel_brake")
+    assert apply_car(sc, load_car("paper_car")) is sc            # the paper car changes nothing
+    suv = load_car("suv")
+    s2 = apply_car(sc, suv)
+    k = suv.torque_scale
+    assert s2.car == "suv" and s2.overrides[1].torque == tuple(t * k for t in sc.overrides[1].torque)
+    assert s2.driver.max_brake_torque == pytest.approx(sc.driver.max_brake_torque * k)
+    assert s2.plant == suv.plant and s2.plant_tire == suv.plant_tire
+    assert apply_car(s2, suv) is s2
+    with pytest.raises(ConfigError, match="already made for car suv"):
+        apply_car(s2, load_car("paper_car"))
+
+
+def test_scenario_plant_keys_go_over_the_car(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('name = "s"\nset = "calibration"\nduration = 1.0\n[plant]\nmotor_lag = 0.03\n')
+    s2 = apply_car(load_scenario(str(p)), load_car("suv"))
+    assert s2.plant.motor_lag == 0.03 and s2.plant.roll_stiffness == load_car("suv").plant.roll_stiffness
+
+
+@pytest.mark.parametrize("name", ["serpentine", "split_accel_brake", "abs_split_mu_brake", "tcs_ice_pull_away",
+                                  "wet_limit_cornering", "mu_step_braking", "abs_curve_low_mu_patch",
+                                  "clothoid_split_mu"])
+def test_every_evaluation_scenario_runs_on_the_suv(name):
+    sc = load_scenario(name)
+    sc = dataclasses.replace(sc, duration=min(sc.duration, 3.0 if name != "abs_split_mu_brake" else 4.0))
+    r = run_plant(sc, clean_sensors=True, car="suv")
+    log = r.log
+    assert all(np.all(np.isfinite(v)) for v in log.values())
+    fz = np.stack([log[f"true_fz_{w}"] for w in WHEELS], -1)
+    np.testing.assert_allclose(fz.sum(axis=1), 2050.0 * 9.81, rtol=1e-9)     # the SUV's weight
+    if name == "abs_split_mu_brake":
+        assert abs(r.internals["psi"][-1]) < math.radians(5) and log["ax"][-100:].mean() < -2.5
+
+
+def test_car_and_vehicle_arguments(tmp_path):
+    sc = dataclasses.replace(load_scenario("serpentine"), duration=0.5)
+    with pytest.raises(ConfigError, match="either a car"):
+        simulate(sc, car="suv", vehicle=load_vehicle())
+    with pytest.raises(ConfigError, match="no such car"):
+        simulate(sc, car="no_such_car")
+    bad = tmp_path / "bad_car.toml"
+    bad.write_text('name = "x"\nestimator_vehicle = "paper_car.toml"\n[vehicle]\nmass = -3\n')
+    with pytest.raises(ConfigError, match="vehicle.mass") as ei:
+        load_car(str(bad))
+    assert str(bad) in str(ei.value)
+    bad.write_text('name = "x"\nestimator_vehicle = "nope.toml"\n')
+    with pytest.raises(ConfigError, match="missing"):
+        load_car(str(bad)).estimator_vehicle_file
+    a = simulate(sc, clean_sensors=True)
+    b = simulate(sc, clean_sensors=True, car="paper_car")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_cli_simulate_with_car(tmp_path, capsys):
+    out = tmp_path / "o.csv"
+    sc = tmp_path / "s.toml"
+    sc.write_text('name = "s"\nset = "calibration"\nduration = 1.0\n[initial]\nspeed_kmh = 30\n[speed]\npoints = [[0, 30]]\n')
+    assert vdse_main(["simulate", "--scenario", str(sc), "--car", "suv", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "(suv)" in err and "real-time factor" in err and "suv.toml" in err
+    assert vdse_main(["simulate", "--scenario", str(sc), "--car", "truck", "--out", str(out)]) == 2
+
+
+def test_tire_rig_samples_and_conventions(tmp_path):
+    s = pure_slip_samples("suv", loads=(3000.0, 5000.0, 7000.0))
+    lon = s["alpha"] == 0
+    assert np.all(np.sign(s["fx"][lon]) == np.sign(s["slip"][lon]))
+    assert np.all(np.sign(s["fy"][~lon]) == -np.sign(s["alpha"][~lon]))          # vdse: F_y opposite
+    iso = pure_slip_samples("suv", loads=(3000.0, 5000.0, 7000.0), alpha_convention="iso")
+    np.testing.assert_array_equal(iso["alpha"], -s["alpha"])
+    np.testing.assert_array_equal(iso["fy"], s["fy"])
+    out = tmp_path / "r.csv"
+    assert rig_main(["--car", "suv", "--out", str(out), "--alpha-convention", "iso"]) == 0
+    assert out.read_text().splitlines()[0] == "# alpha_convention = iso"
+    assert rig_main(["--car", "suv", "--out", str(out), "--loads", "3000,x"]) == 2
+    with pytest.raises(ConfigError):
+        pure_slip_samples("suv", loads=(-1.0,))
