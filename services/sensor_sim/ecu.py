@@ -21,8 +21,8 @@ braking it may fall at most ``ref_margin_brake`` m/s^2 faster than a_x says (whe
 drag it down) and rise up to ``ref_margin_fast`` faster (a wheel that recovers pulls it up, but the
 overshoot of a wheel spinning back up cannot ratchet it); while driving it may rise at most
 ``ref_margin_drive`` faster than a_x (four spinning wheels would pull it up: with every wheel under TCS
-the reference is the integrated a_x, drifting at most that fast) and fall up to ``ref_margin_fast``. A wheel whose commanded torque has stayed below ``free_torque`` for ``free_time``
-rolls freely: if there is one, the reference follows the free wheels (the fastest while braking, else
+the reference is the integrated a_x, drifting at most that fast) and fall up to ``ref_margin_fast``. A
+wheel whose commanded torque has stayed below ``free_torque`` for ``free_time`` rolls freely: if there is one, the reference follows the free wheels (the fastest while braking, else
 their mean) within ``ref_margin_fast`` both ways (this also catches a reference left above every wheel
 when the accelerometer is misleading, e.g. in a spin). With no torque demand at all the four wheels roll
 freely. In a curve the wheel speeds differ from the CG speed by r B/2 (about 1 % at 0.3 rad/s): not
@@ -30,7 +30,8 @@ compensated.
 
 ABS, per wheel, a 3-phase pressure modulation cycle (hold / dump / rebuild) on the brake torque
 (the torque equivalent of the wheel-cylinder pressure), driven by the wheel deceleration thresholds
--a, +a, +A and the slip threshold lambda_1 (phase numbers of the Bosch handbook):
+-a, +a, +A and the slip threshold lambda_1, after the high-mu control cycle of the Bosch *Automotive
+Handbook* (phase numbers as there; its phase 6, the hold after +A, is part of 4 here):
 
 ====  ==========  ==========================================================================================
  1    FOLLOW      brake torque = driver demand; -> 2 when the wheel deceleration exceeds -a
