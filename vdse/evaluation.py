@@ -96,12 +96,9 @@ def select_scenarios(spec: str | None = "evaluation") -> list[str]:
 def shipped_cars() -> dict[str, str | None]:
     """Car name -> the estimator's vehicle file (None: the paper car's defaults), for every car the simulator
     ships."""
-    from services.sensor_sim import core as sim
+    from services.sensor_sim.core import list_cars
 
-    cars = getattr(sim, "list_cars", None)
-    if cars is None:
-        return {"paper": None}
-    return {name: (None if path is None else str(path)) for name, path in cars().items()}
+    return {c.name: str(c.estimator_vehicle_file) for c in list_cars()}
 
 
 def select_cars(spec: str | None) -> dict[str, str | None]:
@@ -118,11 +115,13 @@ def select_cars(spec: str | None) -> dict[str, str | None]:
 
 
 def _sim_fingerprint(scenario, car) -> str:
-    """Hash of the scenario definition, the car and the simulator sources, so a changed simulator re-simulates."""
+    """Hash of the scenario definition, the car and the simulator's sources and car files, so a changed
+    simulator or car re-simulates."""
     import services.sensor_sim as ss
 
     h = hashlib.sha256(repr(scenario).encode() + repr(car).encode())
-    for p in sorted(Path(ss.__file__).parent.glob("*.py")):
+    root = Path(ss.__file__).parent
+    for p in sorted(root.glob("*.py")) + sorted((root / "cars").glob("*.toml")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:16]
@@ -166,7 +165,7 @@ def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: 
             raise ConfigError(f"duration must be > 0 s, got {duration}")
         sc = dataclasses.replace(sc, duration=min(float(duration), sc.duration))
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = (f"{sc.name}_{car or 'paper'}_seed{seed}_rate{rate_hz:g}_dur{sc.duration:g}_"
+    key = (f"{sc.name}_{car or 'paper_car'}_seed{seed}_rate{rate_hz:g}_dur{sc.duration:g}_"
            f"{_sim_fingerprint(sc, car)}.npz")
     path = cache / key
     if path.exists():
@@ -175,8 +174,7 @@ def simulate_cached(name: str, seed: int = 0, rate_hz: float = 100.0, duration: 
                 return {k: z[k] for k in z.files}
         except Exception:   # a corrupt cache entry: re-simulate
             pass
-    kw = {} if car in (None, "paper") else {"car": car}
-    log = sim.simulate(sc, rate_hz=rate_hz, seed=seed, **kw)
+    log = sim.simulate(sc, rate_hz=rate_hz, seed=seed, car=car)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
     np.savez(tmp, **log)
@@ -545,6 +543,57 @@ def mu_table(res: Results) -> str:
     return "\n".join(lines)
 
 
+#: target key -> (why it is missed, what would reach it), printed in the report for each missed key.
+MISS_NOTES: dict[str, tuple[str, str]] = {
+    "vx_rmse": ("v_X is observed through the wheels only where their slip is explained by the force they carry;"
+                " under ABS or TCS on every wheel it runs on Eq. 17 (RLS forces corrected by a_X).",
+                "An independent v_X reference (GNSS, optical) during full braking."),
+    "beta_rmse": ("The filter's lateral tire model (the paper's combined slip, the estimator's tire) is not the "
+                  "plant's; near the limit and on a car with a fitted tire the difference shows in v_Y.",
+                  "A tire model closer to the car's (a better fit), or a measurement of v_Y (GNSS, optical)."),
+    "yaw_rate_rmse": ("The filter follows the gyro (R_3 small); a miss would mean the model pulls r.",
+                      "A larger weight of the gyro."),
+    "rate_ratio": ("The per-second tuning makes the information rate the same at every rate; what is left is the "
+                   "models' own discretisation (Euler sub-steps, the differentiator of the RLS).",
+                   "A continuous-time (exact) discretisation of the process model."),
+    "bounded": ("A method drifted beyond 1 m/s v_X RMSE or 5 deg of sideslip.",
+                "The sensor-noise floor on R and the per-second Q keep the baseline bounded; see the run's log."),
+    "feedback": ("The friction fed back moved the tire model away from the reference road where the data did "
+                 "not show the road to be different.", "Feedback by the interval (the default) keeps mu_0 while "
+                 "the data allow it."),
+    "mu_coverage": ("The interval's width is set by the model's, the load's and the slip's stated errors; where "
+                    "the car's tire differs from the estimator's more than ``model_std`` says, the truth falls "
+                    "out of it.", "A larger model_std (wider intervals) or a better tire fit."),
+    "mu_recall": ("An observable sample (SP on the plant's exact truth within 3 %) needs, for a +-5 % interval, "
+                  "the slip to about 0.01 % and the force to about 1 % in the linear and transition region, "
+                  "where the similarity curves of neighbouring mu differ by 0.2 % per 1 % of mu; production "
+                  "wheel speeds and a v_X known to a few cm/s give that only beyond the peak (block III).",
+                  "An independent, cm/s-accurate v_X (GNSS with RTK, optical) or a road-surface sensor."),
+    "mu_precision": ("Valid samples off by more than 5 %: the interval was narrower than the real error.",
+                     "Larger stated errors."),
+    "mu_valid_max": ("As for the precision.", "As for the precision."),
+    "mu_detection": ("The wheel was not excited enough right after the change to show it, or a force transient "
+                     "kept the relation out (gate 6).", "Excitation (a braking or driving wheel)."),
+    "sp_vs_ss": ("SS's premise (slope proportional to mu) gives narrower intervals in the linear region; when "
+                 "they are valid there, they are not right.", "-"),
+}
+
+
+def misses_section(targets: list[Target]) -> str:
+    """Why each missed target is missed and what would reach it (MISS_NOTES), one entry per target key."""
+    seen: dict[str, int] = {}
+    for t in targets:
+        if t.passed is False:
+            seen[t.key] = seen.get(t.key, 0) + 1
+    if not seen:
+        return "Every target with data is met."
+    lines = []
+    for key, n in seen.items():
+        why, reach = MISS_NOTES.get(key, ("(no analysis recorded)", "(no analysis recorded)"))
+        lines.append(f"- **{key}** ({n} missed): {why} *What would reach it:* {reach}")
+    return "\n".join(lines)
+
+
 def render_report(res: Results, targets: list[Target], figures: list[str] | None, figures_note: str = "",
                   header: str = "", notes: str = "") -> str:
     n_pass = sum(1 for t in targets if t.passed)
@@ -555,8 +604,9 @@ def render_report(res: Results, targets: list[Target], figures: list[str] | None
     parts += [f"Targets: {n_pass} pass, {n_miss} miss, {len(targets) - n_pass - n_miss} n/a "
               "(definitions: vdse/evaluation.py, vdse/metrics.py, docs/evaluation.md).", "",
               "## Targets by kind", "", target_summary(targets), ""]
+    parts += ["## What the misses mean", "", misses_section(targets), ""]
     if notes:
-        parts += ["## What the misses mean", "", notes, ""]
+        parts += [notes, ""]
     parts += ["## Missed targets", "", targets_table([t for t in targets if t.passed is False]) or "None.", "",
               "## State errors", "", state_table(res), "",
               "## Friction per wheel", "",
@@ -667,7 +717,7 @@ def make_figures(res: Results, outdir: str | Path) -> list[str]:
         # ---- friction per wheel ----
         fig, axs = plt.subplots(2, 2, figsize=(14, 7), sharex=True, sharey=True)
         from services.common.params import load_vehicle
-        obs = observable_mask(log, load_vehicle(None if car == "paper" else shipped_cars().get(car)))
+        obs = observable_mask(log, load_vehicle(shipped_cars().get(car)))
         for ax, w in zip(axs.ravel(), WHEELS):
             for m in ("ASRCKF+SS", "ASRCKF+SP"):
                 if m not in ests:
