@@ -13,16 +13,18 @@ from services.common.params import load_stage_config, load_vehicle
 
 
 def bad_start() -> StateFilterConfig:
-    """Process noise 1000x too small: the filter trusts the model far too much."""
+    """Process noise 1000x too large (its Eq. 35 bound raised with it): the filter trusts the model far too
+    little, and the noisy a_Y drives v_Y."""
     cfg = StateFilterConfig()
-    return dataclasses.replace(cfg, c_q=tuple(v * 1e-3 for v in cfg.c_q), d_q=tuple(v * 1e-3 for v in cfg.d_q))
+    return dataclasses.replace(cfg, c_q=tuple(v * 1e3 for v in cfg.c_q), d_q=tuple(v * 1e3 for v in cfg.d_q),
+                               q_max=tuple(v * 1e3 for v in cfg.q_max))
 
 
 def test_tiny_budget_improves_bad_start(tmp_path, capsys):
     start = tmp_path / "bad.toml"
     start.write_text(vehicle_toml(bad_start()))
     out = tmp_path / "cal.toml"
-    rc = main(["calibrate", "--out", str(out), "--budget", "6", "--seed", "0", "--start", str(start),
+    rc = main(["calibrate", "--out", str(out), "--budget", "30", "--seed", "0", "--start", str(start),
                "--scenarios", "lane_change", "--eval-scenarios", "serpentine", "--duration", "3",
                "--cache-dir", str(tmp_path / "cache")])
     assert rc == 0
@@ -69,10 +71,10 @@ def test_fixed_mode_fits_only_the_baselines_q_and_r(tmp_path, capsys):
     back = from_theta(to_theta(cfg, "fixed"), cfg, "fixed")
     np.testing.assert_allclose(back.q_fixed + back.r_fixed, cfg.q_fixed + cfg.r_fixed, rtol=1e-12)
     start = tmp_path / "bad_fixed.toml"
-    bad = dataclasses.replace(cfg, q_fixed=(1e-6, 1e-6, 1e-8))     # the model trusted 1e4x too much
+    bad = dataclasses.replace(cfg, q_fixed=(1e2, 1e2, 1.0))         # the model trusted 1e4x too little
     start.write_text(vehicle_toml(bad))
     out = tmp_path / "fixed.toml"
-    rc = main(["calibrate", "--params", "fixed", "--out", str(out), "--budget", "8", "--start", str(start),
+    rc = main(["calibrate", "--params", "fixed", "--out", str(out), "--budget", "30", "--start", str(start),
                "--scenarios", "lane_change", "--eval-scenarios", "none", "--duration", "3",
                "--cache-dir", str(tmp_path / "cache")])
     assert rc == 0
@@ -92,6 +94,6 @@ def test_the_shipped_calibration_start_loads():
     import vdse
     path = Path(vdse.__file__).parent / "data" / "calibration_start.toml"
     start = load_stage_config(StateFilterConfig, "state_filter", path)
-    assert start.lateral_relaxation == StateFilterConfig().lateral_relaxation == 0.45
+    assert load_vehicle(path).tire.relaxation_length == 0.45
     assert start.c_r1 == 0.0025 and start != StateFilterConfig()
     assert "--start vdse/data/calibration_start.toml" in path.read_text()

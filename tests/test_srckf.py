@@ -200,7 +200,7 @@ def test_compiled_filter_step_equals_oracle(kind):
         if s["has_lag"]:      # the update's relaxation gain from the oracle's prior mean
             for i in range(4):
                 v_xw, _ = wheel_velocity(par["vehicle"], i, x_p[0], x_p[1], x_p[2], u["cos_d"], u["sin_d"])
-                u["relax_gain"][i] = relaxation_gain(T, v_xw, par["lateral_relaxation"])
+                u["relax_gain"][i] = relaxation_gain(T, v_xw, par["tire"]["relaxation_length"])
         x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, xi)
         x_c, S_c = new[0]["x"], new[0]["S"]
         worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
@@ -364,7 +364,7 @@ def test_relaxed_tire_removes_the_model_floor_of_the_sideslip(tmp_path):
     rmse = {}
     for sigma in (0.0, 0.45):
         f = tmp_path / f"relax_{sigma}.toml"
-        f.write_text(f"[state_filter]\nlateral_relaxation = {sigma}\n")
+        f.write_text(f"[tire]\nrelaxation_length = {sigma}\n")
         est = ev.run_method(log, "SRCKF+SP", f)
         rmse[sigma] = compute_metrics(est, log)["state"]["beta_rmse_deg"]
     assert rmse[0.45] < 0.5 * rmse[0.0], rmse

@@ -470,7 +470,8 @@ def tire_toml(tire: TireParams, comment: str = "", vehicle=None) -> str:
               f"b = [{', '.join(fmt(v) for v in tire.b)}]",
               f"nominal_load = {fmt(tire.nominal_load)}",
               f"theta_x = {fmt(tire.theta_x)}",
-              f"theta_y = {fmt(tire.theta_y)}", ""]
+              f"theta_y = {fmt(tire.theta_y)}",
+              f"relaxation_length = {fmt(tire.relaxation_length)}", ""]
     return "\n".join(lines)
 
 

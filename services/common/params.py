@@ -45,6 +45,8 @@ class VehicleParams:
     wheel_radius: float = field(default=0.29, metadata=_rng(0.0, 2.0, lo_open=True))      # R_w [m]
     steering_ratio: float = field(default=16.0, metadata=_rng(1.0, 50.0))                 # [-]
     rolling_resistance: float = field(default=0.02, metadata=_rng(0.0, 0.2))              # f_roll [-]
+    drag_area: float = field(default=0.6, metadata=_rng(0.0, 10.0))                      # C_d A [m^2]
+    air_density: float = field(default=1.2, metadata=_rng(0.0, 2.0))                     # rho [kg/m^3]
 
     @property
     def wheelbase(self) -> float:
@@ -65,6 +67,7 @@ class TireParams:
     nominal_load: float = field(default=2000.0, metadata=_rng(100.0, 1e5))
     theta_x: float = field(default=0.14, metadata=_rng(0.0, 1.0, lo_open=True))
     theta_y: float = field(default=0.183, metadata=_rng(0.0, 1.5, lo_open=True))
+    relaxation_length: float = field(default=0.45, metadata=_rng(0.0, 5.0))   # sigma_alpha [m] (0: no relaxation)
 
 
 @dataclass(frozen=True)

@@ -165,6 +165,14 @@ def yaw_moment(veh, i, fbx, fby):
 
 
 @njit
+def aerodynamic_drag(veh, vx):
+    """The body's aerodynamic drag along x, 1/2 rho C_d A v_X |v_X| [N] (opposing the motion). Not in the
+    paper's Eq. 1 and 16; a car at 45 km/h with C_d A = 0.6 m^2 feels 56 N of it, which integrated open
+    loop over 10 s of spinning wheels (no wheel-speed reference) is 0.7 m/s of v_X."""
+    return 0.5 * veh.air_density * veh.drag_area * vx * abs(vx)
+
+
+@njit
 def wheel_spin_acceleration(veh, torque, fx, fz, omega):
     """Eq. 2: omega' = (T - (F_x + F_f) R) / I_w [rad/s^2], T = drive minus brake torque."""
     return (torque - (fx + rolling_resistance_force(veh.rolling_resistance, fz, omega)) * veh.wheel_radius

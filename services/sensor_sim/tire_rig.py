@@ -109,10 +109,13 @@ def write_samples(path, samples: dict[str, np.ndarray], alpha_convention: str = 
 
 
 def datasheet_toml(car: Car) -> str:
-    """The car's data sheet as the [vehicle] section of a vehicle file (every VehicleParams key)."""
+    """The car's data sheet as a vehicle file: the [vehicle] section (every VehicleParams key) and the tire's
+    relaxation length."""
     lines = [f"# Data sheet of car '{car.name}' ({car.description})", "[vehicle]"]
     for name in VehicleParams.__dataclass_fields__:
         lines.append(f"{name} = {float(getattr(car.vehicle, name))!r}")
+    # the tire's data sheet: its lateral relaxation length (not identifiable from steady pure-slip samples)
+    lines += ["", "[tire]", f"relaxation_length = {float(car.plant.relax_lat)!r}"]
     return "\n".join(lines) + "\n"
 
 

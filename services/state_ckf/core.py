@@ -27,20 +27,24 @@ z_4, the wheels' speeds omega_i R / (1 + lambda_i) mapped to the CG (Eq. 6 with 
 lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio of the force the wheel carries (C_0 the tire's initial
 slip stiffness; clipped to +-5 %), and h_4(X) = the same map of the wheels' v_X,w. Which wheels, by the
 wheels' own evidence (not by an assumed friction): a wheel enters when its corrected speed agrees with the
-prior v_X, |v_i - v_X-| <= ``wheel_gate_sigmas`` sqrt(P_vx- + sigma_i^2), with
-sigma_i = ``wheel_speed_noise_std`` + ``wheel_slip_std_gain`` |v_i| |lambda_i|. The prior is Eq. 17's
+prior v_X, |v_i - v_X-| <= ``wheel_gate_sigmas`` sqrt(P_vx- + g_i^2), with
+g_i = ``wheel_speed_noise_std`` + ``wheel_gate_slip_gain`` |v_i| |lambda_i| (the small-slip correction is
+trusted to that share of itself; a wheel whose slip goes beyond what its force explains is out, not merely
+down-weighted: its error has a sign, and even a small weight biases v_X). The prior is Eq. 17's
 integration of the forces, corrected by a_X: so a wheel whose slip the force it carries does not explain
 (a wheel held by ABS at -8 % slip on ice, a spinning wheel, a locked one) stays out, and a wheel that rolls
 freely (an in-wheel motor at zero torque: lambda_i ~ 0) counts most. z_4 is the mean of the wheels that
-enter, weighted by 1/sigma_i^2, with sigma_4 = the smallest sigma_i (the wheels' errors share the tire
-model, so averaging does not make them independent). It fails where every wheel slips more than its force
+enter, weighted by 1/sigma_i^2, sigma_i = ``wheel_speed_noise_std`` + ``wheel_slip_std_gain`` |v_i|
+|lambda_i|, with sigma_4 = the smallest sigma_i (the wheels' errors share the tire model, so averaging does not
+make them independent). It fails where every wheel slips more than its force
 explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
 enters, z_4 is left out, and v_X follows Eq. 17 (forces from the RLS and the measured torques, corrected by
 a_X) until a wheel rolls freely again; P_vx grows meanwhile, which widens the gate, so a prior that drifted
-is caught up with. ``wheel_speed_measurement = false``, ``low_speed = 0`` and ``lateral_relaxation = 0``
+is caught up with. ``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
 give the paper's filter exactly.
 
-Extension: tire lateral relaxation (``lateral_relaxation`` = sigma_alpha, 0.45 m by default). A tire
+Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
+0.45 m for the paper car). A tire
 builds up its side force over about sigma of travel, so F_y lags the kinematic slip angle of Eq. 7 by
 ~sigma/v_X (46 ms at 35 km/h). Eq. 17-18 take F_y at the kinematic angle; the a_Y measurement then pulls
 v_Y to the angle that explains the lagged force, and that lag was the sideslip error left with
@@ -161,14 +165,14 @@ class StateFilterConfig:
         sigma_i grows by this x |v| |lambda_i| [-].
     wheel_gate_sigmas : float
         A wheel enters z_4 when its speed is within this many standard deviations of the prior [-].
+    wheel_gate_slip_gain : float
+        ... the gate's standard deviation growing by this x |v| |lambda_i| [-].
     low_speed : float
         Below this prior |v_X| [m/s] the low-speed terms apply (0: off, the paper).
     low_speed_q_vx : float
         Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``).
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
-    lateral_relaxation : float
-        The tire's lateral relaxation length sigma_alpha [m] (Eq. R1; 0: off, the paper's Eq. 17-18).
     max_step : float
         A longer step is predicted in sub-steps of at most this [s].
     gap_time : float
@@ -211,10 +215,10 @@ class StateFilterConfig:
     wheel_speed_noise_std: float = field(default=0.03, metadata=_pos)
     wheel_slip_std_gain: float = field(default=1.0, metadata=_nonneg)
     wheel_gate_sigmas: float = field(default=3.0, metadata=_pos)
+    wheel_gate_slip_gain: float = field(default=0.2, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
-    lateral_relaxation: float = field(default=0.45, metadata={"lo": 0.0, "hi": 5.0})
     max_step: float = field(default=0.02, metadata=_pos)
     gap_time: float = field(default=0.25, metadata=_pos)
     recovery_time: float = field(default=1.0, metadata=_nonneg)
@@ -346,8 +350,9 @@ def wheel_speed_measurement(par, u, vx_prior, var_vx_prior, T):
         lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
         v = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
         sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
+        gd = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
         u.speed_weights[i] = 0.0
-        if abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + sd * sd):
+        if abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + gd * gd):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w
             z += w * v
@@ -397,7 +402,7 @@ def update(par, st, t, u, z, R, x, S, x_new, S_new, innovation, S_z):
         for i in range(4):
             v_xw, _ = wheel_velocity(par.vehicle, i, x[0], x[1], x[2], u.cos_d, u.sin_d)
             u.alpha_lag[i] = st.alpha_lag[i]
-            u.relax_gain[i] = relaxation_gain(dt, v_xw, par.lateral_relaxation)
+            u.relax_gain[i] = relaxation_gain(dt, v_xw, par.tire.relaxation_length)
         u.relax = 1.0
     X = np.empty((6, 3))
     cubature_points_into(x, S, X)
@@ -415,7 +420,7 @@ def write_outputs(par, st, t, u, inp, out):
     body_accelerations(par, u, x[0], x[1], x[2], w[0], w[1], w[2], w[3])
     for i in range(4):
         alpha = math.atan(w[2, i])
-        if par.lateral_relaxation > 0.0:
+        if par.tire.relaxation_length > 0.0:
             st.alpha_lag[i] = relaxed_slip_angle(u.alpha_lag[i], u.relax_gain[i], alpha) if u.relax != 0.0 else alpha
         else:
             st.alpha_lag[i] = 0.0
@@ -425,7 +430,7 @@ def write_outputs(par, st, t, u, inp, out):
         out.fz[i] = u.fz[i]
         out.slip[i] = w[1, i]
         out.alpha[i] = alpha
-    st.has_lag = 1.0 if par.lateral_relaxation > 0.0 else 0.0
+    st.has_lag = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
     slow = par.low_speed > 0.0 and abs(x[0]) < par.low_speed
     out.t = t
     out.vx = x[0]

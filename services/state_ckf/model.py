@@ -17,8 +17,8 @@ import numpy as np
 
 from services.common.jit import njit
 from services.common.tire import lateral_force
-from services.common.vehicle import (cg_speed, force_in_body, slip_angle_tangent, slip_ratio, wheel_velocity,
-                                     yaw_moment)
+from services.common.vehicle import (aerodynamic_drag, cg_speed, force_in_body, slip_angle_tangent, slip_ratio,
+                                     wheel_velocity, yaw_moment)
 
 #: u(k): the inputs of one sample as the models read them.
 MODEL_INPUTS = np.dtype([
@@ -67,8 +67,8 @@ def wheel_lateral_force(par, u, i, slip, tan_alpha):
 @njit
 def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
     """Eq. 1 as Eq. 17-18 use it: (a_X, a_Y, r') at the state (vx, vy, r) from the RLS F_x and the modelled
-    F_y; per wheel, v_xw (Eq. 6), the slip ratio (Eq. 5), tan of the kinematic slip angle (Eq. 7) and F_y
-    are written into the (4,) arrays given."""
+    F_y, with the aerodynamic drag on a_X (our addition); per wheel, v_xw (Eq. 6), the slip ratio (Eq. 5), tan
+    of the kinematic slip angle (Eq. 7) and F_y are written into the (4,) arrays given."""
     veh = par.vehicle
     FX = 0.0
     FY = 0.0
@@ -86,7 +86,7 @@ def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
         slip[i] = s
         tan_alpha[i] = q
         fy[i] = f
-    return FX / veh.mass, FY / veh.mass, MZ / veh.yaw_inertia
+    return (FX - aerodynamic_drag(veh, vx)) / veh.mass, FY / veh.mass, MZ / veh.yaw_inertia
 
 
 @njit
