@@ -228,6 +228,11 @@ class Estimator:
         chain_step(*self._args(), SENSORS.pack(sensors)[0], row[0])
         return ESTIMATE_ROW.unpack(row)
 
+    def self_checks(self) -> dict:
+        """The state filter's self-checks of the vehicle file over the samples so far (see
+        services/state_ckf/selfcheck.py)."""
+        return self.ckf.self_checks(np.asarray(self.state)["ckf"])
+
     def replay(self, log: Mapping[str, np.ndarray], given_mu: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Every sample of a log (columns), continuing from the current state.
 

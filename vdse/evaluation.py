@@ -188,14 +188,19 @@ def true_mu(log: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(log[f"true_mu_{w}"], dtype=float) for w in WHEELS], axis=-1)
 
 
-def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None) -> dict[str, np.ndarray]:
-    """The estimate columns of ``method`` (a key of :data:`METHODS`) replayed on ``log``."""
+def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None,
+               checks: dict | None = None) -> dict[str, np.ndarray]:
+    """The estimate columns of ``method`` (a key of :data:`METHODS`) replayed on ``log`` (``checks``: filled
+    with the state filter's self-checks of the vehicle file)."""
     from .estimator import Estimator
 
     m = METHODS[method]
     fb = None if m.feedback in ("interval", "truth") else m.feedback
     est = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file, mu_feedback=fb)
-    return est.replay(log, given_mu=true_mu(log) if m.feedback == "truth" else None)
+    cols = est.replay(log, given_mu=true_mu(log) if m.feedback == "truth" else None)
+    if checks is not None:
+        checks.update(est.self_checks())
+    return cols
 
 
 @dataclass(frozen=True)
@@ -235,8 +240,10 @@ def _run_case(job):
     obs = observable_mask(log, load_vehicle(vehicle_file))
     metrics, kept = {}, {}
     for m in methods:
-        est = run_method(log, m, vehicle_file)
+        checks = {}
+        est = run_method(log, m, vehicle_file, checks)
         metrics[m] = compute_metrics(est, log, observable=obs)
+        metrics[m]["self_checks"] = checks
         if keep:
             kept[m] = est
     return case, metrics, (log if keep else None), kept

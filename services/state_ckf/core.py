@@ -96,6 +96,7 @@ from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_
 
 from .model import (MODEL_INPUTS, body_accelerations, measurement_model, process_model, relaxation_gain,
                     relaxed_slip_angle)
+from .selfcheck import SELF_CHECK, self_check_messages, self_check_summary, self_check_update
 
 _pos = {"lo": 0.0, "lo_open": True}
 _nonneg = {"lo": 0.0}
@@ -251,6 +252,7 @@ STATE = np.dtype([
     ("innovation", "f8", (MAX_ROWS,)),   # z - z_pred of the last update (NIS), and its rows
     ("innovation_std", "f8", (MAX_ROWS, MAX_ROWS)),   # square root of its covariance
     ("rows", "f8"),
+    ("check", SELF_CHECK),        # the self-checks of the vehicle file (selfcheck.py)
 ])
 
 #: Inputs: the sensors, the RLS forces (with their std) and (optional) the friction stage's latest mu and its
@@ -460,6 +462,7 @@ def filter_step(par, st, inp, out):
     """
     t = inp.t
     T = t - st.t_prev
+    step = T if st.started != 0.0 else 0.0
     gap = st.started != 0.0 and (T <= 0.0 or T > par.gap_time)
     if gap:
         st.started = 0.0
@@ -506,6 +509,8 @@ def filter_step(par, st, inp, out):
     st.rows = m
     update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
     write_outputs(par, st, t, u, inp, out)
+    self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, st.x[0],
+                      st.x[1], step if not gap else 0.0)
     st.started = 1.0
     st.has_inputs = 1.0
     st.t_prev = t
@@ -591,6 +596,24 @@ class SRCKFStateFilter:
         out = OUTPUTS.new()
         filter_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
         return st, OUTPUTS.unpack(out)
+
+
+    def self_checks(self, state: np.ndarray) -> dict:
+        """The self-checks of the vehicle file so far (selfcheck.py): per check its ratio of true to
+        configured value, std and samples, and ``messages`` for the checks that speak.
+
+        Parameters
+        ----------
+        state : numpy.ndarray
+            A state of this filter.
+
+        Returns
+        -------
+        dict
+        """
+        s = self_check_summary(np.asarray(state)[0]["check"], self.vehicle.vehicle)
+        s["messages"] = self_check_messages(s)
+        return s
 
 
 class ASRCKFStateFilter(SRCKFStateFilter):

@@ -41,7 +41,7 @@ class Progress:
 
 
 def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="sp", progress=None,
-               backend=None) -> dict:
+               backend=None, checks: dict | None = None) -> dict:
     """Run the estimator over every row of ``log``; returns the estimate columns.
 
     Parameters
@@ -58,6 +58,8 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
         Told of every sample.
     backend : None
         Ignored (the compiled kernels always run; kept for old callers).
+    checks : dict, optional
+        Filled with the state filter's self-checks of the vehicle file (services/state_ckf/selfcheck.py).
 
     Returns
     -------
@@ -72,6 +74,8 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
         parts.append(est.replay({c: log[c][k0:k0 + chunk] for c in MEASURED}))
         if progress is not None:
             progress.update(min(k0 + chunk, n) - 1)
+    if checks is not None:
+        checks.update(est.self_checks())
     return {c: np.concatenate([p[c] for p in parts]) for c in ESTIMATES}
 
 
@@ -82,13 +86,21 @@ def run(args) -> int:
     out = cliargs.probe_dir(args.out)
     cliargs.probe_files(out, OUTPUTS)
     bar = Progress(len(log["t"]), progress_enabled(args.progress))
+    checks: dict = {}
     try:
-        cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, bar)
+        cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, bar, checks=checks)
     finally:
         bar.close()
     write_csv(out / "estimates.csv", cols, ESTIMATES)
+    for msg in checks.get("messages", []):
+        print(f"vehicle file check: {msg}")
+    if not checks.get("messages"):
+        known = [k for k, v in checks.items() if k != "messages" and v["ratio"] is not None]
+        print("vehicle file checks: nothing to report" + (f" ({', '.join(known)} checked)" if known else
+                                                          " (not enough free rolling, acceleration or cornering)"))
     if has_truth(log):
         metrics = compute_metrics(cols, log)
+        metrics["self_checks"] = checks
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         print(metrics_summary(metrics))
         print()
