@@ -585,7 +585,15 @@ class SimilarityPrincipleFriction:
 class SlipSlopeFriction(SimilarityPrincipleFriction):
     """The slip-slope baseline (the paper's refs [22, 31]) with a 90 % interval: mu'_utilize = mu K_0 |lambda|
     in the low-slip region (module docstring); longitudinal only (the paper: "SS only considers the
-    longitudinal slip"). The same lower bound, gates, track and change mixture as SP."""
+    longitudinal slip"). The same lower bound, gates, track and change mixture as SP.
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car (its tire gives the baseline curve, its wheelbase the track delay).
+    config : FrictionConfig, optional
+        The ``[friction]`` settings.
+    """
 
     name = "ss"
     method = METHOD_SS

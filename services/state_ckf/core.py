@@ -617,7 +617,15 @@ class SRCKFStateFilter:
 
 
 class ASRCKFStateFilter(SRCKFStateFilter):
-    """SRCKF whose Q and R adapt to |a_X|, |a_Y|, |r| and mu_max (Eq. 20-22), bounded (Eq. 35)."""
+    """SRCKF whose Q and R adapt to |a_X|, |a_Y|, |r| and mu_max (Eq. 20-22), bounded (Eq. 35).
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig, optional
+        The car (default: the paper car).
+    config : StateFilterConfig, optional
+        The ``[state_filter]`` settings (default: the shipped ones).
+    """
 
     name = "asrckf"
     adaptive = True
