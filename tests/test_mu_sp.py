@@ -116,14 +116,22 @@ def test_no_information_gives_the_prior():
 
 @pytest.mark.parametrize("mu", (0.2, 0.5, 0.85))
 def test_interval_narrows_where_the_curves_separate(mu):
-    """Beyond the linear region (slip 2.5 x mu: blocks II-III) the similarity relation tells mu: within a
-    second the interval holds the true mu, is valid (+-5 %) and its median is within 2 %."""
+    """Beyond the linear region (slip 2.5 x mu: blocks II-III) the similarity relation tells mu: within three
+    seconds (12 information times) the interval holds the true mu, is valid (+-5 %) and its median is within
+    2 %; it never gets narrower than the errors that do not average (1.645 sqrt(model_std^2 + load_std^2))."""
     sp = SimilarityPrincipleFriction(load_vehicle())
+    cfg = sp.config
+    floor = 1.6448536 * np.hypot(cfg.model_std, cfg.load_std)
     lam = min(0.9, 0.25 * mu)
-    _, out = _run(sp, [_msg(sp.tire, lam, 0.0, mu, 0.01 * k) for k in range(100)])
+    st = sp.initial_state()
+    half = []
+    for k in range(300):
+        st, out = sp.step(st, _msg(sp.tire, lam, 0.0, mu, 0.01 * k))
+        half.append(np.log(out["mu_hi_fl"] / out["mu_fl"]))
     assert out["mu_lo_fl"] <= mu <= out["mu_hi_fl"]
     assert out["mu_valid_fl"] == 1.0
     assert abs(out["mu_fl"] / mu - 1.0) < 0.02
+    assert min(half) >= floor - 1e-9
 
 
 def test_linear_region_claims_only_the_lower_bound():

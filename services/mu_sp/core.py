@@ -68,15 +68,26 @@ Gates (the relation does not hold, so the sample tells nothing of mu beyond the 
  4. the force acts in the direction of the slip (driving force with driving slip);
  5. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
     change, and a lagging force read against the current slip gives a wrong mu);
- 6. the vehicle is not in a longitudinal force transient: no sample within the last ``transient_hold`` s
-    had |d(sum F_X)/dt| > ``transient_rate`` x sum F_z per second (0: off). The state filter integrates
-    v_X from the RLS forces, which lag a fast change of the total force (brake onset); until the wheel
-    speeds have pulled v_X back, every wheel's slip carries that v_X error, which P_vx does not know
-    (split_accel_brake: the rear right, on 0.85, read 0.21-0.28 at brake onset without this gate);
+ 6. optional, off by default (``transient_rate`` = 0): the vehicle is not in a longitudinal force
+    transient: no sample within the last ``transient_hold`` s had |d(sum F_X)/dt| > ``transient_rate`` x
+    sum F_z per second. It was made for the v_X error at brake onset (the state filter integrates v_X from
+    RLS forces that lag); since the wheel-speed gate follows the slip the force explains, that error is small,
+    and under ABS the hold kept every wheel's relation out for the whole stop: the interval could not see a
+    drop 0.85 -> 0.2 within 0.3 s (docs/decisions.md);
  7. the inputs are not recovering from a gap (``recovering``).
 
-Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles: a 90 %
-interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
+Errors that do not average. The tire model's error (``model_std``) and the load's (``load_std``) are
+largely systematic: the same tire on the same road at the same load is misread the same way every time, so
+no number of samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
+exact truth reads +2 %, its loads -1.3 % and its RLS forces +1.4 %: a 4-5 % bias of one sign, to which a
+posterior of many samples had shrunk to +-3 %). The reported interval is the posterior's widened in log mu by
+z sigma_sys in quadrature, sigma_sys = sqrt(model_std^2 + load_std^2), z = 1.645 (:func:`systematic_interval`;
+never beyond the prior's range). With the shipped 2 % each, the half width is at least 4.65 %: a valid (+-5 %)
+sample needs a posterior of its own within +-1.8 %, which only long, strong excitation gives
+(analysis/mu_observability.py bounds what any estimator could do).
+
+Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles widened by
+the systematic errors: a 90 % interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
 interval is the configured prior [``prior_lo``, ``prior_hi``] and ``mu_valid`` is 0.
 """
 from __future__ import annotations
@@ -145,7 +156,7 @@ class FrictionConfig:
     max_force_rate : float
         Gate 5 [F_z per s].
     transient_rate : float
-        Gate 6 [sum F_z per s] (0: off).
+        Gate 6 [sum F_z per s] (0, the default: off).
     transient_hold : float
         Gate 6 [s].
     gap_time : float
@@ -176,7 +187,7 @@ class FrictionConfig:
     fz_min: float = field(default=300.0, metadata=_nonneg)
     cos_eta_min: float = field(default=0.5, metadata={"lo": 0.0, "hi": 1.0})
     max_force_rate: float = field(default=1.0, metadata=_nonneg)
-    transient_rate: float = field(default=1.0, metadata=_nonneg)
+    transient_rate: float = field(default=0.0, metadata=_nonneg)
     transient_hold: float = field(default=0.3, metadata=_nonneg)
     gap_time: float = field(default=0.25, metadata=_pos)
     recovery_time: float = field(default=0.5, metadata=_nonneg)
@@ -324,6 +335,19 @@ def update_posterior(p, loglik, g, h):
     return new / tot
 
 
+@njit
+def systematic_interval(par, lo, med, hi):
+    """The 90 % interval with the errors that do not average: the posterior's (lo, med, hi) widened in log mu
+    by z sigma_sys in quadrature, sigma_sys = sqrt(model_std^2 + load_std^2) (module docstring), never
+    beyond the prior's range."""
+    z_sys = 1.6448536269514722 * math.sqrt(par.model_std ** 2 + par.load_std ** 2)
+    d_lo = math.log(med / lo)
+    d_hi = math.log(hi / med)
+    lo2 = med * math.exp(-math.sqrt(d_lo * d_lo + z_sys * z_sys))
+    hi2 = med * math.exp(math.sqrt(d_hi * d_hi + z_sys * z_sys))
+    return max(lo2, min(lo, par.prior_lo)), med, min(hi2, max(hi, par.prior_hi))
+
+
 # ---------------------------------------------------------------------------------------------- track
 @njit
 def track_record(par, st, i):
@@ -444,9 +468,8 @@ def friction_step(par, st, inp, out):
         st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
         if i < 2 and moving:
             track_record(par, st, i)
-        lo = quantile(par, st.posterior[i], 0.05)
-        med = quantile(par, st.posterior[i], 0.5)
-        hi = quantile(par, st.posterior[i], 0.95)
+        lo, med, hi = systematic_interval(par, quantile(par, st.posterior[i], 0.05),
+                                          quantile(par, st.posterior[i], 0.5), quantile(par, st.posterior[i], 0.95))
         out.mu[i] = med
         out.mu_lo[i] = lo
         out.mu_hi[i] = hi

@@ -1,0 +1,88 @@
+"""analysis/mu_observability.py: its input model and its recall bound behave as their docstrings say."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.common.params import WHEELS
+from services.mu_sp import core as mc
+from vdse import evaluation as ev
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def mo():
+    spec = importlib.util.spec_from_file_location("mu_observability", ROOT / "analysis" / "mu_observability.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    return ev.simulate_cached("abs_split_mu_brake", seed=0, rate_hz=100.0, duration=6.0,
+                              cache_dir=tmp_path_factory.mktemp("sim"))
+
+
+def test_gauss_markov_has_its_std_and_correlation(mo):
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 400.0, 0.01)
+    x = mo.gauss_markov(rng, t, 0.2, 0.5)
+    assert abs(x.std() - 0.2) < 0.02
+    lag = 50                                    # 0.5 s = one correlation time: exp(-1)
+    r = np.corrcoef(x[:-lag], x[lag:])[0, 1]
+    assert abs(r - np.exp(-1.0)) < 0.05
+
+
+def test_truth_inputs_without_error_are_the_truth(mo, log):
+    cols = mo.truth_inputs(log, 0.0, 0.0, 0.5, seed=0)
+    moving = np.abs(log["true_vx"]) > 1.0
+    for w in WHEELS:
+        np.testing.assert_allclose(cols[f"slip_{w}"][moving], log[f"true_slip_{w}"][moving], atol=1e-12)
+        np.testing.assert_allclose(cols[f"fx_{w}"], log[f"true_fx_{w}"], atol=1e-9)
+    assert np.all(cols["cov"][:, 0] == 0.0)
+
+
+def test_speed_error_enters_the_slip_as_dv_over_vx(mo, log):
+    exact = mo.truth_inputs(log, 0.0, 0.0, 0.5, seed=0)
+    noisy = mo.truth_inputs(log, 0.05, 0.0, 0.5, seed=0)
+    dv = noisy["vx"] - exact["vx"]
+    k = np.argmax(np.abs(log["true_vx"]))
+    w = WHEELS[0]
+    # slip = (omega r - vx) / vx: a +dv error lowers the slip by about (1 + slip) dv / vx
+    expect = -(1.0 + log[f"true_slip_{w}"][k]) * dv[k] / log["true_vx"][k]
+    assert noisy[f"slip_{w}"][k] - exact[f"slip_{w}"][k] == pytest.approx(expect, rel=0.02, abs=1e-6)
+    assert 0.02 < dv.std() < 0.08
+
+
+def test_recall_bound_falls_with_the_tire_model_error_and_with_forgetting(mo, log):
+    from services.common.params import load_vehicle
+
+    vehicle = load_vehicle(None)
+    cfg = mc.FrictionConfig()
+    tight = mo.recall_bound(log, vehicle, cfg, 0.005, np.inf)
+    loose = mo.recall_bound(log, vehicle, cfg, 0.05, np.inf)
+    forget = mo.recall_bound(log, vehicle, cfg, 0.005, 1.0)
+    got = [w for w in WHEELS if tight[w] is not None]
+    assert got, "no observable sample on abs_split_mu_brake"
+    for w in got:
+        assert 0.0 <= loose[w] <= tight[w] <= 1.0
+        assert forget[w] <= tight[w]
+    assert any(loose[w] < tight[w] for w in got)
+
+
+def test_the_stage_on_exact_truth_covers_the_true_mu(mo, log):
+    """Fed the truth with a small stated error, the interval holds the true mu nearly always."""
+    from services.common.params import load_vehicle
+
+    vehicle = load_vehicle(None)
+    cols = mo.truth_inputs(log, 0.01, 0.01, 0.5, seed=1)
+    out = mo.run_friction(cols, vehicle, mc.FrictionConfig(speed_std_floor=0.01))
+    for w in WHEELS:
+        mu = log[f"true_mu_{w}"]
+        inside = (out[f"mu_lo_{w}"] <= mu) & (mu <= out[f"mu_hi_{w}"])
+        assert inside[len(mu) // 3:].mean() > 0.6
