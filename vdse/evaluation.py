@@ -568,19 +568,24 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "feedback": ("The friction fed back moved the tire model away from the reference road where the data did "
                  "not show the road to be different.", "Feedback by the interval (the default) keeps mu_0 while "
                  "the data allow it."),
-    "mu_coverage": ("The interval's width is set by the model's, the load's and the slip's stated errors; where "
-                    "the car's tire differs from the estimator's more than ``model_std`` says, the truth falls "
-                    "out of it.", "A larger model_std (wider intervals) or a better tire fit."),
-    "mu_recall": ("An observable sample (SP on the plant's exact truth within 3 %) needs, for a +-5 % interval, "
-                  "the slip to about 0.01 % and the force to about 1 % in the linear and transition region, "
-                  "where the similarity curves of neighbouring mu differ by 0.2 % per 1 % of mu; production "
-                  "wheel speeds and a v_X known to a few cm/s give that only beyond the peak (block III).",
-                  "An independent, cm/s-accurate v_X (GNSS with RTK, optical) or a road-surface sensor."),
+    "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the loads, the forces "
+                    "and the slip; where the car's tire or the estimator's v_X differ from the truth by more "
+                    "(a fitted tire read 4-5 % off by one sign, v_X lost with every wheel spinning on ice), the "
+                    "truth falls out of it.", "A better tire fit (a larger model_std for a poorly fitted tire), "
+                    "and a v_X reference where every wheel slips."),
+    "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model and the loads (2 % each) do "
+                  "not average over samples, which alone makes the half width 4.65 %, so only a posterior within "
+                  "+-1.8 % of its own qualifies. analysis/mu_observability.py bounds the recall of any "
+                  "similarity-relation estimator with exact inputs: with 2 % model and load errors it is below "
+                  "70 % on most wheels; with 1 % it reaches 90-100 % where the wheel is excited.",
+                  "A tire model and loads known to 1 % (a tire fitted on the car's own data, load sensing) and "
+                  "the lateral force in the relation (the SP stage reads F_X only)."),
     "mu_precision": ("Valid samples off by more than 5 %: the interval was narrower than the real error.",
                      "Larger stated errors."),
     "mu_valid_max": ("As for the precision.", "As for the precision."),
-    "mu_detection": ("The wheel was not excited enough right after the change to show it, or a force transient "
-                     "kept the relation out (gate 6).", "Excitation (a braking or driving wheel)."),
+    "mu_detection": ("The wheel was not excited enough right after the change to show it (a drop under a "
+                     "rolling wheel is seen only when it is braked or driven).", "Excitation (a braking or "
+                     "driving wheel)."),
     "sp_vs_ss": ("SS's premise (slope proportional to mu) gives narrower intervals in the linear region; when "
                  "they are valid there, they are not right.", "-"),
 }
@@ -659,6 +664,40 @@ def metrics_json(res: Results) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ figures
+def targets_json(res: Results, targets: list[Target], header: str = "") -> dict:
+    """What the README's status tables are rendered from (bench/render_results.py): every target with its
+    value and verdict, and per scenario, car and method the worst-seed state errors and friction coverage.
+
+    Parameters
+    ----------
+    res : Results
+    targets : list of Target
+    header : str
+        What was run (scenarios, cars, rates, seeds).
+
+    Returns
+    -------
+    dict
+        ``header``, ``targets`` (key, where, description, value, threshold, sense, unit, detail, passed) and
+        ``groups`` (scenario, car, rate, method, vx, beta, yaw_rate, coverage_min, seeds).
+    """
+    groups = []
+    for scenario, car, rate in res.groups():
+        for m in METHODS:
+            runs = res.runs(scenario, car, rate, m)
+            if not runs:
+                continue
+            covs = [mu_stat(runs, w, "interval_coverage", worst_is_max=False) for w in WHEELS]
+            covs = [c for c in covs if c is not None]
+            groups.append({"scenario": scenario, "car": car, "rate": rate, "method": m, "seeds": len(runs),
+                           "vx": state_stat(runs, "vx_rmse"), "beta": state_stat(runs, "beta_rmse_deg"),
+                           "yaw_rate": state_stat(runs, "yaw_rate_rmse"),
+                           "coverage_min": min(covs) if covs else None})
+    return {"header": header,
+            "targets": [dict(dataclasses.asdict(t), passed=t.passed) for t in targets],
+            "groups": groups}
+
+
 def matplotlib_available() -> bool:
     try:
         import matplotlib  # noqa: F401

@@ -27,7 +27,7 @@ def _list(kind, convert):
 
 def add_arguments(p):
     p.add_argument("--out", required=True, type=cliargs.output_dir, metavar="DIR",
-                   help="output folder (report.md, metrics.json, *.png)")
+                   help="output folder (report.md, metrics.json, targets.json, *.png)")
     p.add_argument("--scenarios", default="evaluation", metavar="SET|NAME,...",
                    help="a scenario set (evaluation, calibration, all) or comma-separated names")
     p.add_argument("--cars", default="all", metavar="all|NAME,...", help="the shipped cars to run")
@@ -50,7 +50,7 @@ def add_arguments(p):
 def output_names(names, cars, figures: bool) -> list[str]:
     """The files `vdse evaluate` writes into --out (the figure names are those of
     :func:`vdse.evaluation.make_figures`)."""
-    out = ["report.md", "metrics.json"]
+    out = ["report.md", "metrics.json", "targets.json"]
     if figures:
         out += [f"{n}_{c}_{kind}.png" for n in names for c in cars for kind in ("states", "mu", "mu_summary")]
     return out
@@ -92,6 +92,9 @@ def run(args) -> int:
               + ".")
     (out / "report.md").write_text(ev.render_report(res, targets, figures, note, header))
     (out / "metrics.json").write_text(json.dumps(ev.metrics_json(res), indent=1) + "\n")
+    from ..benchinfo import write_result
+    write_result("evaluation", ev.targets_json(res, targets, header), "vdse evaluate " + " ".join(sys.argv[2:]),
+                 out / "targets.json")
     for line in ev.summary_lines(res, targets):
         print(line)
     print(f"wrote {out / 'report.md'}" + (f" and {len(figures)} figures" if figures else f" ({note})"))

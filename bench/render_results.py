@@ -1,0 +1,202 @@
+"""Render the measured figures into the docs: every ``<!-- results:NAME -->`` ... ``<!-- /results:NAME -->``
+block of README.md and docs/*.md is rewritten from the JSON a bench, an analysis or ``vdse evaluate`` wrote.
+
+    python bench/render_results.py           # rewrite the blocks
+    python bench/render_results.py --check   # exit 1 if a block differs from its JSON (tests/test_results.py)
+
+Sources (``vdse/benchinfo.py`` writes them with the machine, CPU, load and commit):
+
+* ``bench/results/replay_speed.json``        - ``python bench/replay_speed.py``
+* ``bench/results/evaluation.json``          - ``vdse evaluate --out DIR`` then ``cp DIR/targets.json bench/results/evaluation.json``
+* ``analysis/results/mu_observability.json`` - ``python analysis/mu_observability.py``
+* ``bench/results/pipeline_latency.json``, ``bench/results/scale.json`` - those benches
+
+A block whose JSON is missing says so (the figure has not been measured on this code).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+SOURCES = {
+    "replay_speed": REPO / "bench" / "results" / "replay_speed.json",
+    "evaluation_targets": REPO / "bench" / "results" / "evaluation.json",
+    "evaluation_states": REPO / "bench" / "results" / "evaluation.json",
+    "mu_observability": REPO / "analysis" / "results" / "mu_observability.json",
+    "pipeline_latency": REPO / "bench" / "results" / "pipeline_latency.json",
+    "scale": REPO / "bench" / "results" / "scale.json",
+}
+BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+
+
+def _f(v, nd=3, unit=""):
+    if v is None:
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "never"
+    return f"{v:.{nd}f}{unit}"
+
+
+def _pct(v, nd=1):
+    return "-" if v is None else f"{100 * v:.{nd}f} %"
+
+
+def provenance(doc: dict) -> str:
+    m = doc.get("machine", {})
+    load = m.get("load_average")
+    return (f"*Measured by `{doc.get('command', '?')}` at `{m.get('commit', '?')}` on {m.get('cpu', '?')} "
+            f"({m.get('logical_cpus', '?')} cpus, load {load}), {m.get('time', '?')}.*")
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------------------ renderers
+def render_replay_speed(doc: dict) -> str:
+    f = doc["figures"]
+    rows = [
+        ["estimator chain (RLS -> ASRCKF -> SP), one core", f"{f['replay_us_per_sample']:.1f} us/sample",
+         f"{f['replay_samples_per_s']:,.0f} samples/s", ">= 20,000 samples/s"],
+        ["FilterPy UKF predict+update, 3 states", f"{f['ukf_us_per_step']:.1f} us/step", "", ""],
+        ["ratio chain / UKF step", f"{f['ratio_to_ukf']:.3f}", "", "<= 0.35"],
+        ["`vdse replay` command (read CSV, estimate, write)", "", f"{f['command_samples_per_s']:,.0f} samples/s",
+         ""],
+    ]
+    return table(["what", "cost", "throughput", "target"], rows) + "\n\n" + provenance(doc)
+
+
+def render_evaluation_targets(doc: dict) -> str:
+    targets = doc["figures"]["targets"]
+    kinds: dict[str, list[dict]] = {}
+    for t in targets:
+        kinds.setdefault(t["key"], []).append(t)
+    rows = []
+    for key, ts in kinds.items():
+        n_pass = sum(1 for t in ts if t["passed"] is True)
+        n_miss = sum(1 for t in ts if t["passed"] is False)
+        n_na = len(ts) - n_pass - n_miss
+        missed = [t for t in ts if t["passed"] is False]
+        worst = ""
+        if missed:
+            w = max(missed, key=lambda t: abs((t["value"] if t["value"] is not None else 0) - t["threshold"]))
+            worst = f"{w['where']}: {_f(w['value'])} {w['unit']}".strip()
+        rows.append([f"`{key}`", f"{ts[0]['sense']} {ts[0]['threshold']:g} {ts[0]['unit']}".strip(), str(n_pass),
+                     str(n_miss), str(n_na), worst])
+    total_p = sum(1 for t in targets if t["passed"] is True)
+    total_m = sum(1 for t in targets if t["passed"] is False)
+    head = (f"{doc['figures'].get('header', '')}\n\n**{total_p} pass, {total_m} miss, "
+            f"{len(targets) - total_p - total_m} n/a** (each target per scenario, car and rate, worst seed).\n\n")
+    return head + table(["target", "bar", "pass", "miss", "n/a", "worst miss"], rows) + "\n\n" + provenance(doc)
+
+
+def render_evaluation_states(doc: dict) -> str:
+    groups = doc["figures"]["groups"]
+    by: dict[tuple, dict] = {}
+    for g in groups:
+        k = (g["scenario"], g["car"])
+        d = by.setdefault(k, {})
+        for m in ("ASRCKF+SP", "SRCKF+SP"):
+            if g["method"] == m:
+                for q in ("vx", "beta", "coverage_min"):
+                    v = g[q]
+                    if v is None:
+                        continue
+                    cur = d.get((m, q))
+                    worse = (v < cur) if q == "coverage_min" else (v > cur)
+                    if cur is None or worse:
+                        d[(m, q)] = v
+    rows = []
+    for (sc, car), d in by.items():
+        rows.append([sc, car, _f(d.get(("ASRCKF+SP", "vx")), 4), _f(d.get(("ASRCKF+SP", "beta")), 3),
+                     _pct(d.get(("ASRCKF+SP", "coverage_min"))), _f(d.get(("SRCKF+SP", "vx")), 4),
+                     _f(d.get(("SRCKF+SP", "beta")), 3)])
+    return (table(["scenario", "car", "v_X RMSE [m/s]", "beta RMSE [deg]", "mu coverage (min wheel)",
+                   "SRCKF v_X", "SRCKF beta"], rows)
+            + "\n\nWorst over every rate and seed. " + provenance(doc))
+
+
+def render_mu_observability(doc: dict) -> str:
+    f = doc["figures"]
+    bounds = f.get("recall_bound", {})
+    rows = []
+    for sc, by_car in f.items():
+        if sc == "recall_bound":
+            continue
+        for car, cases in by_car.items():
+            est = cases.get("estimator", {})
+            best = [v for k, v in cases.items() if k.startswith("truth") and k.endswith("e 0.005")]
+            best_rec = max((c["recall"]["mean"] for c in best if c["recall"]["mean"] is not None), default=None)
+            b = bounds.get(sc, {}).get(car, {})
+            def bound(label):
+                vals = [v for v in b.get(label, {}).values() if v is not None]
+                return (min(vals), sum(vals) / len(vals)) if vals else (None, None)
+            b2 = bound("errors 0.02, road 30 m")
+            b1 = bound("errors 0.01, road 30 m")
+            rows.append([sc, car, _pct(est.get("observable", {}).get("mean")),
+                         _pct(est.get("recall", {}).get("mean")), _pct(best_rec),
+                         f"{_pct(b2[0])} / {_pct(b2[1])}", f"{_pct(b1[0])} / {_pct(b1[1])}"])
+    return (table(["scenario", "car", "observable", "recall, estimator", "recall, truth inputs, e 1/2 %",
+                   "bound e 2 % (worst / mean wheel)", "bound e 1 %"], rows)
+            + "\n\nRecall and observable share: mean over the wheels. " + provenance(doc))
+
+
+def render_pipeline_latency(doc: dict) -> str:
+    f = doc["figures"]
+    rows = [[k, str(v)] for k, v in f.items() if not isinstance(v, (dict, list))]
+    return table(["figure", "value"], rows) + "\n\n" + provenance(doc)
+
+
+def render_scale(doc: dict) -> str:
+    return render_pipeline_latency(doc)
+
+
+RENDERERS = {name: globals()[f"render_{name}"] for name in SOURCES}
+
+
+def render_block(name: str) -> str:
+    src = SOURCES.get(name)
+    if src is None:
+        return f"(unknown results block {name!r}: bench/render_results.py knows {', '.join(SOURCES)})\n"
+    if not src.exists():
+        where = src.relative_to(REPO) if src.is_relative_to(REPO) else src.name
+        return f"(not measured: {where} is missing)\n"
+    return RENDERERS[name](json.loads(src.read_text())).rstrip() + "\n"
+
+
+def render_text(text: str) -> str:
+    return BLOCK.sub(lambda m: m.group(1) + render_block(m.group("name")) + m.group(4), text)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 if a block is not what its JSON renders")
+    a = ap.parse_args(argv)
+    stale = []
+    for p in DOCS:
+        text = p.read_text()
+        new = render_text(text)
+        if new != text:
+            stale.append(p.relative_to(REPO))
+            if not a.check:
+                p.write_text(new)
+    if a.check:
+        if stale:
+            print("stale results blocks in: " + ", ".join(map(str, stale)) + " (run python bench/render_results.py)")
+            return 1
+        print("every results block matches its JSON")
+        return 0
+    print("rewrote " + (", ".join(map(str, stale)) if stale else "nothing (every block was current)"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
