@@ -368,3 +368,15 @@ def test_relaxed_tire_removes_the_model_floor_of_the_sideslip(tmp_path):
         est = ev.run_method(log, "SRCKF+SP", f)
         rmse[sigma] = compute_metrics(est, log)["state"]["beta_rmse_deg"]
     assert rmse[0.45] < 0.5 * rmse[0.0], rmse
+
+
+def test_normalized_innovation_squared_is_the_quadratic_form():
+    """NIS = nu^T (S_z S_z^T)^-1 nu for a lower-triangular S_z, against numpy's solve."""
+    from services.common.srckf import normalized_innovation_squared
+    rng = np.random.default_rng(7)
+    for m in (1, 3, 5):
+        L = np.tril(rng.normal(size=(m, m)))
+        L[np.diag_indices(m)] = np.abs(L[np.diag_indices(m)]) + 0.5
+        nu = rng.normal(size=m)
+        expect = float(nu @ np.linalg.solve(L @ L.T, nu))
+        assert normalized_innovation_squared(nu, L) == pytest.approx(expect, rel=1e-12)

@@ -52,6 +52,11 @@ def estimate_row(state, mu, row):
     row.vx_std = math.sqrt(max(state.cov[0], 0.0))
     row.vy_std = math.sqrt(max(state.cov[4], 0.0))
     row.yaw_rate_std = math.sqrt(max(state.cov[8], 0.0))
+    row.cov_vx_vy = state.cov[1]
+    row.cov_vx_yaw_rate = state.cov[2]
+    row.cov_vy_yaw_rate = state.cov[5]
+    row.nis = state.nis
+    row.nis_dof = state.nis_dof
     row.low_speed = state.low_speed
     for i in range(4):
         row.fx[i] = state.fx[i]

@@ -110,7 +110,9 @@ STATE = (_f("t", unit="s"),
          *(_opt(n, 0.0, _BIG, "N", "standard deviation of the longitudinal tire force") for n in per_wheel("fx_std")),
          _opt("low_speed", *_FLAG, "-", "1.0 below the speed where v_y, beta, slips and slip angles are held"),
          _opt("ay", -50.0, 50.0, "m/s^2", "the measured lateral acceleration of this sample (the axles' side force)"),
-         _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
+         _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"),
+         _opt("nis", 0.0, _BIG, "-", "normalised innovation squared of this update (chi-square with nis_dof degrees)"),
+         _opt("nis_dof", 0.0, 10.0, "-", "number of measurement rows of this update"))
 
 MU = (_f("t", unit="s"),
       *(_f(n, 0.0, 5.0, "-", "peak friction coefficient, best estimate") for n in per_wheel("mu")),

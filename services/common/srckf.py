@@ -168,6 +168,33 @@ def time_update(Xp, sqrt_q, x, S):
 
 
 @njit
+def normalized_innovation_squared(innovation, S_z):
+    """NIS = nu^T (S_z S_z^T)^-1 nu = |S_z^-1 nu|^2, S_z lower triangular (forward substitution).
+
+    Parameters
+    ----------
+    innovation : (m,) array
+        z - z_pred.
+    S_z : (m, m) array
+        Lower-triangular square root of the innovation covariance (from :func:`measurement_update`).
+
+    Returns
+    -------
+    float
+    """
+    m = innovation.shape[0]
+    y = np.empty(m)
+    acc2 = 0.0
+    for i in range(m):
+        acc = innovation[i]
+        for j in range(i):
+            acc -= S_z[i, j] * y[j]
+        y[i] = acc / S_z[i, i]
+        acc2 += y[i] * y[i]
+    return acc2
+
+
+@njit
 def measurement_update(x, X, Z, z, sqrt_r, x_new, S_new, innovation, S_z):
     """Table 2, steps 10-18, from the cubature points X (2n, n) of the prior (x, S) and their predicted
     measurements Z (2n, m); sqrt_r (m,) the diagonal square root of R. Writes the posterior x_new (n,),

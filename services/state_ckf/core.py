@@ -90,7 +90,8 @@ from services.common.layout import (WireLayout, as_kernel_arg, choice_index, con
                                     topic_layout)
 from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, VehicleConfig, load_vehicle
-from services.common.srckf import cubature_points_into, measurement_update, time_update
+from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
+                                   time_update)
 from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load, wheel_velocity
 
@@ -509,6 +510,8 @@ def filter_step(par, st, inp, out):
     st.rows = m
     update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
     write_outputs(par, st, t, u, inp, out)
+    out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
+    out.nis_dof = float(m)
     self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, st.x[0],
                       st.x[1], step if not gap else 0.0)
     st.started = 1.0
