@@ -18,6 +18,9 @@ COMMANDS = {
     "evaluate": ("vdse.commands.evaluate", "run the evaluation scenarios and write a report"),
     "calibrate": ("vdse.commands.calibrate", "fit the adaptive Q/R constants on the calibration set"),
     "fit-tire": ("vdse.commands.fit_tire", "fit Magic Formula coefficients to pure-slip samples"),
+    "record": ("vdse.commands.record", "record a running deployment's topics into an MCAP file"),
+    "export": ("vdse.commands.export", "write a CSV log or a replay/run folder as an MCAP file"),
+    "view": ("vdse.commands.view", "serve the bus live to Foxglove (WebSocket)"),
 }
 
 

@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from ..estimator import Estimator
-from services.common.logformat import ESTIMATES, MEASURED, has_truth, read_log, write_csv
+from services.common.logformat import ESTIMATES, MEASURED, LogError, has_truth, read_log, write_csv
 from ..metrics import compute_metrics
 
 
 def add_arguments(p):
-    p.add_argument("--input", required=True, metavar="LOG.csv", help="log in the vdse log format")
+    p.add_argument("--input", required=True, metavar="LOG.csv|RUN.mcap",
+                   help="log in the vdse log format, or an MCAP file of `vdse record`/`vdse export` (its sensors)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (estimates.csv, metrics.json)")
     p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: the paper's car)")
     p.add_argument("--state-filter", choices=("asrckf", "srckf"), default="asrckf")
@@ -58,8 +59,20 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
     return cols
 
 
+def read_input(path) -> dict:
+    """A CSV log, or the sensors (+ truth) of one vehicle's MCAP file (:mod:`vdse.recording`)."""
+    from ..recording.mcapfile import McapMissing, is_mcap
+    if not is_mcap(path):
+        return read_log(path)
+    try:
+        from ..recording.mcapfile import read_log_mcap
+        return read_log_mcap(path)
+    except McapMissing as e:
+        raise LogError(str(e)) from None
+
+
 def run(args) -> int:
-    log = read_log(args.input)
+    log = read_input(args.input)
     enabled = args.progress == "always" or (args.progress == "auto" and sys.stderr.isatty())
     cols = replay_log(log, args.vehicle, args.state_filter, args.mu_method, Progress(len(log["t"]), enabled),
                       args.backend)

@@ -40,6 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--vehicle-id", default="ego", help="vehicle id in the keys (default: ego)")
     p.add_argument("--max-samples", type=int, default=None, help="only the first N samples")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many seconds")
+    p.add_argument("--mcap", metavar="FILE", default=None,
+                   help="also record every topic into this MCAP file, as `vdse record` (pip install -e '.[mcap]')")
     p.add_argument("--resend-timeout", type=float, default=0.3,
                    help="lockstep re-send timeout [s]: a restarted or swapped stage gets the pending sample within it")
 
@@ -100,6 +102,12 @@ def run(args) -> int:
 
     from services.common.params import load_vehicle
     load_vehicle(args.vehicle)          # a bad vehicle file is reported here (ConfigError), not per stage
+    if getattr(args, "mcap", None):
+        from vdse.recording.mcapfile import McapMissing, require_mcap
+        try:
+            require_mcap()
+        except McapMissing as e:
+            return _fail(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
@@ -130,6 +138,10 @@ def run(args) -> int:
         (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in procs}) + "\n")
         with zenoh.open(loopback_config(port["recorder"], [p for n, p in port.items() if n != "recorder"])) as session:
             rec = Recorder(session, vid)
+            mrec = None
+            if getattr(args, "mcap", None):
+                from vdse.recording.bus import BusRecorder
+                mrec = BusRecorder(session, args.mcap, vid, metadata={"command": "vdse run", "vehicle_id": vid})
             try:
                 wait_alive(session, vid, STAGES, procs, 60.0)
                 src = ["--log", args.log] if args.log else ["--scenario", args.scenario, "--seed", str(args.seed)]
@@ -170,6 +182,8 @@ def run(args) -> int:
                               f"rejected {stats.get(st, {}).get('rejected', {})}")
             finally:
                 rec.close()
+                if mrec is not None:
+                    print(f"vdse run: recorded {args.mcap}: {json.dumps(mrec.close())}", file=sys.stderr)
     except StageDied as e:
         return _fail(str(e))
     finally:
