@@ -30,6 +30,9 @@ def add_arguments(p) -> None:
                    help="close the open chunk at least every S seconds: what a killed recorder can lose (default 0.5)")
     p.add_argument("--status-s", type=float, default=0.0, metavar="S",
                    help="print the counters every S seconds on stderr (default 0: only at the end)")
+    p.add_argument("--callbacks", action="store_true",
+                   help="stamp each message's receive time in a Zenoh callback (exact, more CPU per message) "
+                        "instead of when the writer takes it from Zenoh's queue (every 10 ms)")
     p.add_argument("--recover", metavar="BROKEN.mcap", default=None,
                    help="do not record: copy the complete records of a truncated file (a killed recorder's) to --out")
 
@@ -78,7 +81,8 @@ def run(args) -> int:
         return _fail(f"zenoh configuration: {e}")
     with zenoh.open(conf) as session:
         try:
-            rec = BusRecorder(session, args.out, args.vehicle_id, kinds, flush_s=args.flush_s, metadata=meta)
+            rec = BusRecorder(session, args.out, args.vehicle_id, kinds, flush_s=args.flush_s, metadata=meta,
+                              mode="callback" if args.callbacks else "channel")
         except OSError as e:
             return _fail(f"cannot write {args.out}: {e}")
         print(f"vdse record: recording vdse/{args.vehicle_id}/{{{','.join(kinds)}}} into {args.out} "

@@ -4,8 +4,9 @@ Subscribes, on a session the caller opened, to ``vdse/<id>/<topic>`` for the cho
 ``vdse/<id>/diagnostics`` (and below it) and to the liveliness tokens ``vdse/<id>/alive/*`` (with their
 history: the stages alive when the recorder starts are recorded first). ``<id>`` may be ``*``.
 
-Zenoh's callbacks only stamp the receive time and append to a queue (no decoding, no thread wake-up per
-message); a writer thread drains the queue every ``drain_s``, checks each message against the wire
+The data subscriptions queue their samples inside Zenoh (no Python code per message in Zenoh's threads:
+a Python callback per message cost ~4x the CPU, bench/record_cost.py); a writer thread takes them every
+``drain_s`` (10 ms: the resolution of the receive times), checks each message against the wire
 schema (:func:`services.common.schema.decode`; a message that does not fit is counted in ``rejected``
 and not written, so every message of the file fits its channel's schema), writes it as JSON and
 closes the chunk every ``flush_s``. Counters: ``received`` (by kind) = ``written`` + ``rejected`` +
@@ -91,17 +92,28 @@ class BusRecorder:
     flush_s : float
         Close the open chunk at least this often [s] (bounds what a killed recorder loses).
     drain_s : float
-        The writer thread's period [s].
+        The writer thread's period [s]: with ``mode="channel"`` also the resolution of the receive times.
     metadata : dict, optional
         Written as the file's ``vdse`` metadata record.
+    mode : str
+        ``"channel"`` (default): the data subscriptions queue in Zenoh (a ring of ``capacity`` samples per
+        subscription) and the writer thread takes them every ``drain_s``; the receive time is when it takes
+        them. ``"callback"``: Zenoh calls Python for each sample, which stamps the exact receive time;
+        ~4x the CPU per message (bench/record_cost.py --mode callback).
+    capacity : int
+        ``mode="channel"``: samples each subscription holds; a writer stalled that long drops the oldest.
     """
 
     def __init__(self, session, path: str | Path, vehicle_id: str = "*", kinds: Iterable[str] = RECORDABLE,
-                 flush_s: float = 0.5, drain_s: float = 0.05, metadata: dict | None = None):
+                 flush_s: float = 0.5, drain_s: float = 0.01, metadata: dict | None = None,
+                 mode: str = "channel", capacity: int = 200_000):
         import zenoh
+        if mode not in ("channel", "callback"):
+            raise ValueError(f"mode {mode!r}: expected 'channel' or 'callback'")
         self.kinds = tuple(kinds)
         self.vehicle_id = vehicle_id
         self.drain_s = float(drain_s)
+        self.mode = mode
         self.log = McapLog(path, flush_s=flush_s, metadata=metadata)
         self.received: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
@@ -109,6 +121,7 @@ class BusRecorder:
         self._stop = threading.Event()
         self._alive: dict[str, set] = {}
         self._subs = []
+        self._polled: list[tuple[str, object]] = []      # (kind, subscriber with a channel)
         q = self._q
         now = time.time_ns
 
@@ -122,13 +135,21 @@ class BusRecorder:
         def alive_cb(sample):
             q.append(("alive", str(sample.key_expr), sample.kind == put, now()))
 
+        def subscribe(key: str, kind: str):
+            if mode == "channel":
+                sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+                self._polled.append((kind, sub))
+            else:
+                sub = session.declare_subscriber(key, data_cb(kind))
+            self._subs.append(sub)
+
         for kind in self.kinds:
             if kind in wire.TOPICS:
-                self._subs.append(session.declare_subscriber(wire.key(vehicle_id, kind), data_cb(kind)))
+                subscribe(wire.key(vehicle_id, kind), kind)
             elif kind == "diagnostics":
                 for k in (f"vdse/{vehicle_id}/diagnostics", f"vdse/{vehicle_id}/diagnostics/**"):
-                    self._subs.append(session.declare_subscriber(k, data_cb("diagnostics")))
-        if "alive" in self.kinds:
+                    subscribe(k, "diagnostics")
+        if "alive" in self.kinds:           # rare: a callback, with its exact time
             self._subs.append(session.liveliness().declare_subscriber(f"vdse/{vehicle_id}/alive/*", alive_cb,
                                                                       history=True))
         self._thread = threading.Thread(target=self._loop, name="vdse-record", daemon=True)
@@ -137,9 +158,22 @@ class BusRecorder:
     # -- writer thread ---------------------------------------------------------------------------
     def _loop(self) -> None:
         while not self._stop.wait(self.drain_s):
+            self._take()
             self._drain()
             self.log.maybe_flush()
+        self._take()
         self._drain()
+
+    def _take(self) -> None:
+        """Move what the channels hold into the queue, stamped with the time taken."""
+        q = self._q
+        for kind, sub in self._polled:
+            recv = sub.try_recv
+            t_ns = None
+            while (sample := recv()) is not None:
+                if t_ns is None:
+                    t_ns = time.time_ns()
+                q.append((kind, str(sample.key_expr), sample.payload.to_bytes(), t_ns))
 
     def _drain(self) -> None:
         q, log = self._q, self.log
@@ -176,14 +210,15 @@ class BusRecorder:
 
     def close(self) -> dict:
         """Stop the subscriptions, write what is queued, finish the file; returns :meth:`counts`."""
+        self._stop.set()
+        self._thread.join()             # its last round takes and writes what the channels held
         for s in self._subs:
             try:
                 s.undeclare()
             except Exception:  # noqa: BLE001 - a closed session: nothing more will come anyway
                 pass
         self._subs = []
-        self._stop.set()
-        self._thread.join()
+        self._polled = []
+        self._drain()                   # what the liveliness callback added meanwhile
         self.log.close()
         return self.counts()
-
