@@ -1,0 +1,85 @@
+"""NEES / NIS and error statistics on synthetic data whose answer is known."""
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from vdse.consistency import cov_from_rows, error_stats, nees, nis
+
+
+def random_spd(rng, n_samples, n):
+    a = rng.normal(size=(n_samples, n, n))
+    return a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(n)
+
+
+def gaussian_errors(rng, covs):
+    chol = np.linalg.cholesky(covs)
+    return np.einsum("...ij,...j->...i", chol, rng.normal(size=covs.shape[:-1]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_consistent_filter_is_inside_and_wrong_covariances_are_outside(seed):
+    rng = np.random.default_rng(seed)
+    runs, n_s, n = 20, 400, 3
+    p = random_spd(rng, runs * n_s, n).reshape(runs, n_s, n, n)
+    e = gaussian_errors(rng, p)                       # errors drawn from the filter's own covariance
+    ok = nees(e, p)
+    lo, hi = ok["bounds"]
+    assert (lo, hi) == pytest.approx((chi2.ppf(0.025, runs * n) / runs, chi2.ppf(0.975, runs * n) / runs))
+    assert 0.91 <= ok["inside"] <= 0.99              # ~95 % of the samples (binomial spread on 400)
+    assert ok["verdict"] == "consistent" and ok["mean_bounds"][0] <= ok["mean"] <= ok["mean_bounds"][1]
+    assert ok["mean"] == pytest.approx(n, rel=0.05)
+    over = nees(e, p / 4.0)                           # overconfident: reports a quarter of the true covariance
+    assert over["verdict"] == "overconfident" and over["inside"] < 0.01 and over["mean"] == pytest.approx(4 * n, rel=0.05)
+    under = nees(e, p * 4.0)
+    assert under["verdict"] == "underconfident" and under["inside"] < 0.01
+
+
+def test_nees_one_run_and_known_value():
+    e = np.array([[1.0, 0.0], [0.0, 2.0]])
+    p = np.array([np.diag([1.0, 1.0]), np.diag([1.0, 4.0])])
+    r = nees(e, p)
+    assert list(r["per_sample"]) == [1.0, 1.0] and r["runs"] == 1 and r["states"] == 2
+    assert r["bounds"] == pytest.approx((chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)))
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_nis_of_white_consistent_innovations(seed):
+    rng = np.random.default_rng(seed)
+    n_s, m = 2000, 3
+    s = random_spd(rng, n_s, m)
+    v = gaussian_errors(rng, s)
+    ok = nis(v, s)
+    assert ok["verdict"] == "consistent" and 0.93 <= ok["inside"] <= 0.97
+    assert ok["bounds"] == pytest.approx((chi2.ppf(0.025, m), chi2.ppf(0.975, m)))
+    assert ok["mean_bounds"] == pytest.approx((chi2.ppf(0.025, n_s * m) / n_s, chi2.ppf(0.975, n_s * m) / n_s))
+    assert nis(v, s / 2)["verdict"] == "overconfident"
+    assert nis(v, s * 2)["verdict"] == "underconfident"
+
+
+def test_bad_input_is_a_clear_error():
+    with pytest.raises(ValueError, match="do not match"):
+        nees(np.zeros((2, 5, 3)), np.zeros((2, 5, 2, 2)))
+    with pytest.raises(ValueError, match="singular"):
+        nis(np.ones((2, 2)), np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="not positive definite"):
+        nis(np.array([[1.0, 0.0]]), np.array([np.diag([-1.0, 1.0])]))
+    with pytest.raises(ValueError, match="non-finite"):
+        nees(np.array([[np.nan]]), np.array([[[1.0]]]))
+    with pytest.raises(ValueError, match=r"\(N, 9\)"):
+        cov_from_rows(np.zeros((3, 8)))
+
+
+def test_cov_from_rows_is_row_major():
+    c = cov_from_rows([[1, 2, 3, 4, 5, 6, 7, 8, 9]])
+    assert c.shape == (1, 3, 3) and c[0, 0, 1] == 2 and c[0, 1, 0] == 4
+
+
+def test_error_stats_known_answer():
+    st = error_stats([1.0, -2.0, 3.0, -4.0, np.nan], [0.0, 0.0, 0.0, 0.0, 1.0])
+    assert st["counted"] == 4 and st["ignored"] == 1
+    assert st["mean"] == 2.5 and st["median"] == 2.5 and st["max"] == 4.0 and st["bias"] == -0.5
+    assert st["rmse"] == pytest.approx(np.sqrt(7.5))
+    assert st["p95"] == pytest.approx(np.percentile([1, 2, 3, 4], 95))
+    assert error_stats([np.nan], [1.0])["rmse"] is None
+    with pytest.raises(ValueError):
+        error_stats([1.0, 2.0], [1.0])
