@@ -1,0 +1,5 @@
+import sys
+
+from .service import cli
+
+sys.exit(cli())
