@@ -44,6 +44,21 @@ def proc_cpu(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_cpu(pid: int) -> dict[str, float]:
+    """utime+stime [s] of each thread of ``pid`` by thread name (summed over threads of one name)."""
+    out: dict[str, float] = {}
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/stat") as fh:
+                head, rest = fh.read().rsplit(")", 1)
+            name = head.split("(", 1)[1]
+            f = rest.split()
+            out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            pass
+    return out
+
+
 def loadavg() -> str:
     return " ".join(open("/proc/loadavg").read().split()[:3])
 
@@ -62,6 +77,8 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of samples")
     ap.add_argument("--scenario", default="serpentine")
     ap.add_argument("--no-numba", action="store_true", help="numpy stages (they will shed samples at 1 kHz)")
+    ap.add_argument("--stage-arg", action="append", default=[], metavar="FLAG",
+                    help="extra flag for the three estimator stages (repeatable), e.g. --stage-arg=--poll-ms=5")
     ap.add_argument("--callbacks", action="store_true", help="vdse record --callbacks (exact receive times)")
     ap.add_argument("--floor", choices=("drain", "nodrain"), default=None,
                     help="instead of vdse record, a bare Zenoh subscriber on the same keys that takes every sample "
@@ -87,11 +104,12 @@ def main() -> int:
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
           f"{platform.python_version()}, load {loadavg()}, code {git_rev()}")
     print(f"pipeline: {a.scenario} at {a.rate:g} Hz for {a.duration:g} s ({n} samples), realtime, stages "
-          f"{'numba' if numba_ok else 'numpy'}; recorder: vdse record --vehicle-id ego"
+          f"{'numba' if numba_ok else 'numpy'} {' '.join(a.stage_arg)}; recorder: vdse record --vehicle-id ego"
           f"{' --callbacks' if a.callbacks else ''} (its own process)")
     mesh = Mesh(["bench", "recorder", *STAGES, "sensor_sim"])
     be = ["--backend", "numba"] if numba_ok else []
-    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", "ego", "--realtime"] + be, work / "logs")
+    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", "ego", "--realtime"] + be + a.stage_arg,
+                             work / "logs")
              for s in STAGES]
     if a.floor:
         argv = [sys.executable, __file__, "--child-floor", a.floor, "--", *mesh.args("recorder")]
@@ -119,11 +137,11 @@ def main() -> int:
             c0 = w0 = None
             while sim.alive():          # the publishing window: from the first sample to the end
                 if c0 is None and (work / "logs" / "sensor_sim.log").exists() and _started(session):
-                    c0, w0 = proc_cpu(rec.pid), time.monotonic()
+                    c0, w0, th0 = proc_cpu(rec.pid), time.monotonic(), thread_cpu(rec.pid)
                 time.sleep(0.02)
-            c1, w1 = proc_cpu(rec.pid), time.monotonic()
+            c1, w1, th1 = proc_cpu(rec.pid), time.monotonic(), thread_cpu(rec.pid)
             if c0 is None:
-                c0, w0 = c1, w1
+                c0, w0, th0 = c1, w1, th1
             time.sleep(1.5)                             # the last outputs reach the recorder
             from vdse.pipeline.status import collect
             stats = collect(session, "ego", 2.0).get("ego", {})
@@ -148,6 +166,9 @@ def main() -> int:
         cores = (c1 - c0) / max(w1 - w0, 1e-9)
         print(f"recorder CPU over the publishing window ({w1 - w0:.1f} s): {c1 - c0:.2f} s = {cores:.3f} cores "
               f"(target <= 0.1) -> {'PASS' if cores <= 0.1 else 'MISS'}")
+        by_thread = {k: v - th0.get(k, 0.0) for k, v in th1.items()}
+        print("recorder CPU by thread: " + ", ".join(f"{k} {v / max(w1 - w0, 1e-9):.3f}" for k, v in
+                                                     sorted(by_thread.items(), key=lambda kv: -kv[1]) if v > 0))
         print(f"lost: {'none' if not lost_any else 'SOME'} (target 0) -> {'PASS' if not lost_any else 'MISS'}")
         print(f"file: {out.stat().st_size / 1e6:.1f} MB, {sum(counts['written'].values())} messages; load {loadavg()}")
         rc = 0 if (cores <= 0.1 and not lost_any) else 1

@@ -37,7 +37,17 @@ class ViewMissing(ImportError):
 
 
 def require_foxglove():
-    """Import and return the `foxglove` package (foxglove-sdk), or raise :class:`ViewMissing`."""
+    """Import the `foxglove` package (foxglove-sdk).
+
+    Returns
+    -------
+    module
+
+    Raises
+    ------
+    ViewMissing
+        It is not installed (the message names the extra).
+    """
     try:
         import foxglove
         foxglove.start_server  # noqa: B018 - the WebSocket server is what we need
@@ -51,7 +61,13 @@ def _counts(props: dict) -> dict:
 
 
 def health_schema() -> dict:
-    """JSON schema of ``/vdse/<id>/health``: per stage (the four of the pipeline declared, others allowed)."""
+    """JSON schema of the ``/vdse/<id>/health`` channel.
+
+    Returns
+    -------
+    dict
+        Per stage (the four of the pipeline declared, others allowed): alive and the counters.
+    """
     per_stage = {s: {"type": "number"} for s in wire.STAGES}
     props = {"t": {"type": "number", "unit": "s", "description": "wall-clock time of the poll [s]"},
              "vehicle": {"type": "string", "description": "vehicle id"},
@@ -116,7 +132,19 @@ class LiveView:
 
     # -- channels ----------------------------------------------------------------------------------
     def channel(self, key: str, kind: str):
-        """The SDK channel of Zenoh key ``key`` (created, and so advertised, on first use)."""
+        """The SDK channel of a Zenoh key, created (and so advertised) on first use.
+
+        Parameters
+        ----------
+        key : str
+            Zenoh key; the channel's topic is it with a leading slash.
+        kind : str
+            A vdse topic, ``alive``, ``diagnostics`` or ``health`` (chooses the schema).
+
+        Returns
+        -------
+        foxglove.Channel
+        """
         ch = self._channels.get(key)
         if ch is None:
             with self._lock:
@@ -172,7 +200,19 @@ class LiveView:
 
     # -- health ------------------------------------------------------------------------------------
     def health(self, timeout: float = 0.5) -> dict[str, dict]:
-        """One poll: {vehicle: health message} from the liveliness tokens seen and the stats replies."""
+        """One poll of the stages' health.
+
+        Parameters
+        ----------
+        timeout : float
+            [s] to wait for the stats replies.
+
+        Returns
+        -------
+        dict
+            vehicle -> health message (see :func:`health_schema`), from the liveliness tokens seen and the
+            stats replies.
+        """
         stats: dict[str, dict] = {}
         try:
             for r in self.session.get(f"vdse/{self.vehicle_id}/stats/*", timeout=timeout):

@@ -95,7 +95,22 @@ class RosSourceCore:
 
 
 def wheel_joint_names(spec: str | Sequence[str]) -> tuple[str, ...]:
-    """``"a,b,c,d"`` (fl, fr, rl, rr) as 4 joint names; ValueError otherwise."""
+    """The wheel joint names of ``--wheel-joints``.
+
+    Parameters
+    ----------
+    spec : str or sequence of str
+        ``"a,b,c,d"`` for fl, fr, rl, rr.
+
+    Returns
+    -------
+    tuple of 4 str
+
+    Raises
+    ------
+    ValueError
+        Not 4 distinct non-empty names.
+    """
     names = tuple(s.strip() for s in (spec.split(",") if isinstance(spec, str) else spec))
     if len(names) != 4 or not all(names) or len(set(names)) != 4:
         raise ValueError(f"wheel joints {spec!r}: expected 4 distinct names (fl, fr, rl, rr)")

@@ -68,7 +68,18 @@ def typestore():
 
 
 def stamp(t: float) -> tuple[int, int]:
-    """A time [s] as ROS (sec, nanosec), nanosec in [0, 1e9)."""
+    """A time as a ROS stamp.
+
+    Parameters
+    ----------
+    t : float
+        [s]
+
+    Returns
+    -------
+    tuple of int
+        (sec, nanosec), nanosec in [0, 1e9).
+    """
     sec = math.floor(t)
     nsec = int(round((t - sec) * 1e9))
     if nsec >= 1_000_000_000:
@@ -83,7 +94,18 @@ def _header(ts, t: float, frame_id: str):
 
 
 def twist_covariance(cov9: Sequence[float]) -> np.ndarray:
-    """The 6x6 row-major twist covariance (36,) from vdse's row-major 3x3 ``cov`` of (vx, vy, r)."""
+    """The twist covariance of the Odometry message.
+
+    Parameters
+    ----------
+    cov9 : sequence of 9 float
+        vdse's row-major 3x3 ``cov`` of (vx, vy, r).
+
+    Returns
+    -------
+    ndarray, shape (36,)
+        Row-major 6x6 over (vx, vy, vz, wx, wy, wz); see the module docstring.
+    """
     c = np.asarray(cov9, dtype=float).reshape(3, 3)
     out = np.zeros((6, 6))
     for k in (2, 3, 4):
@@ -95,7 +117,20 @@ def twist_covariance(cov9: Sequence[float]) -> np.ndarray:
 
 
 def odometry(state: Mapping, frame_id: str = "odom", child_frame_id: str = "base_link") -> bytes:
-    """nav_msgs/msg/Odometry of a vdse ``state`` message (see the module docstring)."""
+    """nav_msgs/msg/Odometry of a vdse ``state`` message (layout in the module docstring).
+
+    Parameters
+    ----------
+    state : Mapping
+        A decoded ``state`` message (``t``, ``vx``, ``vy``, ``yaw_rate``, ``cov``).
+    frame_id, child_frame_id : str
+        The header's frame and the twist's frame.
+
+    Returns
+    -------
+    bytes
+        CDR payload.
+    """
     ts = typestore()
     T = ts.types
     pose_cov = np.zeros(36)
@@ -115,7 +150,18 @@ def odometry(state: Mapping, frame_id: str = "odom", child_frame_id: str = "base
 
 
 def friction_values(mu: Mapping) -> np.ndarray:
-    """``data`` of the friction message: [t, then mu, mu_lo, mu_hi, mu_valid of fl, fr, rl, rr]."""
+    """The ``data`` of the friction message.
+
+    Parameters
+    ----------
+    mu : Mapping
+        A decoded ``mu`` message.
+
+    Returns
+    -------
+    ndarray, shape (17,)
+        t, then mu, mu_lo, mu_hi, mu_valid of fl, fr, rl, rr (NaN for an absent field).
+    """
     vals = [float(mu["t"])]
     for w in WHEELS:
         for f in FRICTION_FIELDS:
@@ -125,7 +171,18 @@ def friction_values(mu: Mapping) -> np.ndarray:
 
 
 def friction(mu: Mapping) -> bytes:
-    """std_msgs/msg/Float64MultiArray of a vdse ``mu`` message (see the module docstring)."""
+    """std_msgs/msg/Float64MultiArray of a vdse ``mu`` message (layout in the module docstring).
+
+    Parameters
+    ----------
+    mu : Mapping
+        A decoded ``mu`` message.
+
+    Returns
+    -------
+    bytes
+        CDR payload.
+    """
     ts = typestore()
     T = ts.types
     dim = T["std_msgs/msg/MultiArrayDimension"]
@@ -149,7 +206,23 @@ def _deserialize(payload: bytes, typename: str):
 
 
 def imu_fields(payload: bytes) -> dict:
-    """``t``, ``ax``, ``ay``, ``yaw_rate`` of a sensor_msgs/msg/Imu payload."""
+    """The vdse fields of a sensor_msgs/msg/Imu payload.
+
+    Parameters
+    ----------
+    payload : bytes
+        CDR.
+
+    Returns
+    -------
+    dict
+        ``t``, ``ax``, ``ay``, ``yaw_rate``.
+
+    Raises
+    ------
+    DecodeError
+        Not an Imu message.
+    """
     m = _deserialize(payload, IMU)
     return {"t": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, "ax": float(m.linear_acceleration.x),
             "ay": float(m.linear_acceleration.y), "yaw_rate": float(m.angular_velocity.z)}
@@ -157,8 +230,29 @@ def imu_fields(payload: bytes) -> dict:
 
 def joint_fields(payload: bytes, wheel_joints: Sequence[str], steer_joint: str | None,
                  want: Sequence[str] = ("velocity", "effort", "position")) -> dict:
-    """Wheel speeds (``omega_*``, from velocity), torques (``torque_*``, from effort) and ``steer`` (the
-    steer joint's position) found in a sensor_msgs/msg/JointState payload; only the kinds in ``want``."""
+    """The vdse fields of a sensor_msgs/msg/JointState payload.
+
+    Parameters
+    ----------
+    payload : bytes
+        CDR.
+    wheel_joints : sequence of 4 str
+        Joint names of the fl, fr, rl, rr wheels.
+    steer_joint : str or None
+        Joint whose position is the road-wheel angle.
+    want : sequence of str
+        Which of ``velocity``, ``effort``, ``position`` to take.
+
+    Returns
+    -------
+    dict
+        The ``omega_*`` (velocity), ``torque_*`` (effort) and ``steer`` (position) found.
+
+    Raises
+    ------
+    DecodeError
+        Not a JointState message.
+    """
     m = _deserialize(payload, JOINT_STATE)
     names = list(m.name)
     out: dict[str, float] = {}

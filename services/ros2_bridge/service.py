@@ -34,9 +34,22 @@ CDR = "application/cdr"
 
 
 def ros_key(namespace: str, topic: str, vehicle: str) -> str:
-    """The Zenoh key of ROS topic ``topic`` under ``namespace`` (``{vehicle}`` replaced), as
-    zenoh-bridge-ros2dds maps it: ``/ego`` + ``odom`` -> ``ego/odom``; an absolute topic stays under the
-    namespace too (as the bridge does for ``/tf``)."""
+    """The Zenoh key of a ROS topic, as zenoh-bridge-ros2dds maps it.
+
+    Parameters
+    ----------
+    namespace : str
+        ROS namespace; ``{vehicle}`` is replaced by ``vehicle``.
+    topic : str
+        ROS topic name (an absolute one stays under the namespace too, as the bridge does for ``/tf``).
+    vehicle : str
+        Vehicle id.
+
+    Returns
+    -------
+    str
+        e.g. ``/ego`` + ``odom`` -> ``ego/odom``.
+    """
     ns = namespace.replace("{vehicle}", vehicle).strip("/")
     t = topic.strip("/")
     if not t:

@@ -63,7 +63,18 @@ def parse_keys(values: Iterable[str] | None) -> tuple[str, ...]:
 
 
 def diagnostics_json(payload: bytes) -> bytes:
-    """A diagnostics payload (msgpack, else JSON, else anything) as JSON bytes of an object."""
+    """A diagnostics payload as the JSON of an object.
+
+    Parameters
+    ----------
+    payload : bytes
+        msgpack (the bus's encoding), else JSON, else anything.
+
+    Returns
+    -------
+    bytes
+        JSON of the map; another value as ``{"value": ...}``; undecodable bytes as ``{"raw_hex": ...}``.
+    """
     try:
         obj = _ANY.decode(payload)
     except Exception:  # noqa: BLE001 - not msgpack: maybe JSON, else raw

@@ -39,7 +39,18 @@ class McapMissing(ImportError):
 
 
 def require_mcap():
-    """Import and return the `mcap` package, or raise :class:`McapMissing` naming the extra to install."""
+    """Import the `mcap` package.
+
+    Returns
+    -------
+    module
+        ``mcap``.
+
+    Raises
+    ------
+    McapMissing
+        It is not installed (the message names the extra to install).
+    """
     try:
         import mcap  # noqa: F401
         import mcap.reader  # noqa: F401
@@ -50,12 +61,34 @@ def require_mcap():
 
 
 def topic_of(key: str) -> str:
-    """A Zenoh key as an MCAP topic (``vdse/ego/state`` -> ``/vdse/ego/state``)."""
+    """A Zenoh key as an MCAP topic.
+
+    Parameters
+    ----------
+    key : str
+        e.g. ``vdse/ego/state``.
+
+    Returns
+    -------
+    str
+        e.g. ``/vdse/ego/state``.
+    """
     return "/" + key.lstrip("/")
 
 
 def ns(t: float) -> int:
-    """A time in seconds as whole nanoseconds in MCAP's uint64 range (negative and non-finite -> 0)."""
+    """A time in seconds as whole nanoseconds in MCAP's uint64 range.
+
+    Parameters
+    ----------
+    t : float
+        [s]
+
+    Returns
+    -------
+    int
+        [ns], rounded; negative and non-finite times give 0.
+    """
     try:
         v = int(round(float(t) * 1e9))
     except (ValueError, OverflowError):
@@ -374,12 +407,34 @@ def read_sensor_log(path: str | Path, vehicle_id: str | None = None, run: str | 
 
 
 def read_log_mcap(path: str | Path, vehicle_id: str | None = None) -> dict:
-    """:func:`read_sensor_log`'s columns (what `vdse replay --input FILE.mcap` replays)."""
+    """The log columns of :func:`read_sensor_log` (what `vdse replay --input FILE.mcap` replays).
+
+    Parameters
+    ----------
+    path : str or Path
+        A vdse MCAP file of one vehicle.
+    vehicle_id : str, optional
+        Which vehicle, when it holds several.
+
+    Returns
+    -------
+    dict of str -> ndarray
+    """
     return read_sensor_log(path, vehicle_id).log
 
 
 def is_mcap(path: str | Path) -> bool:
-    """True when ``path`` ends in ``.mcap`` or starts with MCAP's magic bytes."""
+    """Whether ``path`` is an MCAP file.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    bool
+        True when it ends in ``.mcap`` or starts with MCAP's magic bytes.
+    """
     p = Path(path)
     if p.suffix.lower() == ".mcap":
         return True

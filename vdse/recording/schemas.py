@@ -125,7 +125,18 @@ def topic_schema(topic: str, required: bool = True) -> dict[str, Any]:
 
 
 def schema_bytes(s: Mapping[str, Any]) -> bytes:
-    """A schema as the bytes of an MCAP schema record (compact JSON, keys in order)."""
+    """A schema as the bytes of an MCAP schema record.
+
+    Parameters
+    ----------
+    s : Mapping
+        A JSON schema.
+
+    Returns
+    -------
+    bytes
+        Compact JSON, keys in their order.
+    """
     return json.dumps(s, separators=(",", ":"), allow_nan=False).encode()
 
 
@@ -135,7 +146,16 @@ _ENC = msgspec.json.Encoder()
 def encode_message(msg: Mapping[str, Any]) -> bytes:
     """A decoded message as JSON bytes; every float as the shortest text that reads back to the same double.
 
-    Non-finite floats (only possible in fields outside the wire schema) become ``null``."""
+    Parameters
+    ----------
+    msg : Mapping
+        A decoded message (str keys; numbers, strings, lists).
+
+    Returns
+    -------
+    bytes
+        JSON. Non-finite floats (only possible in fields outside the wire schema) become ``null``.
+    """
     try:
         return _ENC.encode(msg)
     except (TypeError, OverflowError):
@@ -143,8 +163,18 @@ def encode_message(msg: Mapping[str, Any]) -> bytes:
 
 
 def jsonable(obj: Any) -> Any:
-    """Any decoded msgpack value as a JSON-able value: bytes as hex, non-string keys as strings,
-    non-finite floats as None."""
+    """Any decoded msgpack value as a JSON-able value.
+
+    Parameters
+    ----------
+    obj : object
+        A value as msgpack decodes it.
+
+    Returns
+    -------
+    object
+        The same with bytes as hex strings, non-string keys as strings, non-finite floats as None.
+    """
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, (bytes, bytearray, memoryview)):
