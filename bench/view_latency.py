@@ -50,16 +50,17 @@ def connect_client(port: int, end: float):
 
 
 def child_client(url: str, n: str, out: str) -> int:
-    """The client as a process of its own: connect, subscribe to the state channel once it is advertised,
-    take n messages (after the warm-up one) or stop after 10 s without one; write them as JSON."""
+    """The client as a process of its own: connect, subscribe to the state channel once it is advertised
+    (the warm-up message, sent before, creates it), take n messages or stop after 10 s without one; write
+    them as JSON."""
     client = connect_client(int(url.rsplit(":", 1)[1]), time.monotonic() + 60)
     print("connected", flush=True)
     client.wait_channel("/vdse/ego/state", 60.0)
     client.subscribe("/vdse/ego/state")
     print("subscribed", flush=True)
     got = []
-    while len(got) < int(n) + 1:
-        batch = client.take(int(n) + 1 - len(got), 10.0)
+    while len(got) < int(n):
+        batch = client.take(int(n) - len(got), 10.0)
         if not batch:
             break
         got += batch
@@ -126,13 +127,14 @@ def main() -> int:
                 pub.put(schema.encode("state", {**base, "t": time.time(), "vx": 10.0 + k * 1e-4}, seq=k,
                                       stage="state_ckf", run="bench"))
             pace = (time.monotonic() - t_start) / max(n, 1)
+            time.sleep(0.5)                     # the last messages reach the client
+            c1, w1 = proc_cpu(view.pid), time.monotonic()
             if a.same_process:
-                got = [(lt, tr, p) for _, lt, tr, p in client.take(n + 1, 10.0)]
+                got = [(lt, tr, p) for _, lt, tr, p in client.take(n, 10.0)]
                 client.close()
             else:
                 child.communicate(timeout=60)
                 got = [(lt, tr, p.encode()) for lt, tr, p in json.loads(out_file.read_text())]
-            c1, w1 = proc_cpu(view.pid), time.monotonic()
     finally:
         if view.poll() is None:
             view.send_signal(signal.SIGINT)

@@ -164,3 +164,28 @@ def test_view_without_the_extra_or_with_a_taken_port_says_why(view):
     r = subprocess.run([sys.executable, "-m", "vdse.cli", "view", "--port", str(port), "--duration", "1",
                         "--connect", "tcp/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "cannot start the WebSocket server" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="set_nodelay reads /proc (Linux)")
+def test_set_nodelay_turns_nagle_off_on_the_servers_connections():
+    """foxglove-sdk 0.30 leaves Nagle on for its clients (a 30-40 ms tail at 1 kHz); vdse view sets TCP_NODELAY
+    on its own established connections of the server port, and only those."""
+    import socket
+    from vdse.liveview import set_nodelay
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    other = socket.create_server(("127.0.0.1", 0))
+    cli, cli2 = socket.create_connection(("127.0.0.1", port)), socket.create_connection(other.getsockname())
+    conn, _ = srv.accept()
+    conn2, _ = other.accept()
+    try:
+        assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 0
+        assert set_nodelay(port) == 1
+        assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+        assert conn2.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 0      # another port: untouched
+        assert cli.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 0        # the client's end: untouched
+        conn.sendall(b"x")
+        assert cli.recv(1) == b"x"                                                # the socket still works
+    finally:
+        for s in (cli, cli2, conn, conn2, srv, other):
+            s.close()

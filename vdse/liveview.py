@@ -81,6 +81,66 @@ def health_schema() -> dict:
             "additionalProperties": True}
 
 
+def set_nodelay(port: int) -> int:
+    """Set TCP_NODELAY on this process's established TCP connections whose local port is ``port``.
+
+    foxglove-sdk 0.30's WebSocket server leaves Nagle's algorithm on for its clients (strace: no
+    TCP_NODELAY setsockopt), so a small frame waits for the client's delayed ACK: a 30-40 ms tail at 1 kHz
+    (bench/view_latency.py). The server's sockets are found in /proc/net/tcp{,6} (local port, state
+    ESTABLISHED) and /proc/self/fd; the option is set through a duplicate of the descriptor (options belong
+    to the socket). Linux only; elsewhere, or on any error, nothing is changed.
+
+    Parameters
+    ----------
+    port : int
+        The server's port.
+
+    Returns
+    -------
+    int
+        The number of sockets changed.
+    """
+    import os
+    import socket
+    inodes = set()
+    try:
+        for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+            try:
+                lines = open(table).read().splitlines()[1:]
+            except OSError:
+                continue
+            for line in lines:
+                f = line.split()
+                if len(f) > 9 and f[3] == "01" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                    inodes.add(f[9])
+        n = 0
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                link = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                continue
+            if link.startswith("socket:[") and link[8:-1] in inodes:
+                s = socket.socket(fileno=os.dup(int(fd)))
+                try:
+                    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    n += 1
+                finally:
+                    s.close()           # closes the duplicate only
+        return n
+    except Exception:  # noqa: BLE001 - an optimisation: never break the view for it
+        return 0
+
+
+class _Listener:
+    """Server callbacks: a client that subscribes gets TCP_NODELAY (see :func:`set_nodelay`)."""
+
+    def __init__(self, view: "LiveView"):
+        self.view = view
+
+    def on_subscribe(self, client, channel) -> None:
+        set_nodelay(self.view.port)
+
+
 class LiveView:
     """Serve vdse topics from ``session`` to Foxglove clients over WebSocket until :meth:`close`.
 
@@ -109,7 +169,8 @@ class LiveView:
         self.vehicle_id = vehicle_id
         self.health_s = float(health_s)
         self.context = fg.Context()
-        self.server = fg.start_server(name=name, host=host, port=port, context=self.context)
+        self.server = fg.start_server(name=name, host=host, port=port, context=self.context,
+                                      server_listener=_Listener(self))
         self.port = self.server.port
         self.forwarded: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
