@@ -79,6 +79,10 @@ def main() -> int:
     ap.add_argument("--no-numba", action="store_true", help="numpy stages (they will shed samples at 1 kHz)")
     ap.add_argument("--stage-arg", action="append", default=[], metavar="FLAG",
                     help="extra flag for the three estimator stages (repeatable), e.g. --stage-arg=--poll-ms=5")
+    ap.add_argument("--recorder-env", action="append", default=[], metavar="KEY=VALUE",
+                    help="environment of the recorder only (repeatable), e.g. ZENOH_RUNTIME='()' for Zenoh's default runtime")
+    ap.add_argument("--router", action="store_true",
+                    help="every process a client of one router (deploy/router.py) instead of a full mesh of peers")
     ap.add_argument("--callbacks", action="store_true", help="vdse record --callbacks (exact receive times)")
     ap.add_argument("--floor", choices=("drain", "nodrain"), default=None,
                     help="instead of vdse record, a bare Zenoh subscriber on the same keys that takes every sample "
@@ -103,10 +107,24 @@ def main() -> int:
     out = work / "bench.mcap"
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
           f"{platform.python_version()}, load {loadavg()}, code {git_rev()}")
+    print(f"zenoh: {'clients of one router' if a.router else 'a full mesh of peers'}")
     print(f"pipeline: {a.scenario} at {a.rate:g} Hz for {a.duration:g} s ({n} samples), realtime, stages "
           f"{'numba' if numba_ok else 'numpy'} {' '.join(a.stage_arg)}; recorder: vdse record --vehicle-id ego"
           f"{' --callbacks' if a.callbacks else ''} (its own process)")
-    mesh = Mesh(["bench", "recorder", *STAGES, "sensor_sim"])
+    mesh = Mesh(["bench", "recorder", *STAGES, "sensor_sim", "router"])
+    router = None
+    if a.router:
+        rport = mesh.port["router"]
+        router = subprocess.Popen([sys.executable, str(REPO / "deploy" / "router.py"), "--listen",
+                                   f"tcp/127.0.0.1:{rport}"], stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        time.sleep(1.0)
+        client_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{rport}", "--no-multicast-scouting"]
+        mesh.args = lambda name: list(client_args)          # noqa: E731 - every process: a client of the router
+
+        def _cfg(name):
+            from services.common.zconfig import loopback_config
+            return loopback_config(None, [rport], mode="client")
+        mesh.config = _cfg
     be = ["--backend", "numba"] if numba_ok else []
     procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", "ego", "--realtime"] + be + a.stage_arg,
                              work / "logs")
@@ -116,7 +134,8 @@ def main() -> int:
     else:
         argv = [sys.executable, "-m", "vdse.cli", "record", "--out", str(out), "--vehicle-id", "ego",
                 *(["--callbacks"] if a.callbacks else []), *mesh.args("recorder")]
-    rec = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    renv = dict(os.environ, **dict(kv.split("=", 1) for kv in a.recorder_env))
+    rec = subprocess.Popen(argv, env=renv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            stdin=subprocess.DEVNULL)
     rc = 0
     try:
@@ -177,6 +196,9 @@ def main() -> int:
             rec.kill()
             rec.communicate()
         supervisor.stop_all(procs)
+        if router is not None:
+            router.send_signal(signal.SIGINT)
+            router.wait(10)
         if not a.keep:
             import shutil
             shutil.rmtree(work, ignore_errors=True)
