@@ -85,6 +85,8 @@ def run(args) -> int:
                               mode="callback" if args.callbacks else "channel")
         except OSError as e:
             return _fail(f"cannot write {args.out}: {e}")
+        except (zenoh.ZError, ValueError) as e:
+            return _fail(f"cannot subscribe to vdse/{args.vehicle_id}/...: {e}")
         print(f"vdse record: recording vdse/{args.vehicle_id}/{{{','.join(kinds)}}} into {args.out} "
               f"(Ctrl-C to stop)", file=sys.stderr, flush=True)
         t0 = time.monotonic()

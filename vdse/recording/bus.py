@@ -154,15 +154,21 @@ class BusRecorder:
                 sub = session.declare_subscriber(key, data_cb(kind))
             self._subs.append(sub)
 
-        for kind in self.kinds:
-            if kind in wire.TOPICS:
-                subscribe(wire.key(vehicle_id, kind), kind)
-            elif kind == "diagnostics":
-                for k in (f"vdse/{vehicle_id}/diagnostics", f"vdse/{vehicle_id}/diagnostics/**"):
-                    subscribe(k, "diagnostics")
-        if "alive" in self.kinds:           # rare: a callback, with its exact time
-            self._subs.append(session.liveliness().declare_subscriber(f"vdse/{vehicle_id}/alive/*", alive_cb,
-                                                                      history=True))
+        try:
+            for kind in self.kinds:
+                if kind in wire.TOPICS:
+                    subscribe(wire.key(vehicle_id, kind), kind)
+                elif kind == "diagnostics":
+                    for k in (f"vdse/{vehicle_id}/diagnostics", f"vdse/{vehicle_id}/diagnostics/**"):
+                        subscribe(k, "diagnostics")
+            if "alive" in self.kinds:           # rare: a callback, with its exact time
+                self._subs.append(session.liveliness().declare_subscriber(f"vdse/{vehicle_id}/alive/*", alive_cb,
+                                                                          history=True))
+        except Exception:
+            for sub in self._subs:
+                sub.undeclare()
+            self.log.close()                    # a complete (empty) file, not a truncated one
+            raise
         self._thread = threading.Thread(target=self._loop, name="vdse-record", daemon=True)
         self._thread.start()
 
