@@ -133,7 +133,7 @@ def test_export_run_folder_adds_estimates(log1s, tmp_path):
     rep = tmp_path / "rep"
     assert vdse("replay", "--input", str(log1s), "--out", str(rep)).returncode == 0
     out = tmp_path / "run.mcap"
-    r = vdse("export", "--input", str(rep), "--log", str(log1s), "--out", str(out))
+    r = vdse("export", "--input", str(rep), "--sensors", str(log1s), "--out", str(out))
     assert r.returncode == 0, r.stderr
     est = read_log(rep / "estimates.csv", ESTIMATES)
     msgs = read_all(out)

@@ -1,7 +1,7 @@
 """`vdse export`: a CSV log or a replay/run folder as an MCAP file (the layout of `vdse record`).
 
 A log (``LOG.csv``) gives ``sensors`` and, when it has the truth columns, ``truth``. A folder (the output
-of `vdse replay` or `vdse run`) gives its ``log.csv`` (or ``--log FILE`` for a replay folder, which has no
+of `vdse replay` or `vdse run`) gives its ``log.csv`` (or ``--sensors LOG.csv`` for a replay folder, which has no
 log of its own) and adds ``tire_force``, ``state`` and ``mu`` from its ``estimates.csv``: an estimate row is
 joined to the log row of the same ``t``. estimates.csv has no covariance, so the ``state`` channel's
 schema requires only ``seq`` and ``t`` there; the standard deviations ``vx_std``, ``vy_std``,
@@ -25,8 +25,9 @@ def add_arguments(p) -> None:
     p.add_argument("--input", required=True, metavar="LOG.csv|DIR",
                    help="a log in the vdse log format, or a replay/run folder (log.csv + estimates.csv)")
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="the MCAP file to write (overwritten)")
-    p.add_argument("--log", metavar="LOG.csv", default=None,
-                   help="with a folder: the log its estimates come from (default: DIR/log.csv)")
+    p.add_argument("--sensors", metavar="LOG.csv", default=None,
+                   help="with a folder: the sensor log its estimates come from (default: DIR/log.csv; a replay "
+                        "folder has none)")
     p.add_argument("--vehicle-id", default="ego", help="vehicle id of the keys (default: ego)")
 
 
@@ -103,16 +104,16 @@ def run(args) -> int:
     src = Path(args.input)
     estimates = None
     if src.is_dir():
-        log_path = Path(args.log) if args.log else src / "log.csv"
+        log_path = Path(args.sensors) if args.sensors else src / "log.csv"
         if not log_path.exists():
-            raise LogError(f"{src}: no log.csv (a replay folder: give the log it replayed with --log FILE)")
+            raise LogError(f"{src}: no log.csv (a replay folder: give the log it replayed with --sensors LOG.csv)")
         log = read_log(log_path)
         est_path = src / "estimates.csv"
         if est_path.exists():
             estimates = read_log(est_path, ESTIMATES)
     else:
-        if args.log:
-            raise LogError("--log goes with a folder --input")
+        if args.sensors:
+            raise LogError("--sensors goes with a folder --input")
         log = read_log(src)
     written = export(log, args.out, args.vehicle_id, estimates)
     print(json.dumps({"file": str(args.out), "written": written}))
