@@ -145,7 +145,10 @@ def mu_msg(k=3, interval=True):
     if interval:
         f.update({f"mu_lo_{w}": 0.1 * i for i, w in enumerate(messages.WHEELS)})
         f.update({f"mu_hi_{w}": 1.0 + 0.1 * i for i, w in enumerate(messages.WHEELS)})
-    return wire.make_message("mu", f, seq=k, stage="mu_sp")
+    msg = wire.make_message("mu", f, seq=k, stage="mu_sp")
+    if not interval:        # a friction stage that sends no interval (whether or not the wire schema lists one)
+        msg = {n: v for n, v in msg.items() if not n.startswith(("mu_lo_", "mu_hi_"))}
+    return msg
 
 
 def imu_payload(t, ax, ay, r):
