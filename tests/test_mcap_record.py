@@ -1,6 +1,7 @@
 """`vdse record` attached to a bus, and `vdse run --mcap`: real processes over loopback Zenoh (no mocks).
 Every wait has a timeout. Files are read with the `mcap` library and checked with `jsonschema`."""
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -157,9 +158,16 @@ def test_run_mcap_records_the_pipeline(tmp_path):
     mu = {m["seq"]: m for tp, _, _, _, _, m in msgs if tp == "/vdse/ego/mu"}
     from services.common.logformat import read_log
     est = read_log(out / "estimates.csv", ESTIMATES)
+    cov_std = {"vx_std": 0, "vy_std": 4, "yaw_rate_std": 8}      # derived from the wire's cov, if the CSV has them
     for c in ESTIMATES:
         src = mu if c.startswith("mu") else state
-        assert np.array_equal([src[k][c] for k in range(n)], est[c]), c
+        if c in src[0]:
+            got = [src[k][c] for k in range(n)]
+        elif c in cov_std:
+            got = [math.sqrt(max(state[k]["cov"][cov_std[c]], 0.0)) for k in range(n)]
+        else:
+            pytest.fail(f"estimates.csv column {c} is in no recorded message")
+        assert np.array_equal(got, est[c]), c
     rep = tmp_path / "rep"
     r = subprocess.run([sys.executable, "-m", "vdse.cli", "replay", "--input", str(mc), "--out", str(rep)],
                        capture_output=True, text=True, timeout=300)
