@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import json
 
+from pathlib import Path
+
 import numpy as np
 
 from ..estimator import Estimator
 from services.common import cliargs
-from services.common.logformat import ESTIMATES, MEASURED, has_truth, read_log, write_csv
+from services.common.logformat import ESTIMATES, MEASURED, LogError, has_truth, read_log, write_csv
 from ..metrics import compute_metrics
 from .common import add_estimator_arguments, check_vehicle_file, metrics_summary, progress_bar, progress_enabled
 
@@ -15,9 +17,18 @@ from .common import add_estimator_arguments, check_vehicle_file, metrics_summary
 OUTPUTS = ("estimates.csv", "metrics.json")
 
 
+def _log_or_mcap(value: str) -> str:
+    """``--input``: an MCAP file (by its magic bytes), else a readable UTF-8 text file."""
+    from ..recording.mcapfile import is_mcap
+    if Path(value).is_file() and is_mcap(value):
+        return value
+    return cliargs.input_file(True, "CSV log or MCAP file")(value)
+
+
 def add_arguments(p):
-    p.add_argument("--input", required=True, type=cliargs.input_file(True, "CSV log"), metavar="LOG.csv",
-                   help="log in the vdse log format")
+    p.add_argument("--input", required=True, type=_log_or_mcap,
+                   metavar="LOG.csv|RUN.mcap",
+                   help="log in the vdse log format, or an MCAP file of `vdse record`/`vdse export` (its sensors)")
     p.add_argument("--out", required=True, type=cliargs.output_dir, metavar="DIR",
                    help="output folder (estimates.csv, metrics.json)")
     add_estimator_arguments(p)
@@ -79,9 +90,21 @@ def replay_log(log: dict, vehicle_file=None, state_filter="asrckf", mu_method="s
     return {c: np.concatenate([p[c] for p in parts]) for c in ESTIMATES}
 
 
+def read_input(path) -> dict:
+    """A CSV log, or the sensors (+ truth) of one vehicle's MCAP file (:mod:`vdse.recording`)."""
+    from ..recording.mcapfile import McapMissing, is_mcap
+    if not is_mcap(path):
+        return read_log(path)
+    try:
+        from ..recording.mcapfile import read_log_mcap
+        return read_log_mcap(path)
+    except McapMissing as e:
+        raise LogError(str(e)) from None
+
+
 def run(args) -> int:
     # every check before the replay: the log, the vehicle file, then the output folder
-    log = read_log(args.input)
+    log = read_input(args.input)
     check_vehicle_file(args.vehicle)
     out = cliargs.probe_dir(args.out)
     cliargs.probe_files(out, OUTPUTS)

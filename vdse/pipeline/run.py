@@ -63,6 +63,8 @@ def add_arguments(p) -> None:
                    help="only the first N samples (default: all)")
     p.add_argument("--timeout", type=cliargs.number(0.0, lo_open=True, unit="s"), default=900.0, metavar="S",
                    help="give up after this many seconds")
+    p.add_argument("--mcap", metavar="FILE", default=None,
+                   help="also record every topic into this MCAP file, as `vdse record` (pip install -e '.[mcap]')")
     p.add_argument("--resend-timeout", type=cliargs.number(0.0, lo_open=True, unit="s"), default=0.3, metavar="S",
                    help="lockstep re-send timeout [s]: a restarted or swapped stage gets the pending sample within it")
     p.add_argument("--allow-loss", action="store_true",
@@ -204,6 +206,12 @@ def run(args) -> int:
     # every check before any process starts: the source, the vehicle file, then the output folder
     label, total = check_source(args)
     check_vehicle_file(args.vehicle)
+    if getattr(args, "mcap", None):
+        from vdse.recording.mcapfile import McapMissing, require_mcap
+        try:
+            require_mcap()
+        except McapMissing as e:
+            return _fail(str(e))
     out = cliargs.probe_dir(args.out)
     cliargs.probe_files(out, OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
@@ -244,6 +252,10 @@ def run(args) -> int:
         write_endpoints(out, procs, port)
         with zenoh.open(loopback_config(port["recorder"], [p for n, p in port.items() if n != "recorder"])) as session:
             rec = Recorder(session, vid)
+            mrec = None
+            if getattr(args, "mcap", None):
+                from vdse.recording.bus import BusRecorder
+                mrec = BusRecorder(session, args.mcap, vid, metadata={"command": "vdse run", "vehicle_id": vid})
             interrupted = False
             sim = None
             try:
@@ -299,6 +311,8 @@ def run(args) -> int:
                                    elapsed=time.monotonic() - t_start, interrupted=interrupted, planned=total)
             finally:
                 rec.close()
+                if mrec is not None:
+                    print(f"vdse run: recorded {args.mcap}: {json.dumps(mrec.close())}", file=sys.stderr)
     except StageDied as e:
         bar.close()
         return _fail(str(e))
