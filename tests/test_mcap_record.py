@@ -159,12 +159,15 @@ def test_run_mcap_records_the_pipeline(tmp_path):
     from services.common.logformat import read_log
     est = read_log(out / "estimates.csv", ESTIMATES)
     cov_std = {"vx_std": 0, "vy_std": 4, "yaw_rate_std": 8}      # derived from the wire's cov, if the CSV has them
+    cov_off = {"cov_vx_vy": 1, "cov_vx_yaw_rate": 2, "cov_vy_yaw_rate": 5}
     for c in ESTIMATES:
         src = mu if c.startswith("mu") else state
         if c in src[0]:
             got = [src[k][c] for k in range(n)]
         elif c in cov_std:
             got = [math.sqrt(max(state[k]["cov"][cov_std[c]], 0.0)) for k in range(n)]
+        elif c in cov_off:
+            got = [state[k]["cov"][cov_off[c]] for k in range(n)]
         else:
             pytest.fail(f"estimates.csv column {c} is in no recorded message")
         assert np.array_equal(got, est[c]), c

@@ -32,7 +32,10 @@ OPTIONAL: dict[str, tuple[tuple[str, str, str], ...]] = {
     + tuple((n, "-", "upper bound of the 90 % interval of the peak friction coefficient") for n in per_wheel("mu_hi")),
     "state": (("vx_std", "m/s", "standard deviation of vx (from cov)"),
               ("vy_std", "m/s", "standard deviation of vy (from cov)"),
-              ("yaw_rate_std", "rad/s", "standard deviation of yaw_rate (from cov)")),
+              ("yaw_rate_std", "rad/s", "standard deviation of yaw_rate (from cov)"),
+              ("cov_vx_vy", "m^2/s^2", "covariance of vx and vy (from cov)"),
+              ("cov_vx_yaw_rate", "m/s rad/s", "covariance of vx and yaw_rate (from cov)"),
+              ("cov_vy_yaw_rate", "m/s rad/s", "covariance of vy and yaw_rate (from cov)")),
 }
 
 #: Schema of the liveliness channel ``/vdse/<id>/alive``: one message per token that appears or goes.
