@@ -570,14 +570,13 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                  "the data allow it."),
     "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the loads, the forces "
                     "and the slip; where the car's tire or the estimator's v_X differ from the truth by more "
-                    "(a fitted tire read 4-5 % off by one sign, v_X lost with every wheel spinning on ice), the "
-                    "truth falls out of it.", "A better tire fit (a larger model_std for a poorly fitted tire), "
+                    "(a fitted tire, a load model and an RLS force that all read high, v_X lost with every wheel "
+                    "spinning on ice), the truth falls out of it.", "A better tire fit (a larger model_std for a poorly fitted tire), "
                     "and a v_X reference where every wheel slips."),
-    "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model and the loads (2 % each) do "
-                  "not average over samples, which alone makes the half width 4.65 %, so only a posterior within "
-                  "+-1.8 % of its own qualifies. analysis/mu_observability.py bounds the recall of any "
-                  "similarity-relation estimator with exact inputs: with 2 % model and load errors it is below "
-                  "70 % on most wheels; with 1 % it reaches 90-100 % where the wheel is excited.",
+    "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model and the loads (model_std, "
+                  "load_std) do not average over samples and alone take most of that width. "
+                  "analysis/mu_observability.py bounds the recall of any similarity-relation estimator with exact "
+                  "inputs for a given model accuracy (docs/evaluation.md, 'Friction: what can be known').",
                   "A tire model and loads known to 1 % (a tire fitted on the car's own data, load sensing) and "
                   "the lateral force in the relation (the SP stage reads F_X only)."),
     "mu_precision": ("Valid samples off by more than 5 %: the interval was narrower than the real error.",
