@@ -83,3 +83,30 @@ def test_error_stats_known_answer():
     assert error_stats([np.nan], [1.0])["rmse"] is None
     with pytest.raises(ValueError):
         error_stats([1.0, 2.0], [1.0])
+
+
+def test_anees_of_runs_equals_nees_over_the_same_runs():
+    from vdse.consistency import anees_of_runs, nees
+    rng = np.random.default_rng(11)
+    p = np.broadcast_to(np.diag([0.04, 0.01, 1e-4]), (5, 200, 3, 3))
+    e = rng.multivariate_normal(np.zeros(3), p[0, 0], size=(5, 200))
+    whole = nees(e, p)
+    parts = [nees(e[r], p[r])["per_sample"] for r in range(5)]
+    split = anees_of_runs(parts, 3)
+    assert split["mean"] == pytest.approx(whole["mean"], rel=1e-12)
+    assert split["bounds"] == pytest.approx(whole["bounds"]) and split["inside"] == whole["inside"]
+
+
+def test_nis_of_values_with_changing_rows():
+    """White innovations with 3, 4 or 5 rows: the NIS per dof is about 1 and consistent; 4x too small an S is
+    overconfident."""
+    from vdse.consistency import nis_of_values
+    rng = np.random.default_rng(5)
+    dof = rng.integers(3, 6, size=4000)
+    vals = np.array([rng.chisquare(d) for d in dof])
+    good = nis_of_values(vals, dof)
+    assert abs(good["mean_per_dof"] - 1.0) < 0.05 and good["verdict"] == "consistent"
+    assert 0.9 < good["inside"] < 0.99
+    assert nis_of_values(4.0 * vals, dof)["verdict"] == "overconfident"
+    empty = nis_of_values(np.array([np.nan]), np.array([3.0]))
+    assert empty["samples"] == 0 and empty["verdict"] is None

@@ -30,7 +30,9 @@ def test_report_and_figures_from_short_run(tmp_path, capsys):
     assert set(run) == set(ev.METHODS)
     assert run["ASRCKF+SP"]["samples"] == 201
     assert {"interval_coverage", "recall", "precision", "observable"} <= set(run["ASRCKF+SP"]["mu"]["fl"])
-    assert {"mean", "median", "p95", "max"} == set(run["ASRCKF+SP"]["errors"]["beta"])
+    assert {"rmse", "mean", "median", "p95", "max", "bias"} <= set(run["ASRCKF+SP"]["errors"]["beta"])
+    assert {"nees", "nis"} <= set(run["ASRCKF+SP"]["consistency"])
+    assert "## Consistency of the covariance" in (out / "report.md").read_text()
     if not ev.matplotlib_available():
         assert "Figures were skipped" in report
         pytest.skip("matplotlib is not installed: figure files not produced (the report says so)")

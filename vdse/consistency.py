@@ -100,14 +100,7 @@ def nees(errors, covariances, level: float = LEVEL) -> dict:
     r, n_s, n = e.shape
     if r < 1 or n_s < 1 or n < 1:
         raise ValueError("nees: no samples")
-    eps = _quadratic(e, p, "nees")
-    per = eps.mean(axis=0)
-    lo, hi = _bounds(r * n, r, level)
-    mean = float(eps.mean())
-    mlo, mhi = _bounds(r * n_s * n, r * n_s, level)
-    return {"per_sample": per, "bounds": (lo, hi), "inside": float(np.mean((per >= lo) & (per <= hi))),
-            "mean": mean, "mean_bounds": (mlo, mhi), "runs": r, "samples": n_s, "states": n,
-            "verdict": _verdict(mean, mlo, mhi)}
+    return anees_of_runs(_quadratic(e, p, "nees"), n, level)
 
 
 def nis(innovations, innovation_covariances, level: float = LEVEL) -> dict:
@@ -180,3 +173,75 @@ def error_stats(estimate, truth) -> dict:
     a = np.abs(e)
     return {"rmse": float(np.sqrt(np.mean(e * e))), "mean": float(a.mean()), "median": float(np.median(a)),
             "p95": float(np.percentile(a, 95)), "max": float(a.max()), "bias": float(e.mean()), **out}
+
+
+def nis_of_values(values, dof, level: float = LEVEL) -> dict:
+    """NIS of one run from the filter's own per-sample NIS values (the ``nis``, ``nis_dof`` estimate columns),
+    whose number of measurements may change from sample to sample (the wheel-speed and standstill rows).
+
+    Parameters
+    ----------
+    values : array_like, shape (N,)
+        nu^T S^-1 nu of each update.
+    dof : array_like, shape (N,)
+        Its number of measurement rows.
+    level : float
+        Two-sided probability of the bounds (default 0.95).
+
+    Returns
+    -------
+    dict
+        ``inside`` (share of samples inside their own chi2(dof) bounds), ``mean_per_dof`` (sum of NIS over the
+        sum of dof: 1 for a consistent filter), ``mean_bounds`` (of that ratio for white innovations),
+        ``samples``, ``verdict``; finite samples with dof >= 1 count.
+    """
+    v = np.asarray(values, dtype=float)
+    d = np.asarray(dof, dtype=float)
+    if v.shape != d.shape or v.ndim != 1:
+        raise ValueError(f"nis_of_values: values {v.shape} and dof {d.shape}: expected two (N,) arrays")
+    ok = np.isfinite(v) & np.isfinite(d) & (d >= 1)
+    v, d = v[ok], d[ok]
+    if not v.size:
+        return {"inside": None, "mean_per_dof": None, "mean_bounds": None, "samples": 0, "verdict": None}
+    a = (1.0 - level) / 2.0
+    lo, hi = chi2.ppf(a, d), chi2.ppf(1.0 - a, d)
+    total = float(d.sum())
+    mlo, mhi = _bounds(total, total, level)
+    ratio = float(v.sum() / total)
+    return {"inside": float(np.mean((v >= lo) & (v <= hi))), "mean_per_dof": ratio, "mean_bounds": (mlo, mhi),
+            "samples": int(v.size), "verdict": _verdict(ratio, mlo, mhi)}
+
+
+def anees_of_runs(eps_runs, states: int, level: float = LEVEL) -> dict:
+    """ANEES over runs from each run's per-sample NEES (:func:`nees` of one run, ``per_sample``): the same
+    statistic as :func:`nees` over all runs, for runs computed apart (e.g. in worker processes).
+
+    Parameters
+    ----------
+    eps_runs : sequence of array_like, each shape (N,)
+        Per-sample NEES of R runs of the same samples (runs of different length are cut to the shortest).
+    states : int
+        n, the state dimension.
+    level : float
+
+    Returns
+    -------
+    dict
+        ``per_sample`` (N,), ``bounds``, ``inside``, ``mean``, ``mean_bounds``, ``runs``, ``samples``,
+        ``verdict`` as :func:`nees`.
+    """
+    runs = [np.asarray(e, dtype=float) for e in eps_runs]
+    if not runs:
+        raise ValueError("anees_of_runs: no runs")
+    n_s = min(len(e) for e in runs)
+    if n_s < 1:
+        raise ValueError("anees_of_runs: no samples")
+    eps = np.stack([e[:n_s] for e in runs])
+    r = eps.shape[0]
+    per = eps.mean(axis=0)
+    lo, hi = _bounds(r * states, r, level)
+    mean = float(eps.mean())
+    mlo, mhi = _bounds(r * n_s * states, r * n_s, level)
+    return {"per_sample": per, "bounds": (lo, hi), "inside": float(np.mean((per >= lo) & (per <= hi))),
+            "mean": mean, "mean_bounds": (mlo, mhi), "runs": r, "samples": n_s, "states": states,
+            "verdict": _verdict(mean, mlo, mhi)}

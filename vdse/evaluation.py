@@ -41,7 +41,7 @@ import numpy as np
 
 from services.common.params import WHEELS, ConfigError
 
-from .metrics import compute_metrics, observable_mask
+from .metrics import compute_metrics, observable_mask, state_nees
 
 
 @dataclass(frozen=True)
@@ -221,6 +221,7 @@ class Results:
     metrics: dict[Case, dict[str, dict]] = field(default_factory=dict)
     logs: dict[tuple[str, str], dict[str, np.ndarray]] = field(default_factory=dict)
     estimates: dict[tuple[str, str], dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+    nees_runs: dict[tuple[str, str, float], list[np.ndarray]] = field(default_factory=dict)
 
     def groups(self) -> list[tuple[str, str, float]]:
         """The (scenario, car, rate) combinations, in order."""
@@ -238,15 +239,17 @@ def _run_case(job):
     from services.common.params import load_vehicle
 
     obs = observable_mask(log, load_vehicle(vehicle_file))
-    metrics, kept = {}, {}
+    metrics, kept, eps = {}, {}, None
     for m in methods:
         checks = {}
         est = run_method(log, m, vehicle_file, checks)
         metrics[m] = compute_metrics(est, log, observable=obs)
         metrics[m]["self_checks"] = checks
+        if m == MAIN:
+            eps = state_nees(est, log)
         if keep:
             kept[m] = est
-    return case, metrics, (log if keep else None), kept
+    return case, metrics, (log if keep else None), kept, eps
 
 
 def evaluate(scenarios: Iterable[str], methods: Iterable[str] = tuple(METHODS), seeds: Iterable[int] = SEEDS,
@@ -306,8 +309,10 @@ def evaluate(scenarios: Iterable[str], methods: Iterable[str] = tuple(METHODS), 
 
 
 def _collect(res: Results, out, log_fn) -> None:
-    case, metrics, log, kept = out
+    case, metrics, log, kept, eps = out
     res.metrics[case] = metrics
+    if eps is not None:
+        res.nees_runs.setdefault((case.scenario, case.car, case.rate), []).append(eps)
     if log is not None:
         res.logs[(case.scenario, case.car)] = log
         res.estimates[(case.scenario, case.car)] = kept
@@ -472,6 +477,54 @@ def check_targets(res: Results) -> list[Target]:
 
 
 # ------------------------------------------------------------------------------------------- report
+def group_consistency(res: Results) -> list[dict]:
+    """Per (scenario, car, rate) of ASRCKF+SP: the NEES averaged over the seeds (:func:`vdse.consistency.anees_of_runs`,
+    over the samples where every seed has one) and the NIS of the seeds (mean and worst ratio to its dof, the
+    mean share of samples inside their bounds)."""
+    from .consistency import anees_of_runs
+
+    out = []
+    for scenario, car, rate in res.groups():
+        d = {"scenario": scenario, "car": car, "rate": rate}
+        runs = res.nees_runs.get((scenario, car, rate), [])
+        if runs:
+            n = min(len(r) for r in runs)
+            eps = np.stack([np.asarray(r[:n]) for r in runs])
+            ok = np.all(np.isfinite(eps), axis=0)
+            if ok.any():
+                a = anees_of_runs(list(eps[:, ok]), 3)
+                d["nees"] = {"mean": a["mean"], "mean_bounds": a["mean_bounds"], "bounds": a["bounds"],
+                             "inside": a["inside"], "runs": a["runs"], "verdict": a["verdict"]}
+        nis = [r["consistency"]["nis"] for r in res.runs(scenario, car, rate, MAIN)
+               if r.get("consistency", {}).get("nis", {}).get("mean_per_dof") is not None]
+        if nis:
+            d["nis"] = {"mean_per_dof": float(np.mean([x["mean_per_dof"] for x in nis])),
+                        "worst_per_dof": float(max(x["mean_per_dof"] for x in nis)),
+                        "inside": float(np.mean([x["inside"] for x in nis])),
+                        "verdicts": sorted({x["verdict"] for x in nis})}
+        out.append(d)
+    return out
+
+
+def consistency_table(res: Results) -> str:
+    """The NEES and NIS of :func:`group_consistency` as a markdown table."""
+    rows = []
+    for d in group_consistency(res):
+        ne, ni = d.get("nees"), d.get("nis")
+        rows.append(f"| {d['scenario']} | {d['car']} | {d['rate']:g} | "
+                    + (f"{ne['mean']:.2f} [{ne['mean_bounds'][0]:.2f}, {ne['mean_bounds'][1]:.2f}] | "
+                       f"{_pct(ne['inside'])} | {ne['verdict']} | " if ne else "- | - | - | ")
+                    + (f"{ni['mean_per_dof']:.2f} (worst {ni['worst_per_dof']:.2f}) | {_pct(ni['inside'])} |"
+                       if ni else "- | - |"))
+    if not rows:
+        return "No run carried the filter's covariance."
+    return ("NEES of [v_X, v_Y, r] with the filter's covariance, averaged over the seeds (consistent: 3 within "
+            "the chi-square 95 % bounds of the mean; 'inside': share of samples whose seed-average lies in its "
+            "own bounds); NIS of the innovations per degree of freedom (consistent: 1).\n\n"
+            "| scenario | car | rate [Hz] | ANEES [bounds] | inside | verdict | NIS / dof | inside |\n"
+            "|---|---|---:|---|---:|---|---|---:|\n" + "\n".join(rows))
+
+
 def _pct(v, nd: int = 1) -> str:
     return "n/a" if v is None else f"{100 * v:.{nd}f} %"
 
@@ -620,6 +673,7 @@ def render_report(res: Results, targets: list[Target], figures: list[str] | None
         parts += [notes, ""]
     parts += ["## Missed targets", "", targets_table([t for t in targets if t.passed is False]) or "None.", "",
               "## State errors", "", state_table(res), "",
+              "## Consistency of the covariance", "", consistency_table(res), "",
               "## Friction per wheel", "",
               "Over the samples more than 0.5 s after a change of the true mu and at >= 3 m/s (vdse/metrics.py).",
               "", mu_table(res), "", "## Every target", "", targets_table(targets), "", "## Figures", ""]
@@ -694,7 +748,7 @@ def targets_json(res: Results, targets: list[Target], header: str = "") -> dict:
                            "coverage_min": min(covs) if covs else None})
     return {"header": header,
             "targets": [dict(dataclasses.asdict(t), passed=t.passed) for t in targets],
-            "groups": groups}
+            "groups": groups, "consistency": group_consistency(res)}
 
 
 def matplotlib_available() -> bool:

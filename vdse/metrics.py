@@ -18,7 +18,11 @@
     than half of the new mu within 0.1 s of arriving (the target counts those);
   - for comparison with the paper: ``max_rel_err``, ``p95_rel_err``, ``mean_rel_err`` of the valid samples
     and ``coverage`` = fraction of all samples flagged valid (null statistics without a counted sample);
-* fx, per wheel: RMSE of the RLS force against the plant's tire force [N].
+* fx, per wheel: RMSE of the RLS force against the plant's tire force [N];
+* errors: per state, RMSE, mean, median, p95 and max absolute error and the bias (:func:`vdse.consistency.error_stats`);
+* consistency: the NEES of [v_X, v_Y, r] with the filter's full covariance over the run (time average, its
+  chi-square 95 % bounds, the share of samples inside their own bounds) and the NIS of its innovations
+  (:mod:`vdse.consistency`); `vdse evaluate` also averages the NEES over the noise seeds.
 """
 from __future__ import annotations
 
@@ -27,6 +31,8 @@ from typing import Mapping
 import numpy as np
 
 from services.common.params import WHEELS
+
+from .consistency import anees_of_runs, error_stats, nis_of_values
 
 SETTLE_S = 0.5
 BETA_MIN_SPEED = 1.0
@@ -45,13 +51,37 @@ def _rmse(a, b) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
-def _abs_stats(err) -> dict:
-    """Mean, median, 95th percentile and maximum of |err| (NaN-free input)."""
-    a = np.abs(np.asarray(err, dtype=float))
-    if not a.size:
-        return {"mean": None, "median": None, "p95": None, "max": None}
-    return {"mean": float(a.mean()), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "max": float(a.max())}
+def state_nees(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """Per-sample NEES of [v_X, v_Y, r] with the filter's full covariance (estimates' std and off-diagonal
+    columns), or None when the estimates carry no covariance.
+
+    Parameters
+    ----------
+    est, log : mappings of str to (n,) arrays
+
+    Returns
+    -------
+    (n,) array or None
+    """
+    from .consistency import _quadratic
+
+    need = ("vx_std", "vy_std", "yaw_rate_std", "cov_vx_vy", "cov_vx_yaw_rate", "cov_vy_yaw_rate")
+    if not all(c in est for c in need):
+        return None
+    n = min(len(est["t"]), len(log["t"]))
+    e = np.stack([np.asarray(est[c][:n], float) - np.asarray(log[f"true_{c}"][:n], float)
+                  for c in ("vx", "vy", "yaw_rate")], axis=-1)
+    sd = [np.asarray(est[c][:n], float) for c in need[:3]]
+    p = np.empty((n, 3, 3))
+    for i in range(3):
+        p[:, i, i] = sd[i] ** 2
+    for (i, j), c in (((0, 1), "cov_vx_vy"), ((0, 2), "cov_vx_yaw_rate"), ((1, 2), "cov_vy_yaw_rate")):
+        p[:, i, j] = p[:, j, i] = np.asarray(est[c][:n], float)
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(p), axis=(1, 2))
+    out = np.full(n, np.nan)
+    if ok.any():
+        out[ok] = _quadratic(e[ok], p[ok], "state NEES")
+    return out
 
 
 def _beta_rmse_deg(e, g) -> float:
@@ -152,8 +182,15 @@ def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]
     moving = np.abs(g["true_vx"]) >= BETA_MIN_SPEED
     for c, tc, k, mask in (("vx", "true_vx", 1.0, None), ("vy", "true_vy", 1.0, None),
                            ("yaw_rate", "true_yaw_rate", 1.0, None), ("beta", "true_beta", 180.0 / np.pi, moving)):
-        err = k * (e[c] - g[tc])
-        out["errors"][c] = _abs_stats(err if mask is None else err[mask])
+        a, b = k * e[c], k * g[tc]
+        out["errors"][c] = error_stats(a if mask is None else a[mask], b if mask is None else b[mask])
+    eps = state_nees(e, g)
+    out["consistency"] = {}
+    if eps is not None and np.isfinite(eps).any():
+        one = anees_of_runs([eps[np.isfinite(eps)]], 3)
+        out["consistency"]["nees"] = {k: one[k] for k in ("mean", "mean_bounds", "inside", "verdict")}
+    if "nis" in e and "nis_dof" in e:
+        out["consistency"]["nis"] = nis_of_values(e["nis"], e["nis_dof"])
     t = g["t"]
     for w in WHEELS:
         if f"true_mu_{w}" in g:
