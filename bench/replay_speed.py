@@ -9,8 +9,9 @@ Measures, on one core, in this process:
   compiled or loaded from the cache before the clock starts);
 * ``command``: the whole ``vdse replay`` command on that log as a CSV (reading, estimating, writing): samples
   per second of the log;
-* ``ukf``: one predict + update of FilterPy's UnscentedKalmanFilter (Merwe sigma points) on a 3-state model
-  (the filter's own process and measurement models, called per sigma point), per sample;
+* ``ukf``: one predict + update of FilterPy's UnscentedKalmanFilter (Merwe sigma points) on the paper's 3-state
+  model (the filter's own process and measurement kernels, called per sigma point, with F_y at the kinematic
+  slip angles; the estimator's filter carries the four relaxed slip angles too, 7 states), per sample;
 * ``ratio``: replay microseconds per sample / UKF microseconds per step (the issue's target: <= 0.35).
 
 Prints the figures and writes them to bench/results/replay_speed.json (vdse/benchinfo.py).
@@ -37,7 +38,8 @@ def _best(fn, runs):
 
 
 def ukf_step_us(log, n: int) -> float:
-    """Microseconds per predict+update of FilterPy's UKF on the filter's 3-state model."""
+    """Microseconds per predict+update of FilterPy's UKF on the paper's 3-state model (the filter's process and
+    measurement kernels with F_y at the kinematic slip angles: the estimator's own filter has 7 states)."""
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
     from services.common.layout import new_record
@@ -52,14 +54,19 @@ def ukf_step_us(log, n: int) -> float:
     u = new_record(MODEL_INPUTS)[0]
     dt = float(log["t"][1] - log["t"][0])
 
+    from services.state_ckf.model import N_STATES
+    X1 = np.zeros((1, N_STATES))      # the filter's state row; the relaxed slip angles unused (u.relax = 0)
+    Xp1 = np.empty((1, N_STATES))
+
     def fx(x, dt_, **kw):
-        Xp = np.empty((1, 3))
-        process_model(par, u, x.reshape(1, 3), Xp)
-        return Xp[0]
+        X1[0, :3] = x
+        process_model(par, u, X1, Xp1)
+        return Xp1[0, :3].copy()
 
     def hx(x, **kw):
+        X1[0, :3] = x
         Z = np.empty((1, 3))
-        measurement_model(par, u, x.reshape(1, 3), Z)
+        measurement_model(par, u, X1, Z)
         return Z[0]
 
     pts = MerweScaledSigmaPoints(3, alpha=1e-3, beta=2.0, kappa=0.0)
@@ -75,6 +82,7 @@ def ukf_step_us(log, n: int) -> float:
         for k in range(n):
             ckf.model_inputs(par, inputs[k], u)
             u["dt"] = dt
+            u["relax"] = 0.0          # the paper's 3-state model: F_y at the kinematic slip angles
             ukf.predict()
             ukf.update(np.array([log["ax"][k], log["ay"][k], log["yaw_rate"][k]]))
 

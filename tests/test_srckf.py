@@ -149,13 +149,15 @@ def _random_inputs(rng, t, mu=True):
 @pytest.mark.parametrize("kind", ["asrckf", "srckf"])
 def test_compiled_filter_step_equals_oracle(kind):
     """filter_step against the oracle predict/update with the same model, noise and inputs, one step from
-    each of 200 random states (x, S) and input pairs (the rows z_4 and z_5 as the kernel chose them)."""
-    from services.common.vehicle import wheel_velocity
+    each of 200 random states (x, S) of all N_STATES (body states and relaxed slip angles) and input pairs
+    (the rows z_4 and z_5 as the kernel chose them)."""
+    from services.state_ckf.model import N_STATES
     rng = np.random.default_rng(11)
     filt = ckf_core.make_state_filter(kind, load_vehicle())
     par = filt.params[0]
     f, h = _model_functions(par)
-    xi = srckf.unit_cubature_points(3)
+    xi = srckf.unit_cubature_points(N_STATES)
+    scale = np.array([0.3, 0.1, 0.01, 0.01, 0.01, 0.01, 0.01])
     worst = 0.0
     for trial in range(200):
         prev, cur = _random_inputs(rng, 1.0), _random_inputs(rng, 1.01, mu=trial % 3 != 0)
@@ -165,19 +167,16 @@ def test_compiled_filter_step_equals_oracle(kind):
         st = filt.initial_state()
         st, _ = filt.step(st, prev)                   # u(k-1), z(k-1) and t_prev of a real step
         s = st[0]
-        A = rng.normal(size=(3, 3)) * np.array([0.3, 0.1, 0.01])
-        s["S"] = np.linalg.cholesky(A @ A.T + np.diag([1e-4, 1e-4, 1e-6]))
-        s["x"] = s["x"] + rng.normal(0, [0.3, 0.1, 0.02])
+        A = rng.normal(size=(N_STATES, N_STATES)) * scale
+        s["S"] = np.linalg.cholesky(A @ A.T + np.diag(1e-2 * scale ** 2))
+        s["x"] = s["x"] + rng.normal(0, scale)
         x0, S0 = s["x"].copy(), s["S"].copy()
         T = 0.01
         # oracle: predict
         u_prev = new_record(MODEL_INPUTS)
         u_prev[0] = s["u_prev"]
         u_prev[0]["dt"] = T
-        u_prev[0]["relax"] = s["has_lag"]
-        u_prev[0]["alpha_lag"] = s["alpha_lag"]
-        u_prev[0]["relax_gain"] = 0.0
-        Q = np.empty(3)
+        Q = np.empty(N_STATES)
         ckf_core.process_noise(par, s["z_prev"], float(np.mean(s["u_prev"]["mu"])), float(x0[0]), T, Q)
         x_p, S_p = srckf.predict(x0, S0, f, np.diag(np.sqrt(Q)), u_prev[0], xi)
         # the kernel's step; its u(k) holds the rows it chose
@@ -197,10 +196,6 @@ def test_compiled_filter_step_equals_oracle(kind):
             sd = par["rest_vy_std"] / (1.0 - abs(x_p[0]) / par["low_speed"])
             z.append(0.0)
             R.append(ckf_core.per_sample_variance(par, sd * sd, 0.0, T))
-        if s["has_lag"]:      # the update's relaxation gain from the oracle's prior mean
-            for i in range(4):
-                v_xw, _ = wheel_velocity(par["vehicle"], i, x_p[0], x_p[1], x_p[2], u["cos_d"], u["sin_d"])
-                u["relax_gain"][i] = relaxation_gain(T, v_xw, par["tire"]["relaxation_length"])
         x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, xi)
         x_c, S_c = new[0]["x"], new[0]["S"]
         worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
@@ -214,11 +209,12 @@ def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
     filt = SRCKFStateFilter(load_vehicle())
     par = filt.params[0]
     f, h = _model_functions(par)
-    xi = srckf.unit_cubature_points(3)
-    Q = np.diag([1e-4, 1e-4, 1e-6])
+    from services.state_ckf.model import N_STATES
+    xi = srckf.unit_cubature_points(N_STATES)
+    Q = np.diag([1e-4, 1e-4, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
     R = np.diag([1e-2, 1e-2, 1e-5])
-    x_s = np.array([15.0, 0.1, 0.05])
-    S = np.diag([0.5, 0.2, 0.02])
+    x_s = np.array([15.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0])
+    S = np.diag([0.5, 0.2, 0.02, 0.01, 0.01, 0.01, 0.01])
     x_d, P = x_s.copy(), S @ S.T
     u = new_record(MODEL_INPUTS)[0]
     st = filt.initial_state()[0]
@@ -236,12 +232,12 @@ def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
         X = x_d + xi @ np.linalg.cholesky(P).T
         Xp = f(X, u)
         x_d = Xp.mean(axis=0)
-        P = (Xp - x_d).T @ (Xp - x_d) / 6 + Q
+        P = (Xp - x_d).T @ (Xp - x_d) / (2 * N_STATES) + Q
         X = x_d + xi @ np.linalg.cholesky(P).T
         Z = h(X, u)
         zm = Z.mean(axis=0)
-        Pzz = (Z - zm).T @ (Z - zm) / 6 + R
-        Pxz = (X - x_d).T @ (Z - zm) / 6
+        Pzz = (Z - zm).T @ (Z - zm) / (2 * N_STATES) + R
+        Pxz = (X - x_d).T @ (Z - zm) / (2 * N_STATES)
         K = Pxz @ np.linalg.inv(Pzz)
         x_d = x_d + K @ (z - zm)
         P = P - K @ Pzz @ K.T

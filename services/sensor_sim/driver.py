@@ -21,6 +21,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def steering_wheel_profile(st, t: float) -> float:
+    """Open-loop steering-wheel angle [rad] at time t of a scenario's ``[steering]`` (modes sine / points /
+    none)."""
+    if st.mode == "sine":
+        tt = t - st.start
+        if tt < 0 or (st.cycles > 0 and tt > st.cycles * st.period):
+            return 0.0
+        return math.radians(st.amplitude_deg) * math.sin(2 * math.pi * tt / st.period)
+    if st.mode == "points":
+        xs = [p[0] for p in st.points]
+        ys = [p[1] for p in st.points]
+        return math.radians(float(np.interp(t, xs, ys)))
+    return 0.0
+
+
 def _rng(lo=None, hi=None, *, lo_open=False):
     return {"lo": lo, "hi": hi, "lo_open": lo_open}
 
@@ -155,7 +170,6 @@ class Driver:
 
     def steering_wheel(self, t, X, Y, psi, v, dt):
         """Steering-wheel angle [rad] at time t from the pose (X, Y, psi) and speed v."""
-        from .scenario import steering_wheel_profile
         st = self.sc.steering
         if st.mode != "path":
             return steering_wheel_profile(st, t)

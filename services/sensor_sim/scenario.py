@@ -403,17 +403,3 @@ def parse_scenario(data: dict, path: str) -> Scenario:
 def read_scenario(path: str | Path) -> Scenario:
     p = Path(path)
     return parse_scenario(read_toml(p), str(p))
-
-
-def steering_wheel_profile(st: Steering, t: float) -> float:
-    """Open-loop steering-wheel angle [rad] at time t (modes sine / points / none)."""
-    if st.mode == "sine":
-        tt = t - st.start
-        if tt < 0 or (st.cycles > 0 and tt > st.cycles * st.period):
-            return 0.0
-        return math.radians(st.amplitude_deg) * math.sin(2 * math.pi * tt / st.period)
-    if st.mode == "points":
-        xs = [p[0] for p in st.points]
-        ys = [p[1] for p in st.points]
-        return math.radians(float(np.interp(t, xs, ys)))
-    return 0.0

@@ -49,12 +49,14 @@ builds up its side force over about sigma of travel, so F_y lags the kinematic s
 ~sigma/v_X (46 ms at 35 km/h). Eq. 17-18 take F_y at the kinematic angle; the a_Y measurement then pulls
 v_Y to the angle that explains the lagged force, and that lag was the sideslip error left with
 noise-free sensors (serpentine: beta RMSE 0.123 deg clean, 0.021 with a plant without relaxation).
-Eq. R1 (ours): the contact patch carries the relaxed angle
-alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1)), g = 1 - exp(-|v_xw| T / sigma), and F_y is taken at
-alpha_r. The filter keeps alpha_r(k-1) per wheel next to its state (not estimated: the 3-state filter of
-the paper stays): the predict uses alpha_r(k-1) at every cubature point, the update alpha_r(k) of each
-point (g from the predicted mean's wheel speeds), and after the update alpha_r(k) is taken at the
-posterior mean. The first sample (and a restart from outputs) starts it at the kinematic angle.
+Eq. R1 (ours): the contact patch carries the relaxed angle, d alpha_r / dt = |v_xw| / sigma (alpha - alpha_r),
+and F_y is taken at alpha_r. The relaxed angle of each wheel is a state of the filter (X = [v_X, v_Y, r,
+alpha_r,fl..rr], model.py): what a_Y measures is the force of the relaxed angles, and those carry the history
+of v_Y; kept outside the state (known, not estimated), the filter had to learn v_Y from each step's share g of
+the new angle alone, so its P_vy grew with the sample rate (at 1 kHz g is a tenth of its 100 Hz value: the
+covariance tripled while the error halved). Their process noise is ``slip_angle_q`` (the relaxation model's
+error); a start (and a restart) sets them to the kinematic angles with ``initial_slip_angle_std``. With
+``relaxation_length = 0`` they follow the kinematic angle and F_y is the paper's.
 
 Extension: low speed and standstill (``low_speed``). Below it the model's v_X rate is wrong (a brake
 torque held while the car stops reads as a braking force: the RLS sees T = F_X R with the wheel at rest, so
@@ -89,14 +91,14 @@ from services.common.jit import njit
 from services.common.layout import (WireLayout, as_kernel_arg, choice_index, config_dtype, new_record, pack_config,
                                     topic_layout)
 from services.common.logformat import per_wheel
-from services.common.params import GRAVITY, VehicleConfig, load_vehicle
+from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
 from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load, wheel_velocity
 
-from .model import (MODEL_INPUTS, body_accelerations, measurement_model, process_model, relaxation_gain,
-                    relaxed_slip_angle)
+from .model import (ALPHA, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles, measurement_model,
+                    process_model)
 from .selfcheck import SELF_CHECK, self_check_messages, self_check_summary, self_check_update
 
 _pos = {"lo": 0.0, "lo_open": True}
@@ -152,6 +154,10 @@ class StateFilterConfig:
         Friction used before the friction stage's first value, and always with ``mu_feedback = "off"``.
     initial_std : (3,) float
         Standard deviation of the first estimate [m/s, m/s, rad/s].
+    initial_slip_angle_std : float
+        ... of the first relaxed slip angles [rad].
+    slip_angle_q : float
+        Process noise density of the relaxed slip angles [rad^2/s] (the relaxation model's error).
     mu_feedback : str
         "interval" (mu_0 clipped to the friction interval), "estimate" (mu), "upper" (mu_hi) or "off"
         (module docstring).
@@ -209,6 +215,8 @@ class StateFilterConfig:
     yaw_rate_noise_std: float = field(default=0.0052, metadata=_nonneg)
     initial_mu: float = field(default=1.0, metadata={"lo": 0.05, "hi": 1.5})
     initial_std: tuple[float, float, float] = (0.5, 0.2, 0.02)
+    initial_slip_angle_std: float = field(default=0.02, metadata=_pos)
+    slip_angle_q: float = field(default=1e-4, metadata=_nonneg)
     mu_feedback: str = field(default="interval", metadata={"choices": ("interval", "estimate", "upper", "off")})
     mu_floor_margin: float = field(default=1.2, metadata=_nonneg)
     mu_min: float = field(default=0.05, metadata=_pos)
@@ -237,19 +245,17 @@ FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
 #: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest).
 MAX_ROWS = 5
 
-#: The filter's state: x = [v_X, v_Y, r], its square root S, and what the next step needs of this one.
+#: The filter's state: x = [v_X, v_Y, r, alpha_r,fl..rr], its square root S, and what the next step needs of this one.
 STATE = np.dtype([
     ("started", "f8"),            # 1 once x holds an estimate
     ("has_inputs", "f8"),         # 1 once u(k-1) and z(k-1) below are known (0 after a restart from outputs)
     ("t_prev", "f8"),             # time of x [s]
     ("recover_until", "f8"),      # [s] outputs flagged `recovering` until then
-    ("x", "f8", (3,)),
-    ("S", "f8", (3, 3)),          # lower-triangular square root of P
+    ("x", "f8", (N_STATES,)),
+    ("S", "f8", (N_STATES, N_STATES)),   # lower-triangular square root of P
     ("u_prev", MODEL_INPUTS),     # u(k-1)
     ("u", MODEL_INPUTS),          # u(k), while a step builds it (kernels allocate no record of their own)
     ("z_prev", "f8", (3,)),       # z(k-1): a_X, a_Y, r (the adaptive Q(k-1) of Eq. 21)
-    ("has_lag", "f8"),            # 1 once the relaxed slip angles are known
-    ("alpha_lag", "f8", (4,)),    # relaxed slip angle per wheel [rad] (Eq. R1)
     ("innovation", "f8", (MAX_ROWS,)),   # z - z_pred of the last update (NIS), and its rows
     ("innovation_std", "f8", (MAX_ROWS, MAX_ROWS)),   # square root of its covariance
     ("rows", "f8"),
@@ -269,7 +275,8 @@ OUTPUTS = topic_layout("state")
 @njit
 def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
     """Q(k-1) for a step of T s, diagonal: T x the density of Eq. 21 (adaptive) or ``q_fixed``, bounded by
-    Eq. 35, plus the low-speed term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior)."""
+    Eq. 35, plus the low-speed term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior); the
+    relaxed slip angles T x ``slip_angle_q``."""
     for i in range(3):
         if par.adaptive_noise == 0.0:
             q = par.q_fixed[i]
@@ -280,6 +287,8 @@ def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
         if i == 0 and par.low_speed > 0.0:
             q += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
         Q[i] = q * T
+    for i in range(3, Q.shape[0]):
+        Q[i] = par.slip_angle_q * T
 
 
 @njit
@@ -337,7 +346,7 @@ def model_inputs(par, inp, u):
         u.lateral[i, 3] = E
     u.speed_row = 0.0
     u.rest_row = 0.0
-    u.relax = 0.0
+    u.relax = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
 
 
 @njit
@@ -379,15 +388,11 @@ def predict(par, st, t, x, S):
     T = t - st.t_prev
     n = max(1, int(math.ceil(T / par.max_step - 1e-9)))
     u.dt = T / n
-    u.relax = st.has_lag            # F_y at the relaxed slip angles of k-1 (gain 0 over the predict)
-    for i in range(4):
-        u.alpha_lag[i] = st.alpha_lag[i]
-        u.relax_gain[i] = 0.0
-    Q = np.empty(3)
+    Q = np.empty(N_STATES)
     process_noise(par, st.z_prev, (u.mu[0] + u.mu[1] + u.mu[2] + u.mu[3]) / 4.0, st.x[0], u.dt, Q)
     sqrt_q = np.sqrt(Q)
-    X = np.empty((6, 3))
-    Xp = np.empty((6, 3))
+    X = np.empty((2 * N_STATES, N_STATES))
+    Xp = np.empty((2 * N_STATES, N_STATES))
     x[:] = st.x
     S[:, :] = st.S
     for _ in range(n):
@@ -398,18 +403,10 @@ def predict(par, st, t, x, S):
 
 @njit
 def update(par, st, t, u, z, R, x, S, x_new, S_new, innovation, S_z):
-    """Table 2, steps 8-18: the posterior from the prior (x, S) with z(k), u(k), R(k); F_y at the relaxed
-    slip angles with the gain of the prior mean's wheel speeds (Eq. R1)."""
-    if st.has_lag != 0.0:
-        dt = max(t - st.t_prev, 0.0)
-        for i in range(4):
-            v_xw, _ = wheel_velocity(par.vehicle, i, x[0], x[1], x[2], u.cos_d, u.sin_d)
-            u.alpha_lag[i] = st.alpha_lag[i]
-            u.relax_gain[i] = relaxation_gain(dt, v_xw, par.tire.relaxation_length)
-        u.relax = 1.0
-    X = np.empty((6, 3))
+    """Table 2, steps 8-18: the posterior from the prior (x, S) with z(k), u(k), R(k)."""
+    X = np.empty((2 * N_STATES, N_STATES))
     cubature_points_into(x, S, X)
-    Z = np.empty((6, z.shape[0]))
+    Z = np.empty((2 * N_STATES, z.shape[0]))
     measurement_model(par, u, X, Z)
     measurement_update(x, X, Z, z, np.sqrt(R), x_new, S_new, innovation, S_z)
 
@@ -417,23 +414,18 @@ def update(par, st, t, u, z, R, x, S, x_new, S_new, innovation, S_z):
 @njit
 def write_outputs(par, st, t, u, inp, out):
     """The state message at the posterior st.x: body states, sideslip, per-wheel forces, slip ratio and
-    kinematic slip angle, the covariance; the relaxed slip angles of Eq. R1 at the posterior into st."""
+    kinematic slip angle, the covariance of [v_X, v_Y, r]."""
     x = st.x
     w = np.empty((4, 4))
-    body_accelerations(par, u, x[0], x[1], x[2], w[0], w[1], w[2], w[3])
+    body_accelerations(par, u, x, w[0], w[1], w[2], w[3])
     for i in range(4):
         alpha = math.atan(w[2, i])
-        if par.tire.relaxation_length > 0.0:
-            st.alpha_lag[i] = relaxed_slip_angle(u.alpha_lag[i], u.relax_gain[i], alpha) if u.relax != 0.0 else alpha
-        else:
-            st.alpha_lag[i] = 0.0
         out.fx[i] = u.fx[i]
         out.fx_std[i] = inp.fx_std[i]
         out.fy[i] = w[3, i]
         out.fz[i] = u.fz[i]
         out.slip[i] = w[1, i]
         out.alpha[i] = alpha
-    st.has_lag = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
     slow = par.low_speed > 0.0 and abs(x[0]) < par.low_speed
     out.t = t
     out.vx = x[0]
@@ -447,9 +439,21 @@ def write_outputs(par, st, t, u, inp, out):
     for i in range(3):
         for j in range(3):
             acc = 0.0
-            for m in range(3):
+            for m in range(N_STATES):
                 acc += S[i, m] * S[j, m]
             out.cov[3 * i + j] = acc
+
+
+@njit
+def start_slip_angles(par, u, x, S):
+    """The relaxed slip angles of a start: the kinematic ones at (x[0], x[1], x[2]), with
+    ``initial_slip_angle_std`` on S's diagonal."""
+    a = np.empty(4)
+    v = np.empty(4)
+    kinematic_slip_angles(par, u, x[0], x[1], x[2], a, v)
+    for i in range(4):
+        x[ALPHA + i] = a[i]
+        S[ALPHA + i, ALPHA + i] = par.initial_slip_angle_std
 
 
 @njit
@@ -467,16 +471,16 @@ def filter_step(par, st, inp, out):
     gap = st.started != 0.0 and (T <= 0.0 or T > par.gap_time)
     if gap:
         st.started = 0.0
-        st.has_lag = 0.0
         st.recover_until = t + par.recovery_time
     u = st.u
     model_inputs(par, inp, u)
-    x = np.empty(3)
-    S = np.zeros((3, 3))
+    x = np.empty(N_STATES)
+    S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
         x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         x[1] = 0.0
         x[2] = inp.yaw_rate
+        start_slip_angles(par, u, x, S)
         for i in range(3):
             S[i, i] = par.initial_std[i]
         T = par.measurement_correlation_time
@@ -493,7 +497,9 @@ def filter_step(par, st, inp, out):
     z[2] = inp.yaw_rate
     measurement_noise(par, z, T, R)
     m = 3
-    var_vx = S[0, 0] * S[0, 0] + S[0, 1] * S[0, 1] + S[0, 2] * S[0, 2]
+    var_vx = 0.0
+    for j in range(N_STATES):
+        var_vx += S[0, j] * S[0, j]
     if par.wheel_speed_measurement != 0.0:
         z4, r4 = wheel_speed_measurement(par, u, x[0], var_vx, T)
         if u.speed_row != 0.0:
@@ -570,13 +576,16 @@ class SRCKFStateFilter:
         if from_outputs is not None and all(k in from_outputs for k in ("vx", "vy", "yaw_rate")):
             s = st[0]
             s["started"] = 1.0
-            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")]
+            # the body states and their covariance from the message; the relaxed slip angles start at the
+            # message's (kinematic) slip angles, or 0 (a message without them)
+            alpha = [float(from_outputs.get(f"alpha_{w}", 0.0)) for w in WHEELS]
+            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")] + alpha
+            S = np.diag([*self.config.initial_std, *([self.config.initial_slip_angle_std] * 4)])
             cov = from_outputs.get("cov")
             if cov is not None and len(cov) == 9:
                 P = np.asarray(cov, dtype=float).reshape(3, 3)
-                s["S"] = np.linalg.cholesky(0.5 * (P + P.T) + 1e-12 * np.eye(3))
-            else:
-                s["S"] = np.diag(self.config.initial_std)
+                S[:3, :3] = np.linalg.cholesky(0.5 * (P + P.T) + 1e-12 * np.eye(3))
+            s["S"] = S
             s["t_prev"] = float(from_outputs.get("t", np.nan))
         return st
 

@@ -1,11 +1,14 @@
-"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r], Z = [a_X, a_Y, r]
-(and the wheel-speed row z_4 of our extension), as compiled kernels at one state.
+"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r, alpha_r,fl..rr],
+Z = [a_X, a_Y, r] (and the rows z_4, z_5 of our extensions), as compiled kernels at one state.
 
 The longitudinal tire forces come from the RLS stage (inputs); the lateral forces are computed at each
-cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip angles of Eq. 7 and
-slip ratios of Eq. 5 at that point, the vertical loads of Eq. 8 and the latest mu_max of each wheel (Eq. 17-18:
-"Fy from the lateral MF with the latest mu_max"), taken at the relaxed slip angle of Eq. R1 when the tire's
-lateral relaxation is on.
+cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip ratios of Eq. 5 at
+that point, the vertical loads of Eq. 8 and the latest mu_max of each wheel (Eq. 17-18: "Fy from the lateral
+MF with the latest mu_max"), at the slip angle the contact patch carries: with the tire's lateral relaxation
+on (``relaxation_length`` sigma > 0), the relaxed slip angle alpha_r,i, a state of its own (Eq. R1, ours:
+d alpha_r / dt = |v_xw| / sigma (alpha - alpha_r), discretised exactly over a step as
+alpha_r(k+1) = alpha_r(k) + g (alpha(k+1) - alpha_r(k)), g = 1 - exp(-|v_xw| T / sigma)); without it, the
+kinematic slip angle of Eq. 7 (the paper), and the alpha_r states then only follow it.
 
 Everything a model evaluation needs besides the state is the record :data:`MODEL_INPUTS` (u(k)).
 """
@@ -20,6 +23,11 @@ from services.common.tire import lateral_force
 from services.common.vehicle import (aerodynamic_drag, cg_speed, force_in_body, slip_angle_tangent, slip_ratio,
                                      wheel_velocity, yaw_moment)
 
+#: The state: v_X, v_Y [m/s], r [rad/s], then the relaxed slip angle of each wheel fl, fr, rl, rr [rad].
+N_STATES = 7
+#: Index of the first relaxed slip angle in the state.
+ALPHA = 3
+
 #: u(k): the inputs of one sample as the models read them.
 MODEL_INPUTS = np.dtype([
     ("dt", "f8"),                 # time step of the process model [s]
@@ -33,9 +41,7 @@ MODEL_INPUTS = np.dtype([
     ("speed_row", "f8"),          # 1: the wheel-speed row z_4 is measured (weights below)
     ("speed_weights", "f8", (4,)),  # each wheel's weight in z_4 (they sum to 1)
     ("rest_row", "f8"),           # 1: the low-speed row z_5 (v_Y = 0) is measured
-    ("relax", "f8"),              # 1: F_y at the relaxed slip angle of Eq. R1
-    ("alpha_lag", "f8", (4,)),    # relaxed slip angles of the previous sample [rad]
-    ("relax_gain", "f8", (4,)),   # share of the kinematic slip angle taken this step (Eq. R1)
+    ("relax", "f8"),              # 1: F_y at the state's relaxed slip angles (Eq. R1), 0: at the kinematic ones
 ])
 
 
@@ -49,27 +55,28 @@ def relaxation_gain(dt, v_xw, relaxation_length):
 
 @njit
 def relaxed_slip_angle(alpha_lag, gain, alpha):
-    """Eq. R1 (our extension, beyond the paper): the slip angle the contact patch carries,
-    alpha_r(k) = alpha_r(k-1) + g (alpha(k) - alpha_r(k-1))."""
+    """Eq. R1 (our extension, beyond the paper): the slip angle the contact patch carries after a step,
+    alpha_r(k+1) = alpha_r(k) + g (alpha(k+1) - alpha_r(k))."""
     return alpha_lag + gain * (alpha - alpha_lag)
 
 
 @njit
-def wheel_lateral_force(par, u, i, slip, tan_alpha):
-    """F_y of wheel i [N] (Eq. 9 with Eq. 4) at its kinematic slip angle, or at the relaxed one when
-    ``u.relax`` (Eq. R1)."""
+def wheel_lateral_force(par, u, i, slip, tan_alpha, alpha_r):
+    """F_y of wheel i [N] (Eq. 9 with Eq. 4) at the relaxed slip angle ``alpha_r`` when ``u.relax``, else at
+    the kinematic one (tan ``tan_alpha``)."""
     if u.relax != 0.0:
-        tan_alpha = math.tan(relaxed_slip_angle(u.alpha_lag[i], u.relax_gain[i], math.atan(tan_alpha)))
+        tan_alpha = math.tan(alpha_r)
     lat = u.lateral[i]
     return lateral_force(par.tire.theta, lat[0], lat[1], lat[2], lat[3], slip, tan_alpha, u.mu[i])
 
 
 @njit
-def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
-    """Eq. 1 as Eq. 17-18 use it: (a_X, a_Y, r') at the state (vx, vy, r) from the RLS F_x and the modelled
-    F_y, with the aerodynamic drag on a_X (our addition); per wheel, v_xw (Eq. 6), the slip ratio (Eq. 5), tan
-    of the kinematic slip angle (Eq. 7) and F_y are written into the (4,) arrays given."""
+def body_accelerations(par, u, xp, v_xw, slip, tan_alpha, fy):
+    """Eq. 1 as Eq. 17-18 use it: (a_X, a_Y, r') at the state ``xp`` (N_STATES,) from the RLS F_x and the
+    modelled F_y, with the aerodynamic drag on a_X (our addition); per wheel, v_xw (Eq. 6), the slip ratio
+    (Eq. 5), tan of the kinematic slip angle (Eq. 7) and F_y are written into the (4,) arrays given."""
     veh = par.vehicle
+    vx, vy, r = xp[0], xp[1], xp[2]
     FX = 0.0
     FY = 0.0
     MZ = 0.0
@@ -77,7 +84,7 @@ def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
         vxw_i, vyw_i = wheel_velocity(veh, i, vx, vy, r, u.cos_d, u.sin_d)
         s = slip_ratio(u.omega[i], vxw_i, veh.wheel_radius)
         q = slip_angle_tangent(vxw_i, vyw_i)
-        f = wheel_lateral_force(par, u, i, s, q)
+        f = wheel_lateral_force(par, u, i, s, q, xp[ALPHA + i])
         fbx, fby = force_in_body(i, u.fx[i], f, u.cos_d, u.sin_d)
         FX += fbx
         FY += fby
@@ -90,17 +97,36 @@ def body_accelerations(par, u, vx, vy, r, v_xw, slip, tan_alpha, fy):
 
 
 @njit
+def kinematic_slip_angles(par, u, vx, vy, r, alpha, v_xw):
+    """Eq. 7: each wheel's kinematic slip angle [rad] and its speed along its heading v_xw (Eq. 6), into the
+    (4,) arrays given."""
+    for i in range(4):
+        vxw_i, vyw_i = wheel_velocity(par.vehicle, i, vx, vy, r, u.cos_d, u.sin_d)
+        alpha[i] = math.atan(slip_angle_tangent(vxw_i, vyw_i))
+        v_xw[i] = vxw_i
+
+
+@njit
 def process_model(par, u, X, Xp):
-    """Eq. 17 (explicit Euler over T = u.dt) at every point: X(k+1) = X(k) + T [r v_Y + a_X, -r v_X + a_Y,
-    M_z/I_z]; points as rows of X and Xp (p, 3)."""
+    """Eq. 17 (explicit Euler over T = u.dt) at every point: [v_X, v_Y, r](k+1) = [v_X, v_Y, r](k) +
+    T [r v_Y + a_X, -r v_X + a_Y, M_z/I_z], F_y at the point's relaxed slip angles; then Eq. R1 from the new
+    body states: alpha_r(k+1) = alpha_r(k) + g (alpha(k+1) - alpha_r(k)) (g = 1 without relaxation). Points
+    as rows of X and Xp (p, N_STATES)."""
     w = np.empty((4, 4))
+    a = np.empty(4)
+    v = np.empty(4)
     T = u.dt
+    sigma = par.tire.relaxation_length
     for p in range(X.shape[0]):
         vx, vy, r = X[p, 0], X[p, 1], X[p, 2]
-        ax, ay, rdot = body_accelerations(par, u, vx, vy, r, w[0], w[1], w[2], w[3])
+        ax, ay, rdot = body_accelerations(par, u, X[p], w[0], w[1], w[2], w[3])
         Xp[p, 0] = vx + T * (r * vy + ax)
         Xp[p, 1] = vy + T * (-r * vx + ay)
         Xp[p, 2] = r + T * rdot
+        kinematic_slip_angles(par, u, Xp[p, 0], Xp[p, 1], Xp[p, 2], a, v)
+        for i in range(4):
+            g = relaxation_gain(T, v[i], sigma) if sigma > 0.0 else 1.0
+            Xp[p, ALPHA + i] = relaxed_slip_angle(X[p, ALPHA + i], g, a[i])
 
 
 @njit
@@ -111,7 +137,7 @@ def measurement_model(par, u, X, Z):
     w = np.empty((4, 4))
     veh = par.vehicle
     for p in range(X.shape[0]):
-        ax, ay, _ = body_accelerations(par, u, X[p, 0], X[p, 1], X[p, 2], w[0], w[1], w[2], w[3])
+        ax, ay, _ = body_accelerations(par, u, X[p], w[0], w[1], w[2], w[3])
         Z[p, 0] = ax
         Z[p, 1] = ay
         Z[p, 2] = X[p, 2]
