@@ -308,3 +308,32 @@ def records_to_columns(layout: WireLayout, arr: np.ndarray) -> dict[str, np.ndar
         else:
             out[name] = np.array(arr[name])
     return out
+
+
+def kernel_step(kernel, params: np.ndarray, state: np.ndarray, inputs_layout: WireLayout,
+                outputs_layout: WireLayout, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
+    """A stage core's ``step`` around its compiled kernel ``kernel(params, state, inputs, outputs)``: the
+    state copied (the caller's is not modified), the inputs packed, the outputs unpacked.
+
+    Parameters
+    ----------
+    kernel : callable
+        The stage's per-sample kernel, in place on its state record.
+    params : numpy.ndarray
+        The stage's parameter record (shape (1,)).
+    state : numpy.ndarray
+        The stage's state record (shape (1,)).
+    inputs_layout, outputs_layout : WireLayout
+        Of the kernel's input and output records.
+    inputs : mapping
+        The input message's fields.
+
+    Returns
+    -------
+    (numpy.ndarray, dict)
+        The new state and the output message's fields.
+    """
+    st = state.copy()
+    out = outputs_layout.new()
+    kernel(params[0], as_kernel_arg(st)[0], inputs_layout.pack(inputs)[0], out[0])
+    return st, outputs_layout.unpack(out)

@@ -99,7 +99,7 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import WireLayout, as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
+from services.common.layout import WireLayout, config_dtype, kernel_step, new_record, pack_config, topic_layout
 from services.common.logformat import per_wheel
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
@@ -599,10 +599,7 @@ class SimilarityPrincipleFriction:
         (numpy.ndarray, dict)
             The new state and the ``mu`` message fields.
         """
-        st = state.copy()
-        out = OUTPUTS.new()
-        friction_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
-        return st, OUTPUTS.unpack(out)
+        return kernel_step(friction_step, self.params, state, INPUTS, OUTPUTS, inputs)
 
 
 class SlipSlopeFriction(SimilarityPrincipleFriction):

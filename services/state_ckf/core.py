@@ -88,7 +88,7 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import (WireLayout, as_kernel_arg, choice_index, config_dtype, new_record, pack_config,
+from services.common.layout import (WireLayout, choice_index, config_dtype, kernel_step, new_record, pack_config,
                                     topic_layout)
 from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
@@ -604,10 +604,7 @@ class SRCKFStateFilter:
         (numpy.ndarray, dict)
             The new state and the ``state`` message fields.
         """
-        st = state.copy()
-        out = OUTPUTS.new()
-        filter_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
-        return st, OUTPUTS.unpack(out)
+        return kernel_step(filter_step, self.params, state, INPUTS, OUTPUTS, inputs)
 
 
     def self_checks(self, state: np.ndarray) -> dict:

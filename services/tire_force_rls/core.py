@@ -58,7 +58,7 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import as_kernel_arg, config_dtype, new_record, pack_config, topic_layout
+from services.common.layout import config_dtype, kernel_step, new_record, pack_config, topic_layout
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.vehicle import VEHICLE, rolling_resistance_force, vehicle_record, vertical_load
 
@@ -275,10 +275,7 @@ class TireForceRLS:
         (numpy.ndarray, dict)
             The new state and the ``tire_force`` message fields.
         """
-        st = state.copy()
-        out = OUTPUTS.new()
-        rls_step(self.params[0], as_kernel_arg(st)[0], INPUTS.pack(inputs)[0], out[0])
-        return st, OUTPUTS.unpack(out)
+        return kernel_step(rls_step, self.params, state, INPUTS, OUTPUTS, inputs)
 
 
 def make_tire_force_estimator(vehicle: VehicleConfig | None = None, config: RLSConfig | None = None) -> TireForceRLS:
