@@ -2,7 +2,7 @@
 
     python bench/codec.py [--samples 2000] [--runs 5]
 
-Runs the three stage runners in one process as `stage_path.py` does (cached serpentine log, numba cores)
+Runs the three stage runners in one process as `stage_path.py` does (vdse.pipeline.measure.Chain, cached serpentine log)
 to collect the very payloads the services exchange (sensors, tire_force, state, mu), then times, per
 topic and in the same process: decoding each payload with msgpack-python (``unpackb(raw=False,
 strict_map_key=True)``, the codec before) and with msgspec (``services.common.schema``'s decoder), and re-encoding
@@ -21,11 +21,9 @@ from pathlib import Path
 
 import msgpack
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from estimator_cost import git_state  # noqa: E402
-from pipeline_latency import sensor_payloads, source_log  # noqa: E402
-from stage_path import Chain  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout, whichever is installed
+from vdse.benchinfo import machine_line  # noqa: E402
+from vdse.pipeline.measure import Chain, sensor_payloads, source_log  # noqa: E402
 
 from services.common import schema  # noqa: E402
 
@@ -34,7 +32,7 @@ INPUT_OF = {"tire_force_rls": "sensors", "mu_sp": "state"}   # stage -> the topi
 
 def payloads_by_topic(n: int) -> dict[str, list[bytes]]:
     cols = source_log("serpentine", 1000.0, 5.0)
-    chain = Chain("numba")
+    chain = Chain()
     sensors = sensor_payloads(cols, min(n, len(cols["t"])), f"bench-{uuid.uuid4().hex[:8]}")
     for p in sensors:
         chain.sample(p)
@@ -58,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=5)
     a = ap.parse_args(argv)
     print("== vdse bench: codec (msgpack-python vs msgspec on the pipeline's payloads)")
-    print(f"{git_state()}; msgpack {'.'.join(map(str, msgpack.version))}, msgspec {schema.msgspec.__version__}")
+    print(f"{machine_line()}; msgpack {'.'.join(map(str, msgpack.version))}, msgspec {schema.msgspec.__version__}")
     topics = payloads_by_topic(a.samples)
     old_dec = lambda p: msgpack.unpackb(p, raw=False, strict_map_key=True)  # noqa: E731
     old_enc = lambda m: msgpack.packb(m, use_bin_type=True, use_single_float=False)  # noqa: E731

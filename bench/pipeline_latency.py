@@ -3,7 +3,7 @@
     python bench/pipeline_latency.py [--rate 1000] [--duration 60] [--scenario serpentine]
                                                    [--drain-timeout 10] [--filter asrckf] [--method sp]
                                                    [--no-relay] [--relay-handoff MODE] [--no-cache]
-                                                   [--numba] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                                   [--json FILE] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 Processes (all on 127.0.0.1, each a Zenoh peer listening on its own free port and connected to every
 other one, multicast scouting off, as `vdse run` and tests/test_pipeline.py):
@@ -41,317 +41,24 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse
-import dataclasses
-import math
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 import uuid
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-from estimator_cost import cpu_model, git_state  # noqa: E402  (one machine line for every bench)
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout, whichever is installed
 from services.common import schema  # noqa: E402
-from services.common.logformat import MEASURED  # noqa: E402
+from vdse.benchinfo import machine, machine_line, write_result  # noqa: E402
+from vdse.pipeline.measure import (STAGES, Arrivals, ProcWatch, add_stage_arg_option, cpu_times,  # noqa: E402
+                                   data_publisher, drain, first_arrival, fmt_lat, loadavg, machine_share,
+                                   paced_publish, parse_stage_args, pct_ms, relay_seq, sensor_payloads,
+                                   source_log, start_relay, start_stages, vdse_seq, verdict, wait_tokens)
 
-STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 TARGETS = {"p50_ms": 1.0, "p99_ms": 3.0, "ratio": 1.5, "cores": 1.0}
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-# ---------------------------------------------------------------- machine / code
-def loadavg() -> str:
-    try:
-        return " ".join(open("/proc/loadavg").read().split()[:3])
-    except OSError:
-        return "?"
-
-
-def cpu_times() -> dict[str, float]:
-    """Machine-wide CPU seconds (all cpus) by kind, from the first line of /proc/stat."""
-    try:
-        v = [int(x) for x in open("/proc/stat").readline().split()[1:9]]
-    except (OSError, ValueError):
-        return {}
-    return dict(zip(("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal"),
-                    (x / CLK_TCK for x in v)))
-
-
-def machine_share(a: dict, b: dict, wall: float) -> str:
-    """What the whole machine did between two cpu_times(): busy / idle / steal, in cores."""
-    if not a or not b or wall <= 0:
-        return "machine: ?"
-    d = {k: b[k] - a[k] for k in a}
-    busy = sum(d[k] for k in ("user", "nice", "system", "irq", "softirq"))
-    return (f"machine over the run: busy {busy / wall:.2f} cores, idle {(d['idle'] + d['iowait']) / wall:.2f}, "
-            f"steal {d['steal'] / wall:.2f} (of {os.cpu_count()})")
-
-
-
-
-def machine() -> str:
-    cpu = cpu_model()
-    try:
-        from importlib.metadata import version
-        zv = version("eclipse-zenoh")
-    except Exception:  # noqa: BLE001
-        zv = "?"
-    return (f"cpu: {cpu} ({os.cpu_count()} logical cpus)\n"
-            f"python {platform.python_version()} ({platform.python_implementation()}), numpy {np.__version__}, "
-            f"eclipse-zenoh {zv}, msgpack {'.'.join(map(str, msgpack.version))}\n{git_state()}\n"
-            f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME') or '(unset: vdse sets services.common.zconfig.EDGE_RUNTIME)'}")
-
-
-# ---------------------------------------------------------------- /proc
-class ProcWatch:
-    """utime+stime [s] and VmHWM / VmRSS [MiB] of one pid, from /proc."""
-
-    def __init__(self, name: str, pid: int):
-        self.name, self.pid = name, pid
-        self.marks: dict[str, float] = {}
-        self.hwm_mib = float("nan")
-
-    def cpu(self) -> float:
-        try:
-            with open(f"/proc/{self.pid}/stat") as fh:
-                rest = fh.read().rsplit(")", 1)[1].split()
-            return (int(rest[11]) + int(rest[12])) / CLK_TCK      # fields 14, 15: utime, stime
-        except (OSError, IndexError, ValueError):
-            return float("nan")
-
-    def mark(self, label: str) -> None:
-        self.marks[label] = self.cpu()
-
-    def read_hwm(self) -> float:
-        try:
-            for line in open(f"/proc/{self.pid}/status"):
-                if line.startswith("VmHWM:"):
-                    self.hwm_mib = int(line.split()[1]) / 1024.0
-        except OSError:
-            pass
-        return self.hwm_mib
-
-    def between(self, a: str, b: str) -> float:
-        return self.marks.get(b, float("nan")) - self.marks.get(a, float("nan"))
-
-
-# ---------------------------------------------------------------- source log and payloads
-def source_log(scenario: str, rate: float, duration: float, use_cache: bool = True) -> dict[str, np.ndarray]:
-    """MEASURED columns of ``scenario`` simulated at ``rate`` for ``duration`` s (cached as npz)."""
-    p = Path(tempfile.gettempdir()) / "vdse_bench" / f"{Path(scenario).stem}_{rate:g}hz_{duration:g}s_seed0.npz"
-    if use_cache and p.exists():
-        with np.load(p) as z:
-            if all(k in z for k in MEASURED):
-                return {k: z[k] for k in MEASURED}
-    from services.sensor_sim import core as sim
-    scn = sim.load_scenario(scenario)
-    if hasattr(scn, "duration") and abs(scn.duration - duration) > 1e-9:
-        scn = dataclasses.replace(scn, duration=float(duration))
-    t0 = time.perf_counter()
-    log = sim.simulate(scn, rate_hz=rate, seed=0)
-    print(f"simulated {scenario} at {rate:g} Hz for {duration:g} s in {time.perf_counter() - t0:.1f} s "
-          f"(cached in {p})", flush=True)
-    cols = {k: np.asarray(log[k], dtype=float) for k in MEASURED}
-    p.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(p, **cols)
-    return cols
-
-
-def sensor_payloads(cols: dict[str, np.ndarray], n: int, run_id: str, first: int = 0) -> list[bytes]:
-    """Schema-checked sensors messages of rows first..first+n-1 (seq 0..n-1), encoded with plain msgpack."""
-    out = []
-    m = len(cols["t"])
-    for k in range(n):
-        i = (first + k) % m
-        row = {c: float(cols[c][i]) for c in MEASURED}
-        row["t"] = float(k) * float(cols["t"][1] - cols["t"][0]) if m > 1 else 0.0
-        msg = schema.make_message("sensors", row, seq=k, stage="bench_source", run=run_id, impl="bench:log")
-        schema.validate("sensors", msg)
-        out.append(msgpack.packb(msg, use_bin_type=True, use_single_float=False))
-    return out
-
-
-# ---------------------------------------------------------------- zenoh helpers
-def data_publisher(session, key: str):
-    import zenoh
-    return session.declare_publisher(key, encoding=zenoh.Encoding("application/msgpack"),
-                                     congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
-
-
-class Arrivals:
-    """A subscriber callback that only timestamps and keeps the payload (decoded after the run)."""
-
-    def __init__(self, with_key: bool = False):
-        self.items: list = []
-        self.with_key = with_key
-
-    def __call__(self, sample) -> None:
-        t = time.perf_counter()
-        if self.with_key:
-            self.items.append((t, str(sample.key_expr), sample.payload.to_bytes()))
-        else:
-            self.items.append((t, sample.payload.to_bytes()))
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-
-def wait_alive(session, key: str, names, timeout: float, procs=()) -> None:
-    end = time.monotonic() + timeout
-    seen: set[str] = set()
-    while time.monotonic() < end:
-        for p in procs:
-            if not p.alive():
-                raise RuntimeError(f"{p.name} died (exit {p.popen.returncode}):\n{p.tail()}")
-        seen = set()
-        for r in session.liveliness().get(key, timeout=0.5):
-            if r.ok is not None:
-                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        if set(names) <= seen:
-            return
-        time.sleep(0.1)
-    raise RuntimeError(f"not alive after {timeout} s: {sorted(set(names) - seen)}")
-
-
-def paced_publish(items, rate: float, t_pub: np.ndarray | None = None,
-                  tick: float = 0.0) -> tuple[np.ndarray, float, float]:
-    """Publish ``items`` = [(publisher, payload)] at ``rate`` items/s by the wall clock (sleep, no spin:
-    the machine has 2 cores). Returns (publish times, t0, t_end); item i is put at t0 + i/rate or, when
-    late, at once (never skipped); with ``tick`` > 0 [s], at the start of the tick it falls in (the items
-    of one tick back to back). The time is read just before ``put``."""
-    n = len(items)
-    t_pub = np.empty(n) if t_pub is None else t_pub
-    t0 = time.perf_counter() + 0.01
-    period = 1.0 / rate
-    for i, (pub, payload) in enumerate(items):
-        due = i * period if tick <= 0.0 else math.floor(i * period / tick) * tick
-        delay = t0 + due - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        t_pub[i] = time.perf_counter()
-        pub.put(payload)
-    return t_pub, t0, time.perf_counter()
-
-
-def drain(count_fn, want: int, idle: float, limit: float) -> float:
-    """Wait until count_fn() >= want, or no progress for ``idle`` s, or ``limit`` s; returns the time waited."""
-    t0 = time.monotonic()
-    last, last_change = -1, t0
-    while time.monotonic() - t0 < limit:
-        c = count_fn()
-        if c >= want:
-            break
-        if c != last:
-            last, last_change = c, time.monotonic()
-        elif time.monotonic() - last_change > idle:
-            break
-        time.sleep(0.02)
-    return time.monotonic() - t0
-
-
-def first_arrival(items, n: int, decode_seq, run_id: str | None = None) -> np.ndarray:
-    """First arrival time per seq (NaN: never), from Arrivals.items [(t, payload)]."""
-    out = np.full(n, np.nan)
-    for t, payload in items:
-        seq, run = decode_seq(payload)
-        if run_id is not None and run != run_id:
-            continue
-        if 0 <= seq < n and np.isnan(out[seq]):
-            out[seq] = t
-    return out
-
-
-def vdse_seq(payload: bytes):
-    m = msgpack.unpackb(payload, raw=False)
-    return int(m["seq"]), m.get("run")
-
-
-def relay_seq(payload: bytes):
-    from zenoh_relay import seq_of
-    return seq_of(payload), None
-
-
-def pct_ms(lat_s: np.ndarray) -> dict[str, float]:
-    v = lat_s[~np.isnan(lat_s)] * 1e3
-    if not len(v):
-        return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan"), "min": float("nan")}
-    return {"n": int(len(v)), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max()), "min": float(v.min())}
-
-
-def fmt_lat(d: dict) -> str:
-    return f"p50 {d['p50']:9.3f} ms   p99 {d['p99']:9.3f} ms   max {d['max']:9.3f} ms   (n={d['n']})"
-
-
-def verdict(ok: bool) -> str:
-    return "ok" if ok else "MISSED"
-
-
-def start_relay(name, mesh, kin, kout, size, vid, logs, handoff="callback"):
-    """bench/zenoh_relay.py (a script, not a package module) as a process, output to logs/<name>.log."""
-    from vdse.pipeline import supervisor
-    argv = [sys.executable, str(REPO / "bench" / "zenoh_relay.py"), *mesh.args(name), "--in", kin, "--out", kout,
-            "--size", str(size), "--token", f"bench/{vid}/alive/{name}"] + ["--handoff", handoff]
-    fh = open(logs / f"{name}.log", "ab")
-    pop = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                           env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    fh.close()
-    return supervisor.Proc(name, pop, logs / f"{name}.log", argv)
-
-
-def parse_stage_args(items) -> dict[str, list[str]]:
-    """``--stage-arg STAGE:ARGS`` (repeatable) -> {stage: [args]}, e.g. 'state_ckf:--core mod:factory'."""
-    import shlex
-    out: dict[str, list[str]] = {}
-    for it in items or []:
-        stage, _, rest = it.partition(":")
-        if stage not in STAGES:
-            raise SystemExit(f"--stage-arg {it!r}: stage must be one of {', '.join(STAGES)}")
-        out.setdefault(stage, []).extend(shlex.split(rest))
-    return out
-
-
-def add_stage_arg_option(ap) -> None:
-    ap.add_argument("--stage-arg", action="append", default=[], metavar="STAGE:ARGS",
-                    help="extra flags for one stage, e.g. 'state_ckf:--core MODULE:CALLABLE' (repeatable)")
-
-
-# ---------------------------------------------------------------- --numba: the services' own --backend numba
-STAGE_NAMES = ("tire_force_rls", "state_ckf", "mu_sp")
-
-
-def numba_args(extra: dict[str, list[str]]) -> dict[str, list[str]]:
-    """Add ``--backend numba`` to every stage (numba must be installed)."""
-    import numba  # noqa: F401 - fail here, not in three stage processes
-    for st in STAGE_NAMES:
-        extra.setdefault(st, []).extend(["--backend", "numba"])
-    return extra
-
-
-def add_numba_option(ap) -> None:
-    ap.add_argument("--numba", action="store_true",
-                    help="run the stages with --backend numba (the kernels of services/<stage>/fast.py)")
-
-
-def start_stages(mesh, vid: str, logs: Path, extra: dict[str, list[str]] | None = None):
-    from vdse.pipeline import supervisor
-    env = dict(os.environ)     # `bench.pipeline_latency` importable by the stages (for --numba)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    procs = []
-    for s in STAGES:
-        procs.append(supervisor.start(s, mesh.args(s) + ["--vehicle-id", vid, "--realtime"]
-                                      + (extra or {}).get(s, []), logs, env=env))
-    return procs
 
 
 # ---------------------------------------------------------------- main
@@ -373,11 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-cache", action="store_true", help="re-simulate the source log")
     ap.add_argument("--vehicle-id", default="bench")
     add_stage_arg_option(ap)
-    add_numba_option(ap)
+    ap.add_argument("--json", metavar="FILE", default=None,
+                    help="write the figures here (default bench/results/pipeline_latency.json)")
     args = ap.parse_args(argv)
     extra = parse_stage_args(args.stage_arg)
-    if args.numba:
-        numba_args(extra)
 
     import zenoh
     from vdse.pipeline import supervisor
@@ -385,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     from vdse.pipeline.testing import Mesh
 
     print("== vdse bench: pipeline_latency (real time, 3 stage processes + this source, loopback Zenoh)")
-    print(machine())
+    info = machine()
+    print(machine_line(info))
+    print(f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME') or '(unset: vdse sets services.common.zconfig.EDGE_RUNTIME)'}")
     load_before = loadavg()
     print(f"load average (1/5/15 min) at start: {load_before}")
     rate, vid = args.rate, args.vehicle_id
@@ -409,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     zenoh.init_log_from_env_or("error")
     extra.setdefault("state_ckf", []).extend(["--filter", args.filter])
     extra.setdefault("mu_sp", []).extend(["--method", args.method])
-    if args.stage_arg or args.numba:
+    if args.stage_arg:
         print(f"stage flags: {extra}")
     procs = start_stages(mesh, vid, logs, extra)
     relays = []
@@ -425,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             def size_cb(topic):
                 return lambda s: sizes[topic].append(len(s.payload.to_bytes()))
             size_subs = [session.declare_subscriber(schema.key(vid, t), size_cb(t)) for t in ("tire_force", "state")]
-            wait_alive(session, f"vdse/{vid}/alive/*", STAGES, 60.0, procs)
+            wait_tokens(session, f"vdse/{vid}/alive/*", STAGES, 60.0, procs)
             # warm-up 1: stage imports/JIT-free paths, payload sizes
             paced_publish([(pub, b) for b in warm], rate)
             drain(lambda: len(mu), n_warm, 3.0, 30.0)
@@ -444,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
                     relays.append(start_relay(name, mesh, kin, kout, sz, vid, logs, args.relay_handoff))
                 watches += [ProcWatch(r.name, r.popen.pid) for r in relays]
                 sub_relay = session.declare_subscriber(f"bench/{vid}/relay/c", relay_arr)
-                wait_alive(session, f"bench/{vid}/alive/*", [r.name for r in relays], 30.0, relays)
+                wait_tokens(session, f"bench/{vid}/alive/*", [r.name for r in relays], 30.0, relays)
             # warm-up 2: both paths
             mu.items.clear()
             paced_publish([(pub, b) for b in warm2], rate)
@@ -500,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  seqs without mu: {len(miss)} (first {miss[0]}, last {miss[-1]}); "
               f"mu throughput during publishing {back_at_end / pub_wall:.1f} /s vs. {rate:g} /s offered")
     lp = pct_ms(lat)
+    fig = {"rate_hz": rate, "duration_s": args.duration, "scenario": args.scenario, "filter": args.filter,
+           "method": args.method, "published": n, "lost": lost, "latency_ms": lp}
     print(f"latency sensors put -> mu arrival: {fmt_lat(lp)}")
     print(f"  targets p50 <= {TARGETS['p50_ms']} ms: {verdict(lp['p50'] <= TARGETS['p50_ms'])}, "
           f"p99 <= {TARGETS['p99_ms']} ms: {verdict(lp['p99'] <= TARGETS['p99_ms'])}")
@@ -514,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
               f"lost {rlost}):")
         print(f"  latency sensors put -> relay c:  {fmt_lat(rl)}")
         r50, r99 = lp["p50"] / rl["p50"], lp["p99"] / rl["p99"]
+        fig.update(relay_latency_ms=rl, relay_lost=rlost, ratio_p50=r50, ratio_p99=r99)
         print(f"  ratio pipeline / relay: p50 {r50:.2f}, p99 {r99:.2f} "
               f"[target <= {TARGETS['ratio']}: {verdict(max(r50, r99) <= TARGETS['ratio'])}]")
     print()
@@ -533,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
                 if st else "")
         print(f"{w.name:<16}{w.pid:>8}{c_pub:>11.2f}{c_pub / pub_wall:>11.3f}{c_all:>14.2f}"
               f"{str(processed if processed is not None else '-'):>11}{per:>15}{w.hwm_mib:>11.1f}  {cstr}")
+        fig.setdefault("processes", {})[w.name] = {"cores_publishing": c_pub / pub_wall, "cpu_s_with_drain": c_all,
+                                                   "processed": processed, "vmhwm_mib": w.hwm_mib}
         if w.name in STAGES:
             tot_pub += c_pub
             tot_all += c_all
@@ -542,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{waited:.1f} s drain)")
     print(machine_share(ct0, ct1, run_wall))
     print(f"load average (1/5/15 min) at start {load_before}, at end {load_after}; logs: {logs}")
+    fig.update(services_cores=tot_pub / pub_wall, load_before=load_before, load_after=load_after)
+    out = write_result("pipeline_latency", fig, "python bench/pipeline_latency.py " + " ".join(argv or sys.argv[1:]),
+                       args.json)
+    print(f"figures: {out}")
     return 0
 
 

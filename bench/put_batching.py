@@ -108,10 +108,9 @@ def main(argv=None) -> int:
     if a.role == "pub":
         return publisher(rest, a)
     from vdse.pipeline.testing import Mesh
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from estimator_cost import git_state
+    from vdse.benchinfo import machine_line
     print("== vdse bench: put_batching (CPU per message, Zenoh put and receipt, loopback peers)")
-    print(f"{git_state()}; {a.messages} messages of {a.size} B on {a.keys} keys, bursts of {a.burst} every "
+    print(f"{machine_line()}; {a.messages} messages of {a.size} B on {a.keys} keys, bursts of {a.burst} every "
           f"{a.period_ms:g} ms; load average {os.getloadavg()[0]:.2f}")
     res = {}
     for mode in ("together", "spread"):

@@ -1,10 +1,9 @@
 """`vdse record` beside a real-time pipeline: messages lost (counted in = written) and the recorder's CPU.
 
-    python bench/record_cost.py [--rate 1000] [--duration 10] [--scenario serpentine] [--no-numba]
+    python bench/record_cost.py [--rate 1000] [--duration 10] [--scenario serpentine]
 
 Processes (all on 127.0.0.1, each a Zenoh peer on its own free port connected to every other one, as
-`vdse run`): the three estimator stages ``--realtime`` (``--backend numba`` when numba is installed:
-the numpy state filter cannot keep 1 kHz), ``vdse record --vehicle-id ego`` attached as a separate
+`vdse run`): the three estimator stages ``--realtime``, ``vdse record --vehicle-id ego`` attached as a separate
 process, and ``sensor_sim --realtime --rate RATE --max-samples N`` started once the stages and the
 recorder are up. After the source ends, the stages' counters are read (``vdse status``'s query) and
 the recorder is stopped with SIGINT; it prints what it received, wrote and rejected.
@@ -32,16 +31,11 @@ sys.path.insert(0, str(REPO))
 
 from services.common import schema  # noqa: E402
 from vdse.pipeline import supervisor  # noqa: E402
+from vdse.benchinfo import git_commit  # noqa: E402
+from vdse.pipeline.measure import loadavg, proc_cpu  # noqa: E402
 from vdse.pipeline.testing import Mesh, wait_alive  # noqa: E402
 
 STAGES = supervisor.ESTIMATOR_STAGES
-
-
-def proc_cpu(pid: int) -> float:
-    """utime+stime [s] of ``pid`` (/proc/<pid>/stat)."""
-    with open(f"/proc/{pid}/stat") as fh:
-        f = fh.read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def thread_cpu(pid: int) -> dict[str, float]:
@@ -59,24 +53,11 @@ def thread_cpu(pid: int) -> dict[str, float]:
     return out
 
 
-def loadavg() -> str:
-    return " ".join(open("/proc/loadavg").read().split()[:3])
-
-
-def git_rev() -> str:
-    try:
-        return subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True,
-                              text=True, timeout=10).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return "?"
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of samples")
     ap.add_argument("--scenario", default="serpentine")
-    ap.add_argument("--no-numba", action="store_true", help="numpy stages (they will shed samples at 1 kHz)")
     ap.add_argument("--stage-arg", action="append", default=[], metavar="FLAG",
                     help="extra flag for the three estimator stages (repeatable), e.g. --stage-arg=--poll-ms=5")
     ap.add_argument("--recorder-env", action="append", default=[], metavar="KEY=VALUE",
@@ -93,11 +74,6 @@ def main() -> int:
     a = ap.parse_args()
     if a.child_floor:
         return floor_child(a.child_floor, a.rest)
-    try:
-        import numba  # noqa: F401
-        numba_ok = not a.no_numba
-    except ModuleNotFoundError:
-        numba_ok = False
     import zenoh
 
     from services.common.zconfig import use_edge_runtime
@@ -106,10 +82,10 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="vdse_record_cost_"))
     out = work / "bench.mcap"
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
-          f"{platform.python_version()}, load {loadavg()}, code {git_rev()}")
+          f"{platform.python_version()}, load {loadavg()}, code {git_commit()}")
     print(f"zenoh: {'clients of one router' if a.router else 'a full mesh of peers'}")
-    print(f"pipeline: {a.scenario} at {a.rate:g} Hz for {a.duration:g} s ({n} samples), realtime, stages "
-          f"{'numba' if numba_ok else 'numpy'} {' '.join(a.stage_arg)}; recorder: vdse record --vehicle-id ego"
+    print(f"pipeline: {a.scenario} at {a.rate:g} Hz for {a.duration:g} s ({n} samples), realtime, stage "
+          f"flags {' '.join(a.stage_arg) or '(none)'}; recorder: vdse record --vehicle-id ego"
           f"{' --callbacks' if a.callbacks else ''} (its own process)")
     mesh = Mesh(["bench", "recorder", *STAGES, "sensor_sim", "router"])
     router = None
@@ -125,8 +101,7 @@ def main() -> int:
             from services.common.zconfig import loopback_config
             return loopback_config(None, [rport], mode="client")
         mesh.config = _cfg
-    be = ["--backend", "numba"] if numba_ok else []
-    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", "ego", "--realtime"] + be + a.stage_arg,
+    procs = [supervisor.start(s, mesh.args(s) + ["--vehicle-id", "ego", "--realtime"] + a.stage_arg,
                              work / "logs")
              for s in STAGES]
     if a.floor:
@@ -191,6 +166,11 @@ def main() -> int:
         print(f"lost: {'none' if not lost_any else 'SOME'} (target 0) -> {'PASS' if not lost_any else 'MISS'}")
         print(f"file: {out.stat().st_size / 1e6:.1f} MB, {sum(counts['written'].values())} messages; load {loadavg()}")
         rc = 0 if (cores <= 0.1 and not lost_any) else 1
+        from vdse.benchinfo import write_result
+        print("figures: " + str(write_result("record_cost", {
+            "rate_hz": a.rate, "duration_s": a.duration, "router": bool(a.router), "published": published,
+            "written": dict(counts["written"]), "lost_any": bool(lost_any), "recorder_cores": cores,
+            "target_cores": 0.1}, "python bench/record_cost.py " + " ".join(sys.argv[1:]))))
     finally:
         if rec.poll() is None:
             rec.kill()

@@ -19,7 +19,6 @@ import argparse
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]

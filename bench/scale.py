@@ -2,7 +2,7 @@
 
     python bench/scale.py [--ns 1,2,5,10,20,50,100] [--rate 100] [--duration 5] [--warmup 1]
                                         [--p99-limit 100] [--drain-timeout 10] [--keep-going] [--no-bisect] [--retries 1]
-                                        [--numba] [--poll-ms MS] [--source-tick-ms MS] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
+                                        [--json FILE] [--poll-ms MS] [--source-tick-ms MS] [--stage-arg 'state_ckf:--core MODULE:CALLABLE' ...]
 
 For each N (fresh processes every time): the three estimator stages ``python -m services.<stage>
 --vehicle-id '*' --realtime`` (one process each, loopback peers, multicast scouting off, as
@@ -15,7 +15,7 @@ whose clocks are not evenly spread; their puts then share Zenoh's batches, see b
 subscribes ``vdse/*/mu`` and times every (vehicle, seq) from its put to its mu with one clock.
 
 A trial starts with a join: seq 0 of every vehicle, unpaced, and a wait (<= 120 s) for all N mu, so that
-each stage has created its per-vehicle core, publisher and liveliness token (with ``--numba``: loaded the
+each stage has created its per-vehicle core, publisher and liveliness token (and loaded its compiled
 kernels) before the clock runs. Then ``--warmup`` + ``--duration`` s of paced samples; the warm-up ones
 must come out too (loss counts every seq) but are not in the latency figures. Then a drain (every mu back, or none for 3 s, or ``--drain-timeout``).
 
@@ -45,11 +45,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pipeline_latency import (STAGES, Arrivals, ProcWatch, cpu_times, data_publisher, drain,  # noqa: E402
-                              loadavg, machine, machine_share, paced_publish, pct_ms, sensor_payloads,
-                              source_log, start_stages, wait_alive,
-                              add_stage_arg_option, parse_stage_args, add_numba_option, numba_args)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout, whichever is installed
+from vdse.benchinfo import machine_line, write_result  # noqa: E402
+from vdse.pipeline.measure import (STAGES, Arrivals, ProcWatch, add_stage_arg_option, cpu_times,  # noqa: E402
+                                   data_publisher, drain, loadavg, machine_share, paced_publish, parse_stage_args,
+                                   pct_ms, sensor_payloads, source_log, start_stages, wait_tokens)
 
 from services.common import schema  # noqa: E402
 
@@ -73,8 +73,6 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     logs = logs_root / f"n{N}"
     mesh = Mesh(("bench",) + STAGES)
     extra = parse_stage_args(args.stage_arg)
-    if args.numba:
-        numba_args(extra)
     if args.poll_ms:
         for st in STAGES:
             extra.setdefault(st, []).extend(["--poll-ms", f"{args.poll_ms:g}"])
@@ -87,10 +85,10 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
             pubs = [data_publisher(session, schema.key(v, "sensors")) for v in vids]
             mu = Arrivals()
             sub = session.declare_subscriber("vdse/*/mu", mu)
-            wait_alive(session, "vdse/*/alive/*", STAGES, 60.0, procs)
+            wait_tokens(session, "vdse/*/alive/*", STAGES, 60.0, procs)
             time.sleep(0.2)
             # join: seq 0 of every vehicle, unpaced, and wait for its mu, so that each stage has created
-            # its per-vehicle core/publisher/token (and, with --numba, loaded the kernels) before the clock runs
+            # its per-vehicle core/publisher/token (and loaded its compiled kernels) before the clock runs
             t_pub = np.empty(N * n)
             for i in range(N):
                 t_pub[i] = time.perf_counter()
@@ -182,18 +180,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-bisect", action="store_true",
                     help="do not bisect between the last passing and the first failing N")
     add_stage_arg_option(ap)
-    add_numba_option(ap)
+    ap.add_argument("--json", metavar="FILE", default=None, help="write the figures here (default bench/results/scale.json)")
     args = ap.parse_args(argv)
     parse_stage_args(args.stage_arg)
-    if args.numba:
-        print(f"stage flags: {numba_args({})}")
     ns = [int(x) for x in args.ns.split(",") if x.strip()]
     import zenoh
     from services.common.zconfig import use_edge_runtime
     use_edge_runtime()      # as every vdse process (children inherit it)
     zenoh.init_log_from_env_or("error")
     print("== vdse bench: scale (one process per stage, --vehicle-id '*', N vehicles from this source)")
-    print(machine())
+    print(machine_line())
     print(f"load average (1/5/15 min) at start: {loadavg()}")
     cols = source_log(args.scenario, args.rate, 30.0)
     print(f"source: {args.scenario} at {args.rate:g} Hz per vehicle, trial = {args.warmup:g} s warm-up + "
@@ -242,6 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"largest N live without loss (p99 <= {args.p99_limit:g} ms): {best} "
           f"[target >= {TARGET_N}: {'ok' if best >= TARGET_N else 'MISSED'}]")
     print(f"load average (1/5/15 min) at end: {loadavg()}; logs: {logs_root}")
+    keep = ("N", "offered", "published", "error", "pass", "paced", "lost", "lat", "cores", "hwm", "load")
+    out = write_result("scale", {"vehicles_live": best, "target": TARGET_N, "rate_hz": args.rate,
+                                 "poll_ms": args.poll_ms, "p99_limit_ms": args.p99_limit,
+                                 "trials": [{k: r[k] for k in keep if k in r} for r in results]},
+                       "python bench/scale.py " + " ".join(argv or sys.argv[1:]), args.json)
+    print(f"figures: {out}")
     return 0
 
 

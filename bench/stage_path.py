@@ -1,6 +1,6 @@
 """The stages' own per-message Python path, without Zenoh: decode, sequence, core step, encode.
 
-    python bench/stage_path.py [--samples 2000] [--runs 5] [--backend numba|numpy] [--profile STAGE]
+    python bench/stage_path.py [--samples 2000] [--runs 5] [--profile STAGE]
 
 Runs the three stage runners (``services/common/runner.py``, real-time mode, as the live services)
 in one process, chained by hand: the sensors payloads of the cached serpentine log go to
@@ -25,93 +25,13 @@ import argparse
 import statistics
 import sys
 import time
-import types
 import uuid
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from estimator_cost import git_state  # noqa: E402
-from pipeline_latency import sensor_payloads, source_log  # noqa: E402
-
-from services.common.runner import StageRunner  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout, whichever is installed
 from services.common import schema  # noqa: E402
-
-STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
-
-
-class _Pub:
-    def __init__(self):
-        self.last = None
-
-    def put(self, data):
-        self.last = data
-
-
-class _Token:
-    def undeclare(self):
-        pass
-
-
-class FakeSession:
-    """Enough of a zenoh.Session for StageRunner._handle/_publish: publishers keep their last payload."""
-
-    def __init__(self):
-        self.pubs: dict[str, _Pub] = {}
-
-    def declare_publisher(self, key, **kw):
-        return self.pubs.setdefault(key, _Pub())
-
-    def liveliness(self):
-        return types.SimpleNamespace(declare_token=lambda k: _Token())
-
-
-def build_runners(backend: str) -> dict[str, StageRunner]:
-    from services.mu_sp import service as mu
-    from services.state_ckf import service as ckf
-    from services.tire_force_rls import service as rls
-    base = dict(vehicle=None, core=None, backend=backend, vehicle_id="ego", realtime=True)
-    specs = {"tire_force_rls": rls.build_spec(argparse.Namespace(**base)),
-             "state_ckf": ckf.build_spec(argparse.Namespace(**base, filter="asrckf")),
-             "mu_sp": mu.build_spec(argparse.Namespace(**base, method="sp"))}
-    return {n: StageRunner(s, "ego", realtime=True, log=lambda s: None) for n, s in specs.items()}
-
-
-class Chain:
-    """The three runners fed by hand, with per-stage CPU accumulators."""
-
-    def __init__(self, backend: str):
-        self.runners = build_runners(backend)
-        for r in self.runners.values():         # what StageRunner.run sets up, with the stand-in session
-            r._session = FakeSession()
-            r._tokens["ego"] = _Token()
-        self.cpu = dict.fromkeys(STAGES, 0.0)
-        self._last_out: dict[str, bytes | None] = {}
-        self.wire: dict[str, list] = {s: [] for s in STAGES}   # stage -> [(payload in, payload out or None)]
-        self.profile = None             # (stage, cProfile.Profile): profile that stage's calls only
-
-    def handle(self, stage, topic, payload):
-        r = self.runners[stage]
-        prof = self.profile[1] if self.profile and self.profile[0] == stage else None
-        t0 = time.process_time()
-        if prof:
-            prof.enable()
-        r._handle(topic, f"vdse/ego/{topic}", payload)
-        if prof:
-            prof.disable()
-        self.cpu[stage] += time.process_time() - t0
-        pub = r._pubs.get("ego")
-        out = pub.last if pub is not None else None
-        self.wire[stage].append((payload, out if out is not self._last_out.get(stage) else None))
-        self._last_out[stage] = out
-        return out
-
-    def sample(self, sensors: bytes):
-        tf = self.handle("tire_force_rls", "sensors", sensors)
-        self.handle("state_ckf", "sensors", sensors)
-        st = self.handle("state_ckf", "tire_force", tf)
-        mu = self.handle("mu_sp", "state", st)
-        self.handle("state_ckf", "mu", mu)
+from vdse.benchinfo import machine_line  # noqa: E402
+from vdse.pipeline.measure import STAGES, Chain, sensor_payloads, source_log  # noqa: E402
 
 
 def codec_cost(wire: list) -> float:
@@ -154,17 +74,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--backend", choices=("numpy", "numba"), default="numba")
     ap.add_argument("--profile", choices=STAGES, default=None)
     args = ap.parse_args(argv)
     print("== vdse bench: stage_path (the stage runners' per-message path, no Zenoh)")
-    print(f"{git_state()}; backend {args.backend}")
+    print(machine_line())
     cols = source_log("serpentine", 1000.0, 5.0)
     n = min(args.samples, len(cols["t"]))
     runs = []
     for r in range(args.runs + 1):              # run 0: warm-up (numba compile/load, first-vehicle setup)
         payloads = sensor_payloads(cols, n, f"bench-{uuid.uuid4().hex[:8]}")
-        chain = Chain(args.backend)
+        chain = Chain()
         acc = core_share(chain)
         if args.profile and r == args.runs:
             import cProfile

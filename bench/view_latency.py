@@ -29,9 +29,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
 
-from record_cost import git_rev, loadavg, proc_cpu  # noqa: E402
+from vdse.pipeline.measure import loadavg, proc_cpu  # noqa: E402
+from vdse.benchinfo import git_commit  # noqa: E402
 
 from services.common import schema  # noqa: E402
 from services.common.zconfig import free_ports, use_edge_runtime  # noqa: E402
@@ -84,7 +84,7 @@ def main() -> int:
 
     use_edge_runtime()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
-          f"{platform.python_version()}, load {loadavg()}, code {git_rev()}")
+          f"{platform.python_version()}, load {loadavg()}, code {git_commit()}")
     mesh = Mesh(["bench", "view"])
     port = free_ports(1)[0]
     view = subprocess.Popen([sys.executable, "-m", "vdse.cli", "view", "--port", str(port), "--vehicle-id", "ego",
@@ -167,6 +167,11 @@ def main() -> int:
         print(f"vdse view counters: {out.strip().splitlines()[-1]}")
     except IndexError:
         print(f"vdse view printed nothing; stderr: {err[-500:]}")
+    from vdse.benchinfo import write_result
+    print("figures: " + str(write_result("view_latency", {
+        "rate_hz": a.rate, "messages": n, "lost": lost, "latency_ms": {"p50": p50, "p99": p99, "max": mx},
+        "view_cores": (c1 - c0) / max(w1 - w0, 1e-9), "target_p99_ms": 20.0},
+        "python bench/view_latency.py " + " ".join(sys.argv[1:]))))
     return 0 if (p99 <= 20 and lost == 0) else 1
 
 

@@ -40,7 +40,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.common.zconfig import add_config_arguments, get_config_from_args  # noqa: E402
 
-MAGIC = b"VDSR"
+from vdse.pipeline.measure import RELAY_MAGIC as MAGIC  # noqa: E402
 
 
 def seq_of(payload: bytes) -> int:

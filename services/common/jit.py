@@ -15,10 +15,10 @@ which numba uses to name its cache entry.
 """
 from __future__ import annotations
 
-import ast
 import hashlib
 import importlib.util
 import os
+import re
 import sys
 from functools import lru_cache
 from pathlib import Path
@@ -50,22 +50,31 @@ def _module_file(name: str) -> Path | None:
     return Path(origin) if origin and origin.endswith(".py") else None
 
 
+#: ``import a.b, c`` and ``from .x import (y, z)`` statements (parenthesised names may span lines). A text scan,
+#: not a parse: ~20x faster at start-up, and what it may over-match (an import written in a docstring) only
+#: makes the hash cover one more module, never one less.
+_IMPORT_RE = re.compile(r"^[ \t]*(?:from[ \t]+(\.*[\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n#;]*)"
+                        r"|import[ \t]+([^\n#;]*))", re.M)
+
+
 def _imports(name: str, source: str) -> set[str]:
     """The project modules that module ``name`` imports (absolute and relative imports, any nesting)."""
     path = _module_file(name)
     package = name if path is not None and path.name == "__init__.py" else name.rpartition(".")[0]
     out: set[str] = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parts = package.split(".")
-                parts = parts[: len(parts) - node.level + 1]
-                base = ".".join(parts + ([base] if base else []))
-            out.add(base)
-            out.update(f"{base}.{a.name}" for a in node.names)   # `from pkg import module`
+    for frm, names, plain in _IMPORT_RE.findall(source):
+        if plain:
+            out.update(n.split()[0] for n in plain.split(",") if n.strip())
+            continue
+        base = frm.lstrip(".")
+        level = len(frm) - len(base)
+        if level:
+            parts = package.split(".")
+            parts = parts[: len(parts) - level + 1]
+            base = ".".join(parts + ([base] if base else []))
+        out.add(base)
+        out.update(f"{base}.{n.split()[0]}" for n in names.strip("()").replace("\\\n", " ").split(",")
+                   if n.strip())                                 # `from pkg import module`
     return {m for m in out if m and _module_file(m) is not None}
 
 
@@ -119,6 +128,10 @@ def njit(fn=None, **options):
 def ufunc(kernel, nargs: int):
     """Kernel ``kernel`` of ``nargs`` float arguments as a numpy ufunc (the same code, broadcast over arrays).
 
+    The ufunc is built on its first call: building it (compiling, or loading from the cache, its
+    element-wise loop) takes a few tenths of a second, which a stage process that never calls it must not
+    pay before it serves.
+
     Parameters
     ----------
     kernel : numba dispatcher
@@ -129,11 +142,23 @@ def ufunc(kernel, nargs: int):
     Returns
     -------
     callable
-        A ufunc (``np.vectorize`` of the plain function under ``NUMBA_DISABLE_JIT=1``).
+        Called as a ufunc (``np.vectorize`` of the plain function under ``NUMBA_DISABLE_JIT=1``).
     """
-    fn = getattr(kernel, "py_func", kernel)
-    if not COMPILED:
-        return np.vectorize(fn, otypes=[float])
-    return numba.vectorize([f"f8({', '.join(['f8'] * nargs)})"],
-                           cache=os.environ.get("VDSE_JIT_CACHE", "1") != "0")(fn)
+    return _LazyUfunc(getattr(kernel, "py_func", kernel), nargs)
 
+
+class _LazyUfunc:
+    """A numpy ufunc of a scalar function, built on the first call (see :func:`ufunc`)."""
+
+    def __init__(self, fn, nargs: int):
+        self._fn, self._nargs, self._ufunc = fn, nargs, None
+        self.__doc__, self.__name__ = fn.__doc__, fn.__name__
+
+    def __call__(self, *args, **kwargs):
+        if self._ufunc is None:
+            if not COMPILED:
+                self._ufunc = np.vectorize(self._fn, otypes=[float])
+            else:
+                self._ufunc = numba.vectorize([f"f8({', '.join(['f8'] * self._nargs)})"],
+                                              cache=os.environ.get("VDSE_JIT_CACHE", "1") != "0")(self._fn)
+        return self._ufunc(*args, **kwargs)

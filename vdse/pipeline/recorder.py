@@ -1,7 +1,6 @@
 """Records what a vehicle's pipeline publishes (sensors, truth, state, mu) and joins it by seq."""
 from __future__ import annotations
 
-import queue
 import threading
 import time
 from collections import Counter

@@ -49,17 +49,13 @@ class Mesh:
 
 
 def wait_alive(session, vehicle_id: str, stages, timeout: float = 30.0) -> bool:
-    import time
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        seen = set()
-        for r in session.liveliness().get(f"vdse/{vehicle_id}/alive/*", timeout=0.5):
-            if r.ok is not None:
-                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        if set(stages) <= seen:
-            return True
-        time.sleep(0.1)
-    return False
+    """True once every one of ``stages`` has its liveliness token for ``vehicle_id``, False after ``timeout`` s."""
+    from vdse.pipeline.measure import wait_tokens
+    try:
+        wait_tokens(session, f"vdse/{vehicle_id}/alive/*", stages, timeout)
+    except RuntimeError:
+        return False
+    return True
 
 
 class ConstantMuCore:
