@@ -9,7 +9,8 @@ Sources (``vdse/benchinfo.py`` writes them with the machine, CPU, load and commi
 * ``bench/results/replay_speed.json``        - ``python bench/replay_speed.py``
 * ``bench/results/evaluation.json``          - ``vdse evaluate --out DIR`` then ``cp DIR/targets.json bench/results/evaluation.json``
 * ``analysis/results/mu_observability.json`` - ``python analysis/mu_observability.py``
-* ``bench/results/pipeline_latency.json``, ``bench/results/scale.json`` - those benches
+* ``bench/results/{startup,pipeline_latency,scale,record_cost,view_latency,flood}.json`` - those benches
+  (the ``performance`` block: one row per figure, from whichever of them exist)
 
 A block whose JSON is missing says so (the figure has not been measured on this code).
 """
@@ -30,7 +31,10 @@ SOURCES = {
     "mu_observability": REPO / "analysis" / "results" / "mu_observability.json",
     "pipeline_latency": REPO / "bench" / "results" / "pipeline_latency.json",
     "scale": REPO / "bench" / "results" / "scale.json",
+    "performance": REPO / "bench" / "results",
 }
+#: The benches of the ``performance`` block, in the order of its rows.
+PERFORMANCE = ("replay_speed", "startup", "pipeline_latency", "scale", "record_cost", "view_latency", "flood")
 BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
 
 
@@ -158,6 +162,70 @@ def render_scale(doc: dict) -> str:
     return render_pipeline_latency(doc)
 
 
+def _perf_rows(name: str, f: dict) -> list[list[str]]:
+    """(figure, value, target) rows of one bench's figures for the performance table."""
+    g = lambda k, d=None: f.get(k, d)  # noqa: E731
+    if name == "replay_speed":
+        return [["estimator chain in one process (`vdse replay`'s kernels)", f"{g('replay_samples_per_s'):,.0f} samples/s",
+                 ">= 20,000"],
+                ["... against one FilterPy UKF step, 3 states, same run", f"{g('ratio_to_ukf'):.3f} x", "<= 0.35"]]
+    if name == "startup":
+        return [["first run, empty compile cache (`vdse replay`, 1-s log)", f"{g('replay_cold_s'):.1f} s", ""],
+                ["warm start (same, cache filled)", f"{g('replay_warm_s'):.1f} s", ""],
+                ["a stage serves (liveliness token), warm cache, slowest of three", f"{g('stage_ready_max_s'):.2f} s",
+                 f"<= {g('target_ready_s'):g} s"]]
+    if name == "pipeline_latency":
+        lat, rows = g("latency_ms", {}), []
+        rows.append([f"pipeline at {g('rate_hz'):g} Hz: lost", f"{g('lost')} of {g('published')}", "0"])
+        rows.append(["... latency sensors -> mu, p50 / p99", f"{lat.get('p50', float('nan')):.2f} / "
+                     f"{lat.get('p99', float('nan')):.2f} ms", "<= 1 / 3 ms"])
+        if g("ratio_p50") is not None:
+            rows.append(["... ratio to a bare 3-hop Zenoh relay, p50 / p99",
+                         f"{g('ratio_p50'):.2f} / {g('ratio_p99'):.2f}", "<= 1.5"])
+        rows.append(["... CPU of the three stages", f"{g('services_cores'):.2f} cores", "<= 1"])
+        hwm = [v.get("vmhwm_mib") for k, v in g("processes", {}).items() if k in ("tire_force_rls", "state_ckf", "mu_sp")]
+        if hwm:
+            rows.append(["... peak memory per stage (VmHWM)", " / ".join(f"{v:.0f}" for v in hwm) + " MiB", ""])
+        return rows
+    if name == "scale":
+        poll = f" (`--poll-ms {g('poll_ms'):g}`)" if g("poll_ms") else ""
+        return [[f"vehicles per process at {g('rate_hz'):g} Hz each, no loss, p99 <= {g('p99_limit_ms'):g} ms{poll}",
+                 str(g("vehicles_live")), f">= {g('target')}"]]
+    if name == "record_cost":
+        return [[f"`vdse record` beside a {g('rate_hz'):g} Hz pipeline: lost", "none" if not g("lost_any") else "some",
+                 "0"], ["... recorder CPU", f"{g('recorder_cores'):.3f} cores", f"<= {g('target_cores'):g}"]]
+    if name == "view_latency":
+        lat = g("latency_ms", {})
+        return [[f"`vdse view` at {g('rate_hz'):g} Hz: latency p99 to a WebSocket client (lost {g('lost')})",
+                 f"{lat.get('p99', float('nan')):.2f} ms", f"<= {g('target_p99_ms'):g} ms"]]
+    if name == "flood":
+        lat = g("flooded_latency_ms", g("latency_ms", {})) or {}
+        return [["round trip p99 of valid samples under a flood of malformed messages",
+                 f"{lat.get('p99', float('nan')):.1f} ms", "<= 20 ms"]]
+    return [[f"{name}: {k}", str(v), ""] for k, v in f.items() if not isinstance(v, (dict, list))]
+
+
+def render_performance(folder: Path) -> str:
+    rows, prov = [], []
+    for name in PERFORMANCE:
+        p = folder / f"{name}.json"
+        if not p.exists():
+            rows.append([f"`{name}`", "not measured", ""])
+            continue
+        doc = json.loads(p.read_text())
+        try:
+            rows += [r + [f"`{name}`"] for r in _perf_rows(name, doc["figures"])]
+        except (KeyError, TypeError, ValueError) as e:
+            rows.append([f"`{name}`", f"unreadable figures ({type(e).__name__}: {e})", "", ""])
+        m = doc.get("machine", {})
+        prov.append(f"`{name}`: `{doc.get('command', '?')}` at `{m.get('commit', '?')}`, load {m.get('load_average')}, "
+                    f"{m.get('time', '?')}")
+    cpus = {json.loads((folder / f"{n}.json").read_text()).get("machine", {}).get("cpu", "?")
+            for n in PERFORMANCE if (folder / f"{n}.json").exists()}
+    return (table(["figure", "measured", "target", "bench"], [r if len(r) == 4 else r + [""] for r in rows])
+            + "\n\n*Measured on " + (", ".join(sorted(cpus)) or "?") + ".* " + "; ".join(prov) + ".")
+
+
 RENDERERS = {name: globals()[f"render_{name}"] for name in SOURCES}
 
 
@@ -165,6 +233,8 @@ def render_block(name: str) -> str:
     src = SOURCES.get(name)
     if src is None:
         return f"(unknown results block {name!r}: bench/render_results.py knows {', '.join(SOURCES)})\n"
+    if name == "performance":
+        return render_performance(src).rstrip() + "\n"
     if not src.exists():
         where = src.relative_to(REPO) if src.is_relative_to(REPO) else src.name
         return f"(not measured: {where} is missing)\n"
