@@ -25,10 +25,11 @@ import numpy as np
 from services.common import schema
 from services.common.logformat import MEASURED
 from services.common.runner import StageRunner
+from vdse.pipeline.supervisor import ESTIMATOR_STAGES
 
 REPO = Path(__file__).resolve().parents[2]
 #: The estimator stages, in pipeline order.
-STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
+STAGES = ESTIMATOR_STAGES
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 #: bench/zenoh_relay.py's payload header: MAGIC then the seq as little-endian uint64.
 RELAY_MAGIC = b"VDSR"
@@ -165,20 +166,16 @@ class Arrivals:
 def wait_tokens(session, key: str, names, timeout: float, procs=()) -> None:
     """Wait until the liveliness tokens under ``key`` (e.g. ``vdse/ego/alive/*``) include every one of
     ``names``; raise RuntimeError when one of ``procs`` (supervisor.Proc) dies or ``timeout`` [s] passes."""
-    end = time.monotonic() + timeout
-    seen: set[str] = set()
-    while time.monotonic() < end:
+    from vdse.pipeline import supervisor
+
+    def check():
         for p in procs:
             if not p.alive():
                 raise RuntimeError(f"{p.name} died (exit {p.popen.returncode}):\n{p.tail()}")
-        seen = set()
-        for r in session.liveliness().get(key, timeout=0.5):
-            if r.ok is not None:
-                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        if set(names) <= seen:
-            return
-        time.sleep(0.1)
-    raise RuntimeError(f"not alive after {timeout} s: {sorted(set(names) - seen)}")
+    try:
+        supervisor.wait_tokens(session, key, names, timeout, check)
+    except TimeoutError as e:
+        raise RuntimeError(str(e)) from None
 
 
 def paced_publish(items, rate: float, t_pub: np.ndarray | None = None,

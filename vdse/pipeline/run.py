@@ -95,18 +95,11 @@ def _check(procs) -> None:
 
 
 def wait_alive(session, vehicle_id: str, stages, procs, timeout: float) -> None:
-    end = time.monotonic() + timeout
-    seen: set[str] = set()
-    while time.monotonic() < end:
-        _check(procs)
-        seen = set()
-        for r in session.liveliness().get(f"vdse/{vehicle_id}/alive/*", timeout=0.5):
-            if r.ok is not None:
-                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        if set(stages) <= seen:
-            return
-        time.sleep(0.1)
-    raise StageDied(f"stages not alive after {timeout} s: {sorted(set(stages) - seen)}")
+    """Wait for the liveliness tokens of ``stages``; StageDied when one of ``procs`` dies or on ``timeout`` s."""
+    try:
+        supervisor.wait_tokens(session, f"vdse/{vehicle_id}/alive/*", stages, timeout, lambda: _check(procs))
+    except TimeoutError as e:
+        raise StageDied(f"stages {e}") from None
 
 
 def wait_drained(rec, n: int, idle: float, limit: float, on_tick=None) -> bool:

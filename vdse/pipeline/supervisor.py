@@ -120,3 +120,32 @@ def stop_all(procs: list[Proc], timeout: float = 2.0) -> dict[str, int]:
     for p in procs:
         codes[p.name] = p.popen.wait(timeout)
     return codes
+
+
+def wait_tokens(session, key: str, names, timeout: float, check=None) -> None:
+    """Wait until the liveliness tokens under ``key`` (e.g. ``vdse/ego/alive/*``) include every one of ``names``.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    key : str
+        Key expression of the tokens; a token's last chunk is its name.
+    names : iterable of str
+    timeout : float
+        Seconds; then TimeoutError naming the missing ones.
+    check : callable, optional
+        Called before each query (e.g. to raise when a process died).
+    """
+    end = time.monotonic() + timeout
+    seen: set[str] = set()
+    while time.monotonic() < end:
+        if check is not None:
+            check()
+        seen = set()
+        for r in session.liveliness().get(key, timeout=0.5):
+            if r.ok is not None:
+                seen.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        if set(names) <= seen:
+            return
+        time.sleep(0.1)
+    raise TimeoutError(f"not alive after {timeout} s: {sorted(set(names) - seen)}")
