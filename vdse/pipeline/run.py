@@ -166,6 +166,7 @@ def write_endpoints(out: Path, procs, port: dict) -> list[dict]:
     rows += [{"stage": p.name, "pid": p.popen.pid, "endpoints": [f"tcp/127.0.0.1:{port[p.name]}"]} for p in procs]
     _write_json(out / "endpoints.json", rows)
     _write_json(out / "pids.json", {p.name: p.popen.pid for p in procs})
+    supervisor.register_run(out, rows)          # so that `vdse status` with no flags finds this run
     return rows
 
 
@@ -311,6 +312,7 @@ def run(args) -> int:
         return _fail(str(e))
     finally:
         bar.close()
+        supervisor.unregister_run()
         codes = supervisor.stop_all(procs)
         bad = {k: c for k, c in codes.items() if c not in (0, 130, -2)}
         if bad:

@@ -149,3 +149,60 @@ def wait_tokens(session, key: str, names, timeout: float, check=None) -> None:
             return
         time.sleep(0.1)
     raise TimeoutError(f"not alive after {timeout} s: {sorted(set(names) - seen)}")
+
+
+def runs_dir() -> Path:
+    """Where each live ``vdse run`` registers its stages' endpoints, so that ``vdse status`` finds them:
+    ``$VDSE_RUNS_DIR``, else ``$XDG_RUNTIME_DIR/vdse/runs``, else ``~/.cache/vdse/runs``."""
+    if os.environ.get("VDSE_RUNS_DIR"):
+        return Path(os.environ["VDSE_RUNS_DIR"])
+    base = os.environ.get("XDG_RUNTIME_DIR") or str(Path.home() / ".cache")
+    return Path(base) / "vdse" / "runs"
+
+
+def register_run(out: Path, rows: list[dict]) -> Path | None:
+    """Write this process's entry in :func:`runs_dir` (its output folder and the endpoints ``rows``).
+
+    Returns
+    -------
+    Path or None
+        The entry (remove it with :func:`unregister_run`); None when the folder cannot be written (then
+        ``vdse status`` needs ``--run DIR`` or ``--connect``).
+    """
+    import json
+    d = runs_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        p = d / f"{os.getpid()}.json"
+        tmp = p.with_name(f".{p.name}.tmp")
+        tmp.write_text(json.dumps({"pid": os.getpid(), "out": str(out), "endpoints": rows}))
+        os.replace(tmp, p)
+        return p
+    except OSError:
+        return None
+
+
+def unregister_run() -> None:
+    """Remove this process's entry of :func:`runs_dir` (if any)."""
+    try:
+        (runs_dir() / f"{os.getpid()}.json").unlink()
+    except OSError:
+        pass
+
+
+def live_runs() -> list[dict]:
+    """The entries of :func:`runs_dir` whose ``vdse run`` process is alive (stale ones are removed)."""
+    import json
+    out = []
+    d = runs_dir()
+    for p in sorted(d.glob("*.json")) if d.is_dir() else []:
+        try:
+            entry = json.loads(p.read_text())
+            os.kill(int(entry["pid"]), 0)
+        except ProcessLookupError:
+            p.unlink(missing_ok=True)
+            continue
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        out.append(entry)
+    return out
