@@ -39,7 +39,7 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
     install_stop_handlers(stop)
     try:
         spec = build_spec(args)
-        conf = get_config_from_args(args)
+        conf = get_config_from_args(args, prog)
     except ConfigError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2

@@ -3,13 +3,28 @@
 ``--mode``, ``--connect`` (``-e``), ``--listen`` (``-l``), ``--config`` (``-c``), plus ``--cfg KEY:JSON5``
 (any config key, as the Rust examples) and ``--multicast-scouting`` (multicast scouting is OFF by default
 here: the pipeline uses explicit endpoints; ``--no-multicast-scouting`` is accepted for compatibility).
+
+Defaults that differ from Zenoh's (:func:`get_config_from_args`), for every process that takes these flags
+(the stages, the simulator, the ``vdse`` commands, ``deploy/router.py``):
+
+* **lease** ``transport/link/tx/lease`` = :data:`DEFAULT_LEASE_MS` (1 s) with ``keep_alive`` =
+  :data:`DEFAULT_KEEP_ALIVE` (a keep-alive every 250 ms) instead of Zenoh's 10 s: a hung process is declared
+  dead, and its liveliness tokens vanish, about 1 s after it stops, however it was started. A config file
+  that sets a lease keeps its own; ``--cfg transport/link/tx/lease:MS`` overrides both.
+* **listen** on loopback only (``tcp/127.0.0.1:0``; a router ``tcp/127.0.0.1:7447``; a client listens on
+  nothing, as in Zenoh) instead of Zenoh's every interface, unless ``--listen`` or the config file says
+  where. A process that then listens beyond loopback without authenticating who connects
+  (``transport/auth/usrpwd/dictionary_file``, or mutual TLS) prints a warning on stderr.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import ipaddress
 import os
+import re
 import socket
+import sys
 
 import zenoh
 
@@ -50,8 +65,116 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                     help="disable multicast scouting (the default unless the config file enables it)")
 
 
-def get_config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    conf = zenoh.Config.from_file(args.config) if getattr(args, "config", None) else zenoh.Config()
+#: the lease [ms] and keep-alives per lease every process gets unless its config file or --cfg sets them
+DEFAULT_LEASE_MS = 1000
+DEFAULT_KEEP_ALIVE = 4
+#: where a process listens unless --listen or its config file says (Zenoh's own default: every interface)
+LOOPBACK_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
+_ZENOH_DEFAULT = zenoh.Config()
+
+
+def _file_sets(path: str | None, conf: zenoh.Config, key: str) -> bool:
+    """Whether the config file at ``path`` sets ``key`` (a/b/c): its value differs from Zenoh's default, or
+    the last chunk appears as a key in the file's text outside comments (a file may set the default value)."""
+    if not path:
+        return False
+    if conf.get_json(key) != _ZENOH_DEFAULT.get_json(key):
+        return True
+    try:
+        text = open(path, encoding="utf-8").read()
+    except OSError:
+        return False
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    text = re.sub(r"(?m)^\s*//.*$|\s//.*$", "", text)
+    last = re.escape(key.rsplit("/", 1)[-1])
+    return re.search(rf"(^|[{{,\s])[\"']?{last}[\"']?\s*:", text, flags=re.M) is not None
+
+
+def apply_defaults(conf: zenoh.Config, config_file: str | None = None, listen_given: bool = False) -> zenoh.Config:
+    """The lease and the loopback-only listen of this module's doc, where ``config_file`` (the file ``conf``
+    was read from, if any) does not set them and ``--listen`` was not given. Call before ``--cfg`` is
+    applied (so ``--cfg`` wins)."""
+    if not _file_sets(config_file, conf, "transport/link/tx/lease"):
+        conf.insert_json5("transport/link/tx/lease", str(DEFAULT_LEASE_MS))
+    if not _file_sets(config_file, conf, "transport/link/tx/keep_alive"):
+        conf.insert_json5("transport/link/tx/keep_alive", str(DEFAULT_KEEP_ALIVE))
+    if not listen_given and conf.get_json("listen/endpoints") == _ZENOH_DEFAULT.get_json("listen/endpoints"):
+        mode = json.loads(conf.get_json("mode")) or "peer"
+        conf.insert_json5("listen/endpoints", json.dumps(LOOPBACK_LISTEN.get(mode, [])))
+    return conf
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """``tcp/127.0.0.1:7447#iface=lo`` -> ``127.0.0.1``; ``tcp/[::1]:0`` -> ``::1``; ``unixsock-stream/...`` -> ``""``."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unix") or not rest:
+        return ""
+    addr = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if addr.startswith("["):
+        return addr[1:addr.find("]")] if "]" in addr else addr[1:]
+    return addr.rsplit(":", 1)[0]
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a listen endpoint can only be reached from this host (loopback address, localhost, a unix
+    socket)."""
+    host = _endpoint_host(endpoint)
+    if host == "" and not endpoint.partition("/")[2]:
+        return False
+    if host == "" or host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False          # a host name: it may resolve to any interface
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The listen endpoints ``conf`` will use (Zenoh's mode-dependent default resolved)."""
+    eps = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(eps, dict):
+        mode = json.loads(conf.get_json("mode")) or "peer"
+        eps = eps.get(mode, [])
+    return list(eps or [])
+
+
+def authenticates_incoming(conf: zenoh.Config) -> bool:
+    """Whether a process with ``conf`` checks who connects to it: a user/password dictionary, or mutual TLS
+    (with every listen endpoint a TLS/QUIC one)."""
+    if json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")):
+        return True
+    mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls"))
+    eps = listen_endpoints(conf)
+    return bool(mtls) and bool(eps) and all(e.startswith(("tls/", "quic/")) for e in eps)
+
+
+def open_listeners(conf: zenoh.Config) -> list[str]:
+    """The listen endpoints of ``conf`` that reach beyond loopback while nobody who connects is
+    authenticated (empty: nothing to warn about)."""
+    if authenticates_incoming(conf):
+        return []
+    return [e for e in listen_endpoints(conf) if not is_loopback_endpoint(e)]
+
+
+def warn_if_open(conf: zenoh.Config, prog: str | None = None) -> list[str]:
+    """Print a warning on stderr when ``conf`` listens beyond loopback without authentication; returns
+    the endpoints it warned about."""
+    eps = open_listeners(conf)
+    if eps:
+        if not prog:
+            arg0 = os.path.abspath(sys.argv[0] or "vdse")
+            prog = os.path.basename(os.path.dirname(arg0) if arg0.endswith("__main__.py") else arg0)
+        print(f"{prog}: warning: listening on {', '.join(eps)} (beyond loopback) without authentication: "
+              "anyone who can reach this address can read and publish on the bus; use the configs of "
+              "deploy/secure (deploy/README.md) or listen on tcp/127.0.0.1", file=sys.stderr, flush=True)
+    return eps
+
+
+def get_config_from_args(args: argparse.Namespace, prog: str | None = None) -> zenoh.Config:
+    """The Zenoh config of the flags, with this module's defaults (1 s lease, loopback-only listen); warns
+    (stderr) when the result listens beyond loopback without authentication."""
+    path = getattr(args, "config", None)
+    conf = zenoh.Config.from_file(path) if path else zenoh.Config()
     if getattr(args, "mode", None):
         conf.insert_json5("mode", json.dumps(args.mode))
     if getattr(args, "connect", None):
@@ -61,13 +184,15 @@ def get_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     ms = getattr(args, "multicast_scouting", None)
     if ms is not None:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(ms)))
-    elif not getattr(args, "config", None):
+    elif not path:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    apply_defaults(conf, path, listen_given=bool(getattr(args, "listen", None)))
     for kv in getattr(args, "cfg", None) or []:
         if ":" not in kv:
             raise SystemExit(f"--cfg {kv!r}: expected KEY:VALUE")
         k, v = kv.split(":", 1)
         conf.insert_json5(k, v)
+    warn_if_open(conf, prog)
     return conf
 
 

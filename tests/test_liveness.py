@@ -1,0 +1,72 @@
+"""Liveness that does not depend on how a stage was started (issue 18, item 2).
+
+A stage started by hand with no config file gets the 1 s lease of services/common/zconfig.py
+(``DEFAULT_LEASE_MS``, keep-alive every 250 ms) instead of Zenoh's 10 s. Here the stage is given only
+``--connect`` (no config file, no lease flag); the observer is a plain ``zenoh.Config()`` session with
+Zenoh's own 10 s lease, listening on loopback, so what ends the hung stage's link is the stage's own lease.
+The stage is SIGSTOPped; its liveliness token ``vdse/ego/alive/<stage>`` must vanish within
+:data:`DEADLINE_S` = 1.5 s (the issue's target; the lease is 1 s, the rest is margin for a loaded 2-core
+machine and the 20 ms poll), both through a liveliness subscriber and in what `vdse status` lists.
+"""
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+import zenoh
+
+from services.common.zconfig import DEFAULT_LEASE_MS, free_ports
+from vdse.pipeline import supervisor
+from vdse.pipeline.status import collect
+from vdse.pipeline.testing import wait_alive
+
+DEADLINE_S = 1.5
+
+
+@pytest.mark.parametrize("stage", ["tire_force_rls", "mu_sp"])
+def test_sigstopped_stage_without_config_is_reported_within_1_5_s(stage, tmp_path):
+    assert DEFAULT_LEASE_MS <= 1000
+    (port,) = free_ports(1)
+    conf = zenoh.Config()            # Zenoh's defaults: lease 10 s on this side
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 10000
+    proc = supervisor.start(stage, ["--connect", f"tcp/127.0.0.1:{port}"], tmp_path / "logs")
+    try:
+        with zenoh.open(conf) as session:
+            gone = threading.Event()
+            gone_at = []
+
+            def on_alive(sample):
+                if sample.kind == zenoh.SampleKind.DELETE and str(sample.key_expr).endswith(f"/alive/{stage}"):
+                    gone_at.append(time.monotonic())
+                    gone.set()
+            sub = session.liveliness().declare_subscriber("vdse/ego/alive/*", on_alive)
+            try:
+                assert wait_alive(session, "ego", [stage], 60), proc.tail()
+                time.sleep(0.5)
+                assert stage in collect(session, "ego", 1.0).get("ego", {})
+                os.kill(proc.popen.pid, signal.SIGSTOP)
+                t_stop = time.monotonic()
+                try:
+                    listed_until = None
+                    while time.monotonic() - t_stop < 10:
+                        t_q = time.monotonic()
+                        if stage not in collect(session, "ego", 0.3).get("ego", {}):
+                            listed_until = t_q - t_stop
+                            break
+                        time.sleep(0.02)
+                    assert gone.wait(10), "the token never went away"
+                finally:
+                    os.kill(proc.popen.pid, signal.SIGCONT)
+            finally:
+                sub.undeclare()
+        token_gone = gone_at[0] - t_stop
+        print(f"{stage}: token deleted {token_gone:.3f} s after SIGSTOP; missing in status from {listed_until:.3f} s")
+        assert token_gone <= DEADLINE_S, token_gone
+        assert listed_until is not None and listed_until <= DEADLINE_S, listed_until
+        assert token_gone >= 0.5 * DEFAULT_LEASE_MS / 1e3, "gone before the lease could expire?"
+    finally:
+        supervisor.stop_all([proc])
