@@ -2,27 +2,33 @@
 """Make the credentials and per-user configs of the secured multi-host deployment.
 
     python deploy/secure/make_credentials.py --out DIR [--router-endpoint tcp/HOST:7447]
-                                             [--tls] [--router-host HOST]
+                                             [--vehicles ID[,ID...]] [--tls] [--router-host HOST]
 
 Writes to DIR (mode 0700, files 0600):
 
 * ``credentials.txt`` -- ``user:password`` per line, random passwords, for the router's
   ``transport/auth/usrpwd/dictionary_file``;
-* ``router.json5``    -- ``deploy/secure/router.json5`` with the router's password and the absolute path
-  of ``credentials.txt`` (access control: see that file);
-* ``<user>.json5``     -- ``deploy/secure/client.json5`` for each user (sensor_source, tire_force_rls,
-  state_ckf, mu_sp, monitor) with its user/password and the router endpoint.
+* ``router.json5``    -- ``deploy/secure/router.json5`` with the router's password, the absolute path
+  of ``credentials.txt`` and the sensor source's keys for each of ``--vehicles`` (access control: see
+  that file);
+* one client config per user, named after the unit/console script that uses it (systemd
+  ``vdse-stage@%i`` reads ``DIR/%i.json5``): ``sensor-sim.json5`` (user sensor_source),
+  ``tire-force-rls.json5``, ``state-ckf.json5``, ``mu-sp.json5``, ``monitor.json5`` (vdse status, record,
+  view), each ``deploy/secure/client.json5`` with its user/password and the router endpoint.
 
 ``--tls`` also makes a CA, a router certificate (CN and SAN = ``--router-host``) and one client
 certificate per user (CN = user name) with the ``openssl`` command, switches the endpoints to
-``tls/...`` and turns on mutual TLS (``transport/link/tls``): then the link is encrypted and a client
-without a certificate signed by the CA cannot connect, in addition to user/password.
+``tls/...``, turns on mutual TLS (``transport/link/tls``) and binds each access-control subject to both
+the user name and the certificate's common name: Zenoh checks the certificate and the password
+separately (a session with one user's certificate and another user's password still opens), but such a
+session matches no subject and is denied every message (``default_permission: deny``).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import secrets
 import subprocess
 import sys
@@ -30,6 +36,33 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 USERS = ("sensor_source", "tire_force_rls", "state_ckf", "mu_sp", "monitor")
+#: the client config file of each user: the console script / systemd instance that uses it
+FILES = {"sensor_source": "sensor-sim", "tire_force_rls": "tire-force-rls", "state_ckf": "state-ckf",
+         "mu_sp": "mu-sp", "monitor": "monitor"}
+_VEHICLE_ID = re.compile(r"^[^/*$?#\s]+$")
+
+
+def scope_vehicles(text: str, vehicles) -> str:
+    """Each ``"...VEHICLE..."`` string of the router template -> one string per vehicle id."""
+    vehicles = list(vehicles)
+    bad = [v for v in vehicles if not _VEHICLE_ID.match(v)]
+    if not vehicles or bad:
+        raise ValueError(f"--vehicles: one or more vehicle ids, each one key chunk (no '/', '*', '$', '?', '#'"
+                         f" or blank): {bad or vehicles}")
+    return re.sub(r'"([^"]*)VEHICLE([^"]*)"',
+                  lambda m: ", ".join(json.dumps(m.group(1) + v + m.group(2)) for v in vehicles), text)
+
+
+def bind_certificates(text: str, router_cn: str) -> str:
+    """Add ``cert_common_names`` to every subject of the router template: the user's own name (the CN of
+    the certificate make_certs gives it); the router's is ``router_cn``."""
+    def sub(m):
+        user = m.group(2)
+        cn = router_cn if user == "router" else user
+        return f'{m.group(1)}, cert_common_names: [{json.dumps(cn)}]'
+    out, n = re.subn(r'(\{ id: "[^"]+", usernames: \["([^"]+)"\])', sub, text)
+    assert n >= len(USERS) + 1, "template changed: cannot bind the subjects to certificates"
+    return out
 
 
 def _write(path: Path, text: str) -> None:
@@ -62,7 +95,7 @@ def make_certs(out: Path, router_host: str, users=USERS) -> dict[str, Path]:
 
 
 def make(out: Path, router_endpoint: str, tls: bool = False, router_host: str = "127.0.0.1",
-         users=USERS) -> dict[str, Path]:
+         users=USERS, vehicles=("ego",)) -> dict[str, Path]:
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
@@ -71,7 +104,9 @@ def make(out: Path, router_endpoint: str, tls: bool = False, router_host: str = 
     if tls:
         make_certs(out, router_host, users)
         router_endpoint = "tls/" + router_endpoint.split("/", 1)[1]
-    router = (HERE / "router.json5").read_text()
+    router = scope_vehicles((HERE / "router.json5").read_text(), vehicles)
+    if tls:
+        router = bind_certificates(router, router_host)
     router = router.replace('"CHANGE_ME_ROUTER_PASSWORD"', json.dumps(pw["router"]))
     router = router.replace('dictionary_file: "credentials.txt"', f'dictionary_file: {json.dumps(str(out / "credentials.txt"))}')
     listen = "tls/0.0.0.0:" + router_endpoint.rsplit(":", 1)[1] if tls else "tcp/0.0.0.0:" + router_endpoint.rsplit(":", 1)[1]
@@ -90,8 +125,9 @@ def make(out: Path, router_endpoint: str, tls: bool = False, router_host: str = 
         if tls:
             c = _add_tls(c, {"root_ca_certificate": out / "ca.pem", "enable_mtls": True,
                              "connect_private_key": out / f"{u}.key", "connect_certificate": out / f"{u}.pem"})
-        _write(out / f"{u}.json5", c)
-        paths[u] = out / f"{u}.json5"
+        path = out / f"{FILES.get(u, u)}.json5"
+        _write(path, c)
+        paths[u] = path
     return paths
 
 
@@ -109,8 +145,14 @@ def cli(argv=None) -> int:
     p.add_argument("--router-endpoint", default="tcp/ROUTER_HOST:7447", help="endpoint the clients connect to")
     p.add_argument("--tls", action="store_true", help="also make certificates (openssl) and use mutual TLS")
     p.add_argument("--router-host", default="127.0.0.1", help="router host name/IP for its certificate")
+    p.add_argument("--vehicles", default="ego", metavar="ID[,ID...]",
+                   help="the vehicle ids the sensor source may publish for (default: ego)")
     a = p.parse_args(argv)
-    paths = make(Path(a.out), a.router_endpoint, a.tls, a.router_host)
+    try:
+        paths = make(Path(a.out), a.router_endpoint, a.tls, a.router_host,
+                     vehicles=[v for v in a.vehicles.split(",") if v])
+    except ValueError as e:
+        p.error(str(e))
     for k, v in paths.items():
         print(f"{k}: {v}")
     return 0
