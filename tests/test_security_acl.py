@@ -154,3 +154,137 @@ def test_secured_router_auth_and_acl(tls, tmp_path):
             router.kill()
             router.wait(5)
         rlog.close()
+
+
+# ----------------------------------------------------------------------------- forged control answers
+FORGED_SEQ = 777777
+
+
+def _forged(topic: str, impl: str) -> bytes:
+    floats, lists, _ = schema._NAMES[topic]
+    fields = {n: (0.9 if n.startswith("mu_") else 0.0) for n in floats}
+    fields.update({n: [0.0] * 9 for n in lists})
+    if topic == "state":
+        fields["vx"] = 40.0          # on a 10 m/s road: what the issue's forged seed did
+    return schema.encode(topic, fields, seq=FORGED_SEQ, stage="forger", run="forged", impl=impl)
+
+
+class Forger:
+    """A session that claims to be mu_sp (liveliness token), answers the stats query of mu_sp and of
+    tire_force_rls with forged counters, and answers seed queries on vdse/ego/state and vdse/ego/mu with a
+    forged resume seed (state_ckf's impl, vx = 40 m/s, seq FORGED_SEQ). ``stats``: the stages whose
+    stats it forges (never the forger's own: answering for itself is its right)."""
+
+    def __init__(self, conf, name, stats=("mu_sp", "tire_force_rls")):
+        self.name = name
+        self.session = zenoh.open(conf)
+        s = self.session
+        self.objs = [s.liveliness().declare_token("vdse/ego/alive/mu_sp")]
+        for stage in stats:
+            key = schema.stats_key("ego", stage)
+            payload = msgpack.packb({"forged": name, "processed": 10**9, "impl": "forged"})
+            self.objs.append(s.declare_queryable(key, lambda q, k=key, p=payload: q.reply(k, p)))
+        for topic in ("state", "mu"):
+            key = schema.key("ego", topic)
+            payload = _forged(topic, "state_ckf:asrckf" if topic == "state" else "mu_sp:sp")
+            self.objs.append(s.declare_queryable(key, lambda q, k=key, p=payload: q.reply(k, p)))
+
+    def close(self):
+        for o in self.objs:
+            o.undeclare()
+        self.session.close()
+
+
+def _alive(session):
+    return {str(r.ok.key_expr) for r in session.liveliness().get("vdse/ego/alive/*", timeout=1.0) if r.ok is not None}
+
+
+def _stats_replies(session):
+    out = []
+    # every reply, not one per key (the default consolidation would hide a forged reply behind a real one)
+    for r in session.get("vdse/ego/stats/*", timeout=1.5, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            out.append((str(r.ok.key_expr), msgpack.unpackb(r.ok.payload.to_bytes(), raw=False)))
+    return out
+
+
+def _start_ckf_and_read_seed(cfg, logs, tag):
+    """Start state_ckf (a restart), wait for its token, stop it; the log line of the seeds it took."""
+    p = supervisor.start("state_ckf", ["--config", str(cfg["state_ckf"])], logs / tag)
+    try:
+        with zenoh.open(_conf(cfg["monitor"])) as s:
+            assert wait_alive(s, "ego", ["state_ckf"], 60), p.tail()
+    finally:
+        supervisor.stop_all([p])
+    return [ln for ln in p.tail(200).splitlines() if "resuming vehicle" in ln]
+
+
+@pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "usrpwd+mtls"])
+def test_forged_liveliness_stats_and_seed_are_not_accepted(tls, tmp_path):
+    """Second, unauthorised identities forge a liveliness token of mu_sp (which is not running), stats
+    answers of mu_sp and tire_force_rls, and a resume seed for state_ckf. Forgers: ``monitor``
+    (authenticated, read-only), ``tire_force_rls`` (a stage claiming another stage's keys) and, with mTLS,
+    a session holding tire_force_rls's certificate with mu_sp's password (a certificate not bound to
+    that user). None of it is seen: no mu_sp token, no forged stats reply, `vdse-sensor-sim --wait-for
+    mu_sp` does not start, a restarted state_ckf takes no seed. Control: the same forgeries made with
+    mu_sp's own credentials (its token, its own stats key, a seed on its input key ``state``) are seen,
+    and its stats answer on tire_force_rls's key is still not."""
+    if tls and shutil.which("openssl") is None:
+        pytest.skip("openssl CLI not installed: cannot make the test certificates")
+    (port,) = free_ports(1)
+    proto = "tls" if tls else "tcp"
+    cfg = make_credentials.make(tmp_path / "secure", f"tcp/127.0.0.1:{port}", tls=tls, router_host="127.0.0.1")
+    rlog = open(tmp_path / "router.log", "wb")
+    router = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "router.py"), "--config", str(cfg["router"]),
+                               "--listen", f"{proto}/127.0.0.1:{port}"], stdout=rlog, stderr=subprocess.STDOUT)
+    logs = tmp_path / "logs"
+    procs = []
+    forgers = []
+    try:
+        procs = [supervisor.start("tire_force_rls", ["--config", str(cfg["tire_force_rls"])], logs)]
+        with zenoh.open(_conf(cfg["monitor"])) as mon:
+            assert wait_alive(mon, "ego", ["tire_force_rls"], 60), procs[0].tail()
+            forgers = [Forger(_conf(cfg["monitor"]), "monitor"), Forger(_conf(cfg["tire_force_rls"]), "rls", ("mu_sp", "state_ckf"))]
+            if tls:
+                sec = tmp_path / "secure"
+                forgers.append(Forger(_conf(cfg["mu_sp"], transport__link__tls__connect_private_key=str(sec / "tire_force_rls.key"),
+                                            transport__link__tls__connect_certificate=str(sec / "tire_force_rls.pem")),
+                                      "rls-cert+mu_sp-password"))
+            time.sleep(1.0)                  # declarations routed (or refused)
+            seen_tokens = []
+            lsub = mon.liveliness().declare_subscriber("vdse/ego/alive/mu_sp", lambda s: seen_tokens.append(s.kind),
+                                                       history=True)
+            time.sleep(0.5)
+            alive = _alive(mon)
+            replies = _stats_replies(mon)
+            assert "vdse/ego/alive/mu_sp" not in alive, alive
+            assert seen_tokens == [], seen_tokens
+            assert [k for k, d in replies if "forged" in d] == [], replies
+            assert any(k == "vdse/ego/stats/tire_force_rls" and "forged" not in d for k, d in replies), replies
+            sim = supervisor.start("sensor_sim", ["--config", str(cfg["sensor_source"]), "--max-samples", "10",
+                                                  "--wait-for", "mu_sp", "--wait-timeout", "3"], logs)
+            assert sim.popen.wait(60) == 4, sim.tail()          # "stages not alive after 3 s"
+            assert _start_ckf_and_read_seed(cfg, logs, "forged") == []
+            for f in forgers:
+                f.close()
+            forgers = []
+            # -- control: mu_sp's own credentials may give these answers --------------------------------
+            forgers = [Forger(_conf(cfg["mu_sp"]), "mu_sp")]
+            time.sleep(1.0)
+            assert "vdse/ego/alive/mu_sp" in _alive(mon)
+            replies = _stats_replies(mon)
+            assert [k for k, d in replies if "forged" in d] == ["vdse/ego/stats/mu_sp"], replies
+            lines = _start_ckf_and_read_seed(cfg, logs, "control")
+            assert lines and f"state seq {FORGED_SEQ}" in lines[-1], lines
+            lsub.undeclare()
+    finally:
+        for f in forgers:
+            f.close()
+        supervisor.stop_all(procs)
+        router.terminate()
+        try:
+            router.wait(5)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait(5)
+        rlog.close()
