@@ -288,3 +288,55 @@ def test_forged_liveliness_stats_and_seed_are_not_accepted(tls, tmp_path):
             router.kill()
             router.wait(5)
         rlog.close()
+
+
+def test_reads_are_per_role_and_the_sensor_source_is_scoped_to_its_vehicles(tmp_path):
+    """Reads: a sample on vdse/ego/sensors reaches subscribers of tire_force_rls's and monitor's identity,
+    not those of mu_sp (which reads only state) or sensor_source (which reads only mu); mu_sp's stats
+    query on tire_force_rls gets no answer, monitor's does. Scope: the sensor source (made for
+    ``--vehicles ego,car7``) reaches the bus on ego and car7, not on car9."""
+    (port,) = free_ports(1)
+    cfg = make_credentials.make(tmp_path / "secure", f"tcp/127.0.0.1:{port}", vehicles=("ego", "car7"))
+    rlog = open(tmp_path / "router.log", "wb")
+    router = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "router.py"), "--config", str(cfg["router"]),
+                               "--listen", f"tcp/127.0.0.1:{port}"], stdout=rlog, stderr=subprocess.STDOUT)
+    procs = []
+    sessions = []
+    try:
+        procs = [supervisor.start("tire_force_rls", ["--config", str(cfg["tire_force_rls"])], tmp_path / "logs")]
+        got = {}
+        for user in ("tire_force_rls", "monitor", "mu_sp", "sensor_source"):
+            s = zenoh.open(_conf(cfg[user]))
+            sessions.append(s)
+            got[user] = []
+            s.declare_subscriber("vdse/*/sensors", lambda smp, u=user: got[u].append(str(smp.key_expr)))
+            if user == "monitor":
+                s.declare_subscriber("vdse/**", lambda smp: got.setdefault("monitor_all", []).append(str(smp.key_expr)))
+        mon = sessions[1]
+        assert wait_alive(mon, "ego", ["tire_force_rls"], 60), procs[0].tail()
+        time.sleep(0.5)
+        src = zenoh.open(_conf(cfg["sensor_source"]))
+        sessions.append(src)
+        time.sleep(0.5)
+        for vid in ("ego", "car7", "car9"):
+            src.put(f"vdse/{vid}/sensors", b"\xc1probe")       # malformed: the stages only count it
+        time.sleep(1.5)
+        assert sorted(got["tire_force_rls"]) == ["vdse/car7/sensors", "vdse/ego/sensors"], got
+        assert sorted(got["monitor"]) == ["vdse/car7/sensors", "vdse/ego/sensors"], got
+        assert "vdse/car9/sensors" not in got.get("monitor_all", []), got
+        assert got["mu_sp"] == [] and got["sensor_source"] == [], got
+        mu = sessions[2]
+        assert list(mu.get("vdse/ego/stats/*", timeout=1.5)) == []
+        assert [str(r.ok.key_expr) for r in mon.get("vdse/ego/stats/*", timeout=1.5) if r.ok is not None] \
+            == ["vdse/ego/stats/tire_force_rls"]
+    finally:
+        for s in sessions:
+            s.close()
+        supervisor.stop_all(procs)
+        router.terminate()
+        try:
+            router.wait(5)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait(5)
+        rlog.close()
