@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
 """A Zenoh router as a Python process (no zenohd binary is available here).
 
-    python deploy/router.py [--config deploy/router.json5] [--listen tcp/0.0.0.0:7447] [--cfg KEY:VALUE]
+    python deploy/router.py [--config deploy/router.json5] [--listen ENDPOINT] [--cfg KEY:VALUE]
 
-Runs until SIGINT/SIGTERM, then closes the session. ``--status-interval S`` prints the live vdse stages
+The default config listens on loopback only and authenticates nobody; across hosts use the one written
+by ``deploy/secure/make_credentials.py`` (``--config /etc/vdse/secure/router.json5``). Listening beyond
+loopback without authentication prints a warning (``services/common/zconfig.py``). Runs until SIGINT/SIGTERM, then closes the session. ``--status-interval S`` prints the live vdse stages
 (liveliness tokens ``vdse/*/alive/*``) every S seconds.
 """
 from __future__ import annotations

@@ -163,3 +163,43 @@ def test_flagless_stage_unreachable_from_another_namespace(tmp_path):
         supervisor.stop_all(procs)
         _ip("netns", "del", ns, check=False)
         _ip("link", "del", here, check=False)
+
+
+def test_shipped_configs_listen_beyond_loopback_only_with_authentication(tmp_path):
+    """Every deploy/ config (and every one make_credentials.py writes) that listens beyond loopback
+    authenticates who connects; the systemd units use the secure configs."""
+    from services.common.zconfig import authenticates_incoming, listen_endpoints, open_listeners
+    sys.path.insert(0, str(ROOT / "deploy" / "secure"))
+    import make_credentials
+    files = sorted((ROOT / "deploy").rglob("*.json5"))
+    for tls in (False, True):
+        if tls and shutil.which("openssl") is None:
+            continue
+        made = make_credentials.make(tmp_path / f"s{tls}", "tcp/192.0.2.1:7447", tls=tls, router_host="192.0.2.1")
+        files += [made[k] for k in made if k != "credentials"]
+    beyond = []
+    for f in files:
+        conf = zenoh.Config.from_file(str(f))
+        assert open_listeners(conf) == [], f
+        if any(not e.startswith("tcp/127.0.0.1") for e in listen_endpoints(conf)):
+            beyond.append(f.name)
+            assert authenticates_incoming(conf), f
+    assert "router.json5" in beyond                    # the secure router templates/instances
+    units = {p.name: p.read_text() for p in (ROOT / "deploy" / "systemd").glob("*.service")}
+    for name, text in units.items():
+        cmd = next(ln for ln in text.splitlines() if ln.startswith("ExecStart="))
+        assert "--config /etc/vdse/secure/" in cmd, (name, cmd)
+
+
+def test_listen_beyond_loopback_without_credentials_warns(capsys):
+    import argparse
+    from services.common.zconfig import add_config_arguments, get_config_from_args
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    for argv, warned in ((["--listen", "tcp/0.0.0.0:7447"], True), (["--listen", "tcp/[::]:0"], True),
+                         (["--mode", "router"], False), ([], False), (["--listen", "tcp/127.0.0.1:0"], False),
+                         (["--listen", "tcp/0.0.0.0:7447", "--cfg", "transport/auth/usrpwd/dictionary_file:'x.txt'"],
+                          False)):
+        get_config_from_args(p.parse_args(argv), prog="vdse-test")
+        err = capsys.readouterr().err
+        assert ("vdse-test: warning: listening on" in err) == warned, (argv, err)

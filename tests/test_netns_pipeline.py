@@ -1,15 +1,16 @@
-"""Several hosts: the router and the stages in separate Linux network namespaces joined by veth pairs.
+"""Several hosts: the router and the stages in separate Linux network namespaces joined by veth pairs,
+with the shipped multi-host deployment (deploy/secure: the router listens on every interface, so it
+authenticates; credentials made by make_credentials.py in a temporary folder, each process its own user).
 
-    ns A (router, deploy/router.py + router.json5)   10.77.1.1 / 10.77.2.1 / 10.77.3.1
-    ns B (tire_force_rls, state_ckf; client.json5)    10.77.1.2  --veth-->  A
-    ns C (mu_sp, sensor_sim; client.json5)            10.77.2.2  --veth-->  A
-    this test's namespace (recorder, vdse status)     10.77.3.2  --veth-->  A
+    ns A (router, deploy/router.py + secure router.json5)   10.77.1.1 / 10.77.2.1 / 10.77.3.1
+    ns B (tire_force_rls, state_ckf; their user's config)    10.77.1.2  --veth-->  A
+    ns C (mu_sp, sensor_sim; their user's config)            10.77.2.2  --veth-->  A
+    this test's namespace (recorder, vdse status; monitor)   10.77.3.2  --veth-->  A
 
 B and C have no route to each other: every message crosses the router. The lockstep run must give the
 same estimates as the replay with no gap. Needs root (CAP_SYS_ADMIN/CAP_NET_ADMIN) and `ip`; skipped with
 the reason otherwise. The namespaces (and with them the veth ends) are deleted in a finally.
 """
-import json
 import os
 import shutil
 import subprocess
@@ -28,6 +29,8 @@ from vdse.pipeline.testing import max_abs_diff, replay_columns, short_log, wait_
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
+sys.path.insert(0, str(DEPLOY / "secure"))
+import make_credentials  # noqa: E402
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 TAG = f"{os.getpid() % 100000}"
 NS = {"A": f"vdseA{TAG}", "B": f"vdseB{TAG}", "C": f"vdseC{TAG}"}
@@ -84,8 +87,8 @@ def _start_in(ns, name, argv, logs):
     return supervisor.Proc(name, p, path, argv)
 
 
-def _client(router_addr):
-    return ["--config", str(DEPLOY / "client.json5"), "--connect", f"tcp/{router_addr}:7447"]
+def _client(cfg, user, router_addr):
+    return ["--config", str(cfg[user]), "--connect", f"tcp/{router_addr}:7447"]
 
 
 def test_pipeline_across_network_namespaces(tmp_path):
@@ -95,24 +98,24 @@ def test_pipeline_across_network_namespaces(tmp_path):
     log = short_log(tmp_path / "log.csv", "serpentine", duration=1.0)
     n = len(read_log(log)["t"])
     logs = tmp_path / "logs"
+    cfg = make_credentials.make(tmp_path / "secure", "tcp/10.77.3.1:7447")
     procs = []
     try:
         _make_topology()
         # B cannot reach C directly (no forwarding, no route): only through the router's application
         assert _ip("netns", "exec", NS["B"], "ping", "-c1", "-W1", "10.77.2.2", check=False).returncode != 0
-        router = _start_in(NS["A"], "router", [str(DEPLOY / "router.py"), "--config", str(DEPLOY / "router.json5")],
+        router = _start_in(NS["A"], "router", [str(DEPLOY / "router.py"), "--config", str(cfg["router"])],
                            logs)
         procs.append(router)
         for s, ns, addr in (("tire_force_rls", "B", "10.77.1.1"), ("state_ckf", "B", "10.77.1.1"),
                             ("mu_sp", "C", "10.77.2.1")):
-            procs.append(_start_in(NS[ns], s, ["-m", supervisor.MODULES[s], *_client(addr)], logs))
-        conf = zenoh.Config.from_file(str(DEPLOY / "client.json5"))
-        conf.insert_json5("connect/endpoints", json.dumps(["tcp/10.77.3.1:7447"]))
+            procs.append(_start_in(NS[ns], s, ["-m", supervisor.MODULES[s], *_client(cfg, s, addr)], logs))
+        conf = zenoh.Config.from_file(str(cfg["monitor"]))
         with zenoh.open(conf) as session:
             rec = Recorder(session)
             try:
                 assert wait_alive(session, "ego", STAGES, 60), [p.tail() for p in procs]
-                sim = _start_in(NS["C"], "sensor_sim", ["-m", "services.sensor_sim", *_client("10.77.2.1"),
+                sim = _start_in(NS["C"], "sensor_sim", ["-m", "services.sensor_sim", *_client(cfg, "sensor_source", "10.77.2.1"),
                                                         "--log", str(log), "--resend-timeout", "0.5",
                                                         "--wait-for", "tire_force_rls,state_ckf,mu_sp,recorder"], logs)
                 procs.append(sim)
