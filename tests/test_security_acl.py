@@ -10,7 +10,12 @@ authenticated as its own user. Shown, with real processes over loopback:
   tire_force_rls on mu, ...) reach no stage: every counter of every stage is unchanged, and a third session
   subscribed to vdse/** sees none of them; the same put by the sensor source does reach the stages;
 * a session without credentials, with a wrong password, or (mTLS) without a client certificate cannot
-  connect.
+  connect;
+* forged control answers from second, unauthorised identities -- a liveliness token, stats answers, a
+  resume seed -- are not seen, with a control from the identity that may give them
+  (``test_forged_liveliness_stats_and_seed_are_not_accepted``);
+* reads are per role and the sensor source is scoped to its vehicle ids
+  (``test_reads_are_per_role_and_the_sensor_source_is_scoped_to_its_vehicles``).
 """
 import json
 import shutil
