@@ -70,3 +70,58 @@ def test_sigstopped_stage_without_config_is_reported_within_1_5_s(stage, tmp_pat
         assert token_gone >= 0.5 * DEFAULT_LEASE_MS / 1e3, "gone before the lease could expire?"
     finally:
         supervisor.stop_all([proc])
+
+
+def test_hung_stage_blocks_its_source_at_most_1_5_s(tmp_path):
+    """A source started without a config file (zconfig defaults) publishes with the stages' blocking,
+    reliable publisher (``runner.data_publisher``) at 500 Hz, 64 kB each (malformed: the stages only count
+    them), to tire_force_rls and state_ckf. tire_force_rls is SIGSTOPped: once the queue to it is full a
+    put blocks until Zenoh closes that link (``block/wait_before_close``, 1 s by default here, 5 s in
+    Zenoh). Asserted: no put blocks longer than 1.5 s, and state_ckf (the healthy sibling) goes on
+    receiving: it counts at least half of the messages put after the longest block."""
+    import argparse
+    from services.common.runner import data_publisher
+    from services.common.zconfig import add_config_arguments, get_config_from_args
+    (port,) = free_ports(1)
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    conf = get_config_from_args(p.parse_args(["--listen", f"tcp/127.0.0.1:{port}"]))
+    procs = [supervisor.start(s, ["--connect", f"tcp/127.0.0.1:{port}"], tmp_path / "logs")
+             for s in ("tire_force_rls", "state_ckf")]
+
+    def rejected(session):
+        st = collect(session, "ego", 1.0).get("ego", {}).get("state_ckf", {})
+        return sum(st.get("rejected", {}).values()) if "rejected" in st else None
+    try:
+        with zenoh.open(conf) as session:
+            assert wait_alive(session, "ego", ["tire_force_rls", "state_ckf"], 60), [x.tail() for x in procs]
+            pub = data_publisher(session, "vdse/ego/sensors")
+            payload = b"\xc1" * 64000
+            time.sleep(0.5)
+            before = rejected(session)
+            os.kill(procs[0].popen.pid, signal.SIGSTOP)
+            t0 = time.monotonic()
+            worst, worst_end, times = 0.0, 0.0, []
+            try:
+                while time.monotonic() - t0 < 5.0:
+                    a = time.monotonic()
+                    pub.put(payload)
+                    b = time.monotonic()
+                    times.append(b)
+                    if b - a > worst:
+                        worst, worst_end = b - a, b
+                    time.sleep(max(0.0, 0.002 - (time.monotonic() - a)))
+                time.sleep(1.0)
+                after = None
+                end = time.monotonic() + 10
+                while after is None and time.monotonic() < end:
+                    after = rejected(session)
+            finally:
+                os.kill(procs[0].popen.pid, signal.SIGCONT)
+        later = sum(1 for t in times if t > worst_end)
+        print(f"longest put {worst:.3f} s; {len(times)} puts, {later} after it; sibling counted "
+              f"{None if after is None else after - (before or 0)}")
+        assert worst <= DEADLINE_S, worst
+        assert after is not None and after - (before or 0) >= later // 2, (before, after, later)
+    finally:
+        supervisor.stop_all(procs)

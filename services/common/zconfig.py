@@ -11,6 +11,11 @@ Defaults that differ from Zenoh's (:func:`get_config_from_args`), for every proc
   :data:`DEFAULT_KEEP_ALIVE` (a keep-alive every 250 ms) instead of Zenoh's 10 s: a hung process is declared
   dead, and its liveliness tokens vanish, about 1 s after it stops, however it was started. A config file
   that sets a lease keeps its own; ``--cfg transport/link/tx/lease:MS`` overrides both.
+* **blocking** ``transport/link/tx/queue/congestion_control/block/wait_before_close`` =
+  :data:`DEFAULT_BLOCK_CLOSE_US` (1 s) instead of Zenoh's 5 s: a reliable, blocking publisher (the data
+  publishers, ``runner.data_publisher``) whose queue to a hung peer is full blocks for at most that long,
+  then Zenoh closes that link and the publisher goes on for the others (measured: a put blocked 5.0 s
+  with Zenoh's default, 1.0 s with this one, whatever the lease). A config file's own value wins.
 * **listen** on loopback only (``tcp/127.0.0.1:0``; a router ``tcp/127.0.0.1:7447``; a client listens on
   nothing, as in Zenoh) instead of Zenoh's every interface, unless ``--listen`` or the config file says
   where. A process that then listens beyond loopback without authenticating who connects
@@ -68,6 +73,9 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 #: the lease [ms] and keep-alives per lease every process gets unless its config file or --cfg sets them
 DEFAULT_LEASE_MS = 1000
 DEFAULT_KEEP_ALIVE = 4
+#: how long [us] a blocking put may wait on a full queue to one peer before Zenoh closes that link
+DEFAULT_BLOCK_CLOSE_US = 1_000_000
+_BLOCK_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 #: where a process listens unless --listen or its config file says (Zenoh's own default: every interface)
 LOOPBACK_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
 _ZENOH_DEFAULT = zenoh.Config()
@@ -91,13 +99,15 @@ def _file_sets(path: str | None, conf: zenoh.Config, key: str) -> bool:
 
 
 def apply_defaults(conf: zenoh.Config, config_file: str | None = None, listen_given: bool = False) -> zenoh.Config:
-    """The lease and the loopback-only listen of this module's doc, where ``config_file`` (the file ``conf``
+    """The lease, the blocking bound and the loopback-only listen of this module's doc, where ``config_file`` (the file ``conf``
     was read from, if any) does not set them and ``--listen`` was not given. Call before ``--cfg`` is
     applied (so ``--cfg`` wins)."""
     if not _file_sets(config_file, conf, "transport/link/tx/lease"):
         conf.insert_json5("transport/link/tx/lease", str(DEFAULT_LEASE_MS))
     if not _file_sets(config_file, conf, "transport/link/tx/keep_alive"):
         conf.insert_json5("transport/link/tx/keep_alive", str(DEFAULT_KEEP_ALIVE))
+    if not _file_sets(config_file, conf, _BLOCK_CLOSE):
+        conf.insert_json5(_BLOCK_CLOSE, str(DEFAULT_BLOCK_CLOSE_US))
     if not listen_given and conf.get_json("listen/endpoints") == _ZENOH_DEFAULT.get_json("listen/endpoints"):
         mode = json.loads(conf.get_json("mode")) or "peer"
         conf.insert_json5("listen/endpoints", json.dumps(LOOPBACK_LISTEN.get(mode, [])))
