@@ -29,11 +29,14 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
     add_stage_arguments(parser)
     if add_own:
         add_own(parser)
-    parser.add_argument("--backend", choices=("numpy", "numba"), default="numpy",
-                        help="implementation of the core: numpy (reference) or numba (same numerics, ~40x faster)")
+    parser.add_argument("--backend", choices=("numpy", "numba"), default=None,
+                        help=argparse.SUPPRESS)       # gone: the cores are always compiled; accepted with a note
     parser.add_argument("--core", metavar="MODULE:CALLABLE", default=None,
                         help="use another core implementation: CALLABLE(vehicle_cfg, args) -> core")
     args = parser.parse_args(argv)
+    if args.backend is not None:
+        print(f"{prog}: note: --backend is ignored: the stage always runs the compiled kernels "
+              f"(NUMBA_DISABLE_JIT=1 runs them uncompiled)", file=sys.stderr)
     from services.common.params import ConfigError
     stop = threading.Event()
     install_stop_handlers(stop)
