@@ -223,3 +223,33 @@ def test_a_map_with_a_non_string_key_is_malformed():
     msg = schema.make_message("mu", schema.synthetic_inputs(["mu"]), seq=0, stage="mu_sp")
     msg[3] = 1.0
     assert reason("mu", msgpack.packb(msg))[0] == "malformed"
+
+
+def test_seq_is_bounded_to_int64_and_src_is_an_optional_string():
+    base = {"seq": 0, "schema": 1, "stage": "x", "t": 0.0, "steer": 0.0, "ax": 0.0, "ay": 0.0, "yaw_rate": 0.0,
+            **{f"omega_{w}": 0.0 for w in ("fl", "fr", "rl", "rr")},
+            **{f"torque_{w}": 0.0 for w in ("fl", "fr", "rl", "rr")}}
+    assert schema.decode("sensors", packed({**base, "seq": schema.MAX_SEQ}))["seq"] == schema.MAX_SEQ
+    for seq in (schema.MAX_SEQ + 1, 2**64 - 1):
+        with pytest.raises(schema.SchemaError) as e:
+            schema.decode("sensors", packed({**base, "seq": seq}))
+        assert e.value.reason == "out_of_range" and e.value.field == "seq"
+    assert schema.decode("sensors", packed({**base, "src": "p1"}))["src"] == "p1"
+    assert schema.decode("sensors", packed({**base, "src": "p1", "extra": 1.0}))["src"] == "p1"
+    with pytest.raises(schema.SchemaError) as e:
+        schema.decode("sensors", packed({**base, "src": 5}))
+    assert e.value.reason == "wrong_type"
+    assert "src" not in schema.payload_fields({**base, "src": "p1"})
+
+
+def test_a_payload_over_the_topic_cap_is_too_large_and_every_valid_message_is_far_below():
+    for topic, cap in schema.MAX_PAYLOAD.items():
+        f = {x.name: 1.0 for x in schema.FIELDS[topic]}
+        f.update({x.name: [1.0] * 9 for x in schema.FIELDS[topic] if x.kind == "floats9"})
+        data = schema.encode(topic, f, seq=schema.MAX_SEQ, stage="s" * 20, run="r" * 32, impl="i" * 64,
+                             src="p" * 32)
+        assert 4 * len(data) < cap
+        schema.check_size(topic, data)
+        with pytest.raises(schema.SchemaError) as e:
+            schema.check_size(topic, data + b"\0" * cap)
+        assert e.value.reason == "too_large"

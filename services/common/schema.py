@@ -12,7 +12,12 @@ message also carries the envelope fields
 ``stage``    str     producing stage (``sensor_sim``, ``tire_force_rls``, ``state_ckf``, ``mu_sp``)
 ``run``      str     optional: id of the run (chosen by the source, copied downstream)
 ``impl``     str     optional: implementation of the producing stage (e.g. ``mu_sp:ss``)
+``src``      str     optional: the producing process (random per process; tells two copies of a stage apart)
 ===========  ======  ==========================================================================
+
+``seq`` is at most :data:`MAX_SEQ` (2^63 - 1: a signed 64-bit integer everywhere, so ``seq + 1`` and the
+stats stay encodable). A payload longer than :data:`MAX_PAYLOAD` of its topic is rejected (``too_large``)
+by :func:`check_size` before it is decoded (the stages call it in Zenoh's callback thread).
 
 A message that does not fit is rejected with :class:`SchemaError`; its ``reason`` is one of
 :data:`REASONS` and is what the stages count (``rejected`` counters). Unknown extra fields are allowed
@@ -43,10 +48,21 @@ _ENCODER = msgspec.msgpack.Encoder()     # float -> float64, int -> the smallest
 REASONS = ("malformed", "not_a_map", "bad_version", "missing_field", "wrong_type", "not_finite",
            "out_of_range")
 
+#: Reasons found before decoding (:func:`check_size`); counted in the same ``rejected`` counters.
+SIZE_REASONS = ("too_large",)
+
 TOPICS = ("sensors", "truth", "tire_force", "state", "mu")
 
 #: Envelope fields other than ``t`` (``t`` is listed in every topic's fields).
-ENVELOPE = ("seq", "schema", "stage", "run", "impl")
+ENVELOPE = ("seq", "schema", "stage", "run", "impl", "src")
+
+#: The largest ``seq`` accepted (int64).
+MAX_SEQ = 2**63 - 1
+
+#: topic -> the largest payload accepted [bytes]: about 10x the largest valid message (with every optional
+#: field, long ``run``/``impl``/``src`` strings and a few extra fields: 335 B sensors, 706 B truth, 346 B
+#: tire_force, 749 B state, 438 B mu). What a stage buffers per message is bounded by it.
+MAX_PAYLOAD = {"sensors": 4096, "truth": 8192, "tire_force": 4096, "state": 8192, "mu": 4096}
 
 
 @dataclass(frozen=True)
@@ -121,11 +137,14 @@ MU = (_f("t", unit="s"),
       *(_f(n, *_FLAG, "-", "1.0 when the interval is narrower than the configured width") for n in per_wheel("mu_valid")),
       _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"))
 
-ENVELOPE_FIELDS = (Field("seq", "int", 0, None, True, "", "sample index"),
+ENVELOPE_FIELDS = (Field("seq", "int", 0, MAX_SEQ, True, "", "sample index"),
                    Field("schema", "int", None, None, True, "", "schema version"),
                    Field("stage", "str", required=True, doc="producing stage"),
                    Field("run", "str", required=False, doc="run id"),
                    Field("impl", "str", required=False, doc="implementation of the producing stage"))
+_SRC = Field("src", "str", required=False, doc="producing process")
+#: ``src`` (optional str, the producing process) is checked like ``run``/``impl`` by the decoders, but not
+#: listed in ENVELOPE_FIELDS (the table docs/pipeline.md is checked against).
 
 #: topic -> payload fields (envelope fields are added to all)
 FIELDS: dict[str, tuple[Field, ...]] = {
@@ -159,7 +178,7 @@ def vehicle_of(key_expr: str) -> str:
 
 class SchemaError(ValueError):
     def __init__(self, reason: str, detail: str = "", field: str | None = None):
-        assert reason in REASONS, reason
+        assert reason in REASONS or reason in SIZE_REASONS, reason
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.field = field
@@ -180,6 +199,8 @@ def _check_field(f: Field, v: Any) -> Any:
             raise SchemaError("wrong_type", f"field '{f.name}' must be an integer, got {type(v).__name__}", f.name)
         if f.lo is not None and v < f.lo:
             raise SchemaError("out_of_range", f"field '{f.name}' = {v} < {f.lo}", f.name)
+        if f.hi is not None and v > f.hi:
+            raise SchemaError("out_of_range", f"field '{f.name}' = {v} > {f.hi}", f.name)
         return v
     if f.kind == "floats9":
         if not isinstance(v, (list, tuple)) or len(v) != 9:
@@ -215,6 +236,8 @@ def _full_validate(topic: str, msg: Any) -> dict:
                 raise SchemaError("missing_field", f"field '{f.name}' is missing", f.name)
             continue
         out[f.name] = _check_field(f, msg[f.name])
+    if "src" in msg:
+        _check_field(_SRC, msg["src"])
     return out
 
 
@@ -247,10 +270,11 @@ def _typed_decoder(topic: str) -> msgspec.msgpack.Decoder:
     f64 = lambda lo, hi: Annotated[float, msgspec.Meta(ge=lo, le=hi)]  # noqa: E731
     fields = [(n, f64(lo, hi)) for n, lo, hi in floats]
     fields += [(n, Annotated[list[f64(lo, hi)], msgspec.Meta(min_length=9, max_length=9)]) for n, lo, hi in lists]
-    fields += [("seq", Annotated[int, msgspec.Meta(ge=0)]), ("schema", int), ("stage", str)]
+    fields += [("seq", Annotated[int, msgspec.Meta(ge=0, le=MAX_SEQ)]), ("schema", int), ("stage", str)]
     fields += [(n, Union[f64(lo, hi), msgspec.UnsetType], msgspec.UNSET) for n, lo, hi in optional]
     fields += [("run", Union[str, msgspec.UnsetType], msgspec.UNSET),
-               ("impl", Union[str, msgspec.UnsetType], msgspec.UNSET)]
+               ("impl", Union[str, msgspec.UnsetType], msgspec.UNSET),
+               ("src", Union[str, msgspec.UnsetType], msgspec.UNSET)]
     struct = msgspec.defstruct(f"{topic.title().replace('_', '')}Message", fields, forbid_unknown_fields=True)
     return msgspec.msgpack.Decoder(struct)
 
@@ -271,12 +295,12 @@ def _fast_ok(topic: str, msg: Any) -> bool:
         return False
     get = msg.get
     seq = get("seq")
-    if type(seq) is not int or seq < 0 or get("schema") != SCHEMA_VERSION or type(get("schema")) is not int \
+    if type(seq) is not int or seq < 0 or seq > MAX_SEQ or get("schema") != SCHEMA_VERSION or type(get("schema")) is not int \
             or type(get("stage")) is not str:
         return False
     run = get("run", "")
     impl = get("impl", "")
-    if type(run) is not str or type(impl) is not str:
+    if type(run) is not str or type(impl) is not str or type(get("src", "")) is not str:
         return False
     floats, lists, optional = _FAST[topic]
     try:
@@ -307,6 +331,13 @@ def validate(topic: str, msg: Any) -> dict:
     return _full_validate(topic, msg)
 
 
+def check_size(topic: str, payload) -> None:
+    """Raise ``SchemaError("too_large")`` when ``payload`` is longer than :data:`MAX_PAYLOAD` of ``topic``."""
+    n = len(payload)
+    if n > MAX_PAYLOAD.get(topic, 8192):
+        raise SchemaError("too_large", f"payload of {n} bytes, at most {MAX_PAYLOAD.get(topic, 8192)} accepted")
+
+
 def decode(topic: str, payload: bytes) -> dict:
     """Decode and validate a payload; raises only :class:`SchemaError`.
 
@@ -323,6 +354,8 @@ def decode(topic: str, payload: bytes) -> dict:
                 del msg["run"]
             if obj.impl is _UNSET:
                 del msg["impl"]
+            if obj.src is _UNSET:
+                del msg["src"]
             for n in _OPTIONAL[topic]:
                 if msg[n] is _UNSET:
                     del msg[n]
@@ -343,7 +376,7 @@ def decode(topic: str, payload: bytes) -> dict:
 
 
 def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
-                 run: str | None = None, impl: str | None = None) -> dict:
+                 run: str | None = None, impl: str | None = None, src: str | None = None) -> dict:
     """Build a message dict of ``topic`` from ``fields``.
 
     Required schema fields must be there (KeyError otherwise), optional ones are taken when there; extra
@@ -368,13 +401,15 @@ def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
         msg["run"] = str(run)
     if impl is not None:
         msg["impl"] = str(impl)
+    if src is not None:
+        msg["src"] = str(src)
     return msg
 
 
 def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
-           run: str | None = None, impl: str | None = None) -> bytes:
+           run: str | None = None, impl: str | None = None, src: str | None = None) -> bytes:
     """Encode a message of ``topic`` (float64 for every float: exact round trip)."""
-    msg = make_message(topic, fields, seq=seq, stage=stage, run=run, impl=impl)
+    msg = make_message(topic, fields, seq=seq, stage=stage, run=run, impl=impl, src=src)
     return _ENCODER.encode(msg)
 
 
