@@ -27,16 +27,46 @@ Real time (``realtime=True``)
     next message fed without ``hold`` that completes a sample steps it, and the held samples before it
     are dropped and counted ``lost``: a stage that fell behind skips to the latest inputs instead of
     working through stale ones.
+
+Sequence discipline (the same in both modes)
+    A message's seq is checked against the stream's own history: the reference is the next expected seq
+    (lockstep) or the last processed one (real time); a primary or feedback message more than ``WINDOW``
+    (1000) samples away from it, in the same run, is dropped and counted ``seq_jump``. ``RESYNC_N`` (3)
+    such messages in a row on one topic, each at most ``WINDOW`` after the one before, are a real jump
+    of the stream: the vehicle resynchronises on them (counted ``resyncs``; buffers emptied, the core's
+    state kept). So one forged seq (even the largest, 2^63 - 1) is never stepped and never makes the
+    real samples late or stale; a stream that really jumps (or whose first message was forged) loses at
+    most ``RESYNC_N - 1`` messages: that many samples in real time, that many re-sends in lockstep.
+    In lockstep the buffer keeps the seqs nearest to the expected one (a full buffer drops the farthest),
+    so future seqs cannot push the real next sample out.
+
+Source discipline (two sources or two copies of a stage on one vehicle)
+    A new ``run`` id on a primary takes the vehicle over at once (a real restart of the source: the core
+    is reset); the displaced run is kept aside for ``QUIET_S`` (1 s). If the displaced run's leading
+    topic (the first primary: the source's own key) speaks again within that time, two sources are live:
+    the first run gets the vehicle back, as it was (counted ``conflicts``), and messages of any other run
+    are dropped (counted ``other_run``) until the first run has been quiet for ``QUIET_S``; then the next
+    new run takes over. Per topic, the first producing process (envelope ``src``) wins the same way: a
+    message from another ``src`` is dropped (``other_source``) until the first has been quiet for
+    ``QUIET_S`` (a restarted stage takes over once its predecessor is gone). Each conflict is described
+    in :attr:`VehicleSequencer.events` (the runner reports them on the diagnostics key).
 """
 from __future__ import annotations
 
-from collections import Counter, OrderedDict
+import time
+from collections import Counter, OrderedDict, deque
 from typing import Any, Callable, Mapping
 
 from services.common.schema import ENVELOPE, payload_fields
 
-MAX_BUFFER = 2000
+MAX_BUFFER = 2000       # messages buffered per topic and vehicle (lockstep: the nearest to the expected seq)
 CACHE = 64
+WINDOW = 1000           # the largest seq jump accepted from the stream's reference [samples]
+RESYNC_N = 3            # this many out-of-window messages in a row on a topic, consistent among them: resync
+QUIET_S = 1.0           # a run / a producing process holds the vehicle / topic until quiet this long [s]
+#: what belongs to one run (kept aside while another run holds the vehicle)
+_RUN_STATE = ("core", "run", "buf", "fb", "latest_fb", "resumed_from", "state", "start", "next", "last", "cache",
+              "jump", "led")
 
 
 class VehicleSequencer:
@@ -54,6 +84,12 @@ class VehicleSequencer:
         self.counters: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.hold = False
+        self.events: deque = deque(maxlen=16)   # (kind, text) of conflicts and resyncs, for the runner to report
+        self.seen = -1e18                       # monotonic time of the last message of the current run
+        self.stash: dict | None = None          # the displaced run's state (see "Source discipline")
+        self.stash_t = -1e18                    # when it was displaced
+        self.refuse_until = -1e18               # other runs are dropped until then (a conflict)
+        self.srcs: dict[str, list] = {}         # topic -> [src, last seen]
         self._reset(None)
 
     # -- state ---------------------------------------------------------------------------------
@@ -82,18 +118,114 @@ class VehicleSequencer:
         self.next: int | None = None     # lockstep: next seq to process
         self.last: int | None = None     # last processed seq
         self.cache: OrderedDict[int, dict] = OrderedDict()
+        self.jump: dict[str, tuple[int, int]] = {}   # topic -> (last out-of-window seq, how many in a row)
+        self.led = False                 # the current run was seen on the leading topic (primaries[0])
+
+    def _snapshot(self) -> dict:
+        return {k: getattr(self, k) for k in _RUN_STATE}
+
+    def _restore(self, snap: dict) -> None:
+        for k, v in snap.items():
+            setattr(self, k, v)
+
+    def _event(self, kind: str, text: str) -> None:
+        self.counters[kind] += 1
+        self.events.append((kind, text))
+
+    # -- discipline ------------------------------------------------------------------------------
+    def _source_ok(self, topic: str, msg: Mapping[str, Any], now: float) -> bool:
+        """The first producing process (``src``) of ``topic`` holds it until quiet for QUIET_S."""
+        src = msg.get("src")
+        cur = self.srcs.get(topic)
+        if cur is None or cur[0] == src:
+            self.srcs[topic] = [src, now]
+            return True
+        if now - cur[1] >= QUIET_S:
+            self.srcs[topic] = [src, now]
+            self.counters["source_changes"] += 1
+            return True
+        self.counters["other_source"] += 1
+        if self.counters["other_source"] == 1 or self.counters["other_source"] % 1000 == 0:
+            self.events.append(("other_source", f"two producers on {topic}: src {cur[0]!r} holds it, "
+                                f"src {src!r} dropped until the first is quiet for {QUIET_S:g} s "
+                                f"({self.counters['other_source']} dropped)"))
+        return False
+
+    def _run_ok(self, topic: str, run, now: float) -> bool:
+        """Apply the run rule (see "Source discipline") to a primary message of another run than the current
+        one. True: go on with the message (under the run now current)."""
+        quiet = now - self.seen >= QUIET_S
+        if now < self.refuse_until and not quiet:
+            self.refuse_until = now + QUIET_S
+            self.counters["other_run"] += 1
+            return False
+        lead = topic == self.primaries[0]
+        back = self.stash is not None and self.stash["run"] == run and now - self.stash_t < QUIET_S
+        if back and (not lead or not self.led):
+            # a late message of the displaced run: an output derived from it, or its source's tail that
+            # crossed the new run's first (derived) message; not a second source
+            self.counters["stale"] += 1
+            return False
+        if back and not quiet:
+            # the displaced run speaks again: two live sources. The first one gets the vehicle back.
+            other = self.run
+            cur = self._snapshot()
+            self._restore(self.stash)
+            self.stash, self.stash_t = cur, now
+            self.refuse_until = now + QUIET_S
+            self._event("conflicts", f"two sources: run {run!r} and run {other!r} on one vehicle; "
+                        f"run {run!r} (the first) kept, other runs dropped until it is quiet for {QUIET_S:g} s")
+            return True
+        if self.run is not None and not quiet:
+            self.stash, self.stash_t = self._snapshot(), now
+        else:
+            self.stash = None
+        if self.run is not None or self.last is not None:
+            self.counters["resets"] += 1
+        self._reset(run)
+        return True
+
+    def _seq_ok(self, topic: str, seq: int) -> bool:
+        """The jump bound and the resync rule (see "Sequence discipline")."""
+        ref = self.next if (not self.realtime and self.next is not None) else self.last
+        if ref is None or abs(seq - ref) <= WINDOW:
+            self.jump.pop(topic, None)
+            return True
+        cand = self.jump.get(topic)
+        n = cand[1] + 1 if cand is not None and 0 <= seq - cand[0] <= WINDOW else 1
+        self.jump[topic] = (seq, n)
+        if n < RESYNC_N or topic == self.feedback:
+            self.counters["seq_jump"] += 1
+            return False
+        self._event("resyncs", f"{topic}: seq jumped from {ref} to {seq} in {RESYNC_N} messages in a row: "
+                    f"resynchronised")
+        for b in self.buf.values():
+            b.clear()
+        self.fb.clear()
+        self.latest_fb = None
+        self.cache.clear()
+        self.jump.clear()
+        self.start = self.next = self.last = None
+        return True
 
     # -- input -----------------------------------------------------------------------------------
-    def feed(self, topic: str, msg: Mapping[str, Any]) -> list[tuple[int, dict, dict, bool]]:
+    def feed(self, topic: str, msg: Mapping[str, Any], now: float | None = None) -> list[tuple[int, dict, dict, bool]]:
         """Feed one validated message; returns [(seq, outputs, source_envelope, republished)].
 
+        ``now``: the caller's monotonic clock [s] (default ``time.monotonic()``), for the quiet times.
         The message is kept as it is, not copied: the caller hands it over and must not change it."""
         self.received[topic] += 1
+        if now is None:
+            now = time.monotonic()
         seq = int(msg["seq"])
         run = msg.get("run")
+        if not self._source_ok(topic, msg, now):
+            return []
         if topic == self.feedback:
             if run is not None and self.run is not None and run != self.run:
                 self.counters["stale"] += 1
+                return []
+            if not self._seq_ok(topic, seq):
                 return []
             if self.latest_fb is None or seq >= int(self.latest_fb["seq"]):
                 self.latest_fb = msg
@@ -110,9 +242,16 @@ class VehicleSequencer:
             self._prune(self.fb)
             return self._advance()
         if run is not None and run != self.run:
-            if self.run is not None or self.last is not None:
-                self.counters["resets"] += 1
-            self._reset(run)
+            if self.run is None and self.last is None and self.next is None:
+                self._reset(run)                 # the first run seen
+            elif not self._run_ok(topic, run, now):
+                return []
+        if run is None or run == self.run:
+            self.seen = now
+            if topic == self.primaries[0]:
+                self.led = True
+        if not self._seq_ok(topic, seq):
+            return []
         if seq in self.cache:
             if topic == self.primaries[-1]:
                 self.counters["duplicates"] += 1
@@ -140,8 +279,14 @@ class VehicleSequencer:
         return self._advance()
 
     def _prune(self, d: dict):
+        """Bound a buffer: real time drops the oldest seq; lockstep the one farthest from the expected seq
+        (so future seqs cannot push the real next sample out)."""
         while len(d) > MAX_BUFFER:
-            d.pop(min(d))
+            if self.realtime:
+                d.pop(min(d))
+            else:
+                ref = self.next if self.next is not None else min(d)
+                d.pop(max(d, key=lambda s: abs(s - ref)))
 
     def _merged(self, k: int, fb: Mapping | None) -> dict:
         inputs: dict[str, Any] = {}

@@ -1,0 +1,137 @@
+"""Sequence and source discipline (services/common/sequencer.py, pure): the jump bound, the resync rule,
+lockstep buffering by the expected seq, two sources (run ids) and two copies of a stage (src) on one
+vehicle. The clock is given (``now``), so nothing here depends on the wall clock."""
+import random
+
+from services.common import schema
+from services.common.sequencer import MAX_BUFFER, QUIET_S, RESYNC_N, WINDOW, VehicleSequencer
+
+
+class EchoCore:
+    def initial_state(self, from_outputs=None):
+        return 0
+
+    def step(self, state, inputs):
+        return state + 1, {**inputs, "n": state + 1}
+
+
+def m(seq, run="r", src=None, **f):
+    d = {"seq": seq, "schema": 1, "stage": "x", "run": run, "t": seq * 0.01, **f}
+    if src is not None:
+        d["src"] = src
+    return d
+
+
+def seqs(outs):
+    return [o[0] for o in outs]
+
+
+def test_one_forged_huge_seq_neither_steps_nor_ends_a_realtime_run():
+    s = VehicleSequencer(EchoCore, ("sensors",), realtime=True)
+    dt = 0.01
+    for k in range(10):
+        assert seqs(s.feed("sensors", m(k), now=k * dt)) == [k]
+    for forged in (10 + 10**9, schema.MAX_SEQ):
+        assert s.feed("sensors", m(forged), now=0.1) == []
+    got = [seqs(s.feed("sensors", m(k), now=k * dt)) for k in range(10, 50)]
+    assert got == [[k] for k in range(10, 50)]
+    assert s.counters["seq_jump"] == 2 and s.counters["late"] == 0 and s.counters["resyncs"] == 0
+    assert s.counters["lost"] == 0
+
+
+def test_lockstep_future_seqs_do_not_push_the_next_sample_out():
+    """More future seqs than the buffer holds (in the window and beyond it): the expected sample still
+    steps, and the join of two primaries is not stalled."""
+    s = VehicleSequencer(EchoCore, ("sensors", "tire_force"))
+    s.feed("sensors", m(0))
+    assert seqs(s.feed("tire_force", m(0))) == [0]
+    rng = random.Random(7)
+    for _ in range(MAX_BUFFER + 1):
+        s.feed("sensors", m(rng.randrange(2, 10**12)))
+    s.feed("sensors", m(1))
+    assert seqs(s.feed("tire_force", m(1))) == [1]
+    assert all(len(b) <= MAX_BUFFER for b in s.buf.values())
+    s.feed("tire_force", m(2))
+    s.feed("sensors", m(2))
+    assert s.next == 3
+
+
+def test_a_real_jump_resyncs_after_resync_n_messages_in_both_modes():
+    for realtime in (False, True):
+        s = VehicleSequencer(EchoCore, ("sensors",), realtime=realtime)
+        for k in range(5):
+            s.feed("sensors", m(k), now=k * 0.01)
+        far = 5 + 50 * WINDOW
+        outs = [seqs(s.feed("sensors", m(far + i), now=1.0 + i * 0.01)) for i in range(RESYNC_N + 2)]
+        assert outs[:RESYNC_N - 1] == [[]] * (RESYNC_N - 1)
+        assert outs[RESYNC_N - 1] == [far + RESYNC_N - 1]
+        assert outs[RESYNC_N:] == [[far + RESYNC_N], [far + RESYNC_N + 1]]
+        assert s.counters["resyncs"] == 1 and s.counters["seq_jump"] == RESYNC_N - 1
+        assert s.state == 5 + 3          # the core's state was kept (no reset)
+        assert [k for k, _ in s.events] == ["resyncs"]
+
+
+def test_a_forged_first_message_costs_the_real_stream_resync_n_minus_1_messages():
+    """Lockstep: the forged seq became the start; the real source re-sends its sample; after RESYNC_N
+    copies the vehicle follows the real stream again."""
+    s = VehicleSequencer(EchoCore, ("sensors",))
+    assert seqs(s.feed("sensors", m(10**15), now=0.0)) == [10**15]
+    got = [seqs(s.feed("sensors", m(0), now=1.0 + i)) for i in range(RESYNC_N)]
+    assert got == [[]] * (RESYNC_N - 1) + [[0]]
+    assert seqs(s.feed("sensors", m(1), now=5.0)) == [1]
+
+
+def test_feedback_with_a_forged_seq_is_dropped():
+    s = VehicleSequencer(EchoCore, ("sensors",), feedback="state", realtime=True)
+    s.feed("sensors", m(0), now=0.0)
+    s.feed("state", m(0, mu=0.3), now=0.0)
+    for _ in range(RESYNC_N + 1):
+        s.feed("state", m(10**12, mu=9.0), now=0.0)
+    s.feed("state", m(1, mu=0.4), now=0.01)
+    (o,) = s.feed("sensors", m(1), now=0.01)
+    assert o[1]["mu"] == 0.4 and s.counters["seq_jump"] == RESYNC_N + 1
+
+
+def test_a_new_run_takes_over_at_once_and_the_old_runs_tail_is_stale():
+    """A real restart of the source: the new run is processed at its first message; a late output of the
+    old run on a derived topic is dropped, not a second source."""
+    s = VehicleSequencer(EchoCore, ("sensors", "tire_force"))
+    for k in range(3):
+        s.feed("sensors", m(k, run="a"), now=k * 0.01)
+        s.feed("tire_force", m(k, run="a"), now=k * 0.01)
+    s.feed("sensors", m(3, run="a"), now=0.03)
+    s.feed("sensors", m(0, run="b"), now=0.04)             # the source restarted
+    assert s.feed("tire_force", m(3, run="a"), now=0.05) == []   # the old run's last output, late
+    assert seqs(s.feed("tire_force", m(0, run="b"), now=0.06)) == [0]
+    assert s.run == "b" and s.counters["resets"] == 1 and s.counters["conflicts"] == 0
+    assert s.counters["stale"] == 1
+
+
+def test_two_sources_on_one_vehicle_the_first_run_wins_until_it_goes_quiet():
+    s = VehicleSequencer(EchoCore, ("sensors",), realtime=True)
+    t = 0.0
+    outs_a = []
+    for k in range(100):                                    # a: 100 Hz; b: another source, same keys
+        t = k * 0.01
+        outs_a += seqs(s.feed("sensors", m(k, run="a"), now=t))
+        s.feed("sensors", m(5000 + k, run="b"), now=t + 0.001)
+    assert outs_a == list(range(100))                      # every sample of the first run stepped
+    assert s.run == "a" and s.counters["conflicts"] == 1 and s.counters["resets"] == 1
+    assert s.counters["other_run"] == 99
+    assert s.state == 100                                  # a's core was given back as it was
+    assert any(k == "conflicts" and "'a' (the first) kept" in text for k, text in s.events)
+    # a goes quiet: b takes over at its first message after QUIET_S
+    assert s.feed("sensors", m(5100, run="b"), now=t + QUIET_S / 2) == []
+    assert seqs(s.feed("sensors", m(5101, run="b"), now=t + QUIET_S + 0.01)) == [5101]
+    assert s.run == "b"
+
+
+def test_two_copies_of_a_stage_the_first_src_wins_until_it_goes_quiet():
+    s = VehicleSequencer(EchoCore, ("state",))
+    for k in range(10):
+        assert seqs(s.feed("state", m(k, src="p1"), now=k * 0.01)) == [k]
+        assert s.feed("state", m(k, src="p2"), now=k * 0.01 + 0.001) == []
+    assert s.counters["other_source"] == 10 and s.counters["duplicates"] == 0
+    assert any(k == "other_source" and "'p1' holds it" in text for k, text in s.events)
+    assert seqs(s.feed("state", m(10, src="p2"), now=0.09 + QUIET_S)) == [10]   # p1 gone: p2 takes over
+    assert s.counters["source_changes"] == 1
