@@ -135,3 +135,57 @@ def test_two_copies_of_a_stage_the_first_src_wins_until_it_goes_quiet():
     assert any(k == "other_source" and "'p1' holds it" in text for k, text in s.events)
     assert seqs(s.feed("state", m(10, src="p2"), now=0.09 + QUIET_S)) == [10]   # p1 gone: p2 takes over
     assert s.counters["source_changes"] == 1
+
+
+# -- through a real stage process: a stranger's plain zenoh + msgpack client ---------------------------------
+def _stranger_session(mesh):
+    import zenoh
+    return zenoh.open(mesh.config("stranger"))
+
+
+def test_a_stranger_is_told_what_is_wrong_in_the_log_and_on_the_diagnostics_key(tmp_path):
+    """A client that leaves out ``schema`` and ``stage`` (and one that sends a padded payload) gets a log
+    line of the stage naming the key, the reason and the field, and a message on
+    vdse/<id>/diagnostics/<stage>; both rate-limited (one per key and reason per second)."""
+    import time
+
+    import msgpack
+
+    from services.common.logformat import MEASURED
+    from vdse.pipeline import supervisor
+    from vdse.pipeline.testing import Mesh, wait_alive, wait_until
+
+    mesh = Mesh(["stranger", "tire_force_rls"])
+    proc = supervisor.start("tire_force_rls", mesh.args("tire_force_rls") + ["--vehicle-id", "probe"],
+                            tmp_path / "logs")
+    diags = []
+    try:
+        with _stranger_session(mesh) as session:
+            sub = session.declare_subscriber("vdse/probe/diagnostics/**",
+                                             lambda s: diags.append(msgpack.unpackb(s.payload.to_bytes())))
+            assert wait_alive(session, "probe", ["tire_force_rls"], 60)
+            pub = session.declare_publisher("vdse/probe/sensors")
+            time.sleep(0.3)
+            bare = {c: 0.0 for c in MEASURED}
+            bare["seq"] = 0
+            t0 = time.monotonic()
+            for _ in range(50):
+                pub.put(msgpack.packb(bare))
+            assert wait_until(lambda: any(d.get("reason") == "missing_field" for d in diags), 20, [proc])
+            pub.put(msgpack.packb({**bare, "schema": 1, "stage": "x", "pad": "x" * 100_000}))
+            assert wait_until(lambda: any(d.get("reason") == "too_large" for d in diags), 20, [proc])
+            elapsed = time.monotonic() - t0
+            sub.undeclare()
+    finally:
+        assert supervisor.stop(proc) == 0
+    text = "vdse/probe/sensors: missing field 'schema' (see docs/pipeline.md)"
+    d = next(d for d in diags if d.get("reason") == "missing_field")
+    assert d["key"] == "vdse/probe/sensors" and d["field"] == "schema" and d["stage"] == "tire_force_rls"
+    assert d["text"] == text
+    big = next(d for d in diags if d.get("reason") == "too_large")
+    assert "too large" in big["text"] and big["key"] == "vdse/probe/sensors"
+    lines = (tmp_path / "logs" / "tire_force_rls.log").read_text().splitlines()
+    told = [ln for ln in lines if text in ln]
+    # rate-limited: one line per key and reason per second (50 messages sent)
+    assert 1 <= len(told) <= 1 + int(elapsed) + 1, told
+    assert sum(1 for d in diags if d.get("reason") == "missing_field") == len(told)

@@ -24,6 +24,22 @@ the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:met
 So a core never runs concurrently with itself, no thread is woken per message at a normal load, and no
 callback is kept from its subscriber for long.
 Before any input is processed, one core is stepped on a synthetic sample (:meth:`StageRunner._warm_up`).
+
+Bad input is rejected in the callback (or, in poll mode, at the drain), before it is queued: a payload
+longer than ``schema.MAX_PAYLOAD`` of its topic without being decoded, the rest by the decoder; so a flood
+of garbage never waits in the inbox in front of the valid samples. Each rejection is counted (``rejected``
+by reason), and reported at most once a second per key and ``REPORT_RATE`` times a second per process:
+a log line ``vdse/<id>/<topic>: missing field 'schema' (see docs/pipeline.md)`` and a msgpack map on
+``vdse/<id>/diagnostics/<stage>`` (``stage``, ``key``, ``reason``, ``field``, ``text``, ``count`` since the
+last report, ``total``). The sequencer's conflicts (two sources, two copies of a stage, a resync) are
+reported the same way.
+
+Bounded state: at most ``max_vehicles`` vehicles per process (``--max-vehicles``; a fixed vehicle id is
+one); a vehicle with no input for ``vehicle_idle_s`` (``--vehicle-idle-s``) is evicted (its core, buffers,
+last-value cache, token and publisher); while the process is full, messages of a new vehicle id are
+refused before decoding (counted ``refused_vehicles``). The stats queryable answers ``?summary`` with one
+map per process and ``?offset=N;limit=M`` with a page of vehicles (sorted ids): `vdse status` uses them
+when there are many vehicles.
 SIGINT/SIGTERM stop the loop; everything is undeclared and the session closed (``with zenoh.open``)
 before returning.
 """
@@ -31,11 +47,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import signal
+import socket
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -53,6 +71,13 @@ CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
 POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's channel holds (~10 s of a 200-vehicle fleet)
 POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
+MAX_VEHICLES = 1000         # fleet mode: vehicles per stage process (--max-vehicles)
+VEHICLE_IDLE_S = 60.0       # fleet mode: a vehicle without input this long is evicted (--vehicle-idle-s)
+REPORT_RATE = 10            # rejection / conflict reports (log line + diagnostics message) per second and process
+REPORT_KEY_S = 1.0          # ... and at most one per key and reason this often
+REPORT_KEYS = 1024          # keys whose last report time is remembered (oldest forgotten first)
+#: the defaults of a StageRunner's limits; the stage flags (--max-vehicles, --vehicle-idle-s) set them
+_LIMITS = {"max_vehicles": MAX_VEHICLES, "vehicle_idle_s": VEHICLE_IDLE_S}
 
 
 @dataclass
@@ -83,9 +108,21 @@ def data_publisher(session: zenoh.Session, key_expr: str):
 
 class StageRunner:
     def __init__(self, spec: StageSpec, vehicle_id: str = "ego", realtime: bool = False,
-                 log: Callable[[str], None] | None = None, poll_s: float = 0.0):
+                 log: Callable[[str], None] | None = None, poll_s: float = 0.0,
+                 max_vehicles: int | None = None, vehicle_idle_s: float | None = None):
         if not (poll_s >= 0.0 and poll_s <= 1.0):
             raise ValueError(f"poll period {poll_s!r} s: expected 0 (callbacks) to 1 s")
+        max_vehicles = _LIMITS["max_vehicles"] if max_vehicles is None else max_vehicles
+        if max_vehicles < 1:
+            raise ValueError(f"max_vehicles {max_vehicles!r}: expected >= 1")
+        self.max_vehicles = 1 if "*" not in vehicle_id else int(max_vehicles)
+        self.vehicle_idle_s = float(_LIMITS["vehicle_idle_s"] if vehicle_idle_s is None else vehicle_idle_s)
+        self.src = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"   # envelope "src" of outputs
+        self.process: Counter[str] = Counter()   # per process: refused_vehicles, evicted, rejected_unknown
+        self._active: dict[str, float] = {}      # vid -> monotonic time of its last valid input
+        self._rej_lock = threading.Lock()        # the rejection counters and reports (callback threads)
+        self._reported: OrderedDict = OrderedDict()   # (key, reason) -> (last report time, count since)
+        self._report_times: deque = deque()      # times of the reports of the last second
         self.spec = spec
         self.poll_s = float(poll_s)
         self.vehicle_id = vehicle_id
@@ -129,7 +166,28 @@ class StageRunner:
             if seqr:
                 d.update(seqr.pending())
                 d["resumed_from"] = dict(seqr.resumed_from)
+            d["process"] = self._process_stats()
         return d
+
+    def _process_stats(self) -> dict:
+        return {"vehicles": len(self.vehicles), "max_vehicles": self.max_vehicles, "src": self.src,
+                **dict(self.process)}
+
+    def summary(self) -> dict:
+        """One map for the whole process (``?summary``): its vehicles (sorted ids) and summed counters."""
+        with self._lock:
+            ids = sorted(self.vehicles)
+            counters: Counter = Counter()
+            rejected: Counter = Counter()
+            for seqr in self.vehicles.values():
+                counters.update(seqr.counters)
+            for c in self.rejected.values():
+                rejected.update(c)
+            return {"stage": self.spec.name, "impl": self.spec.impl, "pid": os.getpid(),
+                    "mode": "realtime" if self.realtime else "lockstep", "uptime": time.time() - self.started,
+                    "ids": ids, "published": sum(self.published.values()), "counters": dict(counters),
+                    "rejected": dict(rejected), "errors": sum(self.errors.values()),
+                    "process": self._process_stats()}
 
     # -- last-value cache (resume after a restart) -------------------------------------------------
     def _remember(self, vid: str, topic: str, seq: int, run, payload: bytes) -> None:
@@ -188,13 +246,25 @@ class StageRunner:
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
+            params = query.parameters
+            enc = zenoh.Encoding(schema.ENCODING)
+            if "summary" in str(params):
+                query.reply(schema.stats_key(self.vehicle_id, self.spec.name), pack_stats(self.summary()),
+                            encoding=enc)
+                return
             ke = zenoh.KeyExpr(str(query.key_expr))
-            vids = list(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            with self._lock:
+                vids = sorted(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            if "*" not in str(ke):
+                vids = [v for v in vids if schema.stats_key(v, self.spec.name) == str(ke)]
+            offset, limit = params.get("offset"), params.get("limit")
+            if offset is not None or limit is not None:
+                o = max(0, int(offset or 0))
+                vids = vids[o:o + max(0, int(limit))] if limit is not None else vids[o:]
             for vid in vids:
                 k = schema.stats_key(vid, self.spec.name)
                 if ke.intersects(zenoh.KeyExpr(k)):
-                    query.reply(k, msgpack.packb(self.stats(vid), use_bin_type=True),
-                                encoding=zenoh.Encoding(schema.ENCODING))
+                    query.reply(k, pack_stats(self.stats(vid)), encoding=enc)
         except Exception as e:  # noqa: BLE001 - a stats query must never kill the stage
             self.log(f"stats query failed: {e}")
 
@@ -206,9 +276,19 @@ class StageRunner:
         inbox = self._inbox
 
         def make_cb(topic):
+            cap = schema.MAX_PAYLOAD.get(topic, 8192)
+
             def cb(sample: zenoh.Sample):
-                inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
-                self._pump(CALLBACK_BUDGET_S)
+                # reject here, before queuing: garbage never waits in the inbox in front of valid samples
+                payload = sample.payload
+                ke = str(sample.key_expr)
+                if len(payload) > cap:
+                    self._reject(topic, ke, _too_large(topic, len(payload)))
+                    return
+                item = self._admit(topic, ke, payload.to_bytes())
+                if item is not None:
+                    inbox.append(item)
+                    self._pump(CALLBACK_BUDGET_S)
             return cb
 
         with zenoh.open(conf) as session:
@@ -237,10 +317,14 @@ class StageRunner:
             try:
                 if self.poll_s:
                     self._poll_loop(stop, list(zip(topics, subs)))
+                next_evict = time.monotonic() + 1.0
                 while not stop.is_set():
                     if self._wake.wait(0.1):     # a callback handed the rest of the inbox over
                         self._wake.clear()
                     self._pump(None)             # (and a safety net every 0.1 s)
+                    if time.monotonic() >= next_evict:
+                        self._evict_idle(time.monotonic())
+                        next_evict = time.monotonic() + 1.0
             finally:
                 self._ready = False
                 for obj in subs:
@@ -269,16 +353,28 @@ class StageRunner:
         of an input (``BEHIND_S``/``SKIP_S``) counts from the drain, not from its arrival."""
         inbox = self._inbox
         due = time.monotonic()
+        next_evict = due + 1.0
         while True:
             due += self.poll_s
             if stop.wait(max(0.0, due - time.monotonic())):
                 return
             due = max(due, time.monotonic() - self.poll_s)     # a burst longer than the period: no catch-up
             for topic, sub in subs:
+                cap = schema.MAX_PAYLOAD.get(topic, 8192)
                 while (sample := sub.try_recv()) is not None:
-                    inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+                    payload = sample.payload
+                    ke = str(sample.key_expr)
+                    if len(payload) > cap:
+                        self._reject(topic, ke, _too_large(topic, len(payload)))
+                        continue
+                    item = self._admit(topic, ke, payload.to_bytes())
+                    if item is not None:
+                        inbox.append(item)
             self._pump(None)
             self._flush()
+            if time.monotonic() >= next_evict:
+                self._evict_idle(time.monotonic())
+                next_evict = time.monotonic() + 1.0
 
     def _flush(self) -> None:
         """Put the outputs that :meth:`_publish` queued (poll mode: a burst; callback mode: a backlog, see
@@ -364,7 +460,115 @@ class StageRunner:
         if dt > 0.2:
             self.log(f"warm-up took {dt:.1f} s")
 
-    def _process(self, topic, ke, payload, t_in) -> None:
+    # -- admission: size, vehicle cap, schema (callback thread, before queuing) ---------------------------
+    def _admit(self, topic: str, ke: str, payload: bytes):
+        """Decode and check one payload where it arrives; the inbox item, or None when rejected (counted,
+        reported)."""
+        vid = schema.vehicle_of(ke)
+        if not vid:
+            return None
+        if vid not in self.vehicles and len(self.vehicles) >= self.max_vehicles:
+            self._refuse_vehicle(topic, ke)
+            return None
+        try:
+            schema.check_size(topic, payload)
+            msg = schema.decode(topic, payload)
+        except schema.SchemaError as e:
+            self._reject(topic, ke, e)
+            return None
+        return (topic, ke, payload, time.monotonic(), msg)
+
+    def _refuse_vehicle(self, topic: str, ke: str) -> None:
+        with self._rej_lock:
+            self.process["refused_vehicles"] += 1
+        self._report(ke, "vehicle_cap", f"{ke}: refused, this process serves {self.max_vehicles} vehicles "
+                     f"at most (--max-vehicles; idle ones are evicted after {self.vehicle_idle_s:g} s)",
+                     {"reason": "vehicle_cap"})
+
+    def _reject(self, topic: str, ke: str, e: schema.SchemaError) -> None:
+        """Count a rejected message (per vehicle when the vehicle is known or the stage's own, else per
+        process) and report it (rate-limited)."""
+        vid = schema.vehicle_of(ke)
+        with self._rej_lock:
+            if vid in self.vehicles or vid == self.vehicle_id or len(self.rejected) < self.max_vehicles:
+                self.rejected.setdefault(vid, Counter())[e.reason] += 1
+            else:
+                self.process["rejected_unknown"] += 1
+        self.last_error = f"{topic}: {e}"      # (no self._lock: a core step holds it, a callback must not wait)
+        self._report(ke, e.reason, f"{ke}: {describe(e)} (see docs/pipeline.md)",
+                     {"reason": e.reason, "field": e.field, "detail": e.detail})
+
+    def _report(self, ke: str, reason: str, text: str, fields: dict) -> None:
+        """Log ``text`` and publish it on ``vdse/<id>/diagnostics/<stage>``: at most once per REPORT_KEY_S per
+        (key, reason) and REPORT_RATE times a second per process; the reports skipped are counted in the
+        next one (``count``)."""
+        now = time.monotonic()
+        with self._rej_lock:
+            k = (ke, reason)
+            last, since = self._reported.get(k, (-1e18, 0))
+            since += 1
+            times = self._report_times
+            while times and now - times[0] >= 1.0:
+                times.popleft()
+            if now - last < REPORT_KEY_S or len(times) >= REPORT_RATE:
+                self._reported[k] = (last, since)
+                self._reported.move_to_end(k)
+                while len(self._reported) > REPORT_KEYS:
+                    self._reported.popitem(last=False)
+                return
+            times.append(now)
+            self._reported[k] = (now, 0)
+            self._reported.move_to_end(k)
+            while len(self._reported) > REPORT_KEYS:
+                self._reported.popitem(last=False)
+            self.process["reports"] += 1
+        self.log(text if since == 1 else f"{text} [{since} like it since the last report]")
+        vid = schema.vehicle_of(ke) or "_"
+        try:
+            body = {"stage": self.spec.name, "impl": self.spec.impl, "key": ke, "text": text, "count": since,
+                    **{f: v for f, v in fields.items() if v is not None}}
+            self._session.put(f"vdse/{vid}/diagnostics/{self.spec.name}", pack_stats(body),
+                              encoding=zenoh.Encoding(schema.ENCODING))
+        except Exception:  # noqa: BLE001 - a report must never fail the stage (no session in unit tests)
+            pass
+
+    def _evict_idle(self, now: float) -> None:
+        """Forget the vehicles without input for ``vehicle_idle_s`` (fleet mode only)."""
+        if "*" not in self.vehicle_id:
+            return
+        idle = [v for v, t in list(self._active.items()) if now - t >= self.vehicle_idle_s]
+        if not idle:
+            return
+        if not self._work.acquire(timeout=1.0):
+            return
+        try:
+            with self._lock:
+                for vid in idle:
+                    self.vehicles.pop(vid, None)
+                    self._active.pop(vid, None)
+                    self.seeds.pop(vid, None)
+                    self.published.pop(vid, None)
+                    self.errors.pop(vid, None)
+                    for t in [t for (v, t) in self.latest if v == vid]:
+                        del self.latest[(vid, t)]
+                    self.process["evicted"] += 1
+            with self._rej_lock:
+                for vid in idle:
+                    self.rejected.pop(vid, None)
+            for vid in idle:
+                for d in (self._tokens, self._pubs):
+                    obj = d.pop(vid, None)
+                    if obj is not None and vid != self.vehicle_id:
+                        try:
+                            obj.undeclare()
+                        except Exception:  # noqa: BLE001
+                            pass
+        finally:
+            self._work.release()
+        self.log(f"evicted {len(idle)} vehicle(s) idle for {self.vehicle_idle_s:g} s: {', '.join(idle[:5])}"
+                 f"{' ...' if len(idle) > 5 else ''}")
+
+    def _process(self, topic, ke, payload, t_in, msg=None) -> None:
         hold = False
         if self.realtime:
             # real time: an input that waited longer than SKIP_S is only buffered, not stepped; the next fresh
@@ -375,7 +579,7 @@ class StageRunner:
             if age > BEHIND_S:
                 self._count_behind(ke, age)
                 hold = age > SKIP_S
-        self._handle(topic, ke, payload, hold)
+        self._handle(topic, ke, payload, hold, msg)
 
     def _count_behind(self, ke: str, age: float) -> None:
         """Count and log (at most once a second) an input that waited longer than BEHIND_S."""
@@ -396,36 +600,55 @@ class StageRunner:
             self.last_error = text
         self.log(text)
 
-    def _handle(self, topic, ke, payload, hold: bool = False):
-        """Validate and feed one message; publish what it completes (unless ``hold``). Returns the vehicle id."""
+    def _handle(self, topic, ke, payload, hold: bool = False, msg=None):
+        """Validate (unless ``msg`` is given: decoded at admission) and feed one message; publish what it
+        completes (unless ``hold``). Returns the vehicle id."""
         vid = schema.vehicle_of(ke)
         if not vid:
             return None
-        try:
-            msg = schema.decode(topic, payload)
-        except schema.SchemaError as e:
-            with self._lock:
-                self.rejected.setdefault(vid, Counter())[e.reason] += 1
-                self.last_error = f"{topic}: {e}"
-            return None
-        if vid not in self._tokens:
-            self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
+        if msg is None:
+            if vid not in self.vehicles and len(self.vehicles) >= self.max_vehicles:
+                self._refuse_vehicle(topic, ke)
+                return None
+            try:
+                schema.check_size(topic, payload)
+                msg = schema.decode(topic, payload)
+            except schema.SchemaError as e:
+                self._reject(topic, ke, e)
+                return None
+        now = time.monotonic()
         try:
             with self._lock:        # one lock for the cache, the sequencer and its core (stats read them)
-                self._remember(vid, topic, msg["seq"], msg.get("run"), payload)
                 seqr = self.vehicles.get(vid)
                 if seqr is None:
-                    seqr = self.vehicles[vid] = VehicleSequencer(
-                        lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
-                        self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
-                seqr.hold = hold
-                try:
-                    results = seqr.feed(topic, msg)
-                finally:
-                    seqr.hold = False
+                    if len(self.vehicles) >= self.max_vehicles:
+                        seqr = None
+                    else:
+                        seqr = self.vehicles[vid] = VehicleSequencer(
+                            lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback,
+                            self.realtime, self.spec.feedback_fields, seed=self.seeds.get(vid),
+                            output=self.spec.output)
+                if seqr is not None:
+                    self._active[vid] = now
+                    seqr.hold = hold
+                    try:
+                        results = seqr.feed(topic, msg, now)
+                    finally:
+                        seqr.hold = False
+                    if seqr.took:       # only what the sequencer accepted can seed a restarted stage
+                        self._remember(vid, topic, msg["seq"], msg.get("run"), payload)
+                    events = list(seqr.events) if seqr.events else ()
+                    seqr.events.clear()
         except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
             self._error(vid, f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}")
             return vid
+        if seqr is None:
+            self._refuse_vehicle(topic, ke)
+            return None
+        for kind, text in events:
+            self._report(schema.key(vid, topic), kind, f"vdse/{vid}: {text}", {"reason": kind})
+        if vid not in self._tokens:
+            self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         self._publish(vid, seqr, results)
         return vid
 
@@ -436,7 +659,7 @@ class StageRunner:
                 pub = self._pubs[vid] = data_publisher(self._session, schema.key(vid, self.spec.output))
             try:
                 data = schema.encode(self.spec.output, out, seq=seq, stage=self.spec.name,
-                                     run=env.get("run"), impl=self.spec.impl)
+                                     run=env.get("run"), impl=self.spec.impl, src=self.src)
             except (KeyError, TypeError, ValueError) as e:
                 self._error(vid, f"cannot encode output seq {seq}: {e}")
                 continue
@@ -456,6 +679,37 @@ class StageRunner:
             self._flush()
 
 
+def describe(e: schema.SchemaError) -> str:
+    """What a rejection says to whoever sent the message: ``missing field 'schema'``, ``out of range: ...``."""
+    if e.reason == "missing_field" and e.field:
+        return f"missing field '{e.field}'"
+    return f"{e.reason.replace('_', ' ')}" + (f": {e.detail}" if e.detail else "")
+
+
+def _too_large(topic: str, n: int) -> schema.SchemaError:
+    return schema.SchemaError("too_large", f"payload of {n} bytes, at most {schema.MAX_PAYLOAD.get(topic, 8192)} "
+                              "accepted")
+
+
+def _encodable(obj):
+    """``obj`` with every int msgpack cannot hold (beyond 64 bits) as a string."""
+    if isinstance(obj, dict):
+        return {k: _encodable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_encodable(v) for v in obj]
+    if isinstance(obj, int) and not isinstance(obj, bool) and not -2**63 <= obj < 2**64:
+        return str(obj)
+    return obj
+
+
+def pack_stats(d: dict) -> bytes:
+    """msgpack of a stats map; never fails on an out-of-range integer (it is sent as a string)."""
+    try:
+        return msgpack.packb(d, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError):
+        return msgpack.packb(_encodable(d), use_bin_type=True, default=str)
+
+
 def add_stage_arguments(parser) -> None:
     """Flags common to every stage: vehicle id, vehicle file, realtime."""
     parser.add_argument("--vehicle-id", default="ego",
@@ -469,6 +723,12 @@ def add_stage_arguments(parser) -> None:
                         help="poll mode: process the inputs in bursts every MS ms (0..1000) instead of "
                              "in Zenoh's callbacks; less CPU per message for a fleet, up to MS ms more "
                              "latency per stage (default 0: callbacks)")
+    parser.add_argument("--max-vehicles", type=_positive_int, default=MAX_VEHICLES, metavar="N", action=_SetLimit,
+                        help=f"fleet mode (--vehicle-id '*'): serve at most N vehicles (default {MAX_VEHICLES}); "
+                             "messages of further ids are refused and counted")
+    parser.add_argument("--vehicle-idle-s", type=_positive_float, default=VEHICLE_IDLE_S, metavar="S",
+                        action=_SetLimit,
+                        help=f"fleet mode: forget a vehicle without input for S seconds (default {VEHICLE_IDLE_S:g})")
 
 
 def _poll_ms(text: str) -> float:
@@ -478,4 +738,33 @@ def _poll_ms(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not 0.0 <= v <= 1000.0:
         raise argparse.ArgumentTypeError(f"{text} ms: expected 0 to 1000")
+    return v
+
+
+class _SetLimit(argparse.Action):
+    """Store the flag and make it the default of every StageRunner of this process (the stage command
+    lines build their runner with the vehicle id, the mode and the poll period only)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        _LIMITS[self.dest] = values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text}: expected >= 1")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected > 0")
     return v

@@ -84,6 +84,7 @@ class VehicleSequencer:
         self.counters: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.hold = False
+        self.took = False                       # the last message fed passed the discipline checks
         self.events: deque = deque(maxlen=16)   # (kind, text) of conflicts and resyncs, for the runner to report
         self.seen = -1e18                       # monotonic time of the last message of the current run
         self.stash: dict | None = None          # the displaced run's state (see "Source discipline")
@@ -215,6 +216,7 @@ class VehicleSequencer:
         ``now``: the caller's monotonic clock [s] (default ``time.monotonic()``), for the quiet times.
         The message is kept as it is, not copied: the caller hands it over and must not change it."""
         self.received[topic] += 1
+        self.took = False
         if now is None:
             now = time.monotonic()
         seq = int(msg["seq"])
@@ -227,6 +229,7 @@ class VehicleSequencer:
                 return []
             if not self._seq_ok(topic, seq):
                 return []
+            self.took = True
             if self.latest_fb is None or seq >= int(self.latest_fb["seq"]):
                 self.latest_fb = msg
             if seq in self.fb:          # a second mu for the same sample (e.g. during a swap):
@@ -252,6 +255,7 @@ class VehicleSequencer:
                 self.led = True
         if not self._seq_ok(topic, seq):
             return []
+        self.took = True
         if seq in self.cache:
             if topic == self.primaries[-1]:
                 self.counters["duplicates"] += 1
