@@ -207,3 +207,77 @@ def test_a_callback_backlog_is_put_together_at_its_end_a_lone_input_at_once():
     assert seen == [1, 1, 1, 1]               # nothing put while the backlog was processed ...
     assert [m["seq"] for m in r._session.out] == [0, 1, 2, 3]   # ... then all of it, in order
     assert r._outbox is None and r.published["ego"] == 4
+
+
+class _DiagSession(_Session):
+    def __init__(self):
+        super().__init__()
+        self.diag = []
+
+    def put(self, key, data, **kw):
+        self.diag.append((key, msgpack.unpackb(data)))
+
+
+def _fleet(max_vehicles=3, idle=10.0):
+    shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
+    spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
+    logs = []
+    r = StageRunner(spec, "*", log=logs.append, max_vehicles=max_vehicles, vehicle_idle_s=idle)
+    r._session = _DiagSession()
+    r._ready = True
+    return r, logs
+
+
+def test_rejections_are_counted_before_queuing_and_reported_rate_limited():
+    r, logs = _fleet()
+    bad = msgpack.packb({"seq": 0, "t": 0.0})                  # no schema, no stage
+    for _ in range(100):
+        assert r._admit("state", "vdse/probe/state", bad) is None
+    assert not r._inbox and r.rejected["probe"]["missing_field"] == 100
+    assert r._admit("state", "vdse/probe/state", b"\x00" * 9000) is None     # over MAX_PAYLOAD: not decoded
+    assert r.rejected["probe"]["too_large"] == 1
+    text = "vdse/probe/state: missing field 'schema' (see docs/pipeline.md)"
+    assert logs.count(text) == 1                               # one report per key and reason per second
+    (key, d), big = r._session.diag[0], r._session.diag[1]
+    assert key == "vdse/probe/diagnostics/mu_sp" and d["text"] == text and d["field"] == "schema"
+    assert d["reason"] == "missing_field" and d["key"] == "vdse/probe/state" and d["count"] == 1
+    assert big[1]["reason"] == "too_large"
+    for k in range(50):                                        # 50 keys at once: at most REPORT_RATE reports
+        r._admit("state", f"vdse/p{k}/state", bad)
+    from services.common.runner import REPORT_RATE
+    assert len(r._session.diag) == REPORT_RATE
+
+
+def test_fleet_mode_caps_vehicles_refuses_new_ids_and_evicts_idle_ones():
+    r, logs = _fleet(max_vehicles=3, idle=10.0)
+    for v in ("a", "b", "c", "d", "e"):
+        item = r._admit("state", f"vdse/{v}/state", _state(0))
+        if item is not None:
+            r._process(*item)
+    assert sorted(r.vehicles) == ["a", "b", "c"] and r.process["refused_vehicles"] == 2
+    assert sorted(r._tokens) == ["a", "b", "c"] and sorted(r._pubs) == ["a", "b", "c"]
+    now = time.monotonic()
+    r._active["a"] = now - 20.0                                # a idle for 20 s, b and c active
+    r._evict_idle(now)
+    assert sorted(r.vehicles) == ["b", "c"] and r.process["evicted"] == 1
+    assert not any(v == "a" for v, _ in r.latest) and "a" not in r._tokens
+    item = r._admit("state", "vdse/d/state", _state(0))        # room again
+    r._process(*item)
+    assert sorted(r.vehicles) == ["b", "c", "d"]
+    s = r.summary()
+    assert s["ids"] == ["b", "c", "d"] and s["process"]["refused_vehicles"] == 2
+
+
+def test_stats_of_a_vehicle_with_a_huge_seq_still_encode():
+    from services.common.runner import pack_stats
+    r, _ = _runner()
+    r._process("state", "vdse/ego/state", _state(2**63 - 1), time.monotonic())
+    d = msgpack.unpackb(pack_stats(r.stats("ego")))
+    assert d["last"] == 2**63 - 1 and d["next"] in (None, str(2**63), 2**63)
+    assert msgpack.unpackb(pack_stats({"x": 2**70}))["x"] == str(2**70)
+
+
+def test_outputs_carry_the_process_src():
+    r, _ = _runner()
+    r._process("state", "vdse/ego/state", _state(0), time.monotonic())
+    assert r._session.out[0]["src"] == r.src

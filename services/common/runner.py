@@ -38,8 +38,8 @@ Bounded state: at most ``max_vehicles`` vehicles per process (``--max-vehicles``
 one); a vehicle with no input for ``vehicle_idle_s`` (``--vehicle-idle-s``) is evicted (its core, buffers,
 last-value cache, token and publisher); while the process is full, messages of a new vehicle id are
 refused before decoding (counted ``refused_vehicles``). The stats queryable answers ``?summary`` with one
-map per process and ``?offset=N;limit=M`` with a page of vehicles (sorted ids): `vdse status` uses them
-when there are many vehicles.
+map per process, ``?from=A;to=B`` with the vehicles whose ids are in [A, B] and ``?offset=N;limit=M``
+with a page of vehicles (sorted ids): `vdse status` uses them when there are many vehicles.
 SIGINT/SIGTERM stop the loop; everything is undeclared and the session closed (``with zenoh.open``)
 before returning.
 """
@@ -176,7 +176,7 @@ class StageRunner:
     def summary(self) -> dict:
         """One map for the whole process (``?summary``): its vehicles (sorted ids) and summed counters."""
         with self._lock:
-            ids = sorted(self.vehicles)
+            ids = sorted(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
             counters: Counter = Counter()
             rejected: Counter = Counter()
             for seqr in self.vehicles.values():
@@ -248,7 +248,7 @@ class StageRunner:
         try:
             params = query.parameters
             enc = zenoh.Encoding(schema.ENCODING)
-            if "summary" in str(params):
+            if params.get("summary") is not None:
                 query.reply(schema.stats_key(self.vehicle_id, self.spec.name), pack_stats(self.summary()),
                             encoding=enc)
                 return
@@ -257,6 +257,9 @@ class StageRunner:
                 vids = sorted(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
             if "*" not in str(ke):
                 vids = [v for v in vids if schema.stats_key(v, self.spec.name) == str(ke)]
+            lo, hi = params.get("from"), params.get("to")
+            if lo is not None or hi is not None:
+                vids = [v for v in vids if (lo is None or v >= lo) and (hi is None or v <= hi)]
             offset, limit = params.get("offset"), params.get("limit")
             if offset is not None or limit is not None:
                 o = max(0, int(offset or 0))
