@@ -83,12 +83,13 @@ def flooder(args) -> int:
     zenoh.init_log_from_env_or("error")
     bases = json.loads(Path(args.bases).read_text())
     rng = random.Random(args.seed)
-    pool = {k: [faults.malformed(k, bases[k], rng)[0] for _ in range(2000)] for k in KEYS}
+    keys = [k for k in args.keys.split(",") if k]
+    pool = {k: [faults.malformed(k, bases[k], rng)[0] for _ in range(2000)] for k in keys}
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
-    sent = {k: 0 for k in KEYS}
+    sent = {k: 0 for k in keys}
     with _open(args.zconfig) as session:
-        pubs = {k: session.declare_publisher(schema.key(VID, k)) for k in KEYS}
+        pubs = {k: session.declare_publisher(schema.key(VID, k)) for k in keys}
         time.sleep(0.5)
         print("ready", flush=True)
         period = 0.01
@@ -96,7 +97,7 @@ def flooder(args) -> int:
         t0 = due = time.monotonic()
         i = 0
         while not stop.is_set():
-            for k in KEYS:
+            for k in keys:
                 p, pl = pubs[k], pool[k]
                 for _ in range(per):
                     p.put(pl[i % len(pl)])
@@ -121,6 +122,7 @@ def main() -> int:
     ap.add_argument("--flood", type=int, default=10_000, help="malformed messages per key per second")
     ap.add_argument("--poll-ms", type=float, default=0.0, help="stages in poll mode (default 0: callbacks)")
     ap.add_argument("--numba", action="store_true", help="stages with --backend numba")
+    ap.add_argument("--keys", default=",".join(KEYS), help="keys flooded (default: all four)")
     ap.add_argument("--seed", type=int, default=18)
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/flood.json)")
     ap.add_argument("--flooder", action="store_true", help=argparse.SUPPRESS)
@@ -166,13 +168,24 @@ def main() -> int:
     fl = None
     try:
         with zenoh.open(loopback_config(port["bench"], [p for m, p in port.items() if m != "bench"])) as session:
+            typed = schema._TYPED["mu"]     # the C decoder: this process gets the flood on mu too
+
             def on_mu(sample):
                 t = time.perf_counter()
+                data = sample.payload.to_bytes()
                 try:
-                    m = schema.decode("mu", sample.payload.to_bytes())
-                except schema.SchemaError:
-                    return
-                arrivals.setdefault((m.get("run"), m["seq"]), t)
+                    m = typed.decode(data)
+                    run, seq, stage = m.run, m.seq, m.stage
+                except Exception:  # noqa: BLE001 - garbage, or a valid map with extra fields
+                    if b"mu_sp" not in data:
+                        return
+                    try:
+                        d = schema.decode("mu", data)
+                    except schema.SchemaError:
+                        return
+                    run, seq, stage = d.get("run"), d["seq"], d["stage"]
+                if stage == "mu_sp":
+                    arrivals.setdefault((run, seq), t)
 
             def keep(topic):
                 def f(sample):
@@ -214,7 +227,15 @@ def main() -> int:
                         "p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
                         "max_ms": round(float(np.max(a)), 2)}
 
+            end = time.monotonic() + 180          # the stages load their kernels after their token is up
+            while not all(t in last_msgs for t in ("tire_force", "state", "mu")):
+                if time.monotonic() > end:
+                    raise SystemExit("no output from the stages:\n" + "\n".join(p.tail() for p in procs))
+                drive("warmup-" + uuid.uuid4().hex[:6], 1.5)
             drive("warmup-" + uuid.uuid4().hex[:6], 1.5)
+            for sub in subs[1:]:          # the bases are known: only mu is listened to from here on
+                sub.undeclare()
+            subs = subs[:1]
             bases = {"sensors": {**rows[0], "seq": 0, "schema": 1, "stage": "bench", "run": "x"}}
             for t in ("tire_force", "state", "mu"):
                 bases[t] = last_msgs[t]
@@ -223,7 +244,7 @@ def main() -> int:
             phases["quiet"] = drive("quiet-" + uuid.uuid4().hex[:6], args.duration)
             print("quiet:", phases["quiet"], flush=True)
             fl = subprocess.Popen([sys.executable, __file__, "--flooder", "--flood", str(args.flood),
-                                   "--seed", str(args.seed), "--bases", str(bpath),
+                                   "--seed", str(args.seed), "--bases", str(bpath), "--keys", args.keys,
                                    "--zconfig", _config_json(port, "flooder")],
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                   env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -245,6 +266,7 @@ def main() -> int:
                 if r.ok is not None:
                     st = msgpack.unpackb(r.ok.payload.to_bytes())
                     stats[st["stage"]] = {"rejected": st.get("rejected"), "processed": st.get("processed"),
+                                          "received": st.get("received"),
                                           "counters": st.get("counters")}
             for s in subs:
                 s.undeclare()

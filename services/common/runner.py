@@ -25,9 +25,13 @@ So a core never runs concurrently with itself, no thread is woken per message at
 callback is kept from its subscriber for long.
 Before any input is processed, one core is stepped on a synthetic sample (:meth:`StageRunner._warm_up`).
 
-Bad input is rejected in the callback (or, in poll mode, at the drain), before it is queued: a payload
-longer than ``schema.MAX_PAYLOAD`` of its topic without being decoded, the rest by the decoder; so a flood
-of garbage never waits in the inbox in front of the valid samples. Each rejection is counted (``rejected``
+Bad input never waits in the inbox in front of the valid samples. In the callback (or, in poll mode, at
+the drain) a payload longer than ``schema.MAX_PAYLOAD`` of its topic is rejected without being decoded;
+the rest gets one C decode attempt (``schema.decode_valid``): what is certainly valid goes to the inbox,
+what is not goes to a separate bounded queue (``SUSPECT_QUEUE`` payloads), which the main thread checks
+with the full decoder when the inbox is empty (a valid message, e.g. one with extra fields, then joins
+the inbox; the rest is rejected with its exact reason). When that queue is full under a flood, its oldest
+payload is dropped unchecked and counted ``rejected: {unchecked: n}``. Each rejection is counted (``rejected``
 by reason), and reported at most once a second per key and ``REPORT_RATE`` times a second per process:
 a log line ``vdse/<id>/<topic>: missing field 'schema' (see docs/pipeline.md)`` and a msgpack map on
 ``vdse/<id>/diagnostics/<stage>`` (``stage``, ``key``, ``reason``, ``field``, ``text``, ``count`` since the
@@ -63,6 +67,8 @@ import zenoh
 from services.common import schema
 from .sequencer import VehicleSequencer
 
+decode_valid = schema.decode_valid
+
 BEHIND_S = 0.2          # real time: an input that waited longer than this is counted "behind"
 SKIP_S = 2.0            # real time: an input that waited longer than this is shed (buffered, not stepped)
 SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
@@ -76,6 +82,10 @@ VEHICLE_IDLE_S = 60.0       # fleet mode: a vehicle without input this long is e
 REPORT_RATE = 10            # rejection / conflict reports (log line + diagnostics message) per second and process
 REPORT_KEY_S = 1.0          # ... and at most one per key and reason this often
 REPORT_KEYS = 1024          # keys whose last report time is remembered (oldest forgotten first)
+SWITCH_INTERVAL_S = 0.001   # the stage process's GIL switch interval (Python's default: 5 ms)
+SUSPECT_QUEUE = 4096        # payloads waiting for the full check (not certainly valid); oldest dropped when full
+SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
+SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
 #: the defaults of a StageRunner's limits; the stage flags (--max-vehicles, --vehicle-idle-s) set them
 _LIMITS = {"max_vehicles": MAX_VEHICLES, "vehicle_idle_s": VEHICLE_IDLE_S}
 
@@ -123,6 +133,7 @@ class StageRunner:
         self._rej_lock = threading.Lock()        # the rejection counters and reports (callback threads)
         self._reported: OrderedDict = OrderedDict()   # (key, reason) -> (last report time, count since)
         self._report_times: deque = deque()      # times of the reports of the last second
+        self._suspects: deque = deque()          # (topic, key, payload) not certainly valid: checked later
         self.spec = spec
         self.poll_s = float(poll_s)
         self.vehicle_id = vehicle_id
@@ -288,12 +299,18 @@ class StageRunner:
                 if len(payload) > cap:
                     self._reject(topic, ke, _too_large(topic, len(payload)))
                     return
-                item = self._admit(topic, ke, payload.to_bytes())
-                if item is not None:
-                    inbox.append(item)
-                    self._pump(CALLBACK_BUDGET_S)
+                data = payload.to_bytes()
+                msg = decode_valid(topic, data)
+                if msg is None:
+                    self._suspect(topic, ke, data)
+                    return
+                inbox.append((topic, ke, data, time.monotonic(), msg))
+                self._pump(CALLBACK_BUDGET_S)
             return cb
 
+        # a callback waiting for the GIL while the main thread checks suspects (a flood) waits up to the switch
+        # interval: 1 ms instead of Python's 5 ms keeps that wait small against the 20 ms round trip
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         with zenoh.open(conf) as session:
             self._session = session
             if self.poll_s:
@@ -321,10 +338,19 @@ class StageRunner:
                 if self.poll_s:
                     self._poll_loop(stop, list(zip(topics, subs)))
                 next_evict = time.monotonic() + 1.0
+                suspects_due = 0.0
                 while not stop.is_set():
-                    if self._wake.wait(0.1):     # a callback handed the rest of the inbox over
+                    wait = 0.1
+                    if self._suspects:
+                        wait = min(wait, max(0.0, suspects_due - time.monotonic()))
+                    if self._wake.wait(wait):    # a callback handed the rest of the inbox over
                         self._wake.clear()
                     self._pump(None)             # (and a safety net every 0.1 s)
+                    if self._suspects and time.monotonic() >= suspects_due:
+                        t0 = time.monotonic()
+                        self._check_suspects(SUSPECT_BUDGET_S)
+                        suspects_due = t0 + (time.monotonic() - t0) / SUSPECT_SHARE
+                        self._pump(None)
                     if time.monotonic() >= next_evict:
                         self._evict_idle(time.monotonic())
                         next_evict = time.monotonic() + 1.0
@@ -370,10 +396,16 @@ class StageRunner:
                     if len(payload) > cap:
                         self._reject(topic, ke, _too_large(topic, len(payload)))
                         continue
-                    item = self._admit(topic, ke, payload.to_bytes())
-                    if item is not None:
-                        inbox.append(item)
+                    data = payload.to_bytes()
+                    msg = decode_valid(topic, data)
+                    if msg is None:
+                        self._suspect(topic, ke, data)
+                    else:
+                        inbox.append((topic, ke, data, time.monotonic(), msg))
             self._pump(None)
+            if self._suspects:       # at most SUSPECT_SHARE of the period
+                self._check_suspects(min(SUSPECT_BUDGET_S, self.poll_s * SUSPECT_SHARE))
+                self._pump(None)
             self._flush()
             if time.monotonic() >= next_evict:
                 self._evict_idle(time.monotonic())
@@ -481,6 +513,42 @@ class StageRunner:
             return None
         return (topic, ke, payload, time.monotonic(), msg)
 
+    def _suspect(self, topic: str, ke: str, payload: bytes) -> None:
+        """Queue a payload that is not certainly valid for the full check (:meth:`_check_suspects`); when
+        the queue is full, drop its oldest unchecked (counted ``unchecked``)."""
+        q = self._suspects
+        if len(q) >= SUSPECT_QUEUE:
+            try:
+                _, oke, _ = q.popleft()
+            except IndexError:
+                pass
+            else:
+                vid = oke.split("/", 2)[1] if oke.startswith("vdse/") else ""
+                with self._rej_lock:
+                    c = self.rejected.get(vid)
+                    if c is None and (vid in self.vehicles or vid == self.vehicle_id
+                                      or len(self.rejected) < self.max_vehicles):
+                        c = self.rejected[vid] = Counter()
+                    if c is not None:
+                        c["unchecked"] += 1
+                    else:
+                        self.process["rejected_unknown"] += 1
+        q.append((topic, ke, payload))
+
+    def _check_suspects(self, budget: float) -> None:
+        """The full check of queued suspects, for about ``budget`` s (main thread only): a valid one joins the
+        inbox, the others are rejected (counted by reason, reported)."""
+        q = self._suspects
+        t0 = time.monotonic()
+        while q and time.monotonic() - t0 < budget:
+            try:
+                topic, ke, payload = q.popleft()
+            except IndexError:
+                return
+            item = self._admit(topic, ke, payload)
+            if item is not None:
+                self._inbox.append(item)
+
     def _refuse_vehicle(self, topic: str, ke: str) -> None:
         with self._rej_lock:
             self.process["refused_vehicles"] += 1
@@ -491,15 +559,23 @@ class StageRunner:
     def _reject(self, topic: str, ke: str, e: schema.SchemaError) -> None:
         """Count a rejected message (per vehicle when the vehicle is known or the stage's own, else per
         process) and report it (rate-limited)."""
-        vid = schema.vehicle_of(ke)
+        vid = ke.split("/", 2)[1] if ke.startswith("vdse/") else ""
+        reason = e.reason
         with self._rej_lock:
-            if vid in self.vehicles or vid == self.vehicle_id or len(self.rejected) < self.max_vehicles:
-                self.rejected.setdefault(vid, Counter())[e.reason] += 1
+            c = self.rejected.get(vid)
+            if c is None and (vid in self.vehicles or vid == self.vehicle_id or len(self.rejected) < self.max_vehicles):
+                c = self.rejected[vid] = Counter()
+            if c is not None:
+                c[reason] += 1
             else:
                 self.process["rejected_unknown"] += 1
+            r = self._reported.get((ke, reason))
+            if r is not None and time.monotonic() - r[0] < REPORT_KEY_S:
+                r[1] += 1           # the cheap path of a flood: counted, reported with the next report
+                return
         self.last_error = f"{topic}: {e}"      # (no self._lock: a core step holds it, a callback must not wait)
-        self._report(ke, e.reason, f"{ke}: {describe(e)} (see docs/pipeline.md)",
-                     {"reason": e.reason, "field": e.field, "detail": e.detail})
+        self._report(ke, reason, f"{ke}: {describe(e)} (see docs/pipeline.md)",
+                     {"reason": reason, "field": e.field, "detail": e.detail})
 
     def _report(self, ke: str, reason: str, text: str, fields: dict) -> None:
         """Log ``text`` and publish it on ``vdse/<id>/diagnostics/<stage>``: at most once per REPORT_KEY_S per
@@ -508,19 +584,23 @@ class StageRunner:
         now = time.monotonic()
         with self._rej_lock:
             k = (ke, reason)
-            last, since = self._reported.get(k, (-1e18, 0))
-            since += 1
+            r = self._reported.get(k)
+            if r is None:
+                r = [-1e18, 0]
+            r[1] += 1
+            since = r[1]
             times = self._report_times
             while times and now - times[0] >= 1.0:
                 times.popleft()
-            if now - last < REPORT_KEY_S or len(times) >= REPORT_RATE:
-                self._reported[k] = (last, since)
+            if now - r[0] < REPORT_KEY_S or len(times) >= REPORT_RATE:
+                self._reported[k] = r
                 self._reported.move_to_end(k)
                 while len(self._reported) > REPORT_KEYS:
                     self._reported.popitem(last=False)
                 return
             times.append(now)
-            self._reported[k] = (now, 0)
+            r[0], r[1] = now, 0
+            self._reported[k] = r
             self._reported.move_to_end(k)
             while len(self._reported) > REPORT_KEYS:
                 self._reported.popitem(last=False)

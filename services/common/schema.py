@@ -229,6 +229,7 @@ def _full_validate(topic: str, msg: Any) -> dict:
         raise SchemaError("missing_field", "field 'schema' is missing", "schema")
     if isinstance(msg["schema"], bool) or msg["schema"] != SCHEMA_VERSION:
         raise SchemaError("bad_version", f"schema {msg['schema']!r}, expected {SCHEMA_VERSION}", "schema")
+    _scan(topic, msg)       # raises what the loop below would raise, several times faster (a flood of garbage)
     out = dict(msg)
     for f in ENVELOPE_FIELDS + FIELDS[topic]:
         if f.name not in msg:
@@ -239,6 +240,21 @@ def _full_validate(topic: str, msg: Any) -> dict:
     if "src" in msg:
         _check_field(_SRC, msg["src"])
     return out
+
+
+def _scan(topic: str, msg: Mapping) -> None:
+    """Raise the error :func:`_full_validate`'s loop would raise first, if any: a float already in range is
+    passed over inline, every other value goes through :func:`_check_field` (the same order, the same
+    error)."""
+    for name, f, lo, hi in _SCAN[topic]:
+        if name not in msg:
+            if f.required:
+                raise SchemaError("missing_field", f"field '{name}' is missing", name)
+            continue
+        v = msg[name]
+        if lo is not None and v.__class__ is float and lo <= v <= hi:
+            continue
+        _check_field(f, v)
 
 
 def _bounds(f: Field) -> tuple[str, float, float]:
@@ -280,9 +296,13 @@ def _typed_decoder(topic: str) -> msgspec.msgpack.Decoder:
 
 
 _TYPED = {t: _typed_decoder(t) for t in FIELDS}
+#: topic -> (name, field, lo, hi) in _full_validate's order; lo/hi only for plain float fields (else None)
+_SCAN = {t: tuple((f.name, f) + (_bounds(f)[1:] if f.kind == "float" else (None, None))
+                  for f in ENVELOPE_FIELDS + FIELDS[t]) for t in FIELDS}
 _OPTIONAL = {t: _NAMES[t][2] for t in FIELDS}
 _asdict = msgspec.structs.asdict
 _UNSET = msgspec.UNSET
+_MAP_FIRST = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}    # the first byte of a msgpack map
 
 
 def _fast_ok(topic: str, msg: Any) -> bool:
@@ -338,11 +358,42 @@ def check_size(topic: str, payload) -> None:
         raise SchemaError("too_large", f"payload of {n} bytes, at most {MAX_PAYLOAD.get(topic, 8192)} accepted")
 
 
+def decode_valid(topic: str, payload: bytes) -> dict | None:
+    """The message when ``payload`` is certainly valid (the typed decoder, C, takes it: what the shipped
+    stages and the simulator send), else None: then :func:`decode` decides (it may still accept it, e.g.
+    with extra fields) and names the reason. Never raises. The cheap first look at an input (a flood of
+    garbage costs a C decode attempt per message here)."""
+    try:
+        obj = _TYPED[topic].decode(payload)
+    except Exception:  # noqa: BLE001
+        return None
+    if obj.schema != SCHEMA_VERSION:
+        return None
+    msg = _asdict(obj)
+    if obj.run is _UNSET:
+        del msg["run"]
+    if obj.impl is _UNSET:
+        del msg["impl"]
+    if obj.src is _UNSET:
+        del msg["src"]
+    for n in _OPTIONAL[topic]:
+        if msg[n] is _UNSET:
+            del msg[n]
+    return msg
+
+
 def decode(topic: str, payload: bytes) -> dict:
     """Decode and validate a payload; raises only :class:`SchemaError`.
 
     The typed decoder (:func:`_typed_decoder`, C) decodes and checks a well-formed message at once; a
     message it refuses (bad input, or unknown extra fields) takes the untyped path below."""
+    if not payload or payload[0] not in _MAP_FIRST:
+        # not a map (a message always is): another msgpack value, or not msgpack (one C decode tells)
+        try:
+            other = _ANY_DECODER.decode(payload)
+        except Exception as e:  # noqa: BLE001 - any decoding problem is 'malformed'
+            raise SchemaError("malformed", f"not msgpack: {type(e).__name__}: {e}") from None
+        raise SchemaError("not_a_map", f"payload is a {type(other).__name__}, not a map")
     try:
         obj = _TYPED[topic].decode(payload)
     except Exception:  # noqa: BLE001 - not certainly valid: the untyped path decides and says why
