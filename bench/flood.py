@@ -267,6 +267,7 @@ def main() -> int:
                     st = msgpack.unpackb(r.ok.payload.to_bytes())
                     stats[st["stage"]] = {"rejected": st.get("rejected"), "processed": st.get("processed"),
                                           "received": st.get("received"),
+                                          "process": st.get("process"),
                                           "counters": st.get("counters")}
             for s in subs:
                 s.undeclare()

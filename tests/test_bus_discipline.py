@@ -189,3 +189,62 @@ def test_a_stranger_is_told_what_is_wrong_in_the_log_and_on_the_diagnostics_key(
     # rate-limited: one line per key and reason per second (50 messages sent)
     assert 1 <= len(told) <= 1 + int(elapsed) + 1, told
     assert sum(1 for d in diags if d.get("reason") == "missing_field") == len(told)
+
+
+def test_fleet_stage_with_10000_vehicle_ids_is_capped_and_vdse_status_pages(tmp_path):
+    """A fleet runner (vehicle id '*', max_vehicles 10,000) gets a valid message from each of 10,500 vehicle
+    ids: it serves 10,000 and refuses the rest (counted). Its stats queryable, on a real Zenoh session, and
+    `vdse status` (a subprocess, its queries time out after 2 s; the command has a functional deadline of
+    60 s) answer with a summary and one page. (In-process runner: a stage process fed 10,000 ids through
+    the bus on this loaded 2-core machine took minutes, see docs/reliability.md, Limits.)"""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    import msgpack
+    import zenoh
+
+    from services.common import schema
+    from services.common.runner import StageRunner, StageSpec
+    from services.common.zconfig import free_ports, loopback_config
+    from vdse.pipeline.testing import ConstantMuCore
+
+    cap, n = 10_000, 10_500
+    state = {"seq": 0, "schema": 1, "stage": "state_ckf", "run": "r", "t": 0.0, "vx": 10.0, "vy": 0.0,
+             "yaw_rate": 0.0, "beta": 0.0, "cov": [0.0] * 9}
+    for w in ("fl", "fr", "rl", "rr"):
+        state.update({f"fx_{w}": 0.0, f"fy_{w}": 0.0, f"fz_{w}": 4000.0, f"slip_{w}": 0.0, f"alpha_{w}": 0.0})
+    data = msgpack.packb(state)
+    port, = free_ports(1)
+    with zenoh.open(loopback_config(port, [])) as session:
+        r = StageRunner(StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: ConstantMuCore()), "*",
+                        realtime=True, log=lambda s: None, max_vehicles=cap)
+        r._session = session
+        r._ready = True
+        for k in range(n):
+            item = r._admit("state", f"vdse/v{k:05d}/state", data)
+            if item is not None:
+                r._process(*item)
+        assert len(r.vehicles) == cap and r.process["refused_vehicles"] == n - cap
+        assert len(r._tokens) <= 101 and len(r._pubs) == cap
+        qbl = session.declare_queryable(schema.stats_key("*", "mu_sp"), r._on_query)
+        try:
+            t0 = time.monotonic()
+            out = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--json", "--limit", "20",
+                                  "--offset", "100", "--connect", f"tcp/127.0.0.1:{port}"],
+                                 capture_output=True, text=True, timeout=60)
+            took = time.monotonic() - t0
+            assert out.returncode == 0, out.stderr
+            page = json.loads(out.stdout)
+            assert sorted(page) == [f"v{k:05d}" for k in range(100, 120)]
+            assert all(page[v]["mu_sp"]["processed"] == 1 for v in page)
+            assert f"{cap} vehicles; showing 20 from #100" in out.stderr
+            out = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--connect", f"tcp/127.0.0.1:{port}"],
+                                 capture_output=True, text=True, timeout=60)
+            assert out.returncode == 0 and f"{cap} vehicles; showing 50 from #0" in out.stdout, out.stdout + out.stderr
+            assert f"refused_vehicles {n - cap}" in out.stdout
+            assert out.stdout.count("\nvehicle v") == 50
+        finally:
+            qbl.undeclare()
+    print(f"vdse status --limit 20 with {cap} vehicles: {took:.2f} s (with the interpreter's start)")

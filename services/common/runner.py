@@ -83,6 +83,8 @@ REPORT_RATE = 10            # rejection / conflict reports (log line + diagnosti
 REPORT_KEY_S = 1.0          # ... and at most one per key and reason this often
 REPORT_KEYS = 1024          # keys whose last report time is remembered (oldest forgotten first)
 SWITCH_INTERVAL_S = 0.001   # the stage process's GIL switch interval (Python's default: 5 ms)
+FLEET_TOKENS = 100          # fleet mode: per-vehicle liveliness tokens for this many vehicles at most (the
+                            # wildcard token vdse/*/alive/<stage> answers for all: 10,000 tokens choke a link)
 SUSPECT_QUEUE = 4096        # payloads waiting for the full check (not certainly valid); oldest dropped when full
 SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
 SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
@@ -324,7 +326,7 @@ class StageRunner:
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
             self._fetch_seeds(session)      # before our own last-value queryables and token exist
             # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
-            # vdse/<id>/alive/<stage> for each vehicle it has seen
+            # vdse/<id>/alive/<stage> for each of the first FLEET_TOKENS vehicles it has seen
             self._tokens[self.vehicle_id] = session.liveliness().declare_token(
                 schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
@@ -547,6 +549,8 @@ class StageRunner:
                 return
             item = self._admit(topic, ke, payload)
             if item is not None:
+                with self._rej_lock:
+                    self.process["suspects_valid"] += 1     # valid, but not what decode_valid takes
                 self._inbox.append(item)
 
     def _refuse_vehicle(self, topic: str, ke: str) -> None:
@@ -730,7 +734,7 @@ class StageRunner:
             return None
         for kind, text in events:
             self._report(schema.key(vid, topic), kind, f"vdse/{vid}: {text}", {"reason": kind})
-        if vid not in self._tokens:
+        if vid not in self._tokens and len(self._tokens) <= FLEET_TOKENS:
             self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         self._publish(vid, seqr, results)
         return vid
