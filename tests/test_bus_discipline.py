@@ -248,3 +248,79 @@ def test_fleet_stage_with_10000_vehicle_ids_is_capped_and_vdse_status_pages(tmp_
         finally:
             qbl.undeclare()
     print(f"vdse status --limit 20 with {cap} vehicles: {took:.2f} s (with the interpreter's start)")
+
+
+def test_two_sources_and_two_copies_of_a_stage_are_reported_and_resolved(tmp_path):
+    """Real processes: two plain sources (runs 'first' and 'second') interleave on one vehicle: rls keeps
+    the first run, reports the conflict on vdse/<id>/diagnostics/tire_force_rls and counts it; a second copy
+    of rls started on the same vehicle is shown by `vdse status` as COPIES, and a consumer of its output
+    (a test subscriber here: state_ckf's rule is tested in the sequencer tests) sees two `src`."""
+    import subprocess
+    import sys
+    import time
+
+    import msgpack
+    import zenoh
+
+    from services.common import schema
+    from services.common.logformat import MEASURED
+    from vdse.pipeline import supervisor
+    from vdse.pipeline.status import collect
+    from vdse.pipeline.testing import Mesh, wait_alive, wait_until
+
+    vid = "dup"
+    mesh = Mesh(["test", "rls1", "rls2"])
+    p1 = supervisor.start("tire_force_rls", mesh.args("rls1") + ["--vehicle-id", vid, "--realtime"], tmp_path / "a")
+    procs = [p1]
+    diags, srcs, firsts = [], set(), []
+    try:
+        with zenoh.open(mesh.config("test")) as session:
+            session.declare_subscriber(f"vdse/{vid}/diagnostics/**",
+                                       lambda s: diags.append(msgpack.unpackb(s.payload.to_bytes())))
+
+            def on_tf(s):
+                m = msgpack.unpackb(s.payload.to_bytes())
+                srcs.add(m.get("src"))
+                firsts.append(m.get("run"))
+            session.declare_subscriber(f"vdse/{vid}/tire_force", on_tf)
+            pub = session.declare_publisher(f"vdse/{vid}/sensors", congestion_control=zenoh.CongestionControl.BLOCK)
+            assert wait_alive(session, vid, ["tire_force_rls"], 60)
+            row = {c: 0.0 for c in MEASURED}
+            row["omega_fl"] = row["omega_fr"] = row["omega_rl"] = row["omega_rr"] = 30.0
+
+            def put(seq, run):
+                pub.put(msgpack.packb({**row, "t": seq * 0.01, "seq": seq, "schema": 1, "stage": "src", "run": run}))
+            put(0, "first")
+            assert wait_until(lambda: len(firsts) >= 1, 120, procs)        # the stage has loaded its kernels
+            for k in range(1, 60):
+                put(k, "first")
+                put(10_000 + k, "second")
+                time.sleep(0.01)
+            assert wait_until(lambda: any(d.get("reason") == "conflicts" for d in diags), 30, procs), diags
+            assert wait_until(lambda: len(firsts) >= 60, 30, procs)
+            st = collect(session, vid, 5.0)[vid]["tire_force_rls"]
+            c = st["counters"]
+            assert c["conflicts"] == 1 and c["other_run"] >= 50 and st["processed"] >= 60, c
+            assert firsts.count("second") <= 1                             # at most the one sample that took over
+            d = next(d for d in diags if d.get("reason") == "conflicts")
+            assert "'first' (the first) kept" in d["text"]
+            # a second copy of the stage on the same vehicle
+            p2 = supervisor.start("tire_force_rls", mesh.args("rls2") + ["--vehicle-id", vid, "--realtime"],
+                                  tmp_path / "b")
+            procs.append(p2)
+            assert wait_until(lambda: len(collect(session, vid, 2.0).get(vid, {}).get("tire_force_rls", {})
+                                          .get("copies") or []) == 2, 120, procs)
+            n0 = len(firsts)
+            for k in range(60, 400):
+                put(k, "first")
+                time.sleep(0.005)
+                if len(srcs) >= 2 and len(firsts) > n0 + 20:
+                    break
+            assert wait_until(lambda: len(srcs) >= 2, 60, procs), srcs
+        r = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--vehicle-id", vid, "--connect",
+                            f"tcp/127.0.0.1:{mesh.port['rls1']}", "--connect", f"tcp/127.0.0.1:{mesh.port['rls2']}"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "COPIES: pids" in r.stdout, r.stdout + r.stderr
+        assert "conflicts=1" in r.stdout
+    finally:
+        supervisor.stop_all(procs)

@@ -41,6 +41,7 @@ def _merge(out: dict, vid: str, stage: str, stats: dict) -> None:
         copies = cur.setdefault("copies", [cur["pid"]])
         if pid not in copies:
             copies.append(pid)
+            cur.setdefault("other_copies", []).append(stats)
         return
     cur.update(stats)
 
@@ -144,6 +145,13 @@ def format_table(status: dict) -> str:
             copies = f"  COPIES: pids {','.join(map(str, s['copies']))}" if s.get("copies") else ""
             lines.append(f"  {stage:<16}{s.get('impl', '?'):<24}{s.get('mode', ''):<10}{recv:<28}"
                          f"{s.get('processed', ''):>10}{s.get('published', ''):>10}  {rej}  {cnt}{copies}")
+            for o in s.get("other_copies") or ():
+                recv = ",".join(f"{k}={v}" for k, v in (o.get("received") or {}).items())
+                rej = ",".join(f"{k}={v}" for k, v in (o.get("rejected") or {}).items()) or "-"
+                cnt = ",".join(f"{k}={v}" for k, v in (o.get("counters") or {}).items() if k != "processed")
+                lines.append(f"  {'(copy pid ' + str(o.get('pid')) + ')':<16}{o.get('impl', '?'):<24}"
+                             f"{o.get('mode', ''):<10}{recv:<28}{o.get('processed', ''):>10}"
+                             f"{o.get('published', ''):>10}  {rej}  {cnt}")
     return "\n".join(lines) if lines else "no live stage found"
 
 
