@@ -24,6 +24,26 @@ the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:met
 So a core never runs concurrently with itself, no thread is woken per message at a normal load, and no
 callback is kept from its subscriber for long.
 Before any input is processed, one core is stepped on a synthetic sample (:meth:`StageRunner._warm_up`).
+
+Bad input never waits in the inbox in front of the valid samples. In the callback (or, in poll mode, at
+the drain) a payload longer than ``schema.MAX_PAYLOAD`` of its topic is rejected without being decoded;
+the rest gets one C decode attempt (``schema.decode_valid``): what is certainly valid goes to the inbox,
+what is not goes to a separate bounded queue (``SUSPECT_QUEUE`` payloads), which the main thread checks
+with the full decoder when the inbox is empty (a valid message, e.g. one with extra fields, then joins
+the inbox; the rest is rejected with its exact reason). When that queue is full under a flood, its oldest
+payload is dropped unchecked and counted ``rejected: {unchecked: n}``. Each rejection is counted (``rejected``
+by reason), and reported at most once a second per key and ``REPORT_RATE`` times a second per process:
+a log line ``vdse/<id>/<topic>: missing field 'schema' (see docs/pipeline.md)`` and a msgpack map on
+``vdse/<id>/diagnostics/<stage>`` (``stage``, ``key``, ``reason``, ``field``, ``text``, ``count`` since the
+last report, ``total``). The sequencer's conflicts (two sources, two copies of a stage, a resync) are
+reported the same way.
+
+Bounded state: at most ``max_vehicles`` vehicles per process (``--max-vehicles``; a fixed vehicle id is
+one); a vehicle with no input for ``vehicle_idle_s`` (``--vehicle-idle-s``) is evicted (its core, buffers,
+last-value cache, token and publisher); while the process is full, messages of a new vehicle id are
+refused before decoding (counted ``refused_vehicles``). The stats queryable answers ``?summary`` with one
+map per process, ``?from=A;to=B`` with the vehicles whose ids are in [A, B] and ``?offset=N;limit=M``
+with a page of vehicles (sorted ids): `vdse status` uses them when there are many vehicles.
 SIGINT/SIGTERM stop the loop; everything is undeclared and the session closed (``with zenoh.open``)
 before returning.
 """
@@ -31,11 +51,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import signal
+import socket
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -45,6 +67,8 @@ import zenoh
 from services.common import schema
 from .sequencer import VehicleSequencer
 
+decode_valid = schema.decode_valid
+
 BEHIND_S = 0.2          # real time: an input that waited longer than this is counted "behind"
 SKIP_S = 2.0            # real time: an input that waited longer than this is shed (buffered, not stepped)
 SEED_TIMEOUT = 0.5      # start: wait this long per attempt for the latest outputs on the bus
@@ -53,6 +77,19 @@ CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
 POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's channel holds (~10 s of a 200-vehicle fleet)
 POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
+MAX_VEHICLES = 1000         # fleet mode: vehicles per stage process (--max-vehicles)
+VEHICLE_IDLE_S = 60.0       # fleet mode: a vehicle without input this long is evicted (--vehicle-idle-s)
+REPORT_RATE = 10            # rejection / conflict reports (log line + diagnostics message) per second and process
+REPORT_KEY_S = 1.0          # ... and at most one per key and reason this often
+REPORT_KEYS = 1024          # keys whose last report time is remembered (oldest forgotten first)
+SWITCH_INTERVAL_S = 0.001   # the stage process's GIL switch interval (Python's default: 5 ms)
+FLEET_TOKENS = 100          # fleet mode: per-vehicle liveliness tokens for this many vehicles at most (the
+                            # wildcard token vdse/*/alive/<stage> answers for all: 10,000 tokens choke a link)
+SUSPECT_QUEUE = 4096        # payloads waiting for the full check (not certainly valid); oldest dropped when full
+SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
+SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
+#: the defaults of a StageRunner's limits; the stage flags (--max-vehicles, --vehicle-idle-s) set them
+_LIMITS = {"max_vehicles": MAX_VEHICLES, "vehicle_idle_s": VEHICLE_IDLE_S}
 
 
 @dataclass
@@ -83,9 +120,22 @@ def data_publisher(session: zenoh.Session, key_expr: str):
 
 class StageRunner:
     def __init__(self, spec: StageSpec, vehicle_id: str = "ego", realtime: bool = False,
-                 log: Callable[[str], None] | None = None, poll_s: float = 0.0):
+                 log: Callable[[str], None] | None = None, poll_s: float = 0.0,
+                 max_vehicles: int | None = None, vehicle_idle_s: float | None = None):
         if not (poll_s >= 0.0 and poll_s <= 1.0):
             raise ValueError(f"poll period {poll_s!r} s: expected 0 (callbacks) to 1 s")
+        max_vehicles = _LIMITS["max_vehicles"] if max_vehicles is None else max_vehicles
+        if max_vehicles < 1:
+            raise ValueError(f"max_vehicles {max_vehicles!r}: expected >= 1")
+        self.max_vehicles = 1 if "*" not in vehicle_id else int(max_vehicles)
+        self.vehicle_idle_s = float(_LIMITS["vehicle_idle_s"] if vehicle_idle_s is None else vehicle_idle_s)
+        self.src = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"   # envelope "src" of outputs
+        self.process: Counter[str] = Counter()   # per process: refused_vehicles, evicted, rejected_unknown
+        self._active: dict[str, float] = {}      # vid -> monotonic time of its last valid input
+        self._rej_lock = threading.Lock()        # the rejection counters and reports (callback threads)
+        self._reported: OrderedDict = OrderedDict()   # (key, reason) -> (last report time, count since)
+        self._report_times: deque = deque()      # times of the reports of the last second
+        self._suspects: deque = deque()          # (topic, key, payload) not certainly valid: checked later
         self.spec = spec
         self.poll_s = float(poll_s)
         self.vehicle_id = vehicle_id
@@ -129,7 +179,28 @@ class StageRunner:
             if seqr:
                 d.update(seqr.pending())
                 d["resumed_from"] = dict(seqr.resumed_from)
+            d["process"] = self._process_stats()
         return d
+
+    def _process_stats(self) -> dict:
+        return {"vehicles": len(self.vehicles), "max_vehicles": self.max_vehicles, "src": self.src,
+                **dict(self.process)}
+
+    def summary(self) -> dict:
+        """One map for the whole process (``?summary``): its vehicles (sorted ids) and summed counters."""
+        with self._lock:
+            ids = sorted(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            counters: Counter = Counter()
+            rejected: Counter = Counter()
+            for seqr in self.vehicles.values():
+                counters.update(seqr.counters)
+            for c in self.rejected.values():
+                rejected.update(c)
+            return {"stage": self.spec.name, "impl": self.spec.impl, "pid": os.getpid(),
+                    "mode": "realtime" if self.realtime else "lockstep", "uptime": time.time() - self.started,
+                    "ids": ids, "published": sum(self.published.values()), "counters": dict(counters),
+                    "rejected": dict(rejected), "errors": sum(self.errors.values()),
+                    "process": self._process_stats()}
 
     # -- last-value cache (resume after a restart) -------------------------------------------------
     def _remember(self, vid: str, topic: str, seq: int, run, payload: bytes) -> None:
@@ -188,13 +259,28 @@ class StageRunner:
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
+            params = query.parameters
+            enc = zenoh.Encoding(schema.ENCODING)
+            if params.get("summary") is not None:
+                query.reply(schema.stats_key(self.vehicle_id, self.spec.name), pack_stats(self.summary()),
+                            encoding=enc)
+                return
             ke = zenoh.KeyExpr(str(query.key_expr))
-            vids = list(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            with self._lock:
+                vids = sorted(self.vehicles) or ([self.vehicle_id] if "*" not in self.vehicle_id else [])
+            if "*" not in str(ke):
+                vids = [v for v in vids if schema.stats_key(v, self.spec.name) == str(ke)]
+            lo, hi = params.get("from"), params.get("to")
+            if lo is not None or hi is not None:
+                vids = [v for v in vids if (lo is None or v >= lo) and (hi is None or v <= hi)]
+            offset, limit = params.get("offset"), params.get("limit")
+            if offset is not None or limit is not None:
+                o = max(0, int(offset or 0))
+                vids = vids[o:o + max(0, int(limit))] if limit is not None else vids[o:]
             for vid in vids:
                 k = schema.stats_key(vid, self.spec.name)
                 if ke.intersects(zenoh.KeyExpr(k)):
-                    query.reply(k, msgpack.packb(self.stats(vid), use_bin_type=True),
-                                encoding=zenoh.Encoding(schema.ENCODING))
+                    query.reply(k, pack_stats(self.stats(vid)), encoding=enc)
         except Exception as e:  # noqa: BLE001 - a stats query must never kill the stage
             self.log(f"stats query failed: {e}")
 
@@ -206,11 +292,27 @@ class StageRunner:
         inbox = self._inbox
 
         def make_cb(topic):
+            cap = schema.MAX_PAYLOAD.get(topic, 8192)
+
             def cb(sample: zenoh.Sample):
-                inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+                # reject here, before queuing: garbage never waits in the inbox in front of valid samples
+                payload = sample.payload
+                ke = str(sample.key_expr)
+                if len(payload) > cap:
+                    self._reject(topic, ke, _too_large(topic, len(payload)))
+                    return
+                data = payload.to_bytes()
+                msg = decode_valid(topic, data)
+                if msg is None:
+                    self._suspect(topic, ke, data)
+                    return
+                inbox.append((topic, ke, data, time.monotonic(), msg))
                 self._pump(CALLBACK_BUDGET_S)
             return cb
 
+        # a callback waiting for the GIL while the main thread checks suspects (a flood) waits up to the switch
+        # interval: 1 ms instead of Python's 5 ms keeps that wait small against the 20 ms round trip
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         with zenoh.open(conf) as session:
             self._session = session
             if self.poll_s:
@@ -224,7 +326,7 @@ class StageRunner:
             qbl = session.declare_queryable(schema.stats_key(self.vehicle_id, spec.name), self._on_query)
             self._fetch_seeds(session)      # before our own last-value queryables and token exist
             # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
-            # vdse/<id>/alive/<stage> for each vehicle it has seen
+            # vdse/<id>/alive/<stage> for each of the first FLEET_TOKENS vehicles it has seen
             self._tokens[self.vehicle_id] = session.liveliness().declare_token(
                 schema.alive_key(self.vehicle_id, spec.name))
             self.log(f"{spec.impl} serving vdse/{self.vehicle_id}/{{{','.join(topics)}}} -> {spec.output} "
@@ -237,10 +339,23 @@ class StageRunner:
             try:
                 if self.poll_s:
                     self._poll_loop(stop, list(zip(topics, subs)))
+                next_evict = time.monotonic() + 1.0
+                suspects_due = 0.0
                 while not stop.is_set():
-                    if self._wake.wait(0.1):     # a callback handed the rest of the inbox over
+                    wait = 0.1
+                    if self._suspects:
+                        wait = min(wait, max(0.0, suspects_due - time.monotonic()))
+                    if self._wake.wait(wait):    # a callback handed the rest of the inbox over
                         self._wake.clear()
                     self._pump(None)             # (and a safety net every 0.1 s)
+                    if self._suspects and time.monotonic() >= suspects_due:
+                        t0 = time.monotonic()
+                        self._check_suspects(SUSPECT_BUDGET_S)
+                        suspects_due = t0 + (time.monotonic() - t0) / SUSPECT_SHARE
+                        self._pump(None)
+                    if time.monotonic() >= next_evict:
+                        self._evict_idle(time.monotonic())
+                        next_evict = time.monotonic() + 1.0
             finally:
                 self._ready = False
                 for obj in subs:
@@ -269,16 +384,34 @@ class StageRunner:
         of an input (``BEHIND_S``/``SKIP_S``) counts from the drain, not from its arrival."""
         inbox = self._inbox
         due = time.monotonic()
+        next_evict = due + 1.0
         while True:
             due += self.poll_s
             if stop.wait(max(0.0, due - time.monotonic())):
                 return
             due = max(due, time.monotonic() - self.poll_s)     # a burst longer than the period: no catch-up
             for topic, sub in subs:
+                cap = schema.MAX_PAYLOAD.get(topic, 8192)
                 while (sample := sub.try_recv()) is not None:
-                    inbox.append((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+                    payload = sample.payload
+                    ke = str(sample.key_expr)
+                    if len(payload) > cap:
+                        self._reject(topic, ke, _too_large(topic, len(payload)))
+                        continue
+                    data = payload.to_bytes()
+                    msg = decode_valid(topic, data)
+                    if msg is None:
+                        self._suspect(topic, ke, data)
+                    else:
+                        inbox.append((topic, ke, data, time.monotonic(), msg))
             self._pump(None)
+            if self._suspects:       # at most SUSPECT_SHARE of the period
+                self._check_suspects(min(SUSPECT_BUDGET_S, self.poll_s * SUSPECT_SHARE))
+                self._pump(None)
             self._flush()
+            if time.monotonic() >= next_evict:
+                self._evict_idle(time.monotonic())
+                next_evict = time.monotonic() + 1.0
 
     def _flush(self) -> None:
         """Put the outputs that :meth:`_publish` queued (poll mode: a burst; callback mode: a backlog, see
@@ -364,7 +497,165 @@ class StageRunner:
         if dt > 0.2:
             self.log(f"warm-up took {dt:.1f} s")
 
-    def _process(self, topic, ke, payload, t_in) -> None:
+    # -- admission: size, vehicle cap, schema (callback thread, before queuing) ---------------------------
+    def _admit(self, topic: str, ke: str, payload: bytes):
+        """Decode and check one payload where it arrives; the inbox item, or None when rejected (counted,
+        reported)."""
+        vid = schema.vehicle_of(ke)
+        if not vid:
+            return None
+        if vid not in self.vehicles and len(self.vehicles) >= self.max_vehicles:
+            self._refuse_vehicle(topic, ke)
+            return None
+        try:
+            schema.check_size(topic, payload)
+            msg = schema.decode(topic, payload)
+        except schema.SchemaError as e:
+            self._reject(topic, ke, e)
+            return None
+        return (topic, ke, payload, time.monotonic(), msg)
+
+    def _suspect(self, topic: str, ke: str, payload: bytes) -> None:
+        """Queue a payload that is not certainly valid for the full check (:meth:`_check_suspects`); when
+        the queue is full, drop its oldest unchecked (counted ``unchecked``)."""
+        q = self._suspects
+        if len(q) >= SUSPECT_QUEUE:
+            try:
+                _, oke, _ = q.popleft()
+            except IndexError:
+                pass
+            else:
+                vid = oke.split("/", 2)[1] if oke.startswith("vdse/") else ""
+                with self._rej_lock:
+                    c = self.rejected.get(vid)
+                    if c is None and (vid in self.vehicles or vid == self.vehicle_id
+                                      or len(self.rejected) < self.max_vehicles):
+                        c = self.rejected[vid] = Counter()
+                    if c is not None:
+                        c["unchecked"] += 1
+                    else:
+                        self.process["rejected_unknown"] += 1
+        q.append((topic, ke, payload))
+
+    def _check_suspects(self, budget: float) -> None:
+        """The full check of queued suspects, for about ``budget`` s (main thread only): a valid one joins the
+        inbox, the others are rejected (counted by reason, reported)."""
+        q = self._suspects
+        t0 = time.monotonic()
+        while q and time.monotonic() - t0 < budget:
+            try:
+                topic, ke, payload = q.popleft()
+            except IndexError:
+                return
+            item = self._admit(topic, ke, payload)
+            if item is not None:
+                with self._rej_lock:
+                    self.process["suspects_valid"] += 1     # valid, but not what decode_valid takes
+                self._inbox.append(item)
+
+    def _refuse_vehicle(self, topic: str, ke: str) -> None:
+        with self._rej_lock:
+            self.process["refused_vehicles"] += 1
+        self._report(ke, "vehicle_cap", f"{ke}: refused, this process serves {self.max_vehicles} vehicles "
+                     f"at most (--max-vehicles; idle ones are evicted after {self.vehicle_idle_s:g} s)",
+                     {"reason": "vehicle_cap"})
+
+    def _reject(self, topic: str, ke: str, e: schema.SchemaError) -> None:
+        """Count a rejected message (per vehicle when the vehicle is known or the stage's own, else per
+        process) and report it (rate-limited)."""
+        vid = ke.split("/", 2)[1] if ke.startswith("vdse/") else ""
+        reason = e.reason
+        with self._rej_lock:
+            c = self.rejected.get(vid)
+            if c is None and (vid in self.vehicles or vid == self.vehicle_id or len(self.rejected) < self.max_vehicles):
+                c = self.rejected[vid] = Counter()
+            if c is not None:
+                c[reason] += 1
+            else:
+                self.process["rejected_unknown"] += 1
+            r = self._reported.get((ke, reason))
+            if r is not None and time.monotonic() - r[0] < REPORT_KEY_S:
+                r[1] += 1           # the cheap path of a flood: counted, reported with the next report
+                return
+        self.last_error = f"{topic}: {e}"      # (no self._lock: a core step holds it, a callback must not wait)
+        self._report(ke, reason, f"{ke}: {describe(e)} (see docs/pipeline.md)",
+                     {"reason": reason, "field": e.field, "detail": e.detail})
+
+    def _report(self, ke: str, reason: str, text: str, fields: dict) -> None:
+        """Log ``text`` and publish it on ``vdse/<id>/diagnostics/<stage>``: at most once per REPORT_KEY_S per
+        (key, reason) and REPORT_RATE times a second per process; the reports skipped are counted in the
+        next one (``count``)."""
+        now = time.monotonic()
+        with self._rej_lock:
+            k = (ke, reason)
+            r = self._reported.get(k)
+            if r is None:
+                r = [-1e18, 0]
+            r[1] += 1
+            since = r[1]
+            times = self._report_times
+            while times and now - times[0] >= 1.0:
+                times.popleft()
+            if now - r[0] < REPORT_KEY_S or len(times) >= REPORT_RATE:
+                self._reported[k] = r
+                self._reported.move_to_end(k)
+                while len(self._reported) > REPORT_KEYS:
+                    self._reported.popitem(last=False)
+                return
+            times.append(now)
+            r[0], r[1] = now, 0
+            self._reported[k] = r
+            self._reported.move_to_end(k)
+            while len(self._reported) > REPORT_KEYS:
+                self._reported.popitem(last=False)
+            self.process["reports"] += 1
+        self.log(text if since == 1 else f"{text} [{since} like it since the last report]")
+        vid = schema.vehicle_of(ke) or "_"
+        try:
+            body = {"stage": self.spec.name, "impl": self.spec.impl, "key": ke, "text": text, "count": since,
+                    **{f: v for f, v in fields.items() if v is not None}}
+            self._session.put(f"vdse/{vid}/diagnostics/{self.spec.name}", pack_stats(body),
+                              encoding=zenoh.Encoding(schema.ENCODING))
+        except Exception:  # noqa: BLE001 - a report must never fail the stage (no session in unit tests)
+            pass
+
+    def _evict_idle(self, now: float) -> None:
+        """Forget the vehicles without input for ``vehicle_idle_s`` (fleet mode only)."""
+        if "*" not in self.vehicle_id:
+            return
+        idle = [v for v, t in list(self._active.items()) if now - t >= self.vehicle_idle_s]
+        if not idle:
+            return
+        if not self._work.acquire(timeout=1.0):
+            return
+        try:
+            with self._lock:
+                for vid in idle:
+                    self.vehicles.pop(vid, None)
+                    self._active.pop(vid, None)
+                    self.seeds.pop(vid, None)
+                    self.published.pop(vid, None)
+                    self.errors.pop(vid, None)
+                    for t in [t for (v, t) in self.latest if v == vid]:
+                        del self.latest[(vid, t)]
+                    self.process["evicted"] += 1
+            with self._rej_lock:
+                for vid in idle:
+                    self.rejected.pop(vid, None)
+            for vid in idle:
+                for d in (self._tokens, self._pubs):
+                    obj = d.pop(vid, None)
+                    if obj is not None and vid != self.vehicle_id:
+                        try:
+                            obj.undeclare()
+                        except Exception:  # noqa: BLE001
+                            pass
+        finally:
+            self._work.release()
+        self.log(f"evicted {len(idle)} vehicle(s) idle for {self.vehicle_idle_s:g} s: {', '.join(idle[:5])}"
+                 f"{' ...' if len(idle) > 5 else ''}")
+
+    def _process(self, topic, ke, payload, t_in, msg=None) -> None:
         hold = False
         if self.realtime:
             # real time: an input that waited longer than SKIP_S is only buffered, not stepped; the next fresh
@@ -375,7 +666,7 @@ class StageRunner:
             if age > BEHIND_S:
                 self._count_behind(ke, age)
                 hold = age > SKIP_S
-        self._handle(topic, ke, payload, hold)
+        self._handle(topic, ke, payload, hold, msg)
 
     def _count_behind(self, ke: str, age: float) -> None:
         """Count and log (at most once a second) an input that waited longer than BEHIND_S."""
@@ -396,36 +687,55 @@ class StageRunner:
             self.last_error = text
         self.log(text)
 
-    def _handle(self, topic, ke, payload, hold: bool = False):
-        """Validate and feed one message; publish what it completes (unless ``hold``). Returns the vehicle id."""
+    def _handle(self, topic, ke, payload, hold: bool = False, msg=None):
+        """Validate (unless ``msg`` is given: decoded at admission) and feed one message; publish what it
+        completes (unless ``hold``). Returns the vehicle id."""
         vid = schema.vehicle_of(ke)
         if not vid:
             return None
-        try:
-            msg = schema.decode(topic, payload)
-        except schema.SchemaError as e:
-            with self._lock:
-                self.rejected.setdefault(vid, Counter())[e.reason] += 1
-                self.last_error = f"{topic}: {e}"
-            return None
-        if vid not in self._tokens:
-            self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
+        if msg is None:
+            if vid not in self.vehicles and len(self.vehicles) >= self.max_vehicles:
+                self._refuse_vehicle(topic, ke)
+                return None
+            try:
+                schema.check_size(topic, payload)
+                msg = schema.decode(topic, payload)
+            except schema.SchemaError as e:
+                self._reject(topic, ke, e)
+                return None
+        now = time.monotonic()
         try:
             with self._lock:        # one lock for the cache, the sequencer and its core (stats read them)
-                self._remember(vid, topic, msg["seq"], msg.get("run"), payload)
                 seqr = self.vehicles.get(vid)
                 if seqr is None:
-                    seqr = self.vehicles[vid] = VehicleSequencer(
-                        lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback, self.realtime,
-                        self.spec.feedback_fields, seed=self.seeds.get(vid), output=self.spec.output)
-                seqr.hold = hold
-                try:
-                    results = seqr.feed(topic, msg)
-                finally:
-                    seqr.hold = False
+                    if len(self.vehicles) >= self.max_vehicles:
+                        seqr = None
+                    else:
+                        seqr = self.vehicles[vid] = VehicleSequencer(
+                            lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback,
+                            self.realtime, self.spec.feedback_fields, seed=self.seeds.get(vid),
+                            output=self.spec.output)
+                if seqr is not None:
+                    self._active[vid] = now
+                    seqr.hold = hold
+                    try:
+                        results = seqr.feed(topic, msg, now)
+                    finally:
+                        seqr.hold = False
+                    if seqr.took:       # only what the sequencer accepted can seed a restarted stage
+                        self._remember(vid, topic, msg["seq"], msg.get("run"), payload)
+                    events = list(seqr.events) if seqr.events else ()
+                    seqr.events.clear()
         except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
             self._error(vid, f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}")
             return vid
+        if seqr is None:
+            self._refuse_vehicle(topic, ke)
+            return None
+        for kind, text in events:
+            self._report(schema.key(vid, topic), kind, f"vdse/{vid}: {text}", {"reason": kind})
+        if vid not in self._tokens and len(self._tokens) <= FLEET_TOKENS:
+            self._tokens[vid] = self._session.liveliness().declare_token(schema.alive_key(vid, self.spec.name))
         self._publish(vid, seqr, results)
         return vid
 
@@ -436,7 +746,7 @@ class StageRunner:
                 pub = self._pubs[vid] = data_publisher(self._session, schema.key(vid, self.spec.output))
             try:
                 data = schema.encode(self.spec.output, out, seq=seq, stage=self.spec.name,
-                                     run=env.get("run"), impl=self.spec.impl)
+                                     run=env.get("run"), impl=self.spec.impl, src=self.src)
             except (KeyError, TypeError, ValueError) as e:
                 self._error(vid, f"cannot encode output seq {seq}: {e}")
                 continue
@@ -456,6 +766,37 @@ class StageRunner:
             self._flush()
 
 
+def describe(e: schema.SchemaError) -> str:
+    """What a rejection says to whoever sent the message: ``missing field 'schema'``, ``out of range: ...``."""
+    if e.reason == "missing_field" and e.field:
+        return f"missing field '{e.field}'"
+    return f"{e.reason.replace('_', ' ')}" + (f": {e.detail}" if e.detail else "")
+
+
+def _too_large(topic: str, n: int) -> schema.SchemaError:
+    return schema.SchemaError("too_large", f"payload of {n} bytes, at most {schema.MAX_PAYLOAD.get(topic, 8192)} "
+                              "accepted")
+
+
+def _encodable(obj):
+    """``obj`` with every int msgpack cannot hold (beyond 64 bits) as a string."""
+    if isinstance(obj, dict):
+        return {k: _encodable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_encodable(v) for v in obj]
+    if isinstance(obj, int) and not isinstance(obj, bool) and not -2**63 <= obj < 2**64:
+        return str(obj)
+    return obj
+
+
+def pack_stats(d: dict) -> bytes:
+    """msgpack of a stats map; never fails on an out-of-range integer (it is sent as a string)."""
+    try:
+        return msgpack.packb(d, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError):
+        return msgpack.packb(_encodable(d), use_bin_type=True, default=str)
+
+
 def add_stage_arguments(parser) -> None:
     """Flags common to every stage: vehicle id, vehicle file, realtime."""
     parser.add_argument("--vehicle-id", default="ego",
@@ -469,6 +810,12 @@ def add_stage_arguments(parser) -> None:
                         help="poll mode: process the inputs in bursts every MS ms (0..1000) instead of "
                              "in Zenoh's callbacks; less CPU per message for a fleet, up to MS ms more "
                              "latency per stage (default 0: callbacks)")
+    parser.add_argument("--max-vehicles", type=_positive_int, default=MAX_VEHICLES, metavar="N", action=_SetLimit,
+                        help=f"fleet mode (--vehicle-id '*'): serve at most N vehicles (default {MAX_VEHICLES}); "
+                             "messages of further ids are refused and counted")
+    parser.add_argument("--vehicle-idle-s", type=_positive_float, default=VEHICLE_IDLE_S, metavar="S",
+                        action=_SetLimit,
+                        help=f"fleet mode: forget a vehicle without input for S seconds (default {VEHICLE_IDLE_S:g})")
 
 
 def _poll_ms(text: str) -> float:
@@ -478,4 +825,33 @@ def _poll_ms(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not 0.0 <= v <= 1000.0:
         raise argparse.ArgumentTypeError(f"{text} ms: expected 0 to 1000")
+    return v
+
+
+class _SetLimit(argparse.Action):
+    """Store the flag and make it the default of every StageRunner of this process (the stage command
+    lines build their runner with the vehicle id, the mode and the poll period only)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        _LIMITS[self.dest] = values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text}: expected >= 1")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected > 0")
     return v
