@@ -141,10 +141,8 @@ ENVELOPE_FIELDS = (Field("seq", "int", 0, MAX_SEQ, True, "", "sample index"),
                    Field("schema", "int", None, None, True, "", "schema version"),
                    Field("stage", "str", required=True, doc="producing stage"),
                    Field("run", "str", required=False, doc="run id"),
-                   Field("impl", "str", required=False, doc="implementation of the producing stage"))
-_SRC = Field("src", "str", required=False, doc="producing process")
-#: ``src`` (optional str, the producing process) is checked like ``run``/``impl`` by the decoders, but not
-#: listed in ENVELOPE_FIELDS (the table docs/pipeline.md is checked against).
+                   Field("impl", "str", required=False, doc="implementation of the producing stage"),
+                   Field("src", "str", required=False, doc="producing process (random per process)"))
 
 #: topic -> payload fields (envelope fields are added to all)
 FIELDS: dict[str, tuple[Field, ...]] = {
@@ -237,8 +235,6 @@ def _full_validate(topic: str, msg: Any) -> dict:
                 raise SchemaError("missing_field", f"field '{f.name}' is missing", f.name)
             continue
         out[f.name] = _check_field(f, msg[f.name])
-    if "src" in msg:
-        _check_field(_SRC, msg["src"])
     return out
 
 
