@@ -88,8 +88,6 @@ FLEET_TOKENS = 100          # fleet mode: per-vehicle liveliness tokens for this
 SUSPECT_QUEUE = 4096        # payloads waiting for the full check (not certainly valid); oldest dropped when full
 SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
 SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
-#: the defaults of a StageRunner's limits; the stage flags (--max-vehicles, --vehicle-idle-s) set them
-_LIMITS = {"max_vehicles": MAX_VEHICLES, "vehicle_idle_s": VEHICLE_IDLE_S}
 
 
 @dataclass
@@ -124,11 +122,11 @@ class StageRunner:
                  max_vehicles: int | None = None, vehicle_idle_s: float | None = None):
         if not (poll_s >= 0.0 and poll_s <= 1.0):
             raise ValueError(f"poll period {poll_s!r} s: expected 0 (callbacks) to 1 s")
-        max_vehicles = _LIMITS["max_vehicles"] if max_vehicles is None else max_vehicles
+        max_vehicles = MAX_VEHICLES if max_vehicles is None else max_vehicles
         if max_vehicles < 1:
             raise ValueError(f"max_vehicles {max_vehicles!r}: expected >= 1")
         self.max_vehicles = 1 if "*" not in vehicle_id else int(max_vehicles)
-        self.vehicle_idle_s = float(_LIMITS["vehicle_idle_s"] if vehicle_idle_s is None else vehicle_idle_s)
+        self.vehicle_idle_s = float(VEHICLE_IDLE_S if vehicle_idle_s is None else vehicle_idle_s)
         self.src = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"   # envelope "src" of outputs
         self.process: Counter[str] = Counter()   # per process: refused_vehicles, evicted, rejected_unknown
         self._active: dict[str, float] = {}      # vid -> monotonic time of its last valid input
@@ -810,11 +808,10 @@ def add_stage_arguments(parser) -> None:
                         help="poll mode: process the inputs in bursts every MS ms (0..1000) instead of "
                              "in Zenoh's callbacks; less CPU per message for a fleet, up to MS ms more "
                              "latency per stage (default 0: callbacks)")
-    parser.add_argument("--max-vehicles", type=_positive_int, default=MAX_VEHICLES, metavar="N", action=_SetLimit,
+    parser.add_argument("--max-vehicles", type=_positive_int, default=MAX_VEHICLES, metavar="N",
                         help=f"fleet mode (--vehicle-id '*'): serve at most N vehicles (default {MAX_VEHICLES}); "
                              "messages of further ids are refused and counted")
     parser.add_argument("--vehicle-idle-s", type=_positive_float, default=VEHICLE_IDLE_S, metavar="S",
-                        action=_SetLimit,
                         help=f"fleet mode: forget a vehicle without input for S seconds (default {VEHICLE_IDLE_S:g})")
 
 
@@ -826,15 +823,6 @@ def _poll_ms(text: str) -> float:
     if not 0.0 <= v <= 1000.0:
         raise argparse.ArgumentTypeError(f"{text} ms: expected 0 to 1000")
     return v
-
-
-class _SetLimit(argparse.Action):
-    """Store the flag and make it the default of every StageRunner of this process (the stage command
-    lines build their runner with the vehicle id, the mode and the poll period only)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        setattr(namespace, self.dest, values)
-        _LIMITS[self.dest] = values
 
 
 def _positive_int(text: str) -> int:

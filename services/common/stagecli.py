@@ -48,4 +48,30 @@ def stage_main(prog: str, description: str, build_spec: Callable[[argparse.Names
         return 2
     use_edge_runtime()
     zenoh.init_log_from_env_or("error")
-    return StageRunner(spec, args.vehicle_id, args.realtime, poll_s=args.poll_ms / 1e3).run(conf, stop)
+    return run_stage(conf, spec, args, stop)
+
+
+def run_stage(conf: zenoh.Config, spec: StageSpec, args: argparse.Namespace,
+              stop: threading.Event | None = None) -> int:
+    """Serve ``spec`` with the stage flags of ``args`` until ``stop`` is set (every stage's ``main``).
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+        The session's configuration (the zenoh flags).
+    spec : StageSpec
+        The stage (its core factory, topics).
+    args : argparse.Namespace
+        ``vehicle_id``, ``realtime``, ``poll_ms``, ``max_vehicles``, ``vehicle_idle_s`` (as the stage flags
+        give them; missing ones take the runner's defaults).
+    stop : threading.Event, optional
+        Set to stop (SIGINT/SIGTERM set it under :func:`stage_main`).
+
+    Returns
+    -------
+    int
+        The exit code.
+    """
+    return StageRunner(spec, args.vehicle_id, getattr(args, "realtime", False),
+                       poll_s=getattr(args, "poll_ms", 0.0) / 1e3, max_vehicles=getattr(args, "max_vehicles", None),
+                       vehicle_idle_s=getattr(args, "vehicle_idle_s", None)).run(conf, stop)

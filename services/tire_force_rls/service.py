@@ -6,8 +6,8 @@ import threading
 
 import zenoh
 
-from services.common.runner import StageRunner, StageSpec
-from services.common.stagecli import load_factory, stage_main
+from services.common.runner import StageSpec
+from services.common.stagecli import load_factory, run_stage, stage_main
 
 STAGE = "tire_force_rls"
 
@@ -28,7 +28,8 @@ def build_spec(args: argparse.Namespace) -> StageSpec:
 
 
 def main(conf: zenoh.Config, args: argparse.Namespace, stop: threading.Event | None = None) -> int:
-    return StageRunner(build_spec(args), args.vehicle_id, args.realtime).run(conf, stop)
+    """Serve this stage with the flags ``args`` on a session of ``conf`` until ``stop`` is set."""
+    return run_stage(conf, build_spec(args), args, stop)
 
 
 def cli(argv: list[str] | None = None) -> int:
