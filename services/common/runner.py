@@ -51,9 +51,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import secrets
 import signal
-import socket
 import sys
 import threading
 import time
@@ -127,7 +125,7 @@ class StageRunner:
             raise ValueError(f"max_vehicles {max_vehicles!r}: expected >= 1")
         self.max_vehicles = 1 if "*" not in vehicle_id else int(max_vehicles)
         self.vehicle_idle_s = float(VEHICLE_IDLE_S if vehicle_idle_s is None else vehicle_idle_s)
-        self.src = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"   # envelope "src" of outputs
+        self.src = schema.new_src()              # envelope "src" of outputs
         self.process: Counter[str] = Counter()   # per process: refused_vehicles, evicted, rejected_unknown
         self._active: dict[str, float] = {}      # vid -> monotonic time of its last valid input
         self._rej_lock = threading.Lock()        # the rejection counters and reports (callback threads)

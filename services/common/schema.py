@@ -453,6 +453,15 @@ def make_message(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
     return msg
 
 
+def new_src() -> str:
+    """A fresh ``src`` for a producing process: host, pid and 6 random hex digits (a restarted process on
+    the same pid gets another one)."""
+    import os
+    import secrets
+    import socket
+    return f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+
+
 def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
            run: str | None = None, impl: str | None = None, src: str | None = None) -> bytes:
     """Encode a message of ``topic`` (float64 for every float: exact round trip)."""

@@ -82,6 +82,7 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
         rows.append(s)
     run_id = uuid.uuid4().hex[:12]
     impl = f"{STAGE}:{'realtime' if realtime else 'lockstep'}"
+    src = schema.new_src()           # tells this source from another one on the same vehicle id
     counters: Counter[str] = Counter()
     rejected: Counter[str] = Counter()
     mu_q: queue.Queue = queue.Queue()
@@ -127,8 +128,8 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
             def publish(k: int):
                 if truth:
                     pub_t.put(schema.encode("truth", {c: float(log[c][k]) for c in ("t",) + TRUTH},
-                                            seq=k, stage=STAGE, run=run_id, impl=impl))
-                pub_s.put(schema.encode("sensors", rows[k], seq=k, stage=STAGE, run=run_id, impl=impl))
+                                            seq=k, stage=STAGE, run=run_id, impl=impl, src=src))
+                pub_s.put(schema.encode("sensors", rows[k], seq=k, stage=STAGE, run=run_id, impl=impl, src=src))
                 counters["published"] += 1
 
             t0 = time.monotonic()
@@ -151,7 +152,7 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
                         break
                     drain(0.05)
                     if k not in mu_seen and time.monotonic() > deadline:
-                        pub_s.put(schema.encode("sensors", rows[k], seq=k, stage=STAGE, run=run_id, impl=impl))
+                        pub_s.put(schema.encode("sensors", rows[k], seq=k, stage=STAGE, run=run_id, impl=impl, src=src))
                         counters["resent"] += 1
                         deadline = time.monotonic() + resend_timeout
             if realtime and rc == 0:   # give the last samples a moment to come back
