@@ -385,6 +385,9 @@ def friction_step(par, st, inp, out):
         st.recover_until = t + par.recovery_time
         st.has_fx = 0.0
         st.hold_until = -math.inf
+        for i in range(2):              # where the car went meanwhile is not known: the track is lost
+            for b in range(TRACK_BINS):
+                st.track_s[i, b] = -math.inf
     dt = max(dt, 0.0)
     ds = abs(vx) * dt
     st.odometer += ds

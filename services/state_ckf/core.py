@@ -16,9 +16,19 @@ samples faster, so the per-sample variance is R(k) = sigma^2 tau_m / T, and neve
 noise variance (``accel_noise_std``, ``yaw_rate_noise_std``, ``wheel_speed_noise_std``). At T = tau_m =
 10 ms (the rate the constants were calibrated at) this is the previous per-step tuning; at 1 kHz ten
 times as many samples carry the same information per second. Non-uniform steps are fine (T is each
-step's own). A step longer than ``max_step`` is predicted in sub-steps of at most that; a step longer than
-``gap_time``, or one back in time, restarts the filter from the current sample (as the first sample) and
-flags the outputs ``recovering`` for ``recovery_time``.
+step's own). A step longer than ``max_step`` is predicted in sub-steps of at most that, so Q = q T and the
+sub-step count stay bounded (T <= ``gap_time`` <= :data:`MAX_GAP_TIME`); R = sigma^2 tau_m / T has T >= 1 ns.
+
+A gap: a step longer than ``gap_time`` (0.25 s: beyond it the prior of v_X, integrated open loop from
+forces that changed meanwhile, is no better than a fresh start), or one of T <= 0 (time went back or stood still: a restart of the source's clock), restarts the filter from the
+current sample: the estimate, its covariance, u(k-1) and z(k-1) belong to another time. The restart is the
+first sample's except for v_X: it starts from the wheels that cannot be faster (slower) than the road, the
+fastest of the four slip-corrected, CG-mapped wheel speeds while the forces brake, else the slowest
+(:func:`restart_speed`): a restart in an ABS stop with a locked wheel started 4 m/s low from their mean,
+and the wheel gate then kept every wheel out for good. The very first sample of a log keeps the mean (the
+figures of docs/evaluation.md are measured with it). The outputs are flagged ``recovering`` for
+``recovery_time`` (1 s; measured: v_X is within 0.05 m/s of the run without the gap within 0.3 s of a
+restart on the evaluation scenarios, docs/reliability.md section 7). The self-checks skip the gap's step.
 
 Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
@@ -105,6 +115,8 @@ _pos = {"lo": 0.0, "lo_open": True}
 _nonneg = {"lo": 0.0}
 #: The step (s) the shipped constants were calibrated at (per-step values / this = the densities here).
 CALIBRATION_STEP = 0.01
+#: The longest ``gap_time`` [s]: a step is predicted in at most MAX_GAP_TIME / max_step sub-steps.
+MAX_GAP_TIME = 5.0
 
 
 @dataclass(frozen=True)
@@ -184,7 +196,7 @@ class StateFilterConfig:
     max_step : float
         A longer step is predicted in sub-steps of at most this [s].
     gap_time : float
-        A longer step (or one back in time) restarts the filter [s].
+        A longer step (or one back in time) restarts the filter [s] (at most :data:`MAX_GAP_TIME`).
     recovery_time : float
         Outputs are flagged ``recovering`` this long after a restart [s].
     """
@@ -230,7 +242,7 @@ class StateFilterConfig:
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     max_step: float = field(default=0.02, metadata=_pos)
-    gap_time: float = field(default=0.25, metadata=_pos)
+    gap_time: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": MAX_GAP_TIME})
     recovery_time: float = field(default=1.0, metadata=_nonneg)
 
 
@@ -457,6 +469,26 @@ def start_slip_angles(par, u, x, S):
 
 
 @njit
+def restart_speed(par, u):
+    """v_X of a restart after a gap (module docstring): the wheel speeds mapped to the CG as z_4 maps them
+    (slip-corrected by the force each carries), the fastest of them while the forces brake (a braked wheel
+    never turns faster than the road under it), else the slowest (a driven one never turns slower)."""
+    veh = par.vehicle
+    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    best = 0.0
+    for i in range(4):
+        lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
+        v = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        if i == 0:
+            best = v
+        elif braking:
+            best = max(best, v)
+        else:
+            best = min(best, v)
+    return best
+
+
+@njit
 def filter_step(par, st, inp, out):
     """One SRCKF/ASRCKF step, in place on the state record ``st``: inputs, predict, update, outputs.
 
@@ -477,7 +509,10 @@ def filter_step(par, st, inp, out):
     x = np.empty(N_STATES)
     S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
-        x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
+        if gap:
+            x[0] = restart_speed(par, u)
+        else:
+            x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         x[1] = 0.0
         x[2] = inp.yaw_rate
         start_slip_angles(par, u, x, S)

@@ -14,11 +14,17 @@ of 24 N on clothoid_split_mu).
 Any step, any gap. The covariance update of Eq. 15 is evaluated as P / (lambda + psi^2 P), which is the same
 algebra as (1 - K psi) P / lambda but neither divides by lambda nor cancels: after an input gap of any
 length (lambda -> 0) the estimate jumps to the current measurement and the covariance to 1/psi^2, instead
-of 0/0 (the form as printed froze the gain at zero for good after gaps of 0.8 s and more). A step of
-dt > ``gap_time`` (or dt <= 0: time went back) restarts the wheel-acceleration differentiator and the
-torque lag from the current sample (their memories belong to another time) and flags the outputs
-``recovering`` for ``recovery_time`` seconds, the time the differentiator and the RLS need to settle
-(5 tau and 5 forgetting times).
+of 0/0 (the form as printed froze the gain at zero for good after gaps of 0.8 s and more). Every per-step
+factor is bounded for any dt: lambda in (0, 1], the differentiator's and the torque lag's weights
+dt / (tau + dt) in [0, 1], the residual average's min(1, dt / ``noise_time``).
+
+A gap: a step of dt > ``gap_time`` (0.1 s, 5 forgetting times; or dt <= 0: time went back or stood still,
+a restart of the source's clock) restarts every memory from the current sample, since they belong to
+another time: the RLS forgets everything (lambda = 0: F_X = this sample's y / R, P = 1/psi^2; after a
+forward gap exp(-dt / forgetting_time) < 0.006 anyway, but a step back would otherwise forget nothing),
+the wheel-acceleration differentiator restarts at 0 and the torque lag at the reported torque. The outputs
+are flagged ``recovering`` for ``recovery_time`` seconds (0.1 s), the time the differentiator and the RLS
+need to settle (5 tau and 5 forgetting times); the force is within its normal error after that.
 
 Force uncertainty. Each output carries ``fx_std``: the RLS covariance times the variance of its a-priori
 residual (a running mean over ``noise_time``), var(F_X) = P sigma_e^2 / (1 + lambda) (the variance of the
@@ -84,7 +90,8 @@ class RLSConfig:
     lock_speed : float
         ... and the fastest wheel's omega R is above this [m/s].
     gap_time : float
-        A step longer than this [s] (or not positive) restarts the differentiator and the torque lag.
+        A step longer than this [s] (or not positive) is a gap: the RLS, the differentiator and the torque
+        lag restart from the current sample.
     recovery_time : float
         Outputs are flagged ``recovering`` this long after a gap [s].
     noise_time : float
@@ -194,7 +201,9 @@ def rls_step(par, st, inp, out):
     first = st.started == 0.0 or gap            # the memories restart from this sample
     if gap:
         st.recover_until = inp.t + par.recovery_time
-    lam = forgetting_factor(par.forgetting_time, dt if st.started != 0.0 else 0.0)
+    # a gap forgets everything (lambda = 0: the estimate restarts from this sample); exp(-dt/T) <= 0.006 there
+    # anyway for a forward gap, but a step back in time would otherwise forget nothing
+    lam = 0.0 if gap else forgetting_factor(par.forgetting_time, dt if st.started != 0.0 else 0.0)
     lag = not first and par.torque_lag > 0.0
     w = min(1.0, max(dt, 0.0) / par.noise_time) if not first else 1.0
     out.t = inp.t
