@@ -471,21 +471,37 @@ def start_slip_angles(par, u, x, S):
 @njit
 def restart_speed(par, u):
     """v_X of a restart after a gap (module docstring): the wheel speeds mapped to the CG as z_4 maps them
-    (slip-corrected by the force each carries), the fastest of them while the forces brake (a braked wheel
-    never turns faster than the road under it), else the slowest (a driven one never turns slower)."""
+    (slip-corrected by the force each carries); while the forces brake, the second fastest of them (a braked
+    wheel never turns faster than the road under it; the second, so that one wheel's overshoot, e.g. when a
+    locked wheel is released, does not count), else the second slowest (a driven one never turns slower).
+    Returns (v_X, sigma): sigma is that wheel's gate standard deviation (:func:`wheel_speed_measurement`)."""
     veh = par.vehicle
     braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
-    best = 0.0
+    v = np.empty(4)
+    sd = np.empty(4)
     for i in range(4):
         lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
-        v = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
-        if i == 0:
-            best = v
-        elif braking:
-            best = max(best, v)
-        else:
-            best = min(best, v)
-    return best
+        v[i] = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        sd[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v[i]) * abs(lam)
+    order = np.argsort(v)
+    k = order[2] if braking else order[1]
+    return v[k], sd[k]
+
+
+@njit
+def recovery_bound(par, u, x, S):
+    """While recovering from a gap and the forces brake: the car is at least as fast as its second fastest
+    braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it. (The mirror bound, no faster
+    than the slowest driven wheel, is not used: after a wheel spun, the RLS force lags and calls a wheel
+    driven that already brakes.)"""
+    v, sd = restart_speed(par, u)
+    var_vx = 0.0
+    for j in range(N_STATES):
+        var_vx += S[0, j] * S[0, j]
+    gate = par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd)
+    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    if braking and v > x[0] + gate:
+        x[0] = v
 
 
 @njit
@@ -509,15 +525,17 @@ def filter_step(par, st, inp, out):
     x = np.empty(N_STATES)
     S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
-        if gap:
-            x[0] = restart_speed(par, u)
+        vx_sd = par.initial_std[0]
+        if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
+            x[0], vx_sd = restart_speed(par, u)
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
-        x[1] = 0.0
+        x[1] = inp.yaw_rate * par.vehicle.lr if gap else 0.0
         x[2] = inp.yaw_rate
         start_slip_angles(par, u, x, S)
         for i in range(3):
             S[i, i] = par.initial_std[i]
+        S[0, 0] = vx_sd
         T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:
         x[:] = st.x
@@ -525,6 +543,8 @@ def filter_step(par, st, inp, out):
         T = par.measurement_correlation_time
     else:
         predict(par, st, t, x, S)
+        if t < st.recover_until:
+            recovery_bound(par, u, x, S)
     z = np.empty(MAX_ROWS)
     R = np.empty(MAX_ROWS)
     z[0] = inp.ax
