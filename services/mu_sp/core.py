@@ -76,6 +76,18 @@ Gates (the relation does not hold, so the sample tells nothing of mu beyond the 
     drop 0.85 -> 0.2 within 0.3 s (docs/decisions.md);
  7. the inputs are not recovering from a gap (``recovering``).
 
+Gaps. Every per-step factor is bounded for any step: the change mixture h = 1 - exp(-ds / road_length) in
+[0, 1), the sample weight min(1, dt / information_time), the force-noise share min(1, ...); a step back in
+time counts as dt = 0. A step longer than ``gap_time`` (0.25 s), or one of dt <= 0 (time went back or stood
+still), is a gap. Then the gates' memories (the previous forces of gates 5 and 6, the transient hold) and
+the front wheels' track memory are cleared: they belong to another time, and where the car went meanwhile
+is not known. The posterior is kept: the road changes with the distance, and the change mixture takes the
+gap's distance ds = |v_X| dt at the speed after it (after a long gap at speed h -> 1: the prior; a step back
+travels nothing: the posterior is held, and the mixture detects a changed road from the next samples as it
+always does). The outputs are flagged ``recovering`` for ``recovery_time`` (0.5 s), and while the state
+filter flags its own (1 s after its restart) the relations are not used (gate 7): what the interval shows
+then is the lower bound only, which is valid at once.
+
 Errors that do not average. The tire model's error (``model_std``) and the load's (``load_std``) are
 largely systematic: the same tire on the same road at the same load is misread the same way every time, so
 no number of samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
@@ -160,8 +172,8 @@ class FrictionConfig:
     transient_hold : float
         Gate 6 [s].
     gap_time : float
-        A longer step (or one back in time) restarts the gates' memories and flags the outputs
-        ``recovering`` for ``recovery_time`` [s].
+        A longer step (or one back in time) restarts the gates' memories and the track memory and flags
+        the outputs ``recovering`` for ``recovery_time`` [s] (module docstring, "Gaps").
     recovery_time : float
         [s].
     block3_rule : str

@@ -20,15 +20,27 @@ step's own). A step longer than ``max_step`` is predicted in sub-steps of at mos
 sub-step count stay bounded (T <= ``gap_time`` <= :data:`MAX_GAP_TIME`); R = sigma^2 tau_m / T has T >= 1 ns.
 
 A gap: a step longer than ``gap_time`` (0.25 s: beyond it the prior of v_X, integrated open loop from
-forces that changed meanwhile, is no better than a fresh start), or one of T <= 0 (time went back or stood still: a restart of the source's clock), restarts the filter from the
-current sample: the estimate, its covariance, u(k-1) and z(k-1) belong to another time. The restart is the
-first sample's except for v_X: it starts from the wheels that cannot be faster (slower) than the road, the
-fastest of the four slip-corrected, CG-mapped wheel speeds while the forces brake, else the slowest
-(:func:`restart_speed`): a restart in an ABS stop with a locked wheel started 4 m/s low from their mean,
-and the wheel gate then kept every wheel out for good. The very first sample of a log keeps the mean (the
-figures of docs/evaluation.md are measured with it). The outputs are flagged ``recovering`` for
-``recovery_time`` (1 s; measured: v_X is within 0.05 m/s of the run without the gap within 0.3 s of a
-restart on the evaluation scenarios, docs/reliability.md section 7). The self-checks skip the gap's step.
+forces that changed meanwhile, is no better than a fresh start), or one of T <= 0 (time went back or stood
+still: a restart of the source's clock), restarts the filter from the current sample: the estimate, its
+covariance, u(k-1) and z(k-1) belong to another time. The restart differs from a log's first sample in
+v_X and v_Y (the first sample keeps the mean wheel speed and v_Y = 0, with which the figures of
+docs/evaluation.md are measured):
+
+* v_X from the wheel that bounds it (:func:`restart_speed`): of the four slip-corrected, CG-mapped wheel
+  speeds (z_4's map), the second fastest while the forces brake (a braked wheel never turns faster than the
+  road; the second, so that one wheel's overshoot when a locked wheel is released does not count), else
+  the second slowest (a driven wheel never turns slower), with that wheel's gate standard deviation as
+  its std. From the mean of the four, a restart in a split-mu stop with a locked wheel started 4 m/s low,
+  and the wheel gate then kept every wheel out for good (5 m/s off to the end of the log); with
+  ``initial_std`` the gate let the slipping wheels of the other side in.
+* v_Y = r l_r, the rear axle without slip: at parking speed and full lock the sideslip is the kinematic
+  one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the restarted filter the wrong way.
+* While ``recovering`` and the forces brake, a prior below the second fastest wheel by more than the wheel
+  gate moves up to it (:func:`recovery_bound`): in an ABS stop on four wheels the restart wheel slips too,
+  and its speed is only a lower bound.
+
+The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
+docs/reliability.md, section 7). The self-checks skip the gap's step.
 
 Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
