@@ -34,7 +34,8 @@ docs/evaluation.md are measured):
   and the wheel gate then kept every wheel out for good (5 m/s off to the end of the log); with
   ``initial_std`` the gate let the slipping wheels of the other side in.
 * v_Y = r l_r, the rear axle without slip: at parking speed and full lock the sideslip is the kinematic
-  one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the restarted filter the wrong way.
+  one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the
+  restarted filter the wrong way.
 * While ``recovering`` and the forces brake, a prior below the second fastest wheel by more than the wheel
   gate moves up to it (:func:`recovery_bound`): in an ABS stop on four wheels the restart wheel slips too,
   and its speed is only a lower bound.
@@ -503,9 +504,9 @@ def restart_speed(par, u):
 @njit
 def recovery_bound(par, u, x, S):
     """While recovering from a gap and the forces brake: the car is at least as fast as its second fastest
-    braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it. (The mirror bound, no faster
-    than the slowest driven wheel, is not used: after a wheel spun, the RLS force lags and calls a wheel
-    driven that already brakes.)"""
+    braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it.
+    (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
+    force lags and calls a wheel driven that already brakes.)"""
     v, sd = restart_speed(par, u)
     var_vx = 0.0
     for j in range(N_STATES):
