@@ -14,6 +14,7 @@ The gaps end in a split-mu ABS stop (clothoid_split_mu at 25 s: a front wheel lo
 well as in steady cornering (12 s).
 """
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -260,3 +261,39 @@ STORED = {
 def test_without_gaps_the_outputs_are_those_stored(reference):
     for (key, idx), value in STORED.items():
         assert reference[key][idx] == pytest.approx(value, rel=1e-12, abs=1e-12), (key, idx)
+
+
+UNCOMPILED = """
+import sys
+import numpy as np
+from vdse import evaluation as ev
+from vdse.estimator import Estimator
+from tests.test_gap_recovery import with_gap, with_jump
+log = ev.simulate_cached("split_accel_brake", seed=1, rate_hz=100.0, duration=6.0)
+gapped, _ = with_gap(log, 2.0, 0.8)          # the restart at 2.8 s, then braking with a locked wheel
+gapped = with_jump(gapped, 4.5, -1.0)        # and a step back at 4.5 s
+np.savez(sys.argv[1], **Estimator().replay(gapped))
+"""
+
+
+def test_the_gap_logic_runs_uncompiled_as_compiled(tmp_path):
+    """NUMBA_DISABLE_JIT=1 takes the gap branches (restart, recovery bound, step back) as the compiled
+    kernels do: the estimates agree to rounding (1e-9, as tests/test_jit.py)."""
+    import os
+    import subprocess
+    import sys
+    out = {}
+    for mode in ("compiled", "plain"):
+        env = dict(os.environ)
+        env.pop("NUMBA_DISABLE_JIT", None)
+        if mode == "plain":
+            env["NUMBA_DISABLE_JIT"] = "1"
+        f = tmp_path / f"{mode}.npz"
+        r = subprocess.run([sys.executable, "-c", UNCOMPILED, str(f)], env=env, capture_output=True, text=True,
+                           timeout=900, cwd=Path(__file__).resolve().parents[1])
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = np.load(f)
+    a, b = out["compiled"], out["plain"]
+    assert np.all(np.isfinite(a["vx"]))
+    for c in a.files:
+        np.testing.assert_allclose(a[c], b[c], rtol=1e-9, atol=1e-9, err_msg=c)
