@@ -223,7 +223,7 @@ def test_the_friction_stage_forgets_its_track_after_a_gap():
 
 def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
     """On a log without gaps the outputs are bit for bit those of the same computation with the gap logic
-    disabled (every stage's gap_time at its maximum, so no step is a gap)."""
+    disabled (every stage's gap_time raised to 5-10 s, so that no step is a gap)."""
     est = Estimator()
     est.rls = rls.make_tire_force_estimator(est.vehicle, dataclasses.replace(est.rls.config, gap_time=10.0))
     est.ckf = state_ckf.make_state_filter(
