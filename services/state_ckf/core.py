@@ -16,9 +16,32 @@ samples faster, so the per-sample variance is R(k) = sigma^2 tau_m / T, and neve
 noise variance (``accel_noise_std``, ``yaw_rate_noise_std``, ``wheel_speed_noise_std``). At T = tau_m =
 10 ms (the rate the constants were calibrated at) this is the previous per-step tuning; at 1 kHz ten
 times as many samples carry the same information per second. Non-uniform steps are fine (T is each
-step's own). A step longer than ``max_step`` is predicted in sub-steps of at most that; a step longer than
-``gap_time``, or one back in time, restarts the filter from the current sample (as the first sample) and
-flags the outputs ``recovering`` for ``recovery_time``.
+step's own). A step longer than ``max_step`` is predicted in sub-steps of at most that, so Q = q T and the
+sub-step count stay bounded (T <= ``gap_time`` <= :data:`MAX_GAP_TIME`); R = sigma^2 tau_m / T has T >= 1 ns.
+
+A gap: a step longer than ``gap_time`` (0.25 s: beyond it the prior of v_X, integrated open loop from
+forces that changed meanwhile, is no better than a fresh start), or one of T <= 0 (time went back or stood
+still: a restart of the source's clock), restarts the filter from the current sample: the estimate, its
+covariance, u(k-1) and z(k-1) belong to another time. The restart differs from a log's first sample in
+v_X and v_Y (the first sample keeps the mean wheel speed and v_Y = 0, with which the figures of
+docs/evaluation.md are measured):
+
+* v_X from the wheel that bounds it (:func:`restart_speed`): of the four slip-corrected, CG-mapped wheel
+  speeds (z_4's map), the second fastest while the forces brake (a braked wheel never turns faster than the
+  road; the second, so that one wheel's overshoot when a locked wheel is released does not count), else
+  the second slowest (a driven wheel never turns slower), with that wheel's gate standard deviation as
+  its std. From the mean of the four, a restart in a split-mu stop with a locked wheel started 4 m/s low,
+  and the wheel gate then kept every wheel out for good (5 m/s off to the end of the log); with
+  ``initial_std`` the gate let the slipping wheels of the other side in.
+* v_Y = r l_r, the rear axle without slip: at parking speed and full lock the sideslip is the kinematic
+  one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the
+  restarted filter the wrong way.
+* While ``recovering`` and the forces brake, a prior below the second fastest wheel by more than the wheel
+  gate moves up to it (:func:`recovery_bound`): in an ABS stop on four wheels the restart wheel slips too,
+  and its speed is only a lower bound.
+
+The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
+docs/reliability.md, section 7). The self-checks skip the gap's step.
 
 Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
@@ -105,6 +128,8 @@ _pos = {"lo": 0.0, "lo_open": True}
 _nonneg = {"lo": 0.0}
 #: The step (s) the shipped constants were calibrated at (per-step values / this = the densities here).
 CALIBRATION_STEP = 0.01
+#: The longest ``gap_time`` [s]: a step is predicted in at most MAX_GAP_TIME / max_step sub-steps.
+MAX_GAP_TIME = 5.0
 
 
 @dataclass(frozen=True)
@@ -184,7 +209,7 @@ class StateFilterConfig:
     max_step : float
         A longer step is predicted in sub-steps of at most this [s].
     gap_time : float
-        A longer step (or one back in time) restarts the filter [s].
+        A longer step (or one back in time) restarts the filter [s] (at most :data:`MAX_GAP_TIME`).
     recovery_time : float
         Outputs are flagged ``recovering`` this long after a restart [s].
     """
@@ -230,7 +255,7 @@ class StateFilterConfig:
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     max_step: float = field(default=0.02, metadata=_pos)
-    gap_time: float = field(default=0.25, metadata=_pos)
+    gap_time: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": MAX_GAP_TIME})
     recovery_time: float = field(default=1.0, metadata=_nonneg)
 
 
@@ -457,6 +482,42 @@ def start_slip_angles(par, u, x, S):
 
 
 @njit
+def restart_speed(par, u):
+    """v_X of a restart after a gap (module docstring): the wheel speeds mapped to the CG as z_4 maps them
+    (slip-corrected by the force each carries); while the forces brake, the second fastest of them (a braked
+    wheel never turns faster than the road under it; the second, so that one wheel's overshoot, e.g. when a
+    locked wheel is released, does not count), else the second slowest (a driven one never turns slower).
+    Returns (v_X, sigma): sigma is that wheel's gate standard deviation (:func:`wheel_speed_measurement`)."""
+    veh = par.vehicle
+    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    v = np.empty(4)
+    sd = np.empty(4)
+    for i in range(4):
+        lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
+        v[i] = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        sd[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v[i]) * abs(lam)
+    order = np.argsort(v)
+    k = order[2] if braking else order[1]
+    return v[k], sd[k]
+
+
+@njit
+def recovery_bound(par, u, x, S):
+    """While recovering from a gap and the forces brake: the car is at least as fast as its second fastest
+    braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it.
+    (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
+    force lags and calls a wheel driven that already brakes.)"""
+    v, sd = restart_speed(par, u)
+    var_vx = 0.0
+    for j in range(N_STATES):
+        var_vx += S[0, j] * S[0, j]
+    gate = par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd)
+    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    if braking and v > x[0] + gate:
+        x[0] = v
+
+
+@njit
 def filter_step(par, st, inp, out):
     """One SRCKF/ASRCKF step, in place on the state record ``st``: inputs, predict, update, outputs.
 
@@ -477,12 +538,17 @@ def filter_step(par, st, inp, out):
     x = np.empty(N_STATES)
     S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
-        x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
-        x[1] = 0.0
+        vx_sd = par.initial_std[0]
+        if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
+            x[0], vx_sd = restart_speed(par, u)
+        else:
+            x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
+        x[1] = inp.yaw_rate * par.vehicle.lr if gap else 0.0
         x[2] = inp.yaw_rate
         start_slip_angles(par, u, x, S)
         for i in range(3):
             S[i, i] = par.initial_std[i]
+        S[0, 0] = vx_sd
         T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:
         x[:] = st.x
@@ -490,6 +556,8 @@ def filter_step(par, st, inp, out):
         T = par.measurement_correlation_time
     else:
         predict(par, st, t, x, S)
+        if t < st.recover_until:
+            recovery_bound(par, u, x, S)
     z = np.empty(MAX_ROWS)
     R = np.empty(MAX_ROWS)
     z[0] = inp.ax
