@@ -107,6 +107,11 @@ class Recorder:
             return [{"seq": k, "state_impl": self.data["state"][k].get("impl", ""),
                      "mu_impl": self.data["mu"][k].get("impl", "")} for k in seqs]
 
+    def log_seqs(self) -> list[int]:
+        """The seqs of the rows of :meth:`log_columns`, in order (the sensor samples this recorder received)."""
+        with self._cv:
+            return sorted(self.data["sensors"])
+
     def log_columns(self) -> dict[str, np.ndarray]:
         """The sensor (+ truth, when complete) log as published (MEASURED [+ TRUTH] columns)."""
         with self._cv:

@@ -347,7 +347,7 @@ def write_outputs(out: Path, rec, n: int, gaps: list[int], args, stats: dict | N
     seqs = [k for k in range(n) if k not in gapset]
     est = rec.estimates(seqs)
     write_csv(out / "estimates.csv", est, ESTIMATES)
-    log = rec.log_columns()
+    log, log_seqs = rec.log_columns(), rec.log_seqs()
     order = list(MEASURED) + (list(TRUTH) if has_truth(log) else [])
     write_csv(out / "log.csv", log, order)
     with open(out / "provenance.csv", "w", newline="") as fh:
@@ -362,8 +362,14 @@ def write_outputs(out: Path, rec, n: int, gaps: list[int], args, stats: dict | N
     if has_truth(log) and seqs:
         try:
             from vdse.metrics import compute_metrics
-            idx = np.array(seqs)
-            metrics = compute_metrics(est, {c: v[idx] for c, v in log.items()})
+            # a row of the log for every estimated sample that has one (the recorder may have missed a
+            # sensors message in real time: its rows are then not the seqs' positions)
+            row_of = {q: i for i, q in enumerate(log_seqs)}
+            both = np.array([j for j, q in enumerate(seqs) if q in row_of], dtype=int)
+            idx = np.array([row_of[seqs[j]] for j in both], dtype=int)
+            metrics = compute_metrics({c: np.asarray(v)[both] for c, v in est.items()},
+                                      {c: v[idx] for c, v in log.items()})
+            metrics["samples_without_log_row"] = len(seqs) - len(both)
             _write_json(out / "metrics.json", metrics)
         except ModuleNotFoundError:
             pass
