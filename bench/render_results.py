@@ -114,8 +114,7 @@ def render_evaluation_states(doc: dict) -> str:
                     if v is None:
                         continue
                     cur = d.get((m, q))
-                    worse = (v < cur) if q == "coverage_min" else (v > cur)
-                    if cur is None or worse:
+                    if cur is None or ((v < cur) if q == "coverage_min" else (v > cur)):
                         d[(m, q)] = v
     rows = []
     for (sc, car), d in by.items():

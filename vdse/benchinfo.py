@@ -1,8 +1,7 @@
 """What every bench records beside its figures: the machine, its CPU, its load, the software and the code.
 
 A bench prints its figures and writes them as JSON (``bench/results/<name>.json`` by default) with
-:func:`write_result`; ``python bench/render_performance.py`` renders the README's performance table from
-those files. A figure in a doc always names the bench that made it.
+:func:`write_result`; ``python bench/render_results.py`` renders the docs' results blocks from those files. A figure in a doc always names the bench that made it.
 """
 from __future__ import annotations
 
@@ -74,6 +73,17 @@ def machine_line(info: dict[str, Any] | None = None) -> str:
             f"numba {m['numba']}, zenoh {m['eclipse-zenoh']}, code {m['commit']}")
 
 
+def public_command(command: str) -> str:
+    """``command`` with every absolute path shortened to its last part (``/home/me/runs/x`` -> ``x``): the JSON
+    is committed, and a machine's own paths do not belong in the repository."""
+    import shlex
+    try:
+        words = shlex.split(command)
+    except ValueError:
+        return command
+    return " ".join(shlex.quote(Path(w).name if os.path.isabs(w) else w) for w in words)
+
+
 def write_result(name: str, figures: dict[str, Any], command: str, path: str | Path | None = None) -> Path:
     """Write a bench's figures as JSON with the machine they were measured on.
 
@@ -83,7 +93,7 @@ def write_result(name: str, figures: dict[str, Any], command: str, path: str | P
         The bench (its file name without .py).
     figures : dict
         Name -> value (and, where a row of the README's performance table comes from it, the keys the
-        renderer reads: see bench/render_performance.py).
+        renderer reads: see bench/render_results.py).
     command : str
         The command that made them.
     path : path, optional
@@ -94,6 +104,7 @@ def write_result(name: str, figures: dict[str, Any], command: str, path: str | P
     Path
     """
     p = Path(path) if path is not None else RESULTS / f"{name}.json"
+    command = public_command(command)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps({"bench": name, "command": command, "machine": machine(), "figures": figures},
                             indent=1) + "\n")
