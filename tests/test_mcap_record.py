@@ -149,9 +149,13 @@ def test_run_mcap_records_the_pipeline(tmp_path):
     line = next(ln for ln in r.stderr.splitlines() if ln.startswith("vdse run: recorded"))
     counts = json.loads(line.split(": ", 2)[2])
     n = 101
-    assert all(counts["written"][t] == n for t in wire.TOPICS), counts      # lockstep: one of each per sample
+    # lockstep: one of each per sample, plus what a re-send repeated (the source re-sends a sample whose mu is
+    # late, e.g. on a loaded machine, and the stages answer it again); every message that came is written
+    assert all(counts["written"][t] >= n for t in wire.TOPICS), counts
     assert counts["received"] == counts["written"] and counts["rejected"] == {}
     msgs = read_all(mc)
+    for t in wire.TOPICS:
+        assert {m["seq"] for tp, _, _, _, _, m in msgs if tp == f"/vdse/ego/{t}"} == set(range(n)), t
     stages = {m["stage"] for tp, name, _, _, _, m in msgs if name == "vdse.alive" and m["alive"]}
     assert {"tire_force_rls", "state_ckf", "mu_sp", "sensor_sim"} <= stages
     state = {m["seq"]: m for tp, _, _, _, _, m in msgs if tp == "/vdse/ego/state"}

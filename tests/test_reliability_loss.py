@@ -23,7 +23,7 @@ import zenoh
 
 from services.common.sequencer import VehicleSequencer
 from services.common import schema
-from services.common.logformat import ESTIMATES, MEASURED, read_log
+from services.common.logformat import ESTIMATES, MEASURED, TRUTH, read_log
 from vdse.pipeline import faults, supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect
@@ -185,8 +185,45 @@ class _FakeRecorder:
     def log_columns(self):
         return {c: np.zeros(self.n) for c in MEASURED}
 
+    def log_seqs(self):
+        return list(range(self.n))
+
     def provenance(self, seqs):
         return [{"seq": k, "state_impl": "s", "mu_impl": "m"} for k in seqs]
+
+
+class _RecorderMissingASensorRow(_FakeRecorder):
+    """The recorder missed the sensors (and truth) message of seq 5; every estimate is the truth."""
+
+    def log_columns(self):
+        seqs = self.log_seqs()
+        cols = {c: np.zeros(len(seqs)) for c in MEASURED}
+        cols.update({c: np.array([0.01 * k for k in seqs]) for c in TRUTH})
+        cols["true_mu_fl"] = cols["true_mu_fr"] = cols["true_mu_rl"] = cols["true_mu_rr"] = np.full(len(seqs), 0.8)
+        return cols
+
+    def log_seqs(self):
+        return [k for k in range(self.n) if k != 5]
+
+    def estimates(self, seqs):
+        est = super().estimates(seqs)
+        for c in ("vx_std", "vy_std", "yaw_rate_std"):
+            est[c] = np.full(len(seqs), 0.1)
+        for c in ("cov_vx_vy", "cov_vx_yaw_rate", "cov_vy_yaw_rate"):
+            est[c] = np.zeros(len(seqs))
+        return est
+
+
+def test_metrics_join_estimates_and_log_by_seq(tmp_path):
+    """A sensors row the recorder missed must not shift the log against the estimates (the metrics would then
+    compare sample k's estimate with sample k+1's truth)."""
+    from vdse.pipeline.run import write_outputs
+    rec = _RecorderMissingASensorRow(20, [])
+    args = argparse.Namespace(realtime=True, allow_loss=True)
+    write_outputs(tmp_path, rec, 20, [], args)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["state"]["vx_rmse"] == 0.0
+    assert m["samples_without_log_row"] == 1
 
 
 def test_run_output_lists_realtime_gaps_and_fails_lockstep_gaps(tmp_path, capsys):
