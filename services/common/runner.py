@@ -80,7 +80,7 @@ VEHICLE_IDLE_S = 60.0       # fleet mode: a vehicle without input this long is e
 REPORT_RATE = 10            # rejection / conflict reports (log line + diagnostics message) per second and process
 REPORT_KEY_S = 1.0          # ... and at most one per key and reason this often
 REPORT_KEYS = 1024          # keys whose last report time is remembered (oldest forgotten first)
-SWITCH_INTERVAL_S = 0.001   # the stage process's GIL switch interval (Python's default: 5 ms)
+SWITCH_INTERVAL_S = float(os.environ.get("VDSE_SWITCH_INTERVAL_S", "0.001"))   # GIL switch interval (Python: 5 ms)
 FLEET_TOKENS = 100          # fleet mode: per-vehicle liveliness tokens for this many vehicles at most (the
                             # wildcard token vdse/*/alive/<stage> answers for all: 10,000 tokens choke a link)
 SUSPECT_QUEUE = 4096        # payloads waiting for the full check (not certainly valid); oldest dropped when full
