@@ -198,9 +198,12 @@ def _perf_rows(name: str, f: dict) -> list[list[str]]:
         return [[f"`vdse view` at {g('rate_hz'):g} Hz: latency p99 to a WebSocket client (lost {g('lost')})",
                  f"{lat.get('p99', float('nan')):.2f} ms", f"<= {g('target_p99_ms'):g} ms"]]
     if name == "flood":
-        lat = g("flooded_latency_ms", g("latency_ms", {})) or {}
-        return [["round trip p99 of valid samples under a flood of malformed messages",
-                 f"{lat.get('p99', float('nan')):.1f} ms", "<= 20 ms"]]
+        q, fl = g("quiet", {}), g("flood", {})
+        per_key = min((g("flood_achieved_per_key_per_s") or {"?": 0}).values())
+        return [[f"round trip p99 of valid samples at {g('rate_hz'):g} Hz, quiet (lost {q.get('lost')})",
+                 f"{q.get('p99_ms', float('nan')):.1f} ms", ""],
+                [f"... under {per_key:,} malformed messages/s on every key (lost {fl.get('lost')})",
+                 f"{fl.get('p99_ms', float('nan')):.1f} ms", f"<= {g('target_p99_ms', 20):g} ms"]]
     return [[f"{name}: {k}", str(v), ""] for k, v in f.items() if not isinstance(v, (dict, list))]
 
 
