@@ -292,17 +292,7 @@ class StageRunner:
 
             def cb(sample: zenoh.Sample):
                 # reject here, before queuing: garbage never waits in the inbox in front of valid samples
-                payload = sample.payload
-                ke = str(sample.key_expr)
-                if len(payload) > cap:
-                    self._reject(topic, ke, _too_large(topic, len(payload)))
-                    return
-                data = payload.to_bytes()
-                msg = decode_valid(topic, data)
-                if msg is None:
-                    self._suspect(topic, ke, data)
-                    return
-                inbox.append((topic, ke, data, time.monotonic(), msg))
+                self._receive(topic, cap, sample, inbox)
                 self._pump(CALLBACK_BUDGET_S)
             return cb
 
@@ -389,17 +379,7 @@ class StageRunner:
             for topic, sub in subs:
                 cap = schema.MAX_PAYLOAD.get(topic, 8192)
                 while (sample := sub.try_recv()) is not None:
-                    payload = sample.payload
-                    ke = str(sample.key_expr)
-                    if len(payload) > cap:
-                        self._reject(topic, ke, _too_large(topic, len(payload)))
-                        continue
-                    data = payload.to_bytes()
-                    msg = decode_valid(topic, data)
-                    if msg is None:
-                        self._suspect(topic, ke, data)
-                    else:
-                        inbox.append((topic, ke, data, time.monotonic(), msg))
+                    self._receive(topic, cap, sample, inbox)
             self._pump(None)
             if self._suspects:       # at most SUSPECT_SHARE of the period
                 self._check_suspects(min(SUSPECT_BUDGET_S, self.poll_s * SUSPECT_SHARE))
@@ -532,6 +512,21 @@ class StageRunner:
                     else:
                         self.process["rejected_unknown"] += 1
         q.append((topic, ke, payload))
+
+    def _receive(self, topic: str, cap: int, sample, inbox) -> None:
+        """One received sample: too large -> rejected; certainly valid (one C decode) -> the inbox;
+        anything else -> the bounded queue of suspects, checked by the main thread."""
+        payload = sample.payload
+        ke = str(sample.key_expr)
+        if len(payload) > cap:
+            self._reject(topic, ke, _too_large(topic, len(payload)))
+            return
+        data = payload.to_bytes()
+        msg = decode_valid(topic, data)
+        if msg is None:
+            self._suspect(topic, ke, data)
+        else:
+            inbox.append((topic, ke, data, time.monotonic(), msg))
 
     def _check_suspects(self, budget: float) -> None:
         """The full check of queued suspects, for about ``budget`` s (main thread only): a valid one joins the

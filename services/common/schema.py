@@ -365,14 +365,13 @@ def decode_valid(topic: str, payload: bytes) -> dict | None:
         return None
     if obj.schema != SCHEMA_VERSION:
         return None
+    return _typed_to_map(topic, obj)
+
+
+def _typed_to_map(topic: str, obj) -> dict:
+    """The map of a typed decoder's struct: the optional fields that were absent are left out."""
     msg = _asdict(obj)
-    if obj.run is _UNSET:
-        del msg["run"]
-    if obj.impl is _UNSET:
-        del msg["impl"]
-    if obj.src is _UNSET:
-        del msg["src"]
-    for n in _OPTIONAL[topic]:
+    for n in ("run", "impl", "src", *_OPTIONAL[topic]):
         if msg[n] is _UNSET:
             del msg[n]
     return msg
@@ -396,17 +395,7 @@ def decode(topic: str, payload: bytes) -> dict:
         pass
     else:
         if obj.schema == SCHEMA_VERSION:
-            msg = _asdict(obj)
-            if obj.run is _UNSET:
-                del msg["run"]
-            if obj.impl is _UNSET:
-                del msg["impl"]
-            if obj.src is _UNSET:
-                del msg["src"]
-            for n in _OPTIONAL[topic]:
-                if msg[n] is _UNSET:
-                    del msg[n]
-            return msg
+            return _typed_to_map(topic, obj)
     try:
         msg = _DECODER.decode(payload)
     except Exception:  # noqa: BLE001 - not a map with string keys, or not msgpack: find out which
