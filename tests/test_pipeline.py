@@ -191,7 +191,15 @@ def test_external_source_drives_the_estimator_stages(log2s, tmp_path):
                         mus[m["seq"]] = m
                     time.sleep(0.002)
             from vdse.pipeline.status import collect
-            st = collect(session, "*", 2.0)
+            # the bad messages are checked by the stage's main thread after the good ones (a flood must not
+            # delay valid samples: docs/reliability.md), so their counts may trail the last mu by a little
+            deadline = time.monotonic() + 10.0
+            while True:
+                st = collect(session, "*", 2.0)
+                rej = st.get("car7", {}).get("tire_force_rls", {}).get("rejected", {})
+                if sum(rej.values()) >= 24 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
             sub.undeclare()
             pub.undeclare()
     finally:

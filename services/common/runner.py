@@ -685,15 +685,10 @@ class StageRunner:
         if not vid:
             return None
         if msg is None:
-            if vid not in self.vehicles and len(self.vehicles) >= self.max_vehicles:
-                self._refuse_vehicle(topic, ke)
+            item = self._admit(topic, ke, payload)
+            if item is None:
                 return None
-            try:
-                schema.check_size(topic, payload)
-                msg = schema.decode(topic, payload)
-            except schema.SchemaError as e:
-                self._reject(topic, ke, e)
-                return None
+            msg = item[4]
         now = time.monotonic()
         try:
             with self._lock:        # one lock for the cache, the sequencer and its core (stats read them)
