@@ -49,7 +49,6 @@ before returning.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
@@ -62,7 +61,7 @@ from typing import Any, Callable
 import msgpack
 import zenoh
 
-from services.common import schema
+from services.common import cliargs, schema
 from .sequencer import VehicleSequencer
 
 decode_valid = schema.decode_valid
@@ -792,42 +791,12 @@ def add_stage_arguments(parser) -> None:
     parser.add_argument("--realtime", action="store_true",
                         help="real-time mode: use the latest inputs, count lost/late samples "
                              "(default: lockstep, process every sample in seq order)")
-    parser.add_argument("--poll-ms", type=_poll_ms, default=0.0, metavar="MS",
+    parser.add_argument("--poll-ms", type=cliargs.number(0.0, 1000.0, unit="ms"), default=0.0, metavar="MS",
                         help="poll mode: process the inputs in bursts every MS ms (0..1000) instead of "
                              "in Zenoh's callbacks; less CPU per message for a fleet, up to MS ms more "
                              "latency per stage (default 0: callbacks)")
-    parser.add_argument("--max-vehicles", type=_positive_int, default=MAX_VEHICLES, metavar="N",
+    parser.add_argument("--max-vehicles", type=cliargs.integer(1), default=MAX_VEHICLES, metavar="N",
                         help=f"fleet mode (--vehicle-id '*'): serve at most N vehicles (default {MAX_VEHICLES}); "
                              "messages of further ids are refused and counted")
-    parser.add_argument("--vehicle-idle-s", type=_positive_float, default=VEHICLE_IDLE_S, metavar="S",
+    parser.add_argument("--vehicle-idle-s", type=cliargs.number(0.0, lo_open=True, unit="s"), default=VEHICLE_IDLE_S, metavar="S",
                         help=f"fleet mode: forget a vehicle without input for S seconds (default {VEHICLE_IDLE_S:g})")
-
-
-def _poll_ms(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 <= v <= 1000.0:
-        raise argparse.ArgumentTypeError(f"{text} ms: expected 0 to 1000")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text}: expected >= 1")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"{text}: expected > 0")
-    return v
