@@ -14,7 +14,6 @@ The gaps end in a split-mu ABS stop (clothoid_split_mu at 25 s: a front wheel lo
 well as in steady cornering (12 s).
 """
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -279,20 +278,8 @@ np.savez(sys.argv[1], **Estimator().replay(gapped))
 def test_the_gap_logic_runs_uncompiled_as_compiled(tmp_path):
     """NUMBA_DISABLE_JIT=1 takes the gap branches (restart, recovery bound, step back) as the compiled
     kernels do: the estimates agree to rounding (1e-9, as tests/test_jit.py)."""
-    import os
-    import subprocess
-    import sys
-    out = {}
-    for mode in ("compiled", "plain"):
-        env = dict(os.environ)
-        env.pop("NUMBA_DISABLE_JIT", None)
-        if mode == "plain":
-            env["NUMBA_DISABLE_JIT"] = "1"
-        f = tmp_path / f"{mode}.npz"
-        r = subprocess.run([sys.executable, "-c", UNCOMPILED, str(f)], env=env, capture_output=True, text=True,
-                           timeout=900, cwd=Path(__file__).resolve().parents[1])
-        assert r.returncode == 0, r.stderr[-2000:]
-        out[mode] = np.load(f)
+    from vdse.pipeline.testing import compiled_and_uncompiled
+    out = compiled_and_uncompiled(UNCOMPILED, tmp_path)
     a, b = out["compiled"], out["plain"]
     assert np.all(np.isfinite(a["vx"]))
     for c in a.files:

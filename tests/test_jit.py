@@ -76,17 +76,8 @@ def test_uncompiled_run_equals_compiled(tmp_path):
     a transcendental function differently in the last bit; the filter is stable, so that does not grow).
     Bound: 1e-9 relative, and the same validity flags."""
     import numpy as np
-    out = {}
-    for mode in ("compiled", "plain"):
-        env = dict(os.environ)
-        env.pop("NUMBA_DISABLE_JIT", None)
-        if mode == "plain":
-            env["NUMBA_DISABLE_JIT"] = "1"
-        f = tmp_path / f"{mode}.npz"
-        r = subprocess.run([sys.executable, "-c", UNCOMPILED, str(f)], env=env, capture_output=True, text=True,
-                           timeout=900)
-        assert r.returncode == 0, r.stderr[-2000:]
-        out[mode] = np.load(f)
+    from vdse.pipeline.testing import compiled_and_uncompiled
+    out = compiled_and_uncompiled(UNCOMPILED, tmp_path)
     a, b = out["compiled"], out["plain"]
     for c in a.files:
         if c.startswith("mu_valid"):

@@ -20,7 +20,7 @@ import zenoh
 from services.common.zconfig import DEFAULT_LEASE_MS, free_ports
 from vdse.pipeline import supervisor
 from vdse.pipeline.status import collect
-from vdse.pipeline.testing import wait_alive
+from vdse.pipeline.testing import seconds_until_unlisted, wait_alive
 
 DEADLINE_S = 1.5
 
@@ -51,13 +51,7 @@ def test_sigstopped_stage_without_config_is_reported_within_1_5_s(stage, tmp_pat
                 os.kill(proc.popen.pid, signal.SIGSTOP)
                 t_stop = time.monotonic()
                 try:
-                    listed_until = None
-                    while time.monotonic() - t_stop < 10:
-                        t_q = time.monotonic()
-                        if stage not in collect(session, "ego", 0.3).get("ego", {}):
-                            listed_until = t_q - t_stop
-                            break
-                        time.sleep(0.02)
+                    listed_until = seconds_until_unlisted(session, "ego", stage, t_stop)
                     assert gone.wait(10), "the token never went away"
                 finally:
                     os.kill(proc.popen.pid, signal.SIGCONT)

@@ -25,7 +25,7 @@ from services.common.logformat import read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
 from vdse.pipeline.status import collect
-from vdse.pipeline.testing import Mesh, replay_columns, short_log, wait_alive, wait_until
+from vdse.pipeline.testing import Mesh, replay_columns, seconds_until_unlisted, short_log, wait_alive, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -191,13 +191,7 @@ def test_sigstop_noticed_within_lease_shipped_config(tmp_path):
             os.kill(victim.popen.pid, signal.SIGSTOP)
             t_stop = time.monotonic()
             try:
-                gone_at = None
-                while time.monotonic() - t_stop < 10:
-                    t_q = time.monotonic()
-                    if "state_ckf" not in collect(session, "ego", 0.3).get("ego", {}):
-                        gone_at = t_q - t_stop
-                        break
-                    time.sleep(0.02)
+                gone_at = seconds_until_unlisted(session, "ego", "state_ckf", t_stop)
                 assert gone_at is not None, "hung stage still listed after 10 s"
                 print(f"hung stage noticed after {gone_at:.3f} s")
                 assert gone_at <= DEADLINE, f"hung stage noticed after {gone_at:.2f} s"

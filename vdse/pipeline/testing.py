@@ -87,3 +87,52 @@ def wait_until(pred, timeout: float, procs=(), poll: float = 0.02) -> bool:
             assert p.alive(), f"{p.name} died:\n{p.tail()}"
         time.sleep(poll)
     return False
+
+
+def compiled_and_uncompiled(code: str, folder: str | Path, timeout: float = 900.0) -> dict:
+    """Run ``python -c code OUT.npz`` once compiled and once with ``NUMBA_DISABLE_JIT=1``, from the repository
+    root (so ``code`` may import ``tests``); the script saves its arrays to OUT.npz.
+
+    Parameters
+    ----------
+    code : str
+        The script; ``sys.argv[1]`` is the file it must write (``numpy.savez``).
+    folder : path
+        Where the two files go.
+    timeout : float
+        Seconds per run.
+
+    Returns
+    -------
+    dict
+        ``{"compiled": NpzFile, "plain": NpzFile}``; AssertionError with the script's stderr when a run fails.
+    """
+    import os
+    import subprocess
+    import sys
+    out = {}
+    for mode in ("compiled", "plain"):
+        env = dict(os.environ)
+        env.pop("NUMBA_DISABLE_JIT", None)
+        if mode == "plain":
+            env["NUMBA_DISABLE_JIT"] = "1"
+        f = Path(folder) / f"{mode}.npz"
+        r = subprocess.run([sys.executable, "-c", code, str(f)], env=env, capture_output=True, text=True,
+                           timeout=timeout, cwd=Path(__file__).resolve().parents[2])
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = np.load(f)
+    return out
+
+
+def seconds_until_unlisted(session, vehicle_id: str, stage: str, since: float, limit: float = 10.0) -> float | None:
+    """Seconds from ``since`` (``time.monotonic()``) until ``stage`` is missing from what ``vdse status``
+    collects for ``vehicle_id`` (the start of the first query that misses it), or None after ``limit`` s."""
+    import time
+
+    from vdse.pipeline.status import collect
+    while time.monotonic() - since < limit:
+        t_q = time.monotonic()
+        if stage not in collect(session, vehicle_id, 0.3).get(vehicle_id, {}):
+            return t_q - since
+        time.sleep(0.02)
+    return None
