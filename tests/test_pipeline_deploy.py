@@ -8,15 +8,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
 from services.common.zconfig import free_ports
-from services.common.logformat import ESTIMATES, read_log
+from services.common.logformat import read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder
-from vdse.pipeline.testing import max_abs_diff, replay_columns, short_log, wait_alive
+from vdse.pipeline.testing import max_abs_diff, replay_columns, short_log, wait_alive, wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -46,6 +45,8 @@ def test_router_with_client_stages(tmp_path):
     log = short_log(tmp_path / "log.csv", duration=0.8)
     procs = []
     try:
+        # the test's own session is a client without retry: it must not come before the router listens
+        assert wait_listening(port, 60), "the router never listened"
         procs = [supervisor.start(s, client_args(port), tmp_path / "logs") for s in STAGES]
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')

@@ -136,3 +136,18 @@ def seconds_until_unlisted(session, vehicle_id: str, stage: str, since: float, l
             return t_q - since
         time.sleep(0.02)
     return None
+
+
+def wait_listening(port: int, timeout: float = 60.0, host: str = "127.0.0.1") -> bool:
+    """True once something accepts TCP connections on ``host:port`` (e.g. a router that has started), False
+    after ``timeout`` s: a Zenoh client with no connect retry fails at once if it comes first."""
+    import socket
+    import time
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
