@@ -94,3 +94,67 @@ def test_realtime_feedback_buffer_stays_small_and_still_counts_duplicates():
     assert s.counters["duplicates"] == 1
     (o,) = s.feed("sensors", m(3 * CACHE))
     assert o[0] == 3 * CACHE and s.counters["lost"] == 0 and s.counters["processed"] == 3 * CACHE + 1
+
+
+class SeedCore:
+    """Fake core that resumes from its last output (state = that output's ``n``) and checks a seed's ``n``."""
+
+    def initial_state(self, from_outputs=None):
+        return int(from_outputs["n"]) if from_outputs is not None else 0
+
+    def step(self, state, inputs):
+        return state + 1, {**inputs, "n": state + 1}
+
+    def seed_consistent(self, from_outputs, inputs):
+        return None if from_outputs["n"] < 10_000 else "n too large"
+
+
+def _seeded(**seed_fields):
+    seed = {"state": m(99, n=41, **seed_fields)}
+    return VehicleSequencer(SeedCore, ("sensors",), output="state", seed=seed)
+
+
+def test_a_plausible_resume_seed_is_taken():
+    s = _seeded()
+    (o,) = s.feed("sensors", m(100))
+    assert o[1]["n"] == 42 and s.resumed_from == {"state": 99} and s.counters["seed_rejected"] == 0
+
+
+def test_a_resume_seed_that_claims_a_future_or_wrong_physics_is_dropped():
+    cases = {"seq": {"seq": 100 + 5000}, "t": {"t": 100 * 0.01 + 5.0}, "core": {"n": 50_000}}
+    for name, over in cases.items():
+        seed = {"state": {**m(99, n=41), **over}}
+        s = VehicleSequencer(SeedCore, ("sensors",), output="state", seed=seed)
+        (o,) = s.feed("sensors", m(100))
+        assert o[1]["n"] == 1, name                     # started fresh, not from the seed
+        assert s.resumed_from == {} and s.counters["seed_rejected"] == 1, name
+        kind, text = s.events[-1]
+        assert kind == "seed_rejected" and "dropped" in text, name
+
+
+def test_a_re_sent_sample_just_before_the_seed_keeps_it():
+    s = _seeded()
+    (o,) = s.feed("sensors", m(98))                     # the source re-sent an older sample after a crash
+    assert o[1]["n"] == 42 and s.counters["seed_rejected"] == 0
+
+
+def test_a_forged_feedback_seed_is_not_used():
+    seed = {"mu": m(10**12, mu_fl=0.1)}
+    s = VehicleSequencer(EchoCore, ("sensors",), feedback="mu", feedback_fields=("mu_fl",), seed=seed)
+    (o,) = s.feed("sensors", m(0))
+    assert "mu_fl" not in o[1] and s.counters["seed_rejected"] == 1
+    s.feed("sensors", m(1))
+    (o,) = s.feed("mu", m(0, mu_fl=0.7))
+    assert o[1]["mu_fl"] == 0.7
+
+
+def test_the_state_filter_checks_a_seed_against_the_wheel_speeds_and_the_gyro():
+    from services.state_ckf.core import make_state_filter
+    f = make_state_filter("asrckf")
+    R = f.vehicle.vehicle.wheel_radius
+    live = {"yaw_rate": 0.1, **{f"omega_{w}": 20.0 / R for w in ("fl", "fr", "rl", "rr")}}
+    assert f.seed_consistent({"vx": 20.5, "yaw_rate": 0.12}, live) is None
+    assert "wheel speeds" in f.seed_consistent({"vx": 60.0, "yaw_rate": 0.1}, live)
+    assert "gyro" in f.seed_consistent({"vx": 20.0, "yaw_rate": 1.5}, live)
+    braking = {**live, "omega_fl": 2.0 / R, "omega_rl": 2.0 / R}     # ABS holds two wheels far below v_X
+    assert f.seed_consistent({"vx": 20.0, "yaw_rate": 0.1}, braking) is None

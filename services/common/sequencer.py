@@ -18,7 +18,15 @@ Resume (``seed``)
     A (re)started stage may be given the latest messages seen on the bus: ``seed[output]`` (its own last
     output, e.g. from a crashed predecessor) becomes ``core.initial_state(from_outputs=...)`` and
     ``seed[feedback]`` a known feedback for the start sample -- only before the first sample is processed
-    and only for the run id the seed belongs to.
+    and only for the run id the seed belongs to. What a seed claims is checked against the first live
+    sample before that sample is stepped: a seed whose seq is more than ``WINDOW`` from the start sample's,
+    or whose ``t`` is more than ``SEED_AHEAD_S`` (1 s) after the start sample's, claims a past or a future
+    the stream does not have (a re-sent sample just before the seed is fine); and a core may check the seed's physics
+    against the live inputs (an optional ``seed_consistent(from_outputs, inputs)`` that returns None or the
+    reason; state_ckf: the seed's v_X within the wheel speeds). A seed that fails is dropped before it is
+    used: the core starts from its own initial state (own output) or without that feedback, counted
+    ``seed_rejected`` and reported with its reason (an event). So a forged or stale resume seed cannot
+    steer a restarted stage.
 
 Real time (``realtime=True``)
     The newest complete sample is processed at once with the latest feedback; older incomplete ones are
@@ -63,6 +71,7 @@ MAX_BUFFER = 2000       # messages buffered per topic and vehicle (lockstep: the
 CACHE = 64
 WINDOW = 1000           # the largest seq jump accepted from the stream's reference [samples]
 RESYNC_N = 3            # this many out-of-window messages in a row on a topic, consistent among them: resync
+SEED_AHEAD_S = 1.0      # a resume seed may be this far ahead of the first live sample (a re-send) [s]
 QUIET_S = 1.0           # a run / a producing process holds the vehicle / topic until quiet this long [s]
 #: what belongs to one run (kept aside while another run holds the vehicle)
 _RUN_STATE = ("core", "run", "buf", "fb", "latest_fb", "resumed_from", "state", "start", "next", "last", "cache",
@@ -305,7 +314,43 @@ class VehicleSequencer:
                 inputs.update({f: fb[f] for f in self.feedback_fields if f in fb})
         return inputs
 
+    def _check_seed(self, k: int, fb: Mapping | None) -> Mapping | None:
+        """Before the first step (sample ``k``): drop the parts of the resume seed that the live sample
+        contradicts (see "Resume"); returns the feedback to step with."""
+        inputs = self._merged(k, None)
+        t = inputs.get("t")
+        for topic in [tp for tp in (self.output, self.feedback) if tp is not None and tp in self.resumed_from]:
+            msg = self.seed[topic]
+            why = None
+            if abs(int(msg["seq"]) - k) > WINDOW:
+                why = f"its seq {msg['seq']} is more than {WINDOW} from the first live sample's ({k})"
+            elif t is not None and msg.get("t") is not None and float(msg["t"]) - float(t) > SEED_AHEAD_S:
+                why = (f"its t {float(msg['t']):.6g} s is more than {SEED_AHEAD_S:g} s after the first live "
+                       f"sample's ({float(t):.6g} s)")
+            elif topic == self.output:
+                check = getattr(self.core, "seed_consistent", None)
+                if check is not None:
+                    why = check(payload_fields(msg), inputs)
+            if why is None:
+                continue
+            del self.resumed_from[topic]
+            if topic == self.output:
+                self.state = self.core.initial_state()
+            else:
+                s = int(msg["seq"])
+                if self.fb.get(s) == msg:
+                    del self.fb[s]
+                if self.latest_fb == msg:
+                    self.latest_fb = None
+                if fb == msg:
+                    fb = None
+            self._event("seed_rejected", f"resume seed of {topic} (seq {msg['seq']}) dropped: {why}; "
+                        "started without it")
+        return fb
+
     def _step(self, k: int, fb: Mapping | None) -> tuple[int, dict, dict, bool]:
+        if self.counters["processed"] == 0 and self.resumed_from:
+            fb = self._check_seed(k, fb)
         inputs = self._merged(k, fb)
         env = {"run": self.buf[self.primaries[0]][k].get("run")}
         self.state, out = self.core.step(self.state, inputs)

@@ -4,7 +4,9 @@
 The three shipped cores (:class:`services.tire_force_rls.core.TireForceRLS`,
 :class:`services.state_ckf.core.SRCKFStateFilter` / ``ASRCKFStateFilter``,
 :class:`services.mu_sp.core.SimilarityPrincipleFriction` / ``SlipSlopeFriction``) satisfy it; so does any
-object with these two methods (``tests/test_contracts.py`` checks the shipped ones).
+object with these two methods (``tests/test_contracts.py`` checks the shipped ones). A core may also offer
+``seed_consistent(from_outputs, inputs) -> str | None``: whether a resume seed fits the first live sample
+(None) or why not (see :mod:`services.common.sequencer`, "Resume").
 """
 from __future__ import annotations
 

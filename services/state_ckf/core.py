@@ -130,6 +130,13 @@ _nonneg = {"lo": 0.0}
 CALIBRATION_STEP = 0.01
 #: The longest ``gap_time`` [s]: a step is predicted in at most MAX_GAP_TIME / max_step sub-steps.
 MAX_GAP_TIME = 5.0
+#: A resume seed (:meth:`SRCKFStateFilter.seed_consistent`) is taken if its v_X is within the first live sample's
+#: wheel speeds (omega R) widened by SEED_SPEED_TOL + SEED_SPEED_TOL_REL * the fastest wheel's (slip under braking
+#: or traction, up to ``gap_time`` of acceleration before the restart), and its yaw rate within
+#: SEED_YAW_RATE_TOL of the gyro's.
+SEED_SPEED_TOL = 2.0        # [m/s]
+SEED_SPEED_TOL_REL = 0.2    # [-]
+SEED_YAW_RATE_TOL = 0.5     # [rad/s]
 
 
 @dataclass(frozen=True)
@@ -674,6 +681,36 @@ class SRCKFStateFilter:
         """
         return kernel_step(filter_step, self.params, state, INPUTS, OUTPUTS, inputs)
 
+
+    def seed_consistent(self, from_outputs: Mapping[str, float], inputs: Mapping[str, float]) -> str | None:
+        """Whether a resume seed (the filter's own last message on the bus) fits the first live sample: its
+        v_X within the wheel speeds and its yaw rate near the gyro's (constants ``SEED_*``).
+
+        Parameters
+        ----------
+        from_outputs : mapping
+            The seed: a ``state`` message's fields.
+        inputs : mapping
+            The first live sample's merged inputs (``omega_*``, ``yaw_rate``).
+
+        Returns
+        -------
+        str or None
+            None if it fits, else why not (the sequencer then starts fresh and reports it).
+        """
+        try:
+            v = [float(inputs[f"omega_{w}"]) * self.vehicle.vehicle.wheel_radius for w in WHEELS]
+            vx, r = float(from_outputs["vx"]), float(from_outputs["yaw_rate"])
+            r_meas = float(inputs["yaw_rate"])
+        except (KeyError, TypeError, ValueError):
+            return None         # nothing to check against
+        tol = SEED_SPEED_TOL + SEED_SPEED_TOL_REL * max(abs(x) for x in v)
+        if not min(v) - tol <= vx <= max(v) + tol:
+            return (f"its vx {vx:.4g} m/s is outside the live wheel speeds {min(v):.4g} .. {max(v):.4g} m/s "
+                    f"(+- {tol:.3g})")
+        if not abs(r - r_meas) <= SEED_YAW_RATE_TOL:
+            return f"its yaw rate {r:.4g} rad/s is {abs(r - r_meas):.3g} rad/s from the gyro's ({r_meas:.4g})"
+        return None
 
     def self_checks(self, state: np.ndarray) -> dict:
         """The self-checks of the vehicle file so far (selfcheck.py): per check its ratio of true to
