@@ -40,8 +40,10 @@ def test_a_gap_in_the_input_is_recovered_within_2_s(log, reference, gap):
     assert err.max() <= 0.05, (gap, err.max(), t[after][np.argmax(err)])
     assert np.all(np.isfinite(est["vx"])) and np.all(np.isfinite(est["mu_fl"]))
     first = np.argmax(t > t0)
-    if gap > 0.25:          # a gap beyond the stages' gap_time is flagged
-        assert est["low_speed"][first] in (0.0, 1.0)
+    if gap > 0.25:          # a gap beyond the stages' gap_time is flagged recovering in estimates.csv
+        assert est["recovering"][first] == 1.0 and est["recovering"][first - 1] == 0.0
+        assert np.all(est["recovering"][after] == 0.0)
+    assert np.all(reference["recovering"] == 0.0)
     assert np.all(est["mu_lo_fl"] <= est["mu_hi_fl"])
 
 

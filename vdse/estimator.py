@@ -58,6 +58,13 @@ def estimate_row(state, mu, row):
     row.nis = state.nis
     row.nis_dof = state.nis_dof
     row.low_speed = state.low_speed
+    # 1.0 while the state or the friction estimate settles after an input gap (NaN: neither stage says)
+    if state.recovering == 1.0 or mu.recovering == 1.0:
+        row.recovering = 1.0
+    elif math.isnan(state.recovering) and math.isnan(mu.recovering):
+        row.recovering = math.nan
+    else:
+        row.recovering = 0.0
     for i in range(4):
         row.fx[i] = state.fx[i]
         row.fz[i] = state.fz[i]
