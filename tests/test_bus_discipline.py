@@ -205,10 +205,22 @@ def test_fleet_stage_with_10000_vehicle_ids_is_capped_and_vdse_status_pages(tmp_
     import msgpack
     import zenoh
 
-    from services.common import schema
     from services.common.runner import StageRunner, StageSpec
+    from services.common.transport import ZenohTransport
     from services.common.zconfig import free_ports, loopback_config
     from vdse.pipeline.testing import ConstantMuCore
+
+    class CountingTransport(ZenohTransport):
+        """The real transport, counting the liveliness tokens and publishers declared."""
+        tokens = publishers = 0
+
+        def token(self, key):
+            self.tokens += 1
+            return super().token(key)
+
+        def publisher(self, key):
+            self.publishers += 1
+            return super().publisher(key)
 
     cap, n = 10_000, 10_500
     state = {"seq": 0, "schema": 1, "stage": "state_ckf", "run": "r", "t": 0.0, "vx": 10.0, "vy": 0.0,
@@ -218,18 +230,16 @@ def test_fleet_stage_with_10000_vehicle_ids_is_capped_and_vdse_status_pages(tmp_
     data = msgpack.packb(state)
     port, = free_ports(1)
     with zenoh.open(loopback_config(port, [])) as session:
+        bus = CountingTransport(session)
         r = StageRunner(StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: ConstantMuCore()), "*",
-                        realtime=True, log=lambda s: None, max_vehicles=cap)
-        r._session = session
-        r._ready = True
-        for k in range(n):
-            item = r._admit("state", f"vdse/v{k:05d}/state", data)
-            if item is not None:
-                r._process(*item)
-        assert len(r.vehicles) == cap and r.process["refused_vehicles"] == n - cap
-        assert len(r._tokens) <= 101 and len(r._pubs) == cap
-        qbl = session.declare_queryable(schema.stats_key("*", "mu_sp"), r._on_query)
+                        realtime=True, log=lambda s: None, max_vehicles=cap, transport=bus)
+        r.start()           # its subscriber, stats queryable (vdse/*/stats/mu_sp), wildcard token, ...
         try:
+            for k in range(n):
+                r.feed("state", f"vdse/v{k:05d}/state", data)
+            s = r.summary()
+            assert len(s["ids"]) == cap and s["process"]["refused_vehicles"] == n - cap
+            assert bus.tokens <= 101 and bus.publishers == cap       # the wildcard token + FLEET_TOKENS
             t0 = time.monotonic()
             out = subprocess.run([sys.executable, "-m", "vdse.cli", "status", "--json", "--limit", "20",
                                   "--offset", "100", "--connect", f"tcp/127.0.0.1:{port}"],
@@ -246,7 +256,7 @@ def test_fleet_stage_with_10000_vehicle_ids_is_capped_and_vdse_status_pages(tmp_
             assert f"refused_vehicles {n - cap}" in out.stdout
             assert out.stdout.count("\nvehicle v") == 50
         finally:
-            qbl.undeclare()
+            r.close()
     print(f"vdse status --limit 20 with {cap} vehicles: {took:.2f} s (with the interpreter's start)")
 
 
@@ -262,7 +272,6 @@ def test_two_sources_and_two_copies_of_a_stage_are_reported_and_resolved(tmp_pat
     import msgpack
     import zenoh
 
-    from services.common import schema
     from services.common.logformat import MEASURED
     from vdse.pipeline import supervisor
     from vdse.pipeline.status import collect

@@ -1,36 +1,21 @@
-"""services/common/runner.py without Zenoh: the inbox is processed by one thread at a time, in arrival
-order, nothing is left behind, a callback thread hands a long backlog to the main thread, and real time
-sheds inputs older than SKIP_S."""
+"""services/common/runner.py without Zenoh (a FakeTransport): the inbox is processed by one thread at a
+time, in arrival order, nothing is left behind, a callback thread hands a long backlog to the main thread,
+real time sheds inputs older than SKIP_S, rejections are counted and reported, a fleet stage caps and
+evicts vehicles. Driven through the constructor, the transport and the public methods only."""
 import threading
 import time
-import types
 
 import msgpack
 
-from services.common.runner import POLL_FLUSH, SKIP_S, StageRunner, StageSpec
+from services.common.runner import POLL_FLUSH, REPORT_RATE, SKIP_S, StageRunner, StageSpec, pack_stats
+from services.common.transport import FakeSample, FakeTransport
 
-
-class _Pub:
-    def __init__(self, out):
-        self.out = out
-
-    def put(self, data):
-        self.out.append(msgpack.unpackb(data))
-
-
-class _Session:
-    def __init__(self):
-        self.out = []
-
-    def declare_publisher(self, key, **kw):
-        return _Pub(self.out)
-
-    def liveliness(self):
-        return types.SimpleNamespace(declare_token=lambda k: types.SimpleNamespace(undeclare=lambda: None))
+KEY = "vdse/ego/state"
 
 
 class _GuardedCore:
-    """Fails the test if two threads step it at once; slow enough that the callers overlap."""
+    """Fails the test if two threads step it at once; slow enough that the callers overlap. Calls
+    ``shared["on_step"](t)`` (if set) inside each step."""
 
     def __init__(self, shared):
         self.shared = shared
@@ -42,6 +27,8 @@ class _GuardedCore:
         with self.shared["lock"]:
             self.shared["inside"] += 1
             self.shared["max_inside"] = max(self.shared["max_inside"], self.shared["inside"])
+        if self.shared.get("on_step"):
+            self.shared["on_step"](inputs["t"])
         time.sleep(0.0002)
         with self.shared["lock"]:
             self.shared["inside"] -= 1
@@ -50,13 +37,15 @@ class _GuardedCore:
                            **{f"mu_valid_{w}": 1.0 for w in ("fl", "fr", "rl", "rr")}}
 
 
-def _runner(realtime=False, poll_s=0.0):
+def _runner(realtime=False, poll_s=0.0, bus=None, started=False):
     shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
     spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
-    r = StageRunner(spec, "ego", realtime=realtime, log=lambda s: None, poll_s=poll_s)
-    r._session = _Session()
-    r._ready = True
-    return r, shared
+    bus = bus or FakeTransport()
+    r = StageRunner(spec, "ego", realtime=realtime, log=lambda s: None, poll_s=poll_s, transport=bus)
+    if started:
+        r.start()                   # subscribed, seeds fetched, warmed up (one step), processing
+        shared["order"].clear()
+    return r, shared, bus
 
 
 def _state(seq):
@@ -67,76 +56,130 @@ def _state(seq):
     return msgpack.packb(msg)
 
 
+def _sample(seq, key=KEY):
+    return FakeSample(key, _state(seq))
+
+
+def _seqs(bus):
+    return [msgpack.unpackb(p)["seq"] for _, p in bus.outputs]
+
+
 def test_callbacks_of_four_threads_step_one_at_a_time_in_order_and_lose_nothing():
-    r, shared = _runner()
+    r, shared, bus = _runner(started=True)
     n_threads, per = 4, 150
-    payloads = [_state(k) for k in range(n_threads * per)]
-    next_seq = iter(range(len(payloads)))
+    samples = [_sample(k) for k in range(n_threads * per)]
+    next_seq = iter(range(len(samples)))
     take = threading.Lock()
 
     def callback_thread():
         for _ in range(per):
             with take:                          # arrival order = seq order, as one subscriber in lockstep
-                k = next(next_seq)
-                r._inbox.append(("state", "vdse/ego/state", payloads[k], time.monotonic()))
-            r._pump(None)
+                r.dispatch.receive("state", samples[next(next_seq)])
+            r.dispatch.pump()
 
     threads = [threading.Thread(target=callback_thread) for _ in range(n_threads)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    r._pump(None)
-    assert not r._inbox
+    r.dispatch.pump()
+    assert r.dispatch.queued == 0
     assert shared["max_inside"] == 1
-    assert len(r._session.out) == n_threads * per == r.published["ego"]
-    assert [m["seq"] for m in r._session.out] == list(range(n_threads * per))
+    assert len(bus.outputs) == n_threads * per == r.stats("ego")["published"]
+    assert _seqs(bus) == list(range(n_threads * per))
     assert shared["order"] == sorted(shared["order"])
+    r.close()
+
+
+class _EarlyBus(FakeTransport):
+    """Delivers a sample while the stage starts (at its seed query: subscribed, not processing yet)."""
+
+    def get(self, key, timeout):
+        if not self.gets:
+            self.deliver(KEY, _state(0))       # through the stage's subscriber callback
+            self.outputs_then = len(self.outputs)
+        return super().get(key, timeout)
 
 
 def test_nothing_is_processed_before_the_runner_is_ready():
-    r, shared = _runner()
-    r._ready = False
-    r._inbox.append(("state", "vdse/ego/state", _state(0), time.monotonic()))
-    r._pump(0.005)
-    assert len(r._inbox) == 1 and not r._session.out
-    r._ready = True
-    r._pump(0.005)
-    assert not r._inbox and [m["seq"] for m in r._session.out] == [0]
+    bus = _EarlyBus()
+    r, shared, _ = _runner(bus=bus, started=True)
+    assert bus.outputs_then == 0 and not bus.outputs and r.dispatch.queued == 1
+    r.dispatch.pump(0.005)                                      # the next callback, once started
+    assert r.dispatch.queued == 0 and _seqs(bus) == [0]
+    r.close()
+    assert not bus.subscribers and not bus.tokens and not bus.queryables and not bus.publishers
 
 
 def test_a_callback_hands_a_long_backlog_to_the_main_thread():
     """With a budget, the callback thread stops after it and wakes the main thread for the rest."""
-    r, shared = _runner()
+    r, shared, bus = _runner(started=True)
     for k in range(40):                      # 40 steps of >= 0.2 ms: more than a 1 ms budget
-        r._inbox.append(("state", "vdse/ego/state", _state(k), time.monotonic()))
-    r._pump(0.001)
-    done = len(r._session.out)
-    assert 1 <= done < 40 and len(r._inbox) == 40 - done and r._wake.is_set()
-    r._inbox.append(("state", "vdse/ego/state", _state(40), time.monotonic()))
-    r._wake.clear()
-    r._pump(0.001)                           # for INLINE_OFF_S after, a callback only appends and wakes
-    assert len(r._session.out) == done and r._wake.is_set()
-    r._pump(None)                            # what the main thread does when woken
-    assert [m["seq"] for m in r._session.out] == list(range(41))
+        r.dispatch.receive("state", _sample(k))
+    r.dispatch.pump(0.001)
+    done = len(bus.outputs)
+    assert 1 <= done < 40 and r.dispatch.queued == 40 - done and r.dispatch.wait(0)
+    assert not r.dispatch.wait(0)            # (waiting clears the wake-up)
+    r.dispatch.receive("state", _sample(40))
+    r.dispatch.pump(0.001)                   # for INLINE_OFF_S after, a callback only appends and wakes
+    assert len(bus.outputs) == done and r.dispatch.wait(0) and not r.dispatch.inline
+    r.dispatch.pump()                        # what the main thread does when woken
+    assert _seqs(bus) == list(range(41))
+    r.close()
 
 
 def test_one_slow_step_sends_the_next_inputs_to_the_main_thread():
     """A core step longer than the budget (a single-topic stage has no backlog in the inbox to show it)
     also switches the callbacks to append-only, so Zenoh's per-subscriber channel cannot fill up."""
-    r, shared = _runner()
-    r._inbox.append(("state", "vdse/ego/state", _state(0), time.monotonic()))
-    r._pump(0.0001)                          # a step of >= 0.2 ms is over this budget
-    assert len(r._session.out) == 1 and r._inline_off_until > time.monotonic()
-    r._inbox.append(("state", "vdse/ego/state", _state(1), time.monotonic()))
-    r._pump(0.0001)
-    assert len(r._session.out) == 1 and len(r._inbox) == 1
+    r, shared, bus = _runner(started=True)
+    assert r.dispatch.inline
+    r.dispatch.receive("state", _sample(0))
+    r.dispatch.pump(0.0001)                  # a step of >= 0.2 ms is over this budget
+    assert len(bus.outputs) == 1 and not r.dispatch.inline
+    r.dispatch.receive("state", _sample(1))
+    r.dispatch.pump(0.0001)
+    assert len(bus.outputs) == 1 and r.dispatch.queued == 1
+    r.close()
+
+
+def test_a_subscriber_callback_processes_in_its_own_thread_at_a_normal_load():
+    r, shared, bus = _runner(started=True)
+    assert list(bus.subscribers) == [KEY]
+    for k in range(3):
+        bus.deliver(KEY, _state(k))          # Zenoh's callback: admitted and processed at once
+        assert _seqs(bus) == list(range(k + 1)) and r.dispatch.queued == 0
+    r.close()
+
+
+def test_serve_processes_what_a_slow_callback_hands_over_and_undeclares_everything_at_stop():
+    r, shared, bus = _runner()
+    shared["on_step"] = lambda t: time.sleep(0.02) if t == 0.0 else None     # one step over the 5 ms budget
+    stop = threading.Event()
+    main = threading.Thread(target=r.serve, args=(stop,))
+    main.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not r.dispatch.ready and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for k in range(20):
+            bus.deliver(KEY, _state(k))     # after seq 0, the callbacks only queue: the main thread steps
+        assert not r.dispatch.inline                 # (the outputs below are the main thread's)
+        deadline = time.monotonic() + 10
+        while len(bus.outputs) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _seqs(bus) == list(range(20)) and shared["max_inside"] == 1
+    finally:
+        stop.set()
+        main.join(10)
+    assert not main.is_alive()
+    assert not bus.subscribers and not bus.tokens and not bus.queryables and not bus.publishers
 
 
 def test_warm_up_steps_one_core_on_a_synthetic_sample_and_survives_a_core_that_rejects_it():
-    r, shared = _runner()
-    r._warm_up()
-    assert len(shared["order"]) == 1 and not r._session.out and not r.vehicles
+    r, shared, bus = _runner()
+    r.start()
+    assert len(shared["order"]) == 1 and not bus.outputs and not r.vehicles
+    r.close()
 
     class Picky:
         def initial_state(self, from_outputs=None):
@@ -145,139 +188,167 @@ def test_warm_up_steps_one_core_on_a_synthetic_sample_and_survives_a_core_that_r
         def step(self, state, inputs):
             raise ValueError("no such car")
     logs = []
-    r2 = StageRunner(StageSpec("mu_sp", "x", ("state",), "mu", lambda vid: Picky()), log=logs.append)
-    r2._warm_up()
+    r2 = StageRunner(StageSpec("mu_sp", "x", ("state",), "mu", lambda vid: Picky()), log=logs.append,
+                     transport=FakeTransport())
+    r2.start()
     assert any("warm-up step: ValueError" in line for line in logs)
+    r2.close()
 
 
 def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
-    r, shared = _runner(realtime=True)
+    r, shared, bus = _runner(realtime=True)
     now = time.monotonic()
-    r._process("state", "vdse/ego/state", _state(0), now)
+    r.feed("state", KEY, _state(0), received=now)
     for k in range(1, 6):                     # waited SKIP_S + 1 s: buffered, not stepped
-        r._process("state", "vdse/ego/state", _state(k), now - SKIP_S - 1.0)
-    assert [m["seq"] for m in r._session.out] == [0]
-    r._process("state", "vdse/ego/state", _state(6), time.monotonic())
-    assert [m["seq"] for m in r._session.out] == [0, 6]
-    c = r.vehicles["ego"].counters
+        r.feed("state", KEY, _state(k), received=now - SKIP_S - 1.0)
+    assert _seqs(bus) == [0]
+    r.feed("state", KEY, _state(6), received=time.monotonic())
+    assert _seqs(bus) == [0, 6]
+    c = r.stats("ego")["counters"]
     assert c["lost"] == 5 and c["behind"] == 5
 
 
 def test_poll_mode_puts_a_bursts_outputs_together_in_order_and_counts_them():
     """Poll mode queues the outputs of a burst and puts them back to back (they share Zenoh's batches);
     a long burst is put every POLL_FLUSH outputs, so its first outputs do not wait for its end."""
-    r, _ = _runner(realtime=True, poll_s=0.005)
+    r, shared, bus = _runner(realtime=True, poll_s=0.005, started=True)
+    (channel,) = bus.subscribers.values()
+    assert channel.ring and channel.capacity >= 100_000        # real time: a ring channel
     n = POLL_FLUSH + 10
-    now = time.monotonic()
     for k in range(n):
-        r._inbox.append(("state", "vdse/ego/state", _state(k), now))
-    puts_seen = []
-    orig = r._flush
-
-    def flush():
-        puts_seen.append(len(r._outbox))
-        orig()
-    r._flush = flush
-    r._pump(None)
-    assert [m["seq"] for m in r._session.out] == list(range(POLL_FLUSH))    # the first POLL_FLUSH, put at once
-    assert r.published["ego"] == POLL_FLUSH
-    r._flush()                                                             # the end of the burst
-    assert [m["seq"] for m in r._session.out] == list(range(n))
-    assert r.published["ego"] == n and puts_seen == [POLL_FLUSH, 10]
-    r._flush()                                                             # nothing left: no put, no count
-    assert r.published["ego"] == n and len(r._session.out) == n
+        bus.deliver(KEY, _state(k))                            # queued in the channel, nothing processed
+    assert not bus.outputs
+    seen = []
+    shared["on_step"] = lambda t: seen.append(len(bus.outputs))    # outputs put so far, at each step
+    r.dispatch.burst()
+    assert seen == [0] * POLL_FLUSH + [POLL_FLUSH] * 10      # the first POLL_FLUSH put together, mid-burst
+    assert _seqs(bus) == list(range(n))                       # ... the rest at the burst's end, in order
+    assert r.stats("ego")["published"] == n
+    r.dispatch.burst()                                        # nothing came: no put, no count
+    assert r.stats("ego")["published"] == n and len(bus.outputs) == n
+    r.close()
 
 
 def test_a_callback_backlog_is_put_together_at_its_end_a_lone_input_at_once():
-    r, _ = _runner(realtime=True)
+    r, shared, bus = _runner(realtime=True, started=True)
     seen = []
-    orig = r._process
+    arrive = {0: 1, 5: 6}                  # while seq k is stepped, seq arrive[k] arrives
 
-    def process(*a):
-        orig(*a)
-        seen.append(len(r._session.out))     # outputs put so far, right after each step
-    r._process = process
-    now = time.monotonic()
-    r._inbox.append(("state", "vdse/ego/state", _state(0), now))
-    r._pump(1.0)                              # a lone input: its output leaves during its processing
-    assert seen == [1] and r._outbox is None
-    for k in (1, 2, 3):                       # a backlog of three
-        r._inbox.append(("state", "vdse/ego/state", _state(k), now))
-    r._pump(1.0)
-    assert seen == [1, 1, 1, 1]               # nothing put while the backlog was processed ...
-    assert [m["seq"] for m in r._session.out] == [0, 1, 2, 3]   # ... then all of it, in order
-    assert r._outbox is None and r.published["ego"] == 4
-
-
-class _DiagSession(_Session):
-    def __init__(self):
-        super().__init__()
-        self.diag = []
-
-    def put(self, key, data, **kw):
-        self.diag.append((key, msgpack.unpackb(data)))
+    def on_step(t):
+        seen.append(len(bus.outputs))      # outputs put so far, at each step
+        k = round(t * 100)
+        if k in arrive:
+            r.dispatch.receive("state", _sample(arrive.pop(k)))
+    shared["on_step"] = on_step
+    r.dispatch.receive("state", _sample(0))
+    r.dispatch.pump(1.0)                   # a lone input: its output leaves before the next step
+    assert seen == [0, 1] and _seqs(bus) == [0, 1]
+    for k in (2, 3, 4):                    # a backlog of three
+        r.dispatch.receive("state", _sample(k))
+    r.dispatch.pump(1.0)
+    assert seen == [0, 1, 2, 2, 2]         # nothing put while the backlog was processed ...
+    assert _seqs(bus) == [0, 1, 2, 3, 4]   # ... then all of it, in order
+    r.dispatch.receive("state", _sample(5))
+    r.dispatch.pump(1.0)                   # lone again after the backlog: put at once
+    assert seen[5:] == [5, 6] and _seqs(bus) == list(range(7)) and r.stats("ego")["published"] == 7
+    r.close()
 
 
 def _fleet(max_vehicles=3, idle=10.0):
     shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
     spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
     logs = []
-    r = StageRunner(spec, "*", log=logs.append, max_vehicles=max_vehicles, vehicle_idle_s=idle)
-    r._session = _DiagSession()
-    r._ready = True
-    return r, logs
+    bus = FakeTransport()
+    r = StageRunner(spec, "*", log=logs.append, max_vehicles=max_vehicles, vehicle_idle_s=idle, transport=bus)
+    return r, logs, bus
 
 
 def test_rejections_are_counted_before_queuing_and_reported_rate_limited():
-    r, logs = _fleet()
+    r, logs, bus = _fleet()
     bad = msgpack.packb({"seq": 0, "t": 0.0})                  # no schema, no stage
     for _ in range(100):
-        assert r._admit("state", "vdse/probe/state", bad) is None
-    assert not r._inbox and r.rejected["probe"]["missing_field"] == 100
-    assert r._admit("state", "vdse/probe/state", b"\x00" * 9000) is None     # over MAX_PAYLOAD: not decoded
-    assert r.rejected["probe"]["too_large"] == 1
+        r.dispatch.receive("state", FakeSample("vdse/probe/state", bad))
+    assert r.dispatch.queued == 0 and r.admission.suspects == 100     # not in the inbox: held for the full check
+    r.dispatch.check_suspects(5.0)
+    assert r.dispatch.queued == 0 and r.admission.suspects == 0
+    assert r.stats("probe")["rejected"] == {"missing_field": 100}
+    r.dispatch.receive("state", FakeSample("vdse/probe/state", b"\x00" * 9000))   # over MAX_PAYLOAD
+    assert r.admission.suspects == 0 and r.stats("probe")["rejected"]["too_large"] == 1   # rejected at once
     text = "vdse/probe/state: missing field 'schema' (see docs/pipeline.md)"
     assert logs.count(text) == 1                               # one report per key and reason per second
-    (key, d), big = r._session.diag[0], r._session.diag[1]
+    (key, d), big = [(k, msgpack.unpackb(p)) for k, p in bus.puts[:2]]
     assert key == "vdse/probe/diagnostics/mu_sp" and d["text"] == text and d["field"] == "schema"
     assert d["reason"] == "missing_field" and d["key"] == "vdse/probe/state" and d["count"] == 1
     assert big[1]["reason"] == "too_large"
+    assert r.feed("state", "vdse/probe/state", bad) is None   # the full check of a hand-fed message too
     for k in range(50):                                        # 50 keys at once: at most REPORT_RATE reports
-        r._admit("state", f"vdse/p{k}/state", bad)
-    from services.common.runner import REPORT_RATE
-    assert len(r._session.diag) == REPORT_RATE
+        r.feed("state", f"vdse/p{k}/state", bad)
+    assert len(bus.puts) == REPORT_RATE
+    assert not bus.outputs
 
 
 def test_fleet_mode_caps_vehicles_refuses_new_ids_and_evicts_idle_ones():
-    r, logs = _fleet(max_vehicles=3, idle=10.0)
+    r, logs, bus = _fleet(max_vehicles=3, idle=10.0)
     for v in ("a", "b", "c", "d", "e"):
-        item = r._admit("state", f"vdse/{v}/state", _state(0))
-        if item is not None:
-            r._process(*item)
-    assert sorted(r.vehicles) == ["a", "b", "c"] and r.process["refused_vehicles"] == 2
-    assert sorted(r._tokens) == ["a", "b", "c"] and sorted(r._pubs) == ["a", "b", "c"]
+        r.feed("state", f"vdse/{v}/state", _state(0))
+    s = r.summary()
+    assert s["ids"] == ["a", "b", "c"] and s["process"]["refused_vehicles"] == 2
+    assert sorted(bus.tokens) == [f"vdse/{v}/alive/mu_sp" for v in "abc"]
+    assert sorted(bus.publishers) == [f"vdse/{v}/mu" for v in "abc"]
     now = time.monotonic()
-    r._active["a"] = now - 20.0                                # a idle for 20 s, b and c active
-    r._evict_idle(now)
-    assert sorted(r.vehicles) == ["b", "c"] and r.process["evicted"] == 1
-    assert not any(v == "a" for v, _ in r.latest) and "a" not in r._tokens
-    item = r._admit("state", "vdse/d/state", _state(0))        # room again
-    r._process(*item)
-    assert sorted(r.vehicles) == ["b", "c", "d"]
+    r.feed("state", "vdse/b/state", _state(1))                 # b and c active after now, a not
+    r.feed("state", "vdse/c/state", _state(1))
+    r.evict_idle(now + 10.0)                                   # a idle for 10 s
+    assert r.summary()["ids"] == ["b", "c"] and r.summary()["process"]["evicted"] == 1
+    assert not any(v == "a" for v, _ in r.cache.latest)
+    assert "vdse/a/alive/mu_sp" not in bus.tokens and "vdse/a/mu" not in bus.publishers
+    assert r.stats("a")["published"] == 0                      # its counters are gone too
+    assert r.feed("state", "vdse/d/state", _state(0)) == "d"   # room again
     s = r.summary()
     assert s["ids"] == ["b", "c", "d"] and s["process"]["refused_vehicles"] == 2
 
 
+def test_the_stats_queryable_answers_summary_ranges_and_pages():
+    r, logs, bus = _fleet(max_vehicles=10)
+    r.start()
+    for v in ("a", "b", "c", "d", "e"):
+        r.feed("state", f"vdse/{v}/state", _state(0))
+
+    def ask(key, params=None):
+        return [(k, msgpack.unpackb(p)) for k, p in bus.query(key, params)]
+    (k, s), = ask("vdse/*/stats/mu_sp", {"summary": ""})
+    assert k == "vdse/*/stats/mu_sp" and s["ids"] == list("abcde") and s["published"] == 5
+    assert [m["vehicle"] for _, m in ask("vdse/*/stats/mu_sp")] == list("abcde")
+    assert [m["vehicle"] for _, m in ask("vdse/*/stats/mu_sp", {"from": "b", "to": "d"})] == ["b", "c", "d"]
+    assert [m["vehicle"] for _, m in ask("vdse/*/stats/mu_sp", {"offset": "1", "limit": "2"})] == ["b", "c"]
+    (k, m), = ask("vdse/c/stats/mu_sp")
+    assert k == "vdse/c/stats/mu_sp" and m["processed"] == 1 and m["process"]["vehicles"] == 5
+    assert [k for k, _ in ask("vdse/*/mu")] == [f"vdse/{v}/mu" for v in "abcde"]     # the last values
+    r.close()
+
+
+def test_a_restarted_stage_resumes_from_its_last_output_on_the_bus():
+    r, shared, bus = _runner()
+    r.feed("state", KEY, _state(7))
+    (key, out), = bus.outputs
+    r2, _, bus2 = _runner(bus=FakeTransport(replies={"vdse/ego/mu": [out]}))
+    r2.start()
+    assert bus2.gets[0] == "vdse/ego/mu"
+    assert r2.seeds["ego"]["mu"]["seq"] == 7
+    r2.feed("state", KEY, _state(8))
+    assert r2.stats("ego")["resumed_from"] == {"mu": 7}
+    r2.close()
+
+
 def test_stats_of_a_vehicle_with_a_huge_seq_still_encode():
-    from services.common.runner import pack_stats
-    r, _ = _runner()
-    r._process("state", "vdse/ego/state", _state(2**63 - 1), time.monotonic())
+    r, _, _ = _runner()
+    r.feed("state", KEY, _state(2**63 - 1), received=time.monotonic())
     d = msgpack.unpackb(pack_stats(r.stats("ego")))
     assert d["last"] == 2**63 - 1 and d["next"] in (None, str(2**63), 2**63)
     assert msgpack.unpackb(pack_stats({"x": 2**70}))["x"] == str(2**70)
 
 
 def test_outputs_carry_the_process_src():
-    r, _ = _runner()
-    r._process("state", "vdse/ego/state", _state(0), time.monotonic())
-    assert r._session.out[0]["src"] == r.src
+    r, _, bus = _runner()
+    r.feed("state", KEY, _state(0))
+    assert msgpack.unpackb(bus.outputs[0][1])["src"] == r.src

@@ -16,7 +16,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import types
 from pathlib import Path
 
 import msgpack
@@ -25,6 +24,7 @@ import numpy as np
 from services.common import schema
 from services.common.logformat import MEASURED
 from services.common.runner import StageRunner
+from services.common.transport import FakeTransport
 from vdse.pipeline.supervisor import ESTIMATOR_STAGES
 
 REPO = Path(__file__).resolve().parents[2]
@@ -295,34 +295,9 @@ def start_stages(mesh, vid: str, logs: Path, extra: dict[str, list[str]] | None 
 
 
 # ---------------------------------------------------------------- the runners in one process
-class _Pub:
-    def __init__(self):
-        self.last = None
-
-    def put(self, data):
-        self.last = data
-
-
-class _Token:
-    def undeclare(self):
-        pass
-
-
-class FakeSession:
-    """Enough of a zenoh.Session for StageRunner._handle/_publish: publishers keep their last payload."""
-
-    def __init__(self):
-        self.pubs: dict[str, _Pub] = {}
-
-    def declare_publisher(self, key, **kw):
-        return self.pubs.setdefault(key, _Pub())
-
-    def liveliness(self):
-        return types.SimpleNamespace(declare_token=lambda k: _Token())
-
-
-def build_runners() -> dict[str, StageRunner]:
-    """The three stage runners as their services build them (real time, vehicle ``ego``, paper car)."""
+def build_runners(transports: dict[str, FakeTransport] | None = None) -> dict[str, StageRunner]:
+    """The three stage runners as their services build them (real time, vehicle ``ego``, paper car), each
+    on its transport (default: a new :class:`~services.common.transport.FakeTransport` each)."""
     from services.mu_sp import service as mu
     from services.state_ckf import service as ckf
     from services.tire_force_rls import service as rls
@@ -330,19 +305,20 @@ def build_runners() -> dict[str, StageRunner]:
     specs = {"tire_force_rls": rls.build_spec(argparse.Namespace(**base)),
              "state_ckf": ckf.build_spec(argparse.Namespace(**base, filter="asrckf")),
              "mu_sp": mu.build_spec(argparse.Namespace(**base, method="sp"))}
-    return {n: StageRunner(s, "ego", realtime=True, log=lambda s: None) for n, s in specs.items()}
+    transports = transports or {}
+    return {n: StageRunner(s, "ego", realtime=True, log=lambda s: None,
+                           transport=transports.get(n) or FakeTransport()) for n, s in specs.items()}
 
 
 class Chain:
-    """The three runners fed by hand, with per-stage CPU accumulators."""
+    """The three runners fed by hand (:meth:`StageRunner.feed`), on fake transports, with per-stage CPU
+    accumulators."""
 
     def __init__(self):
-        self.runners = build_runners()
-        for r in self.runners.values():         # what StageRunner.run sets up, with the stand-in session
-            r._session = FakeSession()
-            r._tokens["ego"] = _Token()
+        self.buses = {s: FakeTransport() for s in STAGES}
+        self.runners = build_runners(self.buses)
         self.cpu = dict.fromkeys(STAGES, 0.0)
-        self._last_out: dict[str, bytes | None] = {}
+        self._sent = dict.fromkeys(STAGES, 0)            # outputs each stage had put
         self.wire: dict[str, list] = {s: [] for s in STAGES}   # stage -> [(payload in, payload out or None)]
         self.profile = None             # (stage, cProfile.Profile): profile that stage's calls only
 
@@ -352,14 +328,15 @@ class Chain:
         t0 = time.process_time()
         if prof:
             prof.enable()
-        r._handle(topic, f"vdse/ego/{topic}", payload)
+        r.feed(topic, f"vdse/ego/{topic}", payload)
         if prof:
             prof.disable()
         self.cpu[stage] += time.process_time() - t0
-        pub = r._pubs.get("ego")
-        out = pub.last if pub is not None else None
-        self.wire[stage].append((payload, out if out is not self._last_out.get(stage) else None))
-        self._last_out[stage] = out
+        pub = self.buses[stage].publishers.get(schema.key("ego", r.spec.output))
+        n = len(pub.sent) if pub is not None else 0
+        out = pub.sent[-1] if n else None
+        self.wire[stage].append((payload, out if n > self._sent[stage] else None))
+        self._sent[stage] = n
         return out
 
     def sample(self, sensors: bytes):
