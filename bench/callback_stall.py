@@ -7,7 +7,7 @@ stalls once for ``--stall`` s on the first sample, then re-publishes every sampl
 re-publishes. Prints how many samples B and C received. With ``time.sleep`` as the stall (the GIL
 released, as a core waiting on I/O or a lock) zenoh-python's per-subscriber channel fills and drops
 samples; ``--hold-gil`` stalls in a C-level call that keeps the GIL. This is why a stage's callback
-thread processes inputs for a short budget only (services/common/runner.py, StageRunner._pump) and why
+thread processes inputs for a short budget only (services/common/dispatch.py, Dispatch.pump) and why
 each stage warms its core up before inputs flow.
 """
 from __future__ import annotations

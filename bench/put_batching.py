@@ -8,7 +8,7 @@ of them every ``--period-ms`` ms, and a subscriber drains them from a FIFO (as a
 Two ways of putting a burst, in the same run:
 
 * ``together``: the burst's puts back to back, then a sleep to the next period (a poll-mode stage since
-  `runner._flush`);
+  `Outbox.flush` in services/common/dispatch.py);
 * ``spread``: the same puts spread evenly over the period, a sleep between two (a stage that puts each
   output as soon as it is computed, with ~100-200 us of Python work between two puts).
 

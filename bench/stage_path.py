@@ -5,10 +5,10 @@
 Runs the three stage runners (``services/common/runner.py``, real-time mode, as the live services)
 in one process, chained by hand: the sensors payloads of the cached serpentine log go to
 ``tire_force_rls``; what it publishes, with the sensors, to ``state_ckf``; its state to ``mu_sp``; and
-mu back to ``state_ckf`` as feedback -- the very bytes the services would exchange. The Zenoh session is
-a stand-in whose publishers only keep the last payload, so the figures are the stage's own CPU per
-sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
-(``StageRunner._handle``: schema decode and validation, the sequencer, schema encode). ``codec`` is the part
+mu back to ``state_ckf`` as feedback -- the very bytes the services would exchange. The transport is a
+``FakeTransport`` (services/common/transport.py) whose publishers only record what they put, so the
+figures are the stage's own CPU per sample (``time.process_time``, median of ``--runs``), split into the core's ``step`` and the rest
+(``StageRunner.feed``: schema decode and validation, the sequencer, schema encode). ``codec`` is the part
 of the rest that bare decoding/encoding of the same payloads with the shipped codec (msgspec) costs (timed separately, same process): with
 ``core.step`` it is the floor of any Python stage on this wire format. What a live
 process adds on top is the Zenoh receive/put and the thread hand-off (``bench/zenoh_relay.py``).
