@@ -94,6 +94,24 @@ FLEET_TOKENS = 100          # fleet mode: per-vehicle liveliness tokens for this
 
 @dataclass
 class StageSpec:
+    """What a stage is: its name, implementation, topics and core factory (each service builds one).
+
+    Parameters
+    ----------
+    name, impl : str
+        The stage (liveliness and stats keys) and its implementation (``mu_sp:ss``).
+    primaries : tuple of str
+        The topics joined by seq.
+    output : str
+        The published topic.
+    make_core : callable
+        ``make_core(vehicle_id)`` -> a :class:`.stage.StageCore`.
+    feedback : str, optional
+        A latest-value input (state_ckf: ``mu``), and the ``feedback_fields`` of it the core gets.
+    feedback_fields : tuple of str, optional
+    extra : dict
+        Shown in the stats.
+    """
     name: str                                   # stage name (liveliness / stats key)
     impl: str                                   # implementation, e.g. "mu_sp:ss"
     primaries: tuple[str, ...]                  # topics joined by seq
@@ -105,6 +123,7 @@ class StageSpec:
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop``."""
     def handler(signum, frame):
         stop.set()
     for s in (signal.SIGINT, signal.SIGTERM):
