@@ -252,7 +252,10 @@ def normal_cdf(x):
 @njit
 def lower_bound_loglik(par, mu, use, use_std):
     """log P(forces <= mu F_z): the road carries what the tire transmits (module docstring)."""
-    return math.log(max(normal_cdf((mu - use) / max(use_std, 1e-6)), 1e-300))
+    x = (mu - use) / max(use_std, 1e-6)
+    if x > 8.5:
+        return 0.0
+    return math.log(max(normal_cdf(x), 1e-300))
 
 
 @njit
@@ -262,13 +265,20 @@ def gaussian_loglik(d, var):
 
 
 @njit
+def similarity_prediction(par, mu, lam_eq):
+    """The SP prediction mu psi(lambda'/mu) (module docstring)."""
+    return mu * partitioned_baseline(par, lam_eq / mu)
+
+
+@njit
 def similarity_model(par, mu, lam_eq):
-    """The SP prediction mu psi(lambda'/mu) and its slope d/d lambda' (module docstring)."""
+    """The SP prediction mu psi(lambda'/mu) (:func:`similarity_prediction`) and its slope d/d lambda'
+    (module docstring)."""
     x = lam_eq / mu
     h = 1e-4
     lo = max(x - h, 0.0)
     slope = (partitioned_baseline(par, x + h) - partitioned_baseline(par, lo)) / (x + h - lo)
-    return mu * partitioned_baseline(par, x), slope
+    return similarity_prediction(par, mu, lam_eq), slope
 
 
 # ---------------------------------------------------------------------------------------------- posterior
@@ -333,7 +343,8 @@ def update_posterior(p, loglik, g, h):
     held = 0.0
     new = 0.0
     for j in range(p.shape[0]):
-        lj = math.exp(loglik[j] - mx)
+        d = loglik[j] - mx
+        lj = 1.0 if d == 0.0 else math.exp(d)         # exp(0) is 1 exactly: the flat part skips exp
         held += (1.0 - h) * p[j] * lj
         new += h * g[j] * lj
         p[j] = ((1.0 - h) * p[j] + h * g[j]) * lj
@@ -473,7 +484,7 @@ def friction_step(par, st, inp, out):
                 ll = lower_bound_loglik(par, mu, use, use_std)
                 if relation:
                     if par.method == METHOD_SP:
-                        model = similarity_model(par, mu, lam_eq)[0]
+                        model = similarity_prediction(par, mu, lam_eq)
                     else:
                         model = mu * par.ss_k0 * abs(slip)
                     var = (force_share * force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
