@@ -10,16 +10,22 @@ which converts to and from the wire's maps without per-field type dispatch.
   shape (4,), a list of 9 as shape (9,)), with :meth:`WireLayout.pack` (map -> record) and
   :meth:`WireLayout.unpack` (record -> map);
 * :func:`new_record`: a zeroed record (a ``np.recarray`` under ``NUMBA_DISABLE_JIT=1``, where plain Python
-  needs attribute access to the fields).
+  needs attribute access to the fields);
+* :func:`as_record` and :class:`KernelStep`: a stage core's call of its kernel on the float64 buffers of its
+  records. numba types a float64 array argument from a cached fingerprint, but a record argument through
+  its dtype each call (~3 us a record); so the core passes the buffers and the kernel's adapter views each
+  one as its record (``as_record(buf, STATE)``), which the kernel reads by field name as before.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Iterable, Mapping, Sequence
+import struct
+from operator import itemgetter
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .jit import COMPILED
+from .jit import COMPILED, njit
 from .params import WHEELS
 
 F8 = np.float64
@@ -98,6 +104,29 @@ def as_kernel_arg(arr: np.ndarray) -> np.ndarray:
     return arr if isinstance(arr, np.recarray) else arr.view(np.recarray)
 
 
+if COMPILED:
+    @njit
+    def as_record(buf, dtype):
+        """The record of type ``dtype`` over the float64 buffer ``buf`` (a view: writing a field writes ``buf``).
+
+        Parameters
+        ----------
+        buf : (dtype.itemsize // 8,) float64 array
+            C-contiguous.
+        dtype : numpy.dtype
+            A record type of float64 fields (a module constant in a kernel).
+
+        Returns
+        -------
+        record
+            ``buf.view(dtype)[0]`` (an ``np.record`` of a recarray view under ``NUMBA_DISABLE_JIT=1``).
+        """
+        return buf.view(dtype)[0]
+else:
+    def as_record(buf, dtype):  # noqa: D103 - the same function uncompiled (attribute access needs np.record)
+        return buf.view(dtype).view(np.recarray)[0]
+
+
 def _fill(rec, cfg) -> None:
     for f in dataclasses.fields(cfg):
         if f.name not in rec.dtype.names:
@@ -144,6 +173,14 @@ def choice_index(cls, name: str, value: str) -> float:
     return float(meta["choices"].index(value))
 
 
+def _getter(keys: Sequence[str]) -> Callable[[Mapping], tuple]:
+    """``m -> tuple(m[k] for k in keys)`` (KeyError for a missing key), by :func:`operator.itemgetter`."""
+    if len(keys) == 1:
+        get1 = itemgetter(keys[0])
+        return lambda m: (get1(m),)
+    return itemgetter(*keys) if keys else (lambda m: ())
+
+
 class WireLayout:
     """A record of wire fields, and its conversion to and from the wire's maps.
 
@@ -178,6 +215,19 @@ class WireLayout:
         self.names = tuple(k for k, _, _ in self._keys)
         sizes = dict(self.fields)
         self._flags = [f"{n}_{WHEELS[0]}" if sizes[n] == 4 else n for n in self.optional]
+        # the flat slots of each wire key in order (scalars and lists), then the flags: every slot once
+        self._lists = []            # (index among the keys, slot, size) of the list fields
+        i = 0
+        for j, (key, size, _) in enumerate(self._keys):
+            if size:
+                self._lists.append((j, i, size))
+            i += size or 1
+        assert i + len(self._flags) == self.width
+        self._get = _getter([key for key, _, _ in self._keys])
+        self._struct = struct.Struct(f"={self.width}d")     # packs / unpacks the whole buffer at once
+        opt = self.optional
+        self._defaults = {key: [opt[name]] * size if size else opt[name] for key, size, name in self._keys
+                          if name in opt}
 
     @classmethod
     def of_fields(cls, field_names: Iterable[str], optional: Mapping[str, float] | None = None) -> "WireLayout":
@@ -208,33 +258,74 @@ class WireLayout:
 
     def pack(self, m: Mapping[str, Any]) -> np.ndarray:
         """The record of map ``m`` (shape (1,)); a missing field other than an optional one raises KeyError."""
-        vals: list[float] = []
-        opt = self.optional
-        for key, size, name in self._keys:
-            if name in opt and key not in m:
-                vals.extend([opt[name]] * (size or 1))
-                continue
-            if size:
-                vals.extend(m[key])
-            else:
-                vals.append(m[key])
-        for first in self._flags:
-            vals.append(1.0 if first in m else 0.0)
-        return as_kernel_arg(np.array(vals, dtype=F8).view(self.dtype))
+        buf = np.empty(self.width)
+        self.pack_into(m, buf)
+        return as_kernel_arg(buf.view(self.dtype))
+
+    def pack_into(self, m: Mapping[str, Any], buf: np.ndarray) -> None:
+        """Map ``m`` into the float64 buffer of a record of this layout (every slot is written).
+
+        Parameters
+        ----------
+        m : mapping
+            Wire keys -> numbers (a sequence for a list field); an optional field may be missing (its
+            default is used and its flag is 0), any other missing one raises KeyError.
+        buf : (width,) float64 array
+            The record's buffer.
+        """
+        flags = [1.0 if first in m else 0.0 for first in self._flags]
+        try:
+            vals = self._get(m if all(flags) else {**self._defaults, **m})
+        except KeyError:            # an optional field that lacks a wheel other than its flag's
+            if not (all(flags) and self._defaults):
+                raise
+            vals = self._get({**self._defaults, **m})
+        if self._lists:
+            parts, k = [], 0
+            for j, _, _ in self._lists:
+                parts += vals[k:j]
+                parts += vals[j]
+                k = j + 1
+            parts += vals[k:]
+            vals = parts
+        try:
+            self._struct.pack_into(buf, 0, *vals, *flags)
+        except struct.error:        # not all floats, or a list of another length: numpy's conversion
+            buf[:] = np.array([*vals, *flags], dtype=F8)     # (its result, or its error)
 
     def unpack(self, rec: np.ndarray, into: dict | None = None) -> dict:
         """The map of record ``rec`` (shape (1,)): wire keys -> float (list of floats for a list field)."""
-        flat = np.asarray(rec).view(F8).tolist()
-        d = {} if into is None else into
-        i = 0
-        for key, size, _ in self._keys:
-            if size:
-                d[key] = flat[i:i + size]
-                i += size
-            else:
-                d[key] = flat[i]
-                i += 1
-        return d
+        return self.unpack_buffer(np.frombuffer(rec, F8), into)
+
+    def unpack_buffer(self, buf: np.ndarray, into: dict | None = None) -> dict:
+        """The map of a record's float64 buffer: wire keys -> float (list of floats for a list field).
+
+        Parameters
+        ----------
+        buf : (width,) float64 array
+            The record's buffer.
+        into : dict, optional
+            Fill this dict (default: a new one).
+
+        Returns
+        -------
+        dict
+            In the order of :attr:`names`.
+        """
+        flat = self._struct.unpack_from(buf)
+        if self._lists:
+            vals, k = [], 0
+            for j, i, size in self._lists:
+                vals += flat[i - (j - k):i]
+                vals.append(list(flat[i:i + size]))
+                k = j + 1
+            vals += flat[self._lists[-1][1] + self._lists[-1][2]:]
+        else:
+            vals = flat
+        if into is None:
+            return dict(zip(self.names, vals))
+        into.update(zip(self.names, vals))
+        return into
 
 
 def topic_layout(topic: str) -> WireLayout:
@@ -310,48 +401,52 @@ def records_to_columns(layout: WireLayout, arr: np.ndarray) -> dict[str, np.ndar
     return out
 
 
-def copy_record(rec: np.ndarray) -> np.ndarray:
-    """A copy of record array ``rec`` through its bytes: numpy copies a structured array field by field
-    (~50 us for a filter state of 13 fields with subarrays), its bytes in ~2 us; the result is identical.
+class KernelStep:
+    """A stage core's ``step(state, inputs) -> (new_state, outputs)`` around its kernel, on float64 buffers.
+
+    The kernel's adapter ``on_buffers(params, state, inputs, outputs)`` takes the records' float64 buffers
+    and calls the kernel on their records (:func:`as_record`). Per call: the state's buffer is copied (the
+    caller's state is not modified; the copy is the new state), the input map is packed into a buffer held
+    here, the outputs are written into another one held here (zeroed first, as a new record would be) and
+    unpacked into a new dict.
 
     Parameters
     ----------
-    rec : numpy.ndarray
-        A structured (record) array.
-
-    Returns
-    -------
-    numpy.ndarray
-        A writable copy of the same dtype and shape (a recarray stays a recarray).
-    """
-    out = np.frombuffer(bytearray(np.ascontiguousarray(rec).view(np.uint8)), dtype=rec.dtype).reshape(rec.shape)
-    return out.view(np.recarray) if isinstance(rec, np.recarray) else out
-
-
-def kernel_step(kernel, params: np.ndarray, state: np.ndarray, inputs_layout: WireLayout,
-                outputs_layout: WireLayout, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
-    """A stage core's ``step`` around its compiled kernel ``kernel(params, state, inputs, outputs)``: the
-    state copied (the caller's is not modified), the inputs packed, the outputs unpacked.
-
-    Parameters
-    ----------
-    kernel : callable
-        The stage's per-sample kernel, in place on its state record.
+    on_buffers : callable
+        The kernel's adapter, in place on the state buffer.
     params : numpy.ndarray
-        The stage's parameter record (shape (1,)).
-    state : numpy.ndarray
-        The stage's state record (shape (1,)).
-    inputs_layout, outputs_layout : WireLayout
+        The stage's parameter record (shape (1,)); read at each call (a view of its buffer).
+    inputs, outputs : WireLayout
         Of the kernel's input and output records.
-    inputs : mapping
-        The input message's fields.
-
-    Returns
-    -------
-    (numpy.ndarray, dict)
-        The new state and the output message's fields.
     """
-    st = copy_record(state)
-    out = outputs_layout.new()
-    kernel(params[0], as_kernel_arg(st)[0], inputs_layout.pack(inputs)[0], out[0])
-    return st, outputs_layout.unpack(out)
+
+    def __init__(self, on_buffers: Callable, params: np.ndarray, inputs: WireLayout, outputs: WireLayout):
+        self.on_buffers = on_buffers
+        self.params = params
+        self._params_buf = np.frombuffer(params, F8)
+        self.inputs, self.outputs = inputs, outputs
+        self._in = np.zeros(inputs.width)
+        self._out = np.zeros(outputs.width)
+
+    def __call__(self, state: np.ndarray, inputs: Mapping[str, Any]) -> tuple[np.ndarray, dict]:
+        """One step.
+
+        Parameters
+        ----------
+        state : numpy.ndarray
+            The stage's state record (shape (1,)); not modified.
+        inputs : mapping
+            The input message's fields.
+
+        Returns
+        -------
+        (numpy.ndarray, dict)
+            The new state (a record of the state's type, shape (1,); a recarray uncompiled) and the output
+            message's fields.
+        """
+        buf = np.frombuffer(state, F8).copy()       # (a view of a record type checks more, ~3 us)
+        self.inputs.pack_into(inputs, self._in)
+        out = self._out
+        out.fill(0.0)
+        self.on_buffers(self._params_buf, buf, self._in, out)
+        return as_kernel_arg(np.frombuffer(buf, state.dtype)), self.outputs.unpack_buffer(out)

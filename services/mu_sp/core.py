@@ -111,7 +111,8 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import WireLayout, config_dtype, kernel_step, new_record, pack_config, topic_layout
+from services.common.layout import (KernelStep, WireLayout, as_record, config_dtype, new_record, pack_config,
+                                    topic_layout)
 from services.common.logformat import per_wheel
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
@@ -239,6 +240,8 @@ INPUTS = WireLayout.of_fields(("t", "vx", "yaw_rate", "ay", *per_wheel("slip"), 
                               optional={"yaw_rate": 0.0, "ay": 0.0, "fx_std": 0.0, "cov": 0.0, "low_speed": 0.0,
                                         "recovering": 0.0})
 OUTPUTS = topic_layout("mu")
+#: The record types of the inputs and outputs (kernel constants).
+INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 
 
 
@@ -509,6 +512,12 @@ def friction_step(par, st, inp, out):
     st.has_fx = 1.0
 
 
+@njit
+def friction_step_on_buffers(par, st, inp, out):
+    """:func:`friction_step` on the float64 buffers of its records (the stage core's call, :class:`KernelStep`)."""
+    friction_step(as_record(par, PARAMS), as_record(st, STATE), as_record(inp, INPUT_RECORD), as_record(out, OUTPUT_RECORD))
+
+
 # ---------------------------------------------------------------------------------------------- stage core
 def prior_grid(lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
     """The grid over mu and the uniform prior whose 5 % and 95 % quantiles are [lo, hi].
@@ -571,6 +580,7 @@ class SimilarityPrincipleFriction:
                                   lf=self.vehicle.vehicle.lf, lr=self.vehicle.vehicle.lr,
                                   mass=self.vehicle.vehicle.mass, grid=self.grid,
                                   log_grid=np.log(self.grid), prior=self.prior)
+        self._kernel_step = KernelStep(friction_step_on_buffers, self.params, INPUTS, OUTPUTS)
 
     def mu_from_point(self, lam_eq, mu_util):
         """Eq. 48-50 for points (lambda', mu'_utilize) (floats or arrays): returns (mu_max, block), block 0
@@ -625,7 +635,7 @@ class SimilarityPrincipleFriction:
         (numpy.ndarray, dict)
             The new state and the ``mu`` message fields.
         """
-        return kernel_step(friction_step, self.params, state, INPUTS, OUTPUTS, inputs)
+        return self._kernel_step(state, inputs)
 
 
 class SlipSlopeFriction(SimilarityPrincipleFriction):

@@ -111,8 +111,8 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import (WireLayout, choice_index, config_dtype, kernel_step, new_record, pack_config,
-                                    topic_layout)
+from services.common.layout import (KernelStep, WireLayout, as_record, choice_index, config_dtype, new_record,
+                                    pack_config, topic_layout)
 from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
@@ -294,6 +294,8 @@ INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *per_wheel(
                               optional={"fx_std": 0.0, "mu": 1.0, "mu_lo": 1.0, "mu_hi": 1.0})
 #: Outputs: the ``state`` topic.
 OUTPUTS = topic_layout("state")
+#: The record types of the inputs and outputs (kernel constants).
+INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 
 
 # ---------------------------------------------------------------------------------------------- noise
@@ -596,6 +598,12 @@ def filter_step(par, st, inp, out):
     st.u_prev = u
 
 
+@njit
+def filter_step_on_buffers(par, st, inp, out):
+    """:func:`filter_step` on the float64 buffers of its records (the stage core's call, :class:`KernelStep`)."""
+    filter_step(as_record(par, PARAMS), as_record(st, STATE), as_record(inp, INPUT_RECORD), as_record(out, OUTPUT_RECORD))
+
+
 # ---------------------------------------------------------------------------------------------- stage core
 def slip_stiffness(tire_rec) -> float:
     """C_0 = d mu'_0 / d lambda at 0 [1/unit slip], by a forward difference over 1e-6."""
@@ -625,6 +633,7 @@ class SRCKFStateFilter:
         self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0],
                                   tire=tire[0], slip_stiffness=self.slip_stiffness,
                                   adaptive_noise=1.0 if (self.adaptive and self.config.adaptive) else 0.0)
+        self._kernel_step = KernelStep(filter_step_on_buffers, self.params, INPUTS, OUTPUTS)
 
     def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
         """The state before the first sample, or restarted from the filter's own last outputs.
@@ -672,7 +681,7 @@ class SRCKFStateFilter:
         (numpy.ndarray, dict)
             The new state and the ``state`` message fields.
         """
-        return kernel_step(filter_step, self.params, state, INPUTS, OUTPUTS, inputs)
+        return self._kernel_step(state, inputs)
 
 
     def self_checks(self, state: np.ndarray) -> dict:

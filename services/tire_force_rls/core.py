@@ -64,7 +64,7 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import config_dtype, kernel_step, new_record, pack_config, topic_layout
+from services.common.layout import KernelStep, as_record, config_dtype, new_record, pack_config, topic_layout
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.vehicle import VEHICLE, rolling_resistance_force, vehicle_record, vertical_load
 
@@ -131,6 +131,8 @@ STATE = np.dtype([
 #: Inputs: the ``sensors`` topic; outputs: the ``tire_force`` topic.
 INPUTS = topic_layout("sensors")
 OUTPUTS = topic_layout("tire_force")
+#: The record types of the inputs and outputs (kernel constants).
+INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 
 
 @njit
@@ -230,6 +232,12 @@ def rls_step(par, st, inp, out):
     st.t_prev = inp.t
 
 
+@njit
+def rls_step_on_buffers(par, st, inp, out):
+    """:func:`rls_step` on the float64 buffers of its records (the stage core's call, :class:`KernelStep`)."""
+    rls_step(as_record(par, PARAMS), as_record(st, STATE), as_record(inp, INPUT_RECORD), as_record(out, OUTPUT_RECORD))
+
+
 class TireForceRLS:
     """The tire-force estimator role: sensors in, per-wheel F_X (and the F_z it used) out.
 
@@ -247,6 +255,7 @@ class TireForceRLS:
         self.vehicle = vehicle or load_vehicle()
         self.config = config or RLSConfig()
         self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0])
+        self._kernel_step = KernelStep(rls_step_on_buffers, self.params, INPUTS, OUTPUTS)
 
     def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
         """The state before the first sample (forces 0, covariance ``initial_covariance``), or with the forces
@@ -284,7 +293,7 @@ class TireForceRLS:
         (numpy.ndarray, dict)
             The new state and the ``tire_force`` message fields.
         """
-        return kernel_step(rls_step, self.params, state, INPUTS, OUTPUTS, inputs)
+        return self._kernel_step(state, inputs)
 
 
 def make_tire_force_estimator(vehicle: VehicleConfig | None = None, config: RLSConfig | None = None) -> TireForceRLS:
