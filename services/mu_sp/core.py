@@ -568,7 +568,7 @@ class SimilarityPrincipleFriction:
             raise ValueError(f"friction prior [{c.prior_lo}, {c.prior_hi}] is empty")
         self.tire = MagicFormulaTire(self.vehicle.tire)
         self.baseline: SimilarityBaseline = derive_baseline(self.tire)
-        self.rays = RayTable(self.tire)
+        self.rays = RayTable.of(self.tire)
         b = self.baseline
         u = np.linspace(0.0, c.ss_slip_max, 200)
         self.ss_k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))

@@ -73,6 +73,10 @@ def derive_baseline(tire: MagicFormulaTire, n_fit: int = 2001) -> SimilarityBase
                               initial_slope=float(f(h)) / h)
 
 
+#: :meth:`RayTable.of`'s tables, by the tire's parameters.
+_RAY_TABLES: dict = {}
+
+
 class RayTable:
     """Inverse of the ray slope k(u) = mu'_0(u)/u along the whole baseline curve.
 
@@ -89,6 +93,27 @@ class RayTable:
             raise ValueError("baseline curve: mu'_0(u)/u is not strictly decreasing; the similarity rays are ambiguous")
         self.slopes = np.ascontiguousarray(k[::-1])
         self.log_slips = np.ascontiguousarray(np.log(u)[::-1])
+
+    @classmethod
+    def of(cls, tire: MagicFormulaTire) -> "RayTable":
+        """The table of ``tire``, built once per tire parameters in a process (every friction estimator of
+        a calibration or an evaluation would otherwise tabulate the same 200,001 points again); read-only.
+
+        Parameters
+        ----------
+        tire : MagicFormulaTire
+
+        Returns
+        -------
+        RayTable
+        """
+        table = _RAY_TABLES.get(tire.params)
+        if table is None:
+            table = cls(tire)
+            table.slopes.flags.writeable = False
+            table.log_slips.flags.writeable = False
+            _RAY_TABLES[tire.params] = table
+        return table
 
     def slip(self, k):
         """u with mu'_0(u)/u = k (clipped to the table's range), for arrays."""
