@@ -111,7 +111,8 @@ from typing import Mapping
 import numpy as np
 
 from services.common.jit import njit
-from services.common.layout import WireLayout, config_dtype, kernel_step, new_record, pack_config, topic_layout
+from services.common.layout import (KernelStep, WireLayout, as_record, config_dtype, new_record, pack_config,
+                                    topic_layout)
 from services.common.logformat import per_wheel
 from services.common.params import WHEELS, VehicleConfig, load_vehicle
 from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
@@ -239,6 +240,8 @@ INPUTS = WireLayout.of_fields(("t", "vx", "yaw_rate", "ay", *per_wheel("slip"), 
                               optional={"yaw_rate": 0.0, "ay": 0.0, "fx_std": 0.0, "cov": 0.0, "low_speed": 0.0,
                                         "recovering": 0.0})
 OUTPUTS = topic_layout("mu")
+#: The record types of the inputs and outputs (kernel constants).
+INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 
 
 
@@ -252,7 +255,10 @@ def normal_cdf(x):
 @njit
 def lower_bound_loglik(par, mu, use, use_std):
     """log P(forces <= mu F_z): the road carries what the tire transmits (module docstring)."""
-    return math.log(max(normal_cdf((mu - use) / max(use_std, 1e-6)), 1e-300))
+    x = (mu - use) / max(use_std, 1e-6)
+    if x > 8.5:
+        return 0.0
+    return math.log(max(normal_cdf(x), 1e-300))
 
 
 @njit
@@ -262,13 +268,20 @@ def gaussian_loglik(d, var):
 
 
 @njit
+def similarity_prediction(par, mu, lam_eq):
+    """The SP prediction mu psi(lambda'/mu) (module docstring)."""
+    return mu * partitioned_baseline(par, lam_eq / mu)
+
+
+@njit
 def similarity_model(par, mu, lam_eq):
-    """The SP prediction mu psi(lambda'/mu) and its slope d/d lambda' (module docstring)."""
+    """The SP prediction mu psi(lambda'/mu) (:func:`similarity_prediction`) and its slope d/d lambda'
+    (module docstring)."""
     x = lam_eq / mu
     h = 1e-4
     lo = max(x - h, 0.0)
     slope = (partitioned_baseline(par, x + h) - partitioned_baseline(par, lo)) / (x + h - lo)
-    return mu * partitioned_baseline(par, x), slope
+    return similarity_prediction(par, mu, lam_eq), slope
 
 
 # ---------------------------------------------------------------------------------------------- posterior
@@ -333,7 +346,8 @@ def update_posterior(p, loglik, g, h):
     held = 0.0
     new = 0.0
     for j in range(p.shape[0]):
-        lj = math.exp(loglik[j] - mx)
+        d = loglik[j] - mx
+        lj = 1.0 if d == 0.0 else math.exp(d)         # exp(0) is 1 exactly: the flat part skips exp
         held += (1.0 - h) * p[j] * lj
         new += h * g[j] * lj
         p[j] = ((1.0 - h) * p[j] + h * g[j]) * lj
@@ -473,7 +487,7 @@ def friction_step(par, st, inp, out):
                 ll = lower_bound_loglik(par, mu, use, use_std)
                 if relation:
                     if par.method == METHOD_SP:
-                        model = similarity_model(par, mu, lam_eq)[0]
+                        model = similarity_prediction(par, mu, lam_eq)
                     else:
                         model = mu * par.ss_k0 * abs(slip)
                     var = (force_share * force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
@@ -496,6 +510,12 @@ def friction_step(par, st, inp, out):
     st.started = 1.0
     st.t_prev = t
     st.has_fx = 1.0
+
+
+@njit
+def friction_step_on_buffers(par, st, inp, out):
+    """:func:`friction_step` on the float64 buffers of its records (the stage core's call, :class:`KernelStep`)."""
+    friction_step(as_record(par, PARAMS), as_record(st, STATE), as_record(inp, INPUT_RECORD), as_record(out, OUTPUT_RECORD))
 
 
 # ---------------------------------------------------------------------------------------------- stage core
@@ -548,7 +568,7 @@ class SimilarityPrincipleFriction:
             raise ValueError(f"friction prior [{c.prior_lo}, {c.prior_hi}] is empty")
         self.tire = MagicFormulaTire(self.vehicle.tire)
         self.baseline: SimilarityBaseline = derive_baseline(self.tire)
-        self.rays = RayTable(self.tire)
+        self.rays = RayTable.of(self.tire)
         b = self.baseline
         u = np.linspace(0.0, c.ss_slip_max, 200)
         self.ss_k0 = float(np.dot(u, self.tire.mu_x0(u)) / np.dot(u, u))
@@ -560,6 +580,7 @@ class SimilarityPrincipleFriction:
                                   lf=self.vehicle.vehicle.lf, lr=self.vehicle.vehicle.lr,
                                   mass=self.vehicle.vehicle.mass, grid=self.grid,
                                   log_grid=np.log(self.grid), prior=self.prior)
+        self._kernel_step = KernelStep(friction_step_on_buffers, self.params, INPUTS, OUTPUTS)
 
     def mu_from_point(self, lam_eq, mu_util):
         """Eq. 48-50 for points (lambda', mu'_utilize) (floats or arrays): returns (mu_max, block), block 0
@@ -614,7 +635,7 @@ class SimilarityPrincipleFriction:
         (numpy.ndarray, dict)
             The new state and the ``mu`` message fields.
         """
-        return kernel_step(friction_step, self.params, state, INPUTS, OUTPUTS, inputs)
+        return self._kernel_step(state, inputs)
 
 
 class SlipSlopeFriction(SimilarityPrincipleFriction):
