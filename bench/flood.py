@@ -138,7 +138,7 @@ def main() -> int:
 
     from services.common.zconfig import free_ports, loopback_args, loopback_config
     from services.sensor_sim import core as sim
-    from vdse.benchinfo import machine, machine_line, write_result
+    from vdse.benchinfo import machine_line, write_result
     from vdse.pipeline import supervisor
     from vdse.pipeline.testing import wait_alive
     zenoh.init_log_from_env_or("error")

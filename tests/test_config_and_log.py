@@ -1,5 +1,4 @@
 """Clear errors for bad configuration files and bad logs; the replay command end to end on a small log."""
-import json
 
 import numpy as np
 import pytest

@@ -4,7 +4,6 @@ import pytest
 
 from services.mu_sp.core import FrictionConfig, SimilarityPrincipleFriction, SlipSlopeFriction
 from services.common.params import load_vehicle
-from services.common.tire import MagicFormulaTire
 
 MUS = (0.2, 0.5, 0.85, 1.0)
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from services.common import schema
 from services.common.logformat import ESTIMATES, MEASURED, read_log
 from vdse.pipeline import supervisor
 from vdse.pipeline.recorder import Recorder

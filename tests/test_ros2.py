@@ -153,7 +153,6 @@ def mu_msg(k=3, interval=True):
 
 def imu_payload(t, ax, ay, r):
     sec, nsec = messages.stamp(t)
-    zero = Vector3(0.0, 0.0, 0.0)
     return Imu(Header(Time(sec, nsec), "imu"), Quaternion(0.0, 0.0, 0.0, 1.0), [-1.0] + [0.0] * 8,
                Vector3(0.0, 0.0, r), [0.0] * 9, Vector3(ax, ay, 9.81), [0.0] * 9).serialize()
 

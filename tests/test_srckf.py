@@ -217,7 +217,6 @@ def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
     S = np.diag([0.5, 0.2, 0.02, 0.01, 0.01, 0.01, 0.01])
     x_d, P = x_s.copy(), S @ S.T
     u = new_record(MODEL_INPUTS)[0]
-    st = filt.initial_state()[0]
     worst = 0.0
     for k in range(300):
         row = _random_inputs(rng, 0.01 * k)

@@ -118,7 +118,7 @@ from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
 from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
-from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load, wheel_velocity
+from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load
 
 from .model import (ALPHA, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles, measurement_model,
                     process_model)
