@@ -139,6 +139,26 @@ def test_the_replay_equals_the_stage_cores_and_recovers(log, reference, gap):
         np.testing.assert_allclose(est["mu_fl"], column(mus, "mu_fl"), rtol=0, atol=1e-9)
 
 
+def test_a_gap_only_the_rls_restarts_on_marks_the_state_recovering(log):
+    """A 0.15 s gap: beyond the RLS's gap_time (0.1 s), within the state filter's and the friction stage's
+    (0.25 s). The forces settle for the RLS's recovery_time (0.1 s); the state computed from them is marked
+    ``recovering`` for that time (and SP skips it), in the stage cores and in the replay alike."""
+    t0, gap = 25.0, 0.15
+    assert rls.RLSConfig().gap_time < gap < state_ckf.StateFilterConfig().gap_time
+    gapped, _ = with_gap(log, t0, gap)
+    forces, states, _ = run_cores(gapped)
+    t = column(states, "t")
+    window = (t > t0 + gap) & (t < t0 + gap + rls.RLSConfig().recovery_time)
+    later = (t > t0 + gap + 0.2) & (t < t0 + 5.0)
+    assert window.sum() >= 5
+    np.testing.assert_array_equal(column(forces, "recovering")[window], 1.0)
+    np.testing.assert_array_equal(column(states, "recovering")[window], 1.0)
+    np.testing.assert_array_equal(column(states, "recovering")[later], 0.0)
+    est = Estimator().replay(gapped)
+    np.testing.assert_array_equal(est["recovering"][window], 1.0)
+    np.testing.assert_array_equal(est["recovering"][later], 0.0)
+
+
 @pytest.mark.parametrize("jump", [1.0, -1.0, -20.0, -1e4])
 def test_a_jump_of_t_forward_or_back_is_a_restart(log, reference, jump):
     """A step back in time (or any step of t <= 0) is a restart of every stage, like a long gap: no NaN, the

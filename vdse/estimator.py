@@ -125,7 +125,9 @@ def chain_step(rls_par, ckf_par, mu_par, cs, sensors, row):
         ckf_in.mu[i] = cs.last_mu[i]
         ckf_in.mu_lo[i] = cs.last_mu_lo[i]
         ckf_in.mu_hi[i] = cs.last_mu_hi[i]
+    ckf_in.recovering = force.recovering
     ckf_in.has_fx_std = 1.0
+    ckf_in.has_recovering = 1.0
     ckf_in.has_mu = cs.has_mu
     ckf_in.has_mu_lo = cs.has_mu
     ckf_in.has_mu_hi = cs.has_mu

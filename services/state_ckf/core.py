@@ -41,7 +41,9 @@ docs/evaluation.md are measured):
   and its speed is only a lower bound.
 
 The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
-docs/reliability.md, section 7). The self-checks skip the gap's step.
+docs/reliability.md, section 7), and while the forces say they are (the RLS settles for 0.1 s after its own
+gap, ``gap_time`` 0.1 s, shorter than this filter's): a state computed from unsettled forces is marked, and
+the friction stage skips it. The self-checks skip the gap's step.
 
 Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by default). In Eq. 16-18
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
@@ -294,11 +296,12 @@ STATE = np.dtype([
     ("check", SELF_CHECK),        # the self-checks of the vehicle file (selfcheck.py)
 ])
 
-#: Inputs: the sensors, the RLS forces (with their std) and (optional) the friction stage's latest mu and its
-#: interval.
+#: Inputs: the sensors, the RLS forces (with their std and their ``recovering`` flag) and (optional) the friction
+#: stage's latest mu and its interval.
 INPUTS = WireLayout.of_fields(("t", "ax", "ay", "yaw_rate", "steer", *per_wheel("omega"), *per_wheel("fx"),
-                               *per_wheel("fx_std"), *per_wheel("mu"), *per_wheel("mu_lo"), *per_wheel("mu_hi")),
-                              optional={"fx_std": 0.0, "mu": 1.0, "mu_lo": 1.0, "mu_hi": 1.0})
+                               *per_wheel("fx_std"), *per_wheel("mu"), *per_wheel("mu_lo"), *per_wheel("mu_hi"),
+                               "recovering"),
+                              optional={"fx_std": 0.0, "mu": 1.0, "mu_lo": 1.0, "mu_hi": 1.0, "recovering": 0.0})
 #: Outputs: the ``state`` topic.
 OUTPUTS = topic_layout("state")
 #: The record types of the inputs and outputs (kernel constants).
@@ -468,7 +471,7 @@ def write_outputs(par, st, t, u, inp, out):
     out.beta = math.atan2(x[1], max(abs(x[0]), par.low_speed if slow else 1e-3))
     out.low_speed = 1.0 if slow else 0.0
     out.ay = inp.ay
-    out.recovering = 1.0 if t < st.recover_until else 0.0
+    out.recovering = 1.0 if t < st.recover_until or inp.recovering != 0.0 else 0.0
     S = st.S
     for i in range(3):
         for j in range(3):
