@@ -57,7 +57,7 @@ from services.common.params import WHEELS  # noqa: E402
 from services.mu_sp import core as mc  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
-from vdse.benchinfo import machine_line, write_result  # noqa: E402
+from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 
 def gauss_markov(rng: np.random.Generator, t: np.ndarray, std: float, tau: float, shape=()) -> np.ndarray:
@@ -243,10 +243,7 @@ def main(argv=None) -> int:
                 for label, b in by_m.items():
                     print(f"{name:24s} {car:10s} {label:28s} " + " ".join(_pct(b[w]) for w in WHEELS))
         figures["recall_bound"] = bounds
-    cmd = "python analysis/mu_observability.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    path = write_result("mu_observability", figures, cmd.strip(),
-                        a.out or Path(__file__).resolve().parent / "results" / "mu_observability.json")
-    print(f"written {path}")
+    write_analysis(__file__, figures, argv, a.out)
     return 0
 
 

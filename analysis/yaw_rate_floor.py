@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.common import cliargs  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
-from vdse.benchinfo import machine_line, write_result  # noqa: E402
+from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
 METHOD = "ASRCKF+SP"
@@ -116,10 +116,7 @@ def main(argv=None) -> int:
           f"offset known {met_known} of {n}")
     figures = {"target_deg_s": target, "method": METHOD, "groups_met": met, "groups_met_offset_known": met_known,
                "groups": n, "summary": summary, "runs": rows}
-    cmd = "python analysis/yaw_rate_floor.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    path = write_result("yaw_rate_floor", figures, cmd.strip(),
-                        a.out or Path(__file__).resolve().parent / "results" / "yaw_rate_floor.json")
-    print(f"written {path}")
+    write_analysis(__file__, figures, argv, a.out)
     return 0
 
 

@@ -109,3 +109,32 @@ def write_result(name: str, figures: dict[str, Any], command: str, path: str | P
     p.write_text(json.dumps({"bench": name, "command": command, "machine": machine(), "figures": figures},
                             indent=1) + "\n")
     return p
+
+
+def write_analysis(script: str | Path, figures: dict[str, Any], argv: list[str] | None,
+                   path: str | Path | None = None) -> Path:
+    """Write an analysis script's figures (:func:`write_result`) to ``analysis/results/<name>.json`` and say so.
+
+    Parameters
+    ----------
+    script : path
+        The script's ``__file__`` (its name is the result's, its folder holds ``results/``).
+    figures : dict
+        Name -> value.
+    argv : list of str, optional
+        The script's arguments (None: ``sys.argv[1:]``), written with the command.
+    path : path, optional
+        Write here instead.
+
+    Returns
+    -------
+    Path
+    """
+    import sys
+
+    script = Path(script).resolve()
+    args = argv if argv is not None else sys.argv[1:]
+    command = f"python {script.parent.name}/{script.name} " + " ".join(args)
+    out = write_result(script.stem, figures, command.strip(), path or script.parent / "results" / f"{script.stem}.json")
+    print(f"written {out}")
+    return out
