@@ -189,7 +189,8 @@ def test_compiled_filter_step_equals_oracle(kind):
         if u["speed_row"]:
             u2 = new_record(MODEL_INPUTS)
             u2[0] = u
-            z4, r4 = ckf_core.wheel_speed_measurement(par, u2[0], x_p[0], float((S_p @ S_p.T)[0, 0]), T)
+            z4, r4 = ckf_core.wheel_speed_measurement(par, u2[0], new[0]["wheel_excess"], x_p[0],
+                                                      float((S_p @ S_p.T)[0, 0]), T)
             z.append(z4)
             R.append(r4)
         if u["rest_row"]:
@@ -375,3 +376,21 @@ def test_normalized_innovation_squared_is_the_quadratic_form():
         nu = rng.normal(size=m)
         expect = float(nu @ np.linalg.solve(L @ L.T, nu))
         assert normalized_innovation_squared(nu, L) == pytest.approx(expect, rel=1e-12)
+
+
+def test_a_pull_away_on_ice_keeps_the_spinning_wheels_out(tmp_path):
+    """tcs_ice_pull_away: all four wheels spin up together at t ~ 0.8-1 s with the car at walking pace, inside
+    the wide low-speed gate. The spin-up gate (wheel speed change against the measured a_X) keeps them out of
+    z_4; without it (``wheel_spin_gate`` = 10^6 m/s) v_X follows them. Measured (seeds 0-2, 100 Hz and 1 kHz):
+    0.33-0.34 m/s worst error after 1.5 s with the gate, 1.13-1.45 m/s without; the bounds leave room for
+    rounding and tire-model differences, not for the failure."""
+    from vdse import evaluation as ev
+    from vdse.estimator import Estimator
+
+    log = ev.simulate_cached("tcs_ice_pull_away", seed=0, rate_hz=100.0, duration=4.0)
+    off = tmp_path / "no_spin_gate.toml"
+    off.write_text("[state_filter]\nwheel_spin_gate = 1e6\n")
+    after = log["t"] > 1.5
+    err_gate = np.abs(Estimator().replay(log)["vx"] - log["true_vx"])[after].max()
+    err_none = np.abs(Estimator(vehicle_file=off).replay(log)["vx"] - log["true_vx"])[after].max()
+    assert err_gate < 0.5 < 1.0 < err_none, (err_gate, err_none)

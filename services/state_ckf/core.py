@@ -65,7 +65,21 @@ make them independent). It fails where every wheel slips more than its force
 explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
 enters, z_4 is left out, and v_X follows Eq. 17 (forces from the RLS and the measured torques, corrected by
 a_X) until a wheel rolls freely again; P_vx grows meanwhile, which widens the gate, so a prior that drifted
-is caught up with. ``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
+is caught up with.
+
+Spin-up (``wheel_spin_gate``, ``wheel_spin_time``). Below ``low_speed`` the gate is wide (Q_vx grows there),
+and at a pull-away on ice every wheel spins up together (+2 m/s in 0.1 s with the car at 0.1 m/s): the gate
+let them in, v_X followed them to 1.5 m/s and never came back (tcs_ice_pull_away). A wheel's evidence
+against itself: its speed change against the measured a_X. e_i <- (e_i + dv_i - a_X T) exp(-T/tau), tau =
+``wheel_spin_time`` (0.25 s), a high-pass of the wheel's speed beyond the body's; a wheel whose e_i exceeds
+``wheel_spin_gate`` (0.5 m/s, i.e. 2 m/s^2 beyond a_X held for tau) in the direction of its force (ahead
+while driving, behind while braking: spinning or locking) stays out of z_4. Per-sample noise does not
+accumulate in e_i (0.02 m/s at the shipped sensors); a grade adds g sin(theta) tau to it against the force
+when driving uphill or braking downhill, and with it beyond the gate (a grade steeper than 20 %) when
+driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught: all
+four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the body
+does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells
+(docs/decisions.md). ``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
 give the paper's filter exactly.
 
 Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
@@ -209,6 +223,11 @@ class StateFilterConfig:
         A wheel enters z_4 when its speed is within this many standard deviations of the prior [-].
     wheel_gate_slip_gain : float
         ... the gate's standard deviation growing by this x |v| |lambda_i| [-].
+    wheel_spin_gate : float
+        A wheel stays out of z_4 while its speed ran ahead of (driving) or behind (braking) the measured
+        a_X by more than this over the last ``wheel_spin_time`` [m/s] (module docstring, "spin-up").
+    wheel_spin_time : float
+        The time constant of that comparison [s].
     low_speed : float
         Below this prior |v_X| [m/s] the low-speed terms apply (0: off, the paper).
     low_speed_q_vx : float
@@ -260,6 +279,8 @@ class StateFilterConfig:
     wheel_slip_std_gain: float = field(default=1.0, metadata=_nonneg)
     wheel_gate_sigmas: float = field(default=3.0, metadata=_pos)
     wheel_gate_slip_gain: float = field(default=0.2, metadata=_nonneg)
+    wheel_spin_gate: float = field(default=0.5, metadata=_pos)
+    wheel_spin_time: float = field(default=0.25, metadata=_pos)
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
@@ -294,6 +315,8 @@ STATE = np.dtype([
     ("innovation_std", "f8", (MAX_ROWS, MAX_ROWS)),   # square root of its covariance
     ("rows", "f8"),
     ("check", SELF_CHECK),        # the self-checks of the vehicle file (selfcheck.py)
+    ("wheel_speed_prev", "f8", (4,)),  # each wheel's slip-corrected CG speed of the previous sample [m/s]
+    ("wheel_excess", "f8", (4,)),      # its change beyond the integrated a_X, fading with wheel_spin_time [m/s]
 ])
 
 #: Inputs: the sensors, the RLS forces (with their std and their ``recovering`` flag) and (optional) the friction
@@ -387,21 +410,50 @@ def model_inputs(par, inp, u):
 
 
 @njit
-def wheel_speed_measurement(par, u, vx_prior, var_vx_prior, T):
+def small_slip(par, u, i):
+    """lambda_i = F_X,i / (C_0 F_z,i), the slip the force wheel i carries explains, clipped to +-5 %."""
+    return min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
+
+
+@njit
+def wheel_cg_speed(par, u, i):
+    """Wheel i's speed omega_i R / (1 + lambda_i) mapped to the CG (Eq. 6 with the measured yaw rate) [m/s]."""
+    veh = par.vehicle
+    return cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + small_slip(par, u, i)), u.cos_d, u.sin_d,
+                    u.yaw_rate_meas)
+
+
+@njit
+def wheel_excess_update(par, st, u, ax, T, restart):
+    """Each wheel's speed change beyond what the measured a_X explains (module docstring, "spin-up"):
+    e_i <- (e_i + (v_i - v_i,prev) - a_X T) exp(-T / ``wheel_spin_time``); 0 at a (re)start."""
+    fade = math.exp(-T / par.wheel_spin_time) if T > 0.0 else 1.0
+    for i in range(4):
+        v = wheel_cg_speed(par, u, i)
+        if restart:
+            st.wheel_excess[i] = 0.0
+        else:
+            st.wheel_excess[i] = (st.wheel_excess[i] + (v - st.wheel_speed_prev[i]) - ax * T) * fade
+        st.wheel_speed_prev[i] = v
+
+
+@njit
+def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
     the prior, weighted by 1/sigma_i^2. Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
     (nan, nan) when no wheel agrees."""
-    veh = par.vehicle
     z = 0.0
     wsum = 0.0
     sd_min = math.inf
     for i in range(4):
-        lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
-        v = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        lam = small_slip(par, u, i)
+        v = wheel_cg_speed(par, u, i)
         sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
         gd = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
         u.speed_weights[i] = 0.0
-        if abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + gd * gd):
+        spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
+            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0)
+        if not spinning and abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + gd * gd):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w
             z += w * v
@@ -500,13 +552,12 @@ def restart_speed(par, u):
     wheel never turns faster than the road under it; the second, so that one wheel's overshoot, e.g. when a
     locked wheel is released, does not count), else the second slowest (a driven one never turns slower).
     Returns (v_X, sigma): sigma is that wheel's gate standard deviation (:func:`wheel_speed_measurement`)."""
-    veh = par.vehicle
     braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
     v = np.empty(4)
     sd = np.empty(4)
     for i in range(4):
-        lam = min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
-        v[i] = cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + lam), u.cos_d, u.sin_d, u.yaw_rate_meas)
+        lam = small_slip(par, u, i)
+        v[i] = wheel_cg_speed(par, u, i)
         sd[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v[i]) * abs(lam)
     order = np.argsort(v)
     k = order[2] if braking else order[1]
@@ -547,6 +598,7 @@ def filter_step(par, st, inp, out):
         st.recover_until = t + par.recovery_time
     u = st.u
     model_inputs(par, inp, u)
+    wheel_excess_update(par, st, u, inp.ax, step, st.started == 0.0)
     x = np.empty(N_STATES)
     S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
@@ -581,7 +633,7 @@ def filter_step(par, st, inp, out):
     for j in range(N_STATES):
         var_vx += S[0, j] * S[0, j]
     if par.wheel_speed_measurement != 0.0:
-        z4, r4 = wheel_speed_measurement(par, u, x[0], var_vx, T)
+        z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], var_vx, T)
         if u.speed_row != 0.0:
             z[m] = z4
             R[m] = r4
