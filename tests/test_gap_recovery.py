@@ -113,8 +113,11 @@ def test_the_stage_cores_recover_from_a_gap_within_2_s(log, reference, gap, t0):
     assert err <= TOL, (gap, t0, err)
     first = int(np.argmax(t > t0))                  # the first sample after the gap
     step = t[first] - t[first - 1]                  # the gap plus one sample period
-    for msgs, gap_time in ((forces, rls.RLSConfig().gap_time), (states, state_ckf.StateFilterConfig().gap_time),
-                           (mus, mu_sp.FrictionConfig().gap_time)):
+    # a stage's outputs are recovering after its own gap and while its inputs are (forces -> state -> mu)
+    g_rls = rls.RLSConfig().gap_time
+    g_state = min(state_ckf.StateFilterConfig().gap_time, g_rls)
+    g_mu = min(mu_sp.FrictionConfig().gap_time, g_state)
+    for msgs, gap_time in ((forces, g_rls), (states, g_state), (mus, g_mu)):
         flags = column(msgs, "recovering")
         assert flags[first - 1] == 0.0
         assert flags[first] == (1.0 if step > gap_time else 0.0), (gap, msgs is forces, msgs is states)
