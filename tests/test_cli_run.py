@@ -122,6 +122,12 @@ def test_run_prints_endpoints_progress_only_on_a_terminal_and_a_summary(terminal
     assert f"{metrics['state']['beta_rmse_deg']:.4g}" in stdout
     for s in STAGES:
         assert any(ln.startswith(s + " ") and ln.split()[1] == str(n) for ln in stdout.splitlines()), stdout
+    # every output accounted for: published = processed + republished (re-sent inputs answered again)
+    assert "republished" in stdout
+    for ln in stdout.splitlines():
+        if ln.split() and ln.split()[0] in STAGES:
+            processed, published, republished = (int(x) for x in ln.split()[1:4])
+            assert published == processed + republished, ln
 
 
 def test_ctrl_c_writes_what_it_has(tmp_path):

@@ -322,21 +322,34 @@ def run(args) -> int:
 
 # ------------------------------------------------------------------------------------------ outputs
 def stage_table(stats: dict) -> str:
-    """Each stage's counters from its stats reply: processed, published, lost, late, behind, rejected."""
+    """Each stage's counters from its stats reply: processed, published, republished (the outputs put again for
+    an input the source re-sent in lockstep: published = processed + republished), lost, late, behind, rejected.
+
+    Parameters
+    ----------
+    stats : dict
+        Stage name -> its stats reply (``processed``, ``published``, ``counters``, ``rejected``).
+
+    Returns
+    -------
+    str
+        The table.
+    """
     from tabulate import tabulate
     rows = []
     for st in (*STAGES, "sensor_sim"):
         s = stats.get(st)
         if s is None:
             if st != "sensor_sim":        # the simulator has usually exited by the time stats are asked
-                rows.append([st, "no answer", "", "", "", "", ""])
+                rows.append([st, "no answer", "", "", "", "", "", ""])
             continue
         c = s.get("counters") or {}
         rej = s.get("rejected") or {}
-        rows.append([st, s.get("processed", ""), s.get("published", ""), c.get("lost", 0), c.get("late", 0),
-                     c.get("behind", 0), ", ".join(f"{k} {v}" for k, v in rej.items()) or 0])
-    return tabulate(rows, headers=["stage", "processed", "published", "lost", "late", "behind", "rejected"],
-                    colalign=("left", "right", "right", "right", "right", "right", "right"))
+        rows.append([st, s.get("processed", ""), s.get("published", ""), c.get("republished", 0), c.get("lost", 0),
+                     c.get("late", 0), c.get("behind", 0), ", ".join(f"{k} {v}" for k, v in rej.items()) or 0])
+    return tabulate(rows, headers=["stage", "processed", "published", "republished", "lost", "late", "behind",
+                                   "rejected"],
+                    colalign=("left", "right", "right", "right", "right", "right", "right", "right"))
 
 
 def write_outputs(out: Path, rec, n: int, gaps: list[int], args, stats: dict | None = None, label: str = "",
