@@ -379,7 +379,8 @@ def measurement_noise(par, z, T, R):
 def model_inputs(par, inp, u):
     """u(k) from the sample's inputs: loads (Eq. 8), the lateral curves at those loads, the mu used for F_y
     (``mu_feedback``, clipped to [mu_min, mu_max], at least ``mu_floor_margin`` x sqrt(a_X^2 + a_Y^2)/g:
-    the road carries at least the measured acceleration)."""
+    the road carries at least the measured acceleration), and each wheel's small slip and slip-corrected CG
+    speed (once per sample, for the wheel-speed row, the spin-up gate and a restart)."""
     veh = par.vehicle
     u.steer = inp.steer
     u.cos_d = math.cos(inp.steer)
@@ -404,6 +405,9 @@ def model_inputs(par, inp, u):
         u.lateral[i, 1] = C
         u.lateral[i, 2] = D
         u.lateral[i, 3] = E
+    for i in range(4):              # after every F_z: cg_speed needs the whole u
+        u.small_slip[i] = small_slip(par, u, i)
+        u.wheel_speed[i] = wheel_cg_speed(par, u, i)
     u.speed_row = 0.0
     u.rest_row = 0.0
     u.relax = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
@@ -429,7 +433,7 @@ def wheel_excess_update(par, st, u, ax, T, restart):
     e_i <- (e_i + (v_i - v_i,prev) - a_X T) exp(-T / ``wheel_spin_time``); 0 at a (re)start."""
     fade = math.exp(-T / par.wheel_spin_time) if T > 0.0 else 1.0
     for i in range(4):
-        v = wheel_cg_speed(par, u, i)
+        v = u.wheel_speed[i]
         if restart:
             st.wheel_excess[i] = 0.0
         else:
@@ -446,8 +450,8 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     wsum = 0.0
     sd_min = math.inf
     for i in range(4):
-        lam = small_slip(par, u, i)
-        v = wheel_cg_speed(par, u, i)
+        lam = u.small_slip[i]
+        v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
         gd = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
         u.speed_weights[i] = 0.0
@@ -556,8 +560,8 @@ def restart_speed(par, u):
     v = np.empty(4)
     sd = np.empty(4)
     for i in range(4):
-        lam = small_slip(par, u, i)
-        v[i] = wheel_cg_speed(par, u, i)
+        lam = u.small_slip[i]
+        v[i] = u.wheel_speed[i]
         sd[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v[i]) * abs(lam)
     order = np.argsort(v)
     k = order[2] if braking else order[1]
