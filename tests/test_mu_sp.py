@@ -253,3 +253,24 @@ def test_resume_from_a_mu_message_keeps_its_interval():
     _, again = sp.step(st2, _msg(sp.tire, 0.0, 0.0, 0.6, 0.61, vx=0.0))     # at rest: nothing new
     for q in ("mu_lo_fl", "mu_fl", "mu_hi_fl"):
         assert again[q] == pytest.approx(out[q], rel=0.04), q
+
+
+def test_ray_tables_are_shared_per_tire_and_bounded():
+    """RayTable.of builds a tire's table once (the same object for equal parameters, read-only) and keeps at most
+    RAY_TABLES_MAX of them: a process that meets more tires rebuilds the oldest instead of growing."""
+    import dataclasses
+    from services.common.params import TireParams
+    from services.common.tire import MagicFormulaTire
+    from services.mu_sp import similarity
+
+    tires = [MagicFormulaTire(dataclasses.replace(TireParams(), theta_y=0.15 + 0.001 * i))
+             for i in range(similarity.RAY_TABLES_MAX + 1)]
+    first = similarity.RayTable.of(tires[0])
+    assert similarity.RayTable.of(MagicFormulaTire(tires[0].params)) is first
+    assert not first.slopes.flags.writeable
+    for t in tires[1:]:
+        similarity.RayTable.of(t)
+    assert len(similarity._RAY_TABLES) <= similarity.RAY_TABLES_MAX
+    assert tires[0].params not in similarity._RAY_TABLES             # the oldest went
+    again = similarity.RayTable.of(tires[0])
+    assert again is not first and np.array_equal(again.slopes, first.slopes)

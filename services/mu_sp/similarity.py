@@ -73,8 +73,10 @@ def derive_baseline(tire: MagicFormulaTire, n_fit: int = 2001) -> SimilarityBase
                               initial_slope=float(f(h)) / h)
 
 
-#: :meth:`RayTable.of`'s tables, by the tire's parameters.
+#: :meth:`RayTable.of`'s tables, by the tire's parameters, the most recently built last; at most
+#: ``RAY_TABLES_MAX`` (~3.2 MB each) are kept, so a fleet process serving many vehicle files stays bounded.
 _RAY_TABLES: dict = {}
+RAY_TABLES_MAX = 8
 
 
 class RayTable:
@@ -113,6 +115,8 @@ class RayTable:
             table.slopes.flags.writeable = False
             table.log_slips.flags.writeable = False
             _RAY_TABLES[tire.params] = table
+            while len(_RAY_TABLES) > RAY_TABLES_MAX:
+                del _RAY_TABLES[next(iter(_RAY_TABLES))]
         return table
 
     def slip(self, k):
