@@ -47,8 +47,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout, whichever is installed
 from vdse.benchinfo import machine_line, write_result  # noqa: E402
+from services.common.transport import data_publisher  # noqa: E402
 from vdse.pipeline.measure import (STAGES, Arrivals, ProcWatch, add_stage_arg_option, cpu_times,  # noqa: E402
-                                   data_publisher, drain, loadavg, machine_share, paced_publish, parse_stage_args,
+                                   drain, loadavg, machine_share, paced_publish, parse_stage_args,
                                    pct_ms, sensor_payloads, source_log, start_stages, wait_tokens)
 
 from services.common import schema  # noqa: E402

@@ -138,13 +138,6 @@ def sensor_payloads(cols: dict[str, np.ndarray], n: int, run_id: str, first: int
 
 
 # ---------------------------------------------------------------- zenoh helpers
-def data_publisher(session, key: str):
-    import zenoh
-    return session.declare_publisher(key, encoding=zenoh.Encoding("application/msgpack"),
-                                     congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
-
-
 class Arrivals:
     """A subscriber callback that only timestamps and keeps the payload (decoded after the run)."""
 
