@@ -38,7 +38,7 @@ def describe(e: schema.SchemaError) -> str:
 
 
 def _too_large(topic: str, n: int) -> schema.SchemaError:
-    return schema.SchemaError("too_large", f"payload of {n} bytes, at most {schema.MAX_PAYLOAD.get(topic, 8192)} "
+    return schema.SchemaError("too_large", f"payload of {n} bytes, at most {schema.max_payload(topic)} "
                               "accepted")
 
 

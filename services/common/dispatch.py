@@ -216,7 +216,7 @@ class Dispatch:
             ``schema.MAX_PAYLOAD`` of the topic (looked up if not given).
         """
         if cap is None:
-            cap = schema.MAX_PAYLOAD.get(topic, 8192)
+            cap = schema.max_payload(topic)
         item = self.admission.receive(topic, cap, sample)
         if item is not None:
             self._inbox.append(item)
@@ -237,7 +237,7 @@ class CallbackDispatch(Dispatch):
         object
             The subscriber (``undeclare()``).
         """
-        cap = schema.MAX_PAYLOAD.get(topic, 8192)
+        cap = schema.max_payload(topic)
         receive, pump = self.receive, self.pump
 
         def cb(sample) -> None:
@@ -299,7 +299,7 @@ class PollDispatch(Dispatch):
             The subscriber (``undeclare()``).
         """
         sub = transport.subscribe_channel(key, POLL_CAPACITY, self.ring)
-        self._channels.append((topic, schema.MAX_PAYLOAD.get(topic, 8192), sub))
+        self._channels.append((topic, schema.max_payload(topic), sub))
         return sub
 
     def burst(self) -> None:

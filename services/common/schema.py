@@ -63,6 +63,21 @@ MAX_SEQ = 2**63 - 1
 #: field, long ``run``/``impl``/``src`` strings and a few extra fields: 335 B sensors, 706 B truth, 346 B
 #: tire_force, 749 B state, 438 B mu). What a stage buffers per message is bounded by it.
 MAX_PAYLOAD = {"sensors": 4096, "truth": 8192, "tire_force": 4096, "state": 8192, "mu": 4096}
+MAX_PAYLOAD_OTHER = 8192     # any other topic (diagnostics, a topic another implementation adds) [bytes]
+
+
+def max_payload(topic: str) -> int:
+    """The largest payload accepted on ``topic`` [bytes] (:data:`MAX_PAYLOAD`, else ``MAX_PAYLOAD_OTHER``).
+
+    Parameters
+    ----------
+    topic : str
+
+    Returns
+    -------
+    int
+    """
+    return MAX_PAYLOAD.get(topic, MAX_PAYLOAD_OTHER)
 
 
 @dataclass(frozen=True)
@@ -350,8 +365,8 @@ def validate(topic: str, msg: Any) -> dict:
 def check_size(topic: str, payload) -> None:
     """Raise ``SchemaError("too_large")`` when ``payload`` is longer than :data:`MAX_PAYLOAD` of ``topic``."""
     n = len(payload)
-    if n > MAX_PAYLOAD.get(topic, 8192):
-        raise SchemaError("too_large", f"payload of {n} bytes, at most {MAX_PAYLOAD.get(topic, 8192)} accepted")
+    if n > max_payload(topic):
+        raise SchemaError("too_large", f"payload of {n} bytes, at most {max_payload(topic)} accepted")
 
 
 def decode_valid(topic: str, payload: bytes) -> dict | None:
