@@ -94,7 +94,7 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
             for i in range(N):
                 t_pub[i] = time.perf_counter()
                 pubs[i].put(payloads[i][0])
-            drain(lambda: len(mu), N, 10.0, 120.0)
+            drain(lambda: len(mu), N, 120.0, 120.0)      # no idle cut: a cold cache compiles ~25 s first
             if len(mu) < N:
                 raise RuntimeError(f"join: only {len(mu)} of {N} vehicles got their first mu within 120 s")
             items = [(pubs[i], payloads[i][k]) for k in range(1, n) for i in range(N)]
