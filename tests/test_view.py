@@ -64,10 +64,15 @@ def test_layout_is_generated_and_every_path_names_a_schema_field():
 @pytest.fixture
 def view():
     mesh = Mesh(["test", "view"])
-    port = free_ports(1)[0]
-    proc = subprocess.Popen([sys.executable, "-m", "vdse.cli", "view", "--port", str(port), "--health-s", "0.3",
-                             "--vehicle-id", "*", *mesh.args("view")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    for _ in range(3):
+        # free_ports releases the port it found; a zenoh listener on port 0 can be given it before vdse view
+        # binds it (seen once on a fresh clone: "Failed to bind port: Address already in use"): then another port
+        port = free_ports(1)[0]
+        proc = subprocess.Popen([sys.executable, "-m", "vdse.cli", "view", "--port", str(port), "--health-s",
+                                 "0.3", "--vehicle-id", "*", *mesh.args("view")], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+        if not _port_taken_at_start(proc, port):
+            break
     try:
         with zenoh.open(mesh.config("test")) as session:
             yield session, proc, port
@@ -75,6 +80,25 @@ def view():
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=20)
+
+
+def _port_taken_at_start(proc, port) -> bool:
+    """Wait until ``port`` accepts a connection (True: no) or ``proc`` exits; True if it exited because the
+    port was taken by then (anything else is the test's to see)."""
+    import socket
+    end = time.monotonic() + 60
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return False
+        except OSError:
+            time.sleep(0.1)
+    if proc.poll() is None:
+        return False
+    _, err = proc.communicate()
+    if "Address already in use" in err:
+        return True
+    raise AssertionError(err)
 
 
 def connect(port, proc):
