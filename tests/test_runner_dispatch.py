@@ -195,6 +195,17 @@ def test_warm_up_steps_one_core_on_a_synthetic_sample_and_survives_a_core_that_r
     r2.close()
 
 
+def test_the_liveliness_token_is_declared_only_once_the_warm_up_is_done_and_inputs_are_processed():
+    """A source waiting for the token (--wait-for) must not start into a warm-up that can take ~24 s."""
+    r, shared, bus = _runner()
+    seen = {}
+    shared["on_step"] = lambda t: seen.setdefault("tokens_at_warm_up", dict(bus.tokens))
+    r.start()
+    assert seen["tokens_at_warm_up"] == {}                  # the warm-up step ran with no token yet
+    assert list(bus.tokens) == ["vdse/ego/alive/mu_sp"] and r.dispatch.ready
+    r.close()
+
+
 def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
     r, shared, bus = _runner(realtime=True)
     now = time.monotonic()

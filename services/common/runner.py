@@ -270,23 +270,26 @@ class StageRunner:
 
     def start(self) -> None:
         """Subscribe (inputs are queued from now on), declare the stats queryable, fetch the seeds, declare
-        the liveliness token and the last-value queryables, warm a core up; then process the inputs."""
+        the last-value queryables, warm a core up, process the inputs; then declare the liveliness token
+        (alive means serving)."""
         t, spec, vid = self.transport, self.spec, self.vehicle_id
         topics = self._topics()
         self._subs = [self.dispatch.subscribe(t, topic, schema.key(vid, topic)) for topic in topics]
         self._queryables = [t.queryable(schema.stats_key(vid, spec.name), self._on_stats_query)]
         # before our own last-value queryables and token exist
         self.seeds.update(fetch_seeds(t, vid, spec.output, spec.impl, spec.feedback, self.log))
-        # a wildcard stage is alive for every vehicle (token vdse/*/alive/<stage>) and also declares
-        # vdse/<id>/alive/<stage> for each of the first FLEET_TOKENS vehicles it has seen
-        self._tokens[vid] = t.token(schema.alive_key(vid, spec.name))
-        self.log(f"{spec.impl} serving vdse/{vid}/{{{','.join(topics)}}} -> {spec.output} "
-                 f"({'realtime' if self.realtime else 'lockstep'}"
-                 f"{f', polled every {self.poll_s * 1e3:g} ms' if self.poll_s else ''})")
         self._queryables += [t.queryable(schema.key(vid, topic), self.cache.handler(topic))
                              for topic in dict.fromkeys(topics + [spec.output])]
         self._warm_up()
         self.dispatch.ready = True          # inputs that arrived during the start are processed from now on
+        # alive only once it serves: a source that waits for the token (--wait-for) does not run into a
+        # warm-up (~24 s on a cold compile cache). A wildcard stage is alive for every vehicle (token
+        # vdse/*/alive/<stage>) and also declares vdse/<id>/alive/<stage> for each of the first
+        # FLEET_TOKENS vehicles it has seen
+        self._tokens[vid] = t.token(schema.alive_key(vid, spec.name))
+        self.log(f"{spec.impl} serving vdse/{vid}/{{{','.join(topics)}}} -> {spec.output} "
+                 f"({'realtime' if self.realtime else 'lockstep'}"
+                 f"{f', polled every {self.poll_s * 1e3:g} ms' if self.poll_s else ''})")
 
     def close(self) -> None:
         """Stop processing, undeclare the subscribers, then (once a callback at work is done) the tokens,

@@ -66,7 +66,7 @@ def wait_for_stages(session: zenoh.Session, vehicle_id: str, stages: list[str], 
 
 def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego", realtime: bool = False,
          rate: float = 100.0, resend_timeout: float = 0.3, wait_for: list[str] | None = None,
-         wait_timeout: float = 30.0, stop: threading.Event | None = None, quiet: bool = False) -> int:
+         wait_timeout: float = 60.0, stop: threading.Event | None = None, quiet: bool = False) -> int:
     stop = stop or threading.Event()
     n = len(log["t"])
     truth = has_truth(log) and all(c in log for c in TRUTH)
@@ -194,7 +194,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lockstep: re-publish the pending sample after this many seconds without its mu")
     parser.add_argument("--wait-for", default="", metavar="STAGE,...",
                         help="wait until these stages are alive (liveliness) before the first sample")
-    parser.add_argument("--wait-timeout", type=float, default=30.0)
+    parser.add_argument("--wait-timeout", type=float, default=60.0, metavar="S",
+                        help="give up (exit 4) when the --wait-for stages are not alive after S s; a stage is alive once "
+                             "warmed up, ~24 s on a cold compile cache (default 60)")
 
 
 def cli(argv: list[str] | None = None) -> int:
