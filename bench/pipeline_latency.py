@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     me = ProcWatch("bench (source)", os.getpid())
     try:
         with zenoh.open(mesh.config("bench")) as session:
-            pub = data_publisher(session, schema.key(vid, "sensors"))
+            pub = data_publisher(session, schema.key(vid, "sensors"), realtime=True)
             mu = Arrivals()
             sub_mu = session.declare_subscriber(schema.key(vid, "mu"), mu)
             sizes: dict[str, list[int]] = {"tire_force": [], "state": [], "mu": []}

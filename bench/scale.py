@@ -83,7 +83,7 @@ def trial(N: int, args, cols, logs_root: Path) -> dict:
     res = {"N": N, "offered": N * rate, "published": N * n, "error": ""}
     try:
         with zenoh.open(mesh.config("bench")) as session:
-            pubs = [data_publisher(session, schema.key(v, "sensors")) for v in vids]
+            pubs = [data_publisher(session, schema.key(v, "sensors"), realtime=True) for v in vids]
             mu = Arrivals()
             sub = session.declare_subscriber("vdse/*/mu", mu)
             wait_tokens(session, "vdse/*/alive/*", STAGES, 60.0, procs)

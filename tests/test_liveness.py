@@ -66,15 +66,14 @@ def test_sigstopped_stage_without_config_is_reported_within_1_5_s(stage, tmp_pat
         supervisor.stop_all([proc])
 
 
-def test_hung_stage_blocks_its_source_at_most_1_5_s(tmp_path):
-    """A source started without a config file (zconfig defaults) publishes with the stages' blocking,
-    reliable publisher (``runner.data_publisher``) at 500 Hz, 64 kB each (malformed: the stages only count
-    them), to tire_force_rls and state_ckf. tire_force_rls is SIGSTOPped: once the queue to it is full a
-    put blocks until Zenoh closes that link (``block/wait_before_close``, 1 s by default here, 5 s in
-    Zenoh). Asserted: no put blocks longer than 1.5 s, and state_ckf (the healthy sibling) goes on
-    receiving: it counts at least half of the messages put after the longest block."""
+def _put_past_a_hung_stage(tmp_path, realtime):
+    """A source started without a config file (zconfig defaults) publishes with the stages' publisher
+    (``transport.data_publisher``, blocking or, ``realtime``, dropping on congestion) at 500 Hz, 64 kB each
+    (malformed: the stages only count them), to tire_force_rls and state_ckf, for 5 s after tire_force_rls
+    is SIGSTOPped. Returns the longest put [s], the number of puts after it and how many of all the puts
+    state_ckf (the healthy sibling) counted."""
     import argparse
-    from services.common.runner import data_publisher
+    from services.common.transport import data_publisher
     from services.common.zconfig import add_config_arguments, get_config_from_args
     (port,) = free_ports(1)
     p = argparse.ArgumentParser()
@@ -89,7 +88,7 @@ def test_hung_stage_blocks_its_source_at_most_1_5_s(tmp_path):
     try:
         with zenoh.open(conf) as session:
             assert wait_alive(session, "ego", ["tire_force_rls", "state_ckf"], 60), [x.tail() for x in procs]
-            pub = data_publisher(session, "vdse/ego/sensors")
+            pub = data_publisher(session, "vdse/ego/sensors", realtime)
             payload = b"\xc1" * 64000
             time.sleep(0.5)
             before = rejected(session)
@@ -113,9 +112,28 @@ def test_hung_stage_blocks_its_source_at_most_1_5_s(tmp_path):
             finally:
                 os.kill(procs[0].popen.pid, signal.SIGCONT)
         later = sum(1 for t in times if t > worst_end)
-        print(f"longest put {worst:.3f} s; {len(times)} puts, {later} after it; sibling counted "
-              f"{None if after is None else after - (before or 0)}")
-        assert worst <= DEADLINE_S, worst
-        assert after is not None and after - (before or 0) >= later // 2, (before, after, later)
+        counted = None if after is None else after - (before or 0)
+        print(f"{'realtime' if realtime else 'lockstep'}: longest put {worst:.3f} s; {len(times)} puts, "
+              f"{later} after it; sibling counted {counted}")
+        return worst, len(times), later, counted
     finally:
         supervisor.stop_all(procs)
+
+
+def test_hung_stage_blocks_its_lockstep_source_at_most_1_5_s(tmp_path):
+    """Lockstep: once the queue to the stopped stage is full a put blocks until Zenoh closes that link
+    (``block/wait_before_close``, 1 s by default here, 5 s in Zenoh). Asserted: no put blocks longer than
+    1.5 s, and the sibling goes on receiving: it counts at least half of the messages put after the
+    longest block."""
+    worst, _, later, counted = _put_past_a_hung_stage(tmp_path, realtime=False)
+    assert worst <= DEADLINE_S, worst
+    assert counted is not None and counted >= later // 2, (counted, later)
+
+
+def test_hung_stage_never_blocks_a_realtime_source(tmp_path):
+    """Real time: the publisher drops the stopped stage's messages after ``drop/wait_before_drop`` (1 ms)
+    instead of blocking. Asserted: no put takes 0.25 s (the lockstep publisher's block is 1 s; the rest
+    is margin for a loaded machine), and the sibling counts at least half of all the puts."""
+    worst, n, _, counted = _put_past_a_hung_stage(tmp_path, realtime=True)
+    assert worst <= 0.25, worst
+    assert counted is not None and counted >= n // 2, (counted, n)

@@ -234,7 +234,7 @@ class StageRunner:
     def run(self, conf: zenoh.Config, stop: threading.Event | None = None) -> int:
         """Open a Zenoh session on ``conf`` and :meth:`serve` on it until ``stop`` is set; 0 once closed."""
         with zenoh.open(conf) as session:
-            self.transport = ZenohTransport(session)
+            self.transport = ZenohTransport(session, realtime=self.realtime)
             self.serve(stop)
         self.log("stopped")
         return 0

@@ -23,8 +23,11 @@ def intersects(a: str, b: str) -> bool:
     return zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b))
 
 
-def data_publisher(session: zenoh.Session, key_expr: str):
-    """A publisher for lockstep-safe data: msgpack encoding, reliable, blocking on congestion.
+def data_publisher(session: zenoh.Session, key_expr: str, realtime: bool = False):
+    """A data publisher: msgpack encoding, reliable; on a full queue to a peer it blocks (lockstep: back-
+    pressure, nothing is lost) or, in real time, drops that peer's message after Zenoh's
+    ``congestion_control/drop/wait_before_drop`` (1 ms), so a hung subscriber never holds its source or its
+    siblings back; what it misses is counted ``lost`` downstream (the sequence gap).
 
     Parameters
     ----------
@@ -32,14 +35,16 @@ def data_publisher(session: zenoh.Session, key_expr: str):
         The session to declare it on.
     key_expr : str
         Its key, e.g. ``vdse/ego/mu``.
+    realtime : bool
+        Drop instead of blocking on congestion.
 
     Returns
     -------
     zenoh.Publisher
     """
+    cc = zenoh.CongestionControl.DROP if realtime else zenoh.CongestionControl.BLOCK
     return session.declare_publisher(key_expr, encoding=zenoh.Encoding(schema.ENCODING),
-                                     congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
+                                     congestion_control=cc, reliability=zenoh.Reliability.RELIABLE)
 
 
 @dataclass
@@ -92,10 +97,13 @@ class ZenohTransport:
     Parameters
     ----------
     session : zenoh.Session
+    realtime : bool
+        Its data publishers drop on congestion instead of blocking (:func:`data_publisher`).
     """
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, realtime: bool = False):
         self.session = session
+        self.realtime = realtime
         self._encoding = zenoh.Encoding(schema.ENCODING)
 
     def subscribe(self, key, callback):
@@ -106,7 +114,7 @@ class ZenohTransport:
         return self.session.declare_subscriber(key, channel(capacity))
 
     def publisher(self, key):
-        return data_publisher(self.session, key)
+        return data_publisher(self.session, key, self.realtime)
 
     def put(self, key, payload):
         self.session.put(key, payload, encoding=self._encoding)

@@ -95,8 +95,8 @@ def main(conf: zenoh.Config, log: dict[str, np.ndarray], vehicle_id: str = "ego"
         query.reply(schema.stats_key(vehicle_id, STAGE), msgpack.packb(d, use_bin_type=True))
 
     with zenoh.open(conf) as session:
-        pub_s = data_publisher(session, schema.key(vehicle_id, "sensors"))
-        pub_t = data_publisher(session, schema.key(vehicle_id, "truth"))
+        pub_s = data_publisher(session, schema.key(vehicle_id, "sensors"), realtime)
+        pub_t = data_publisher(session, schema.key(vehicle_id, "truth"), realtime)
         sub = session.declare_subscriber(schema.key(vehicle_id, "mu"), lambda s: mu_q.put(s.payload.to_bytes()))
         qbl = session.declare_queryable(schema.stats_key(vehicle_id, STAGE), on_query)
         token = session.liveliness().declare_token(schema.alive_key(vehicle_id, STAGE))
