@@ -206,6 +206,42 @@ def test_the_liveliness_token_is_declared_only_once_the_warm_up_is_done_and_inpu
     r.close()
 
 
+def test_the_inbox_is_bounded_in_memory_and_drops_its_oldest_inputs_counted():
+    """A flood of valid inputs faster than the core steps (here: not processing at all) cannot grow the
+    process: the inbox keeps at most INBOX_BYTES of them (charged input_bytes, which the real memory stays
+    below: measured with tracemalloc), drops its oldest, counts them ``inbox_overflow``, and then steps the
+    newest in order."""
+    import tracemalloc
+
+    from services.common.dispatch import INBOX_BYTES
+    r, shared, bus = _runner(started=True, realtime=False)
+    r.dispatch.ready = False                       # nothing is processed: everything waits in the inbox
+
+    def padded(seq):                               # valid, near the 8 KB cap of the topic: long envelope strings
+        m = msgpack.unpackb(_state(seq))
+        m.update(run="r" * 3000, impl="i" * 3000, src="s" * 1500)
+        return msgpack.packb(m)
+    payloads = [padded(k) for k in range(12000)]   # ~94 MiB of payload
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for p in payloads:
+            bus.deliver(KEY, p)
+        held = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    n = r.dispatch.queued
+    assert 0 < n < len(payloads) and r.dispatch.queued_bytes <= INBOX_BYTES
+    assert held <= INBOX_BYTES, held
+    assert r.counts.process["inbox_overflow"] == len(payloads) - n
+    assert msgpack.unpackb(next(iter(bus.query("vdse/ego/stats/mu_sp")))[1])["process"]["inbox_overflow"] == \
+        len(payloads) - n
+    r.dispatch.ready = True
+    r.dispatch.pump()
+    assert shared["order"] == [k * 0.01 for k in range(len(payloads) - n, len(payloads))]
+    r.close()
+
+
 def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
     r, shared, bus = _runner(realtime=True)
     now = time.monotonic()

@@ -242,6 +242,24 @@ def test_seq_is_bounded_to_int64_and_src_is_an_optional_string():
     assert "src" not in schema.payload_fields({**base, "src": "p1"})
 
 
+def test_unknown_fields_are_accepted_up_to_max_extra_fields_then_too_large():
+    """Small extra fields cost ~100 B each once decoded: their number is capped, so what a stage buffers per
+    message is bounded in memory, not only on the wire."""
+    base = {"seq": 0, "schema": 1, "stage": "x", "run": "r", "impl": "i", "src": "s", "t": 0.0, "steer": 0.0,
+            "ax": 0.0, "ay": 0.0, "yaw_rate": 0.0,
+            **{f"omega_{w}": 0.0 for w in ("fl", "fr", "rl", "rr")},
+            **{f"torque_{w}": 0.0 for w in ("fl", "fr", "rl", "rr")}}
+    most = {**base, **{f"x{j}": 1 for j in range(schema.MAX_EXTRA_FIELDS)}}
+    assert len(packed(most)) < schema.max_payload("sensors")
+    assert schema.decode("sensors", packed(most))["x0"] == 1
+    assert schema.validate("sensors", most)["x0"] == 1
+    one_more = {**most, "y": 1}
+    for check in (lambda: schema.decode("sensors", packed(one_more)), lambda: schema.validate("sensors", one_more)):
+        with pytest.raises(schema.SchemaError) as e:
+            check()
+        assert e.value.reason == "too_large" and f"{schema.MAX_EXTRA_FIELDS} others" in str(e.value)
+
+
 def test_a_payload_over_the_topic_cap_is_too_large_and_every_valid_message_is_far_below():
     for topic, cap in schema.MAX_PAYLOAD.items():
         f = {x.name: 1.0 for x in schema.FIELDS[topic]}

@@ -11,7 +11,10 @@ oldest; lockstep: a FIFO that blocks Zenoh when full) that the main thread drain
 the outputs of a burst are put together (:class:`Outbox`).
 
 Both: the suspects (see :mod:`.admission`) are checked by the main thread when the inbox is empty, at most
-``SUSPECT_SHARE`` of the time; a housekeeping function (vehicle eviction) runs about once a second.
+``SUSPECT_SHARE`` of the time; a housekeeping function (vehicle eviction) runs about once a second. The
+inbox holds at most ``INBOX_BYTES`` (64 MiB) of inputs, each charged :func:`input_bytes` (its payload and
+an upper bound of its decoded map): beyond, its oldest inputs are dropped and counted ``inbox_overflow`` (a flood of valid messages faster than the core steps cannot grow the process; in real
+time an input that waited that long would be shed anyway, in lockstep the source re-sends).
 """
 from __future__ import annotations
 
@@ -29,6 +32,8 @@ CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at
 INLINE_OFF_S = 1.0          # ... and for this long after, every input goes to the main thread
 POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's channel holds (~10 s of a 200-vehicle fleet)
 POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
+INBOX_BYTES = 64 * 2**20    # memory the inputs waiting in the inbox take at most (estimated: input_bytes)
+ENTRY_BYTES = 120           # a decoded message's map entry at most: key str (~60 B), float (24 B), slot (~40 B)
 SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
 SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
 
@@ -97,6 +102,14 @@ class Outbox:
         self._box = None
 
 
+def input_bytes(item) -> int:
+    """What an inbox item ``(topic, key, payload, t_in, message)`` takes at most in memory: its payload, as
+    much again for the decoded values (no value takes more than its bytes on the wire: the strings) and
+    ``ENTRY_BYTES`` per entry of its decoded map (measured with tracemalloc: 0.55-0.89 of this charge, from a
+    plain state message of 511 B to one of 8 KB with 32 extra fields and long envelope strings)."""
+    return 2 * len(item[2]) + ENTRY_BYTES * len(item[4])
+
+
 class Dispatch:
     """The inbox, processed in arrival order by one thread at a time; what both strategies share.
 
@@ -121,6 +134,8 @@ class Dispatch:
         self.process, self.admission, self.outbox, self.error = process, admission, outbox, error
         self.ready = False
         self._inbox: deque = deque()
+        self._inbox_bytes = 0            # input_bytes of the inbox's items (bounded by INBOX_BYTES)
+        self._inbox_lock = threading.Lock()
         self._work = threading.Lock()
         self._wake = threading.Event()   # set by a callback that hands the rest of the inbox to the main thread
         self._inline_off_until = 0.0     # monotonic time until which callbacks do not process (see pump)
@@ -129,6 +144,34 @@ class Dispatch:
     def queued(self) -> int:
         """Inputs waiting in the inbox."""
         return len(self._inbox)
+
+    @property
+    def queued_bytes(self) -> int:
+        """:func:`input_bytes` of the inputs waiting in the inbox (at most ``INBOX_BYTES``)."""
+        return self._inbox_bytes
+
+    def queue(self, item) -> None:
+        """Append an admitted input to the inbox; while its inputs take more than ``INBOX_BYTES``
+        (:func:`input_bytes`), its oldest are dropped, counted ``inbox_overflow`` (per process; downstream
+        they are ``lost``).
+        Any thread."""
+        with self._inbox_lock:
+            inbox = self._inbox
+            inbox.append(item)
+            self._inbox_bytes += input_bytes(item)
+            while self._inbox_bytes > INBOX_BYTES and len(inbox) > 1:
+                old = inbox.popleft()
+                self._inbox_bytes -= input_bytes(old)
+                self.admission.stats.process["inbox_overflow"] += 1
+
+    def _next(self):
+        """The oldest input of the inbox, or None."""
+        with self._inbox_lock:
+            if not self._inbox:
+                return None
+            item = self._inbox.popleft()
+            self._inbox_bytes -= input_bytes(item)
+            return item
 
     @property
     def inline(self) -> bool:
@@ -184,8 +227,11 @@ class Dispatch:
             backlog = len(inbox) > 1 and self.outbox.hold()
             try:
                 t0 = time.monotonic()
-                while inbox and self.ready:
-                    self.process(*inbox.popleft())
+                while self.ready:
+                    item = self._next()
+                    if item is None:
+                        break
+                    self.process(*item)
                     if budget is not None and time.monotonic() - t0 > budget:
                         over = True
                         break
@@ -219,11 +265,11 @@ class Dispatch:
             cap = schema.max_payload(topic)
         item = self.admission.receive(topic, cap, sample)
         if item is not None:
-            self._inbox.append(item)
+            self.queue(item)
 
     def check_suspects(self, budget: float) -> None:
         """The full check of the suspects for about ``budget`` s; the valid ones join the inbox."""
-        self.admission.check_suspects(budget, self._inbox.append)
+        self.admission.check_suspects(budget, self.queue)
 
 
 class CallbackDispatch(Dispatch):

@@ -21,7 +21,7 @@ by :func:`check_size` before it is decoded (the stages call it in Zenoh's callba
 
 A message that does not fit is rejected with :class:`SchemaError`; its ``reason`` is one of
 :data:`REASONS` and is what the stages count (``rejected`` counters). Unknown extra fields are allowed
-and ignored. Decoding never raises anything but :class:`SchemaError`.
+(at most ``MAX_EXTRA_FIELDS``) and ignored. Decoding never raises anything but :class:`SchemaError`.
 
 The codec is msgspec's msgpack decoder and encoder (C): for our maps ~2.5x faster to decode and ~3.5x to
 encode than msgpack-python, the same bytes out and the same Python objects in (`bench/codec.py`); any
@@ -64,6 +64,10 @@ MAX_SEQ = 2**63 - 1
 #: tire_force, 749 B state, 438 B mu). What a stage buffers per message is bounded by it.
 MAX_PAYLOAD = {"sensors": 4096, "truth": 8192, "tire_force": 4096, "state": 8192, "mu": 4096}
 MAX_PAYLOAD_OTHER = 8192     # any other topic (diagnostics, a topic another implementation adds) [bytes]
+#: Unknown fields a message may carry beyond its topic's and the envelope's (the shipped stages send none):
+#: a decoded field takes ~100 B in memory against ~6 B on the wire, so without a count cap an 8 KB payload
+#: of small extra fields decoded to ~75 KB, and a stage's buffers of them to ~150 MB per topic and vehicle.
+MAX_EXTRA_FIELDS = 32
 
 
 def max_payload(topic: str) -> int:
@@ -242,6 +246,9 @@ def _full_validate(topic: str, msg: Any) -> dict:
         raise SchemaError("missing_field", "field 'schema' is missing", "schema")
     if isinstance(msg["schema"], bool) or msg["schema"] != SCHEMA_VERSION:
         raise SchemaError("bad_version", f"schema {msg['schema']!r}, expected {SCHEMA_VERSION}", "schema")
+    if len(msg) > _MAX_FIELDS[topic]:
+        raise SchemaError("too_large", f"{len(msg)} fields, at most {_MAX_FIELDS[topic]} accepted (the topic's, "
+                          f"the envelope's and {MAX_EXTRA_FIELDS} others)")
     _scan(topic, msg)       # raises what the loop below would raise, several times faster (a flood of garbage)
     out = dict(msg)
     for f in ENVELOPE_FIELDS + FIELDS[topic]:
@@ -311,6 +318,8 @@ _TYPED = {t: _typed_decoder(t) for t in FIELDS}
 _SCAN = {t: tuple((f.name, f) + (_bounds(f)[1:] if f.kind == "float" else (None, None))
                   for f in ENVELOPE_FIELDS + FIELDS[t]) for t in FIELDS}
 _OPTIONAL = {t: _NAMES[t][2] for t in FIELDS}
+#: topic -> the most fields a message may have (its topic's, the envelope's and MAX_EXTRA_FIELDS)
+_MAX_FIELDS = {t: len(FIELDS[t]) + len(ENVELOPE) + MAX_EXTRA_FIELDS for t in FIELDS}
 _asdict = msgspec.structs.asdict
 _UNSET = msgspec.UNSET
 _MAP_FIRST = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}    # the first byte of a msgpack map
@@ -322,7 +331,7 @@ def _fast_ok(topic: str, msg: Any) -> bool:
 
     One loop over precomputed bounds instead of a type dispatch per field. :func:`decode` uses it for
     messages the typed decoder refused (e.g. ones with extra fields); :func:`validate` for decoded maps."""
-    if type(msg) is not dict:
+    if type(msg) is not dict or len(msg) > _MAX_FIELDS[topic]:
         return False
     get = msg.get
     seq = get("seq")

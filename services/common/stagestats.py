@@ -32,7 +32,8 @@ class StageStats:
     rejected : dict of str to Counter
         Rejected inputs by vehicle id and reason.
     process : Counter
-        Per process: ``refused_vehicles``, ``evicted``, ``rejected_unknown``, ``suspects_valid``, ``reports``.
+        Per process: ``refused_vehicles``, ``evicted``, ``rejected_unknown``, ``suspects_valid``, ``reports``,
+        ``inbox_overflow``.
     last_error : str
         The text of the latest error or rejection.
     """

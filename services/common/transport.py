@@ -146,7 +146,7 @@ class _Payload:
         return len(self._data)
 
     def to_bytes(self) -> bytes:
-        return self._data
+        return bytes(bytearray(self._data))         # a new object on every call, as zenoh.ZBytes gives
 
 
 class FakeSample:
