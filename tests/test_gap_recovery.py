@@ -26,6 +26,7 @@ from services.state_ckf import core as state_ckf
 from services.tire_force_rls import core as rls
 from vdse import evaluation as ev
 from vdse.estimator import Estimator
+from vdse.pipeline.faults import with_gap, with_jump
 
 SCENARIO = "clothoid_split_mu"
 GAPS = (0.1, 0.8, 2.0, 10.0, 60.0)
@@ -41,23 +42,6 @@ def log():
 @pytest.fixture(scope="module")
 def reference(log):
     return Estimator().replay(log)
-
-
-def with_gap(log, t0, gap):
-    """The log with a gap of ``gap`` s after t0 (module docstring); returns (log, index into the original)."""
-    dropped = min(gap, 2.0)
-    t = np.asarray(log["t"])
-    keep = np.flatnonzero((t <= t0) | (t > t0 + dropped))
-    out = {k: np.asarray(v)[keep] for k, v in log.items()}
-    out["t"] = np.where(out["t"] > t0, out["t"] + (gap - dropped), out["t"])
-    return out, keep
-
-
-def with_jump(log, t0, jump):
-    """t moves by ``jump`` s after t0 (a clock step, or a source restarted with another clock)."""
-    t = np.asarray(log["t"]).copy()
-    t[t > t0] += jump
-    return dict(log, t=t)
 
 
 def run_cores(log, configs=None):
@@ -290,7 +274,7 @@ import sys
 import numpy as np
 from vdse import evaluation as ev
 from vdse.estimator import Estimator
-from tests.test_gap_recovery import with_gap, with_jump
+from vdse.pipeline.faults import with_gap, with_jump
 log = ev.simulate_cached("split_accel_brake", seed=1, rate_hz=100.0, duration=6.0)
 gapped, _ = with_gap(log, 2.0, 0.8)          # the restart at 2.8 s, then braking with a locked wheel
 gapped = with_jump(gapped, 4.5, -1.0)        # and a step back at 4.5 s

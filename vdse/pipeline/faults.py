@@ -7,6 +7,7 @@
 * :func:`lossy_order` -- the order in which a lossy, reordering link delivers samples 0..n-1.
 * :func:`slow_rls_core` -- ``--core vdse.pipeline.faults:slow_rls_core``: the real RLS core, sleeping
   ``VDSE_SLOW_CORE_S`` s (default 0.02) per step, to make a real-time stage fall behind.
+* :func:`with_gap`, :func:`with_jump` -- a log with a gap in its samples, or with its clock stepped.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import time
 from typing import Any, Mapping
 
 import msgpack
+import numpy as np
 
 from services.common import schema
 
@@ -145,3 +147,53 @@ class SlowCore:
 def slow_rls_core(vehicle_cfg, args):
     from services.tire_force_rls.core import TireForceRLS
     return SlowCore(TireForceRLS(vehicle_cfg), float(os.environ.get("VDSE_SLOW_CORE_S", "0.02")))
+
+
+def with_gap(log: Mapping[str, Any], t0: float, gap: float, dropped_max: float = 2.0):
+    """The log with a gap of ``gap`` s after ``t0``: the samples in (t0, t0 + min(gap, dropped_max)] are
+    dropped and t after them moves on by the rest, gap - min(gap, dropped_max) (the stages see only t: a gap
+    of ``gap`` s after which the car is where the log has it).
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+        Columns of equal length, ``t`` among them [s].
+    t0 : float
+        Last sample before the gap [s].
+    gap : float
+        The gap's length [s].
+    dropped_max : float
+        The most samples dropped, in seconds of the log.
+
+    Returns
+    -------
+    (dict, numpy.ndarray)
+        The log with the gap, and the index of each of its samples in the original.
+    """
+    dropped = min(gap, dropped_max)
+    t = np.asarray(log["t"])
+    keep = np.flatnonzero((t <= t0) | (t > t0 + dropped))
+    out = {k: np.asarray(v)[keep] for k, v in log.items()}
+    out["t"] = np.where(out["t"] > t0, out["t"] + (gap - dropped), out["t"])
+    return out, keep
+
+
+def with_jump(log: Mapping[str, Any], t0: float, jump: float) -> dict:
+    """The log with t moved by ``jump`` s after ``t0`` (a clock step, or a source restarted with another
+    clock); nothing dropped.
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+    t0 : float
+        [s]
+    jump : float
+        [s], either sign.
+
+    Returns
+    -------
+    dict
+    """
+    t = np.asarray(log["t"]).copy()
+    t[t > t0] += jump
+    return dict(log, t=t)
