@@ -37,7 +37,8 @@ docs/evaluation.md are measured):
   one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the
   restarted filter the wrong way.
 * While ``recovering`` and the forces brake, a prior below the second fastest wheel by more than the wheel
-  gate moves up to it (:func:`recovery_bound`): in an ABS stop on four wheels the restart wheel slips too,
+  gate moves up to it (:func:`recovery_bound`; not to a wheel that spun up beyond the body since the restart:
+  a released wheel overshoots the road): in an ABS stop on four wheels the restart wheel slips too,
   and its speed is only a lower bound.
 
 The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
@@ -569,19 +570,41 @@ def restart_speed(par, u):
 
 
 @njit
-def recovery_bound(par, u, x, S):
+def recovery_bound(par, u, excess, x, S):
     """While recovering from a gap and the forces brake: the car is at least as fast as its second fastest
     braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it.
+    A wheel whose speed rose by more than ``wheel_spin_gate`` beyond the body's since the restart
+    (``excess``, :func:`wheel_excess_update`) does not count: a locked wheel that is released spins back up
+    and overshoots the road, and on split mu both wheels of a side are released together (the SUV's rebound
+    moved a restarted prior 2.7 m/s above the car, and the wheel gate then kept every wheel out for 8 s).
+    The price: a wheel that legitimately recovers from an ABS dip right after the restart does not count
+    either, so in an ABS stop on four wheels the bound can stay on a slipping wheel (analysis/gap_sweep.py).
     (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
     force lags and calls a wheel driven that already brakes.)"""
-    v, sd = restart_speed(par, u)
+    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    if not braking:
+        return
+    first = -math.inf
+    second = -math.inf
+    sd = 0.0
+    sd_first = 0.0
+    for i in range(4):
+        if excess[i] > par.wheel_spin_gate:
+            continue
+        v = u.wheel_speed[i]
+        g = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(u.small_slip[i])
+        if v > first:
+            second, sd = first, sd_first
+            first, sd_first = v, g
+        elif v > second:
+            second, sd = v, g
+    if second == -math.inf:
+        return
     var_vx = 0.0
     for j in range(N_STATES):
         var_vx += S[0, j] * S[0, j]
-    gate = par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd)
-    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
-    if braking and v > x[0] + gate:
-        x[0] = v
+    if second > x[0] + par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd):
+        x[0] = second
 
 
 @njit
@@ -625,7 +648,7 @@ def filter_step(par, st, inp, out):
     else:
         predict(par, st, t, x, S)
         if t < st.recover_until:
-            recovery_bound(par, u, x, S)
+            recovery_bound(par, u, st.wheel_excess, x, S)
     z = np.empty(MAX_ROWS)
     R = np.empty(MAX_ROWS)
     z[0] = inp.ax
