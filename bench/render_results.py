@@ -9,6 +9,7 @@ Sources (``vdse/benchinfo.py`` writes them with the machine, CPU, load and commi
 * ``bench/results/replay_speed.json``        - ``python bench/replay_speed.py``
 * ``bench/results/evaluation.json``          - ``vdse evaluate --out DIR`` then ``cp DIR/targets.json bench/results/evaluation.json``
 * ``analysis/results/mu_observability.json`` - ``python analysis/mu_observability.py``
+* ``analysis/results/gap_sweep.json``        - ``python analysis/gap_sweep.py --cars all``
 * ``bench/results/{startup,pipeline_latency,scale,record_cost,view_latency,flood}.json`` - those benches
   (the ``performance`` block: one row per figure, from whichever of them exist)
 
@@ -29,6 +30,7 @@ SOURCES = {
     "evaluation_targets": REPO / "bench" / "results" / "evaluation.json",
     "evaluation_states": REPO / "bench" / "results" / "evaluation.json",
     "mu_observability": REPO / "analysis" / "results" / "mu_observability.json",
+    "gap_sweep": REPO / "analysis" / "results" / "gap_sweep.json",
     "pipeline_latency": REPO / "bench" / "results" / "pipeline_latency.json",
     "scale": REPO / "bench" / "results" / "scale.json",
     "performance": REPO / "bench" / "results",
@@ -149,6 +151,23 @@ def render_mu_observability(doc: dict) -> str:
     return (table(["scenario", "car", "observable", "recall, estimator", "recall, truth inputs, e 1/2 %",
                    "bound e 2 % (worst / mean wheel)", "bound e 1 %"], rows)
             + "\n\nRecall and observable share: mean over the wheels. " + provenance(doc))
+
+
+def render_gap_sweep(doc: dict) -> str:
+    f = doc["figures"]
+    rows = [[g["scenario"], g["car"], f"{g['rate']:g} Hz", f"{g['cases'] - g['failed']} / {g['cases']}",
+             _f(g["recovery_p95"], 2, " s"), _f(g["recovery_max"], 2, " s")] for g in f["groups"]]
+    worst = sorted(f["failing"], key=lambda c: -c["error"])[:10]
+    fail_rows = [[c["scenario"], c["car"], f"{c['gap']:g} s at {c['t0']:g} s", _f(c["error"], 3, " m/s"),
+                  _f(c["recovery"], 2, " s")] for c in worst]
+    out = (f"**{f['passed']} of {f['cases']}** cases with v_X within {f['tolerance_mps']:g} m/s of the run without "
+           f"the gap from {f['settle_s']:g} s after it (gaps of {', '.join(f'{g:g}' for g in f['gaps_s'])} s "
+           f"every {f['every_s']:g} s, seed {f['seed']}).\n\n"
+           + table(["scenario", "car", "rate", "pass", "recovery p95", "recovery max"], rows))
+    if fail_rows:
+        out += ("\n\nThe largest misses:\n\n"
+                + table(["scenario", "car", "gap", "v_X off 2 s after", "back within 0.05 m/s after"], fail_rows))
+    return out + "\n\n" + provenance(doc)
 
 
 def render_pipeline_latency(doc: dict) -> str:
