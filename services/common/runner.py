@@ -269,18 +269,23 @@ class StageRunner:
         return list(self.spec.primaries) + ([self.spec.feedback] if self.spec.feedback else [])
 
     def start(self) -> None:
-        """Subscribe (inputs are queued from now on), declare the stats queryable, fetch the seeds, declare
-        the last-value queryables, warm a core up, process the inputs; then declare the liveliness token
-        (alive means serving)."""
+        """Subscribe (inputs are queued from now on), declare the stats queryable, fetch the seeds while a
+        core warms up (another thread), declare the last-value queryables, process the inputs; then declare
+        the liveliness token (alive means serving)."""
         t, spec, vid = self.transport, self.spec, self.vehicle_id
         topics = self._topics()
         self._subs = [self.dispatch.subscribe(t, topic, schema.key(vid, topic)) for topic in topics]
         self._queryables = [t.queryable(schema.stats_key(vid, spec.name), self._on_stats_query)]
+        # the warm-up (CPU: loading the kernels) while the seeds are fetched (waiting for replies), both
         # before our own last-value queryables and token exist
-        self.seeds.update(fetch_seeds(t, vid, spec.output, spec.impl, spec.feedback, self.log))
+        warm = threading.Thread(target=self._warm_up, name="warm-up", daemon=True)
+        warm.start()
+        try:
+            self.seeds.update(fetch_seeds(t, vid, spec.output, spec.impl, spec.feedback, self.log))
+        finally:
+            warm.join()
         self._queryables += [t.queryable(schema.key(vid, topic), self.cache.handler(topic))
                              for topic in dict.fromkeys(topics + [spec.output])]
-        self._warm_up()
         self.dispatch.ready = True          # inputs that arrived during the start are processed from now on
         # alive only once it serves: a source that waits for the token (--wait-for) does not run into a
         # warm-up (~24 s on a cold compile cache). A wildcard stage is alive for every vehicle (token
@@ -304,8 +309,9 @@ class StageRunner:
     def _warm_up(self) -> None:
         """Build one core and step it once on a synthetic sample before any input is processed: the JIT
         backends load their compiled kernels on the first call (~0.5-1 s), which must not happen in a
-        callback thread (see :meth:`.dispatch.Dispatch.pump`). The result is discarded; a core that rejects
-        the synthetic sample is fine (its kernels are loaded by then, or it has none)."""
+        callback thread (see :meth:`.dispatch.Dispatch.pump`); :meth:`start` runs it in a thread of its own
+        while the seeds are fetched. The result is discarded; a core that rejects the synthetic sample is
+        fine (its kernels are loaded by then, or it has none)."""
         t0 = time.monotonic()
         try:
             core = self.spec.make_core(self.vehicle_id)
