@@ -209,6 +209,20 @@ def test_the_state_filter_restarts_from_the_free_wheels(log):
     assert abs(states[first]["vx"] - log["true_vx"][keep][first]) < 0.3
 
 
+@pytest.mark.parametrize("t0, gap", [(25.0, 2.0), (27.0, 0.8)])
+def test_a_restart_is_not_pulled_up_by_released_wheels_overshooting_the_road(t0, gap):
+    """The SUV in the split-mu stop of clothoid_split_mu: after the gap both right wheels are released from
+    lock together and spin up beyond the road. The recovery bound (the second fastest wheel) must not follow
+    them: without the rule the restarted v_X went 2.7 m/s above the car and stayed there 8.6 s. Asserted:
+    2 s after the gap v_X is within 0.05 m/s of the run without the gap (the issue's target)."""
+    vf = ev.shipped_cars()["suv"]
+    log = ev.simulate_cached(SCENARIO, seed=0, rate_hz=100.0, duration=40.0, car="suv")
+    reference = Estimator(vehicle_file=vf).replay(log)
+    gapped, keep = with_gap(log, t0, gap)
+    est = Estimator(vehicle_file=vf).replay(gapped)
+    assert vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, t0 + gap) <= TOL
+
+
 def test_the_friction_stage_forgets_its_track_after_a_gap():
     """The rear wheels' track memory of the fronts is cleared by a gap (where the car went is not known)."""
     core = mu_sp.make_friction_estimator("sp")

@@ -37,9 +37,9 @@ docs/evaluation.md are measured):
   one (beta = 11.6 deg at 2.9 m/s on parking_slow: v_Y = 0.59 m/s, r l_r = 0.61), and v_Y = 0 sent the
   restarted filter the wrong way.
 * While ``recovering`` and the forces brake, a prior below the second fastest wheel by more than the wheel
-  gate moves up to it (:func:`recovery_bound`; not to a wheel that spun up beyond the body since the restart:
-  a released wheel overshoots the road): in an ABS stop on four wheels the restart wheel slips too,
-  and its speed is only a lower bound.
+  gate moves up to it (:func:`recovery_bound`; not to a wheel that spun up beyond the body since the restart
+  and beyond the wheels that did not: a released wheel overshoots the road): in an ABS stop on four wheels
+  the restart wheel slips too, and its speed is only a lower bound.
 
 The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
 docs/reliability.md, section 7), and while the forces say they are (the RLS settles for 0.1 s after its own
@@ -574,30 +574,36 @@ def recovery_bound(par, u, excess, x, S):
     """While recovering from a gap and the forces brake: the car is at least as fast as its second fastest
     braked wheel (:func:`restart_speed`); a prior below that bound by more than the wheel gate moves to it.
     A wheel whose speed rose by more than ``wheel_spin_gate`` beyond the body's since the restart
-    (``excess``, :func:`wheel_excess_update`) does not count: a locked wheel that is released spins back up
-    and overshoots the road, and on split mu both wheels of a side are released together (the SUV's rebound
-    moved a restarted prior 2.7 m/s above the car, and the wheel gate then kept every wheel out for 8 s).
-    The price: a wheel that legitimately recovers from an ABS dip right after the restart does not count
-    either, so in an ABS stop on four wheels the bound can stay on a slipping wheel (analysis/gap_sweep.py).
+    (``excess``, :func:`wheel_excess_update`) counts only up to the fastest wheel that did not (plus its
+    gate): a locked wheel that is released spins back up and overshoots the road, and on split mu both
+    wheels of a side are released together (the SUV's rebound moved a restarted prior 2.7 m/s above the car,
+    and the wheel gate then kept every wheel out for 8 s), while a wheel that recovers from an ABS dip
+    right after the restart comes back to the road's speed, not beyond the wheels that stayed on it.
     (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
     force lags and calls a wheel driven that already brakes.)"""
     braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
     if not braking:
         return
+    g = np.empty(4)
+    steady = -math.inf                 # the fastest wheel that did not spin up since the restart
+    for i in range(4):
+        v = u.wheel_speed[i]
+        g[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(u.small_slip[i])
+        if excess[i] <= par.wheel_spin_gate:
+            steady = max(steady, v)
     first = -math.inf
     second = -math.inf
     sd = 0.0
     sd_first = 0.0
     for i in range(4):
-        if excess[i] > par.wheel_spin_gate:
-            continue
         v = u.wheel_speed[i]
-        g = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(u.small_slip[i])
+        if excess[i] > par.wheel_spin_gate and v > steady + par.wheel_gate_sigmas * g[i]:
+            continue                   # spun up beyond every steady wheel: overshooting the road
         if v > first:
             second, sd = first, sd_first
-            first, sd_first = v, g
+            first, sd_first = v, g[i]
         elif v > second:
-            second, sd = v, g
+            second, sd = v, g[i]
     if second == -math.inf:
         return
     var_vx = 0.0
