@@ -13,8 +13,9 @@ the outputs of a burst are put together (:class:`Outbox`).
 Both: the suspects (see :mod:`.admission`) are checked by the main thread when the inbox is empty, at most
 ``SUSPECT_SHARE`` of the time; a housekeeping function (vehicle eviction) runs about once a second. The
 inbox holds at most ``INBOX_BYTES`` (64 MiB) of inputs, each charged :func:`input_bytes` (its payload and
-an upper bound of its decoded map): beyond, its oldest inputs are dropped and counted ``inbox_overflow`` (a flood of valid messages faster than the core steps cannot grow the process; in real
-time an input that waited that long would be shed anyway, in lockstep the source re-sends).
+an upper bound of its decoded map): beyond, its oldest inputs are dropped and counted ``inbox_overflow``
+(a flood of valid messages faster than the core steps cannot grow the process; in real time an input that
+waited that long would be shed anyway, in lockstep the source re-sends).
 """
 from __future__ import annotations
 
@@ -153,8 +154,7 @@ class Dispatch:
     def queue(self, item) -> None:
         """Append an admitted input to the inbox; while its inputs take more than ``INBOX_BYTES``
         (:func:`input_bytes`), its oldest are dropped, counted ``inbox_overflow`` (per process; downstream
-        they are ``lost``).
-        Any thread."""
+        they are ``lost``). Any thread."""
         with self._inbox_lock:
             inbox = self._inbox
             inbox.append(item)

@@ -443,6 +443,13 @@ def wheel_excess_update(par, st, u, ax, T, restart):
 
 
 @njit
+def wheel_gate_std(par, v, lam):
+    """g_i, the standard deviation of a wheel's slip-corrected speed ``v`` in the wheel gate (module
+    docstring): the sensor's noise and ``wheel_gate_slip_gain`` of the small-slip correction ``lam``."""
+    return par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
+
+
+@njit
 def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
     the prior, weighted by 1/sigma_i^2. Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
@@ -454,7 +461,7 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
         lam = u.small_slip[i]
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
-        gd = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
+        gd = wheel_gate_std(par, v, lam)
         u.speed_weights[i] = 0.0
         spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
             (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0)
@@ -551,22 +558,27 @@ def start_slip_angles(par, u, x, S):
 
 
 @njit
-def restart_speed(par, u):
+def restart_speed(par, u, counted):
     """v_X of a restart after a gap (module docstring): the wheel speeds mapped to the CG as z_4 maps them
-    (slip-corrected by the force each carries); while the forces brake, the second fastest of them (a braked
-    wheel never turns faster than the road under it; the second, so that one wheel's overshoot, e.g. when a
-    locked wheel is released, does not count), else the second slowest (a driven one never turns slower).
-    Returns (v_X, sigma): sigma is that wheel's gate standard deviation (:func:`wheel_speed_measurement`)."""
+    (slip-corrected by the force each carries); while the forces brake, the second fastest of the
+    ``counted`` wheels (a braked wheel never turns faster than the road under it; the second, so that one
+    wheel's overshoot, e.g. when a locked wheel is released, does not count), else the second slowest (a
+    driven one never turns slower). Returns (v_X, sigma): sigma is that wheel's gate standard deviation
+    (:func:`wheel_gate_std`); (nan, 0) when fewer than two wheels are counted."""
     braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
-    v = np.empty(4)
-    sd = np.empty(4)
+    key = np.empty(4)
+    n = 0
     for i in range(4):
-        lam = u.small_slip[i]
-        v[i] = u.wheel_speed[i]
-        sd[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v[i]) * abs(lam)
-    order = np.argsort(v)
+        if counted[i]:
+            key[i] = u.wheel_speed[i]
+            n += 1
+        else:                            # sorted to the end that is not picked
+            key[i] = -math.inf if braking else math.inf
+    if n < 2:
+        return math.nan, 0.0
+    order = np.argsort(key)
     k = order[2] if braking else order[1]
-    return v[k], sd[k]
+    return u.wheel_speed[k], wheel_gate_std(par, u.wheel_speed[k], u.small_slip[k])
 
 
 @njit
@@ -581,36 +593,25 @@ def recovery_bound(par, u, excess, x, S):
     right after the restart comes back to the road's speed, not beyond the wheels that stayed on it.
     (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
     force lags and calls a wheel driven that already brakes.)"""
-    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
-    if not braking:
+    if not u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0:
         return
-    g = np.empty(4)
     steady = -math.inf                 # the fastest wheel that did not spin up since the restart
     for i in range(4):
-        v = u.wheel_speed[i]
-        g[i] = par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(u.small_slip[i])
         if excess[i] <= par.wheel_spin_gate:
-            steady = max(steady, v)
-    first = -math.inf
-    second = -math.inf
-    sd = 0.0
-    sd_first = 0.0
-    for i in range(4):
+            steady = max(steady, u.wheel_speed[i])
+    counted = np.empty(4, dtype=np.bool_)
+    for i in range(4):                 # not a wheel spun up beyond every steady one: overshooting the road
         v = u.wheel_speed[i]
-        if excess[i] > par.wheel_spin_gate and v > steady + par.wheel_gate_sigmas * g[i]:
-            continue                   # spun up beyond every steady wheel: overshooting the road
-        if v > first:
-            second, sd = first, sd_first
-            first, sd_first = v, g[i]
-        elif v > second:
-            second, sd = v, g[i]
-    if second == -math.inf:
+        counted[i] = not (excess[i] > par.wheel_spin_gate
+                          and v > steady + par.wheel_gate_sigmas * wheel_gate_std(par, v, u.small_slip[i]))
+    v, sd = restart_speed(par, u, counted)
+    if math.isnan(v):
         return
     var_vx = 0.0
     for j in range(N_STATES):
         var_vx += S[0, j] * S[0, j]
-    if second > x[0] + par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd):
-        x[0] = second
+    if v > x[0] + par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd):
+        x[0] = v
 
 
 @njit
@@ -637,7 +638,7 @@ def filter_step(par, st, inp, out):
     if st.started == 0.0:
         vx_sd = par.initial_std[0]
         if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
-            x[0], vx_sd = restart_speed(par, u)
+            x[0], vx_sd = restart_speed(par, u, np.ones(4, dtype=np.bool_))
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         x[1] = inp.yaw_rate * par.vehicle.lr if gap else 0.0
