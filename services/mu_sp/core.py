@@ -302,6 +302,28 @@ def quantile(par, p, q):
 
 
 @njit
+def interval_quantiles(par, p):
+    """The 5 %, 50 % and 95 % quantiles of the grid posterior p in one pass (each as :func:`quantile`, the
+    same arithmetic)."""
+    n = p.shape[0]
+    d = par.log_grid[1] - par.log_grid[0]
+    qs = (0.05, 0.5, 0.95)
+    res = [math.exp(par.log_grid[n - 1] + 0.5 * d)] * 3
+    k = 0
+    acc = 0.0
+    for j in range(n):
+        nxt = acc + p[j]
+        while k < 3 and nxt >= qs[k]:
+            frac = (qs[k] - acc) / max(p[j], 1e-300)
+            res[k] = math.exp(par.log_grid[j] - 0.5 * d + frac * d)
+            k += 1
+        if k == 3:
+            break
+        acc = nxt
+    return res[0], res[1], res[2]
+
+
+@njit
 def mix_towards(p, g, h):
     """p <- (1 - h) p + h g."""
     for j in range(p.shape[0]):
@@ -376,16 +398,16 @@ def systematic_interval(par, lo, med, hi):
 
 # ---------------------------------------------------------------------------------------------- track
 @njit
-def track_record(par, st, i):
-    """Front wheel i (0, 1): note its posterior's quantiles at the odometer."""
+def track_record(par, st, i, lo, med, hi):
+    """Front wheel i (0, 1): note its posterior's quantiles (lo, med, hi) at the odometer."""
     b = int(st.track_head[i])
     if st.odometer - st.track_s[i, b] >= par.track_bin or st.track_s[i, b] == -math.inf:
         b = (b + 1) % TRACK_BINS
         st.track_head[i] = b
         st.track_s[i, b] = st.odometer
-    st.track_post[i, b, 0] = quantile(par, st.posterior[i], 0.05)
-    st.track_post[i, b, 1] = quantile(par, st.posterior[i], 0.5)
-    st.track_post[i, b, 2] = quantile(par, st.posterior[i], 0.95)
+    st.track_post[i, b, 0] = lo
+    st.track_post[i, b, 1] = med
+    st.track_post[i, b, 2] = hi
 
 
 @njit
@@ -495,10 +517,10 @@ def friction_step(par, st, inp, out):
                     ll += gaussian_loglik(util - model, var)
                 loglik[j] = w * ll
         st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
+        q05, q50, q95 = interval_quantiles(par, st.posterior[i])
         if i < 2 and moving:
-            track_record(par, st, i)
-        lo, med, hi = systematic_interval(par, quantile(par, st.posterior[i], 0.05),
-                                          quantile(par, st.posterior[i], 0.5), quantile(par, st.posterior[i], 0.95))
+            track_record(par, st, i, q05, q50, q95)
+        lo, med, hi = systematic_interval(par, q05, q50, q95)
         out.mu[i] = med
         out.mu_lo[i] = lo
         out.mu_hi[i] = hi
