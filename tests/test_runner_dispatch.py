@@ -242,6 +242,54 @@ def test_the_inbox_is_bounded_in_memory_and_drops_its_oldest_inputs_counted():
     r.close()
 
 
+def test_a_fleet_stage_buffers_at_most_its_share_of_the_fleet_budget_per_vehicle():
+    """A fleet stage's sequencers hold at most FLEET_BUFFER_BYTES under a flood of valid, in-window, padded
+    messages that never complete a sample: each vehicle buffers ``sequencer_buffer`` messages per topic
+    (its share at the topic's largest message; lockstep keeps the seqs nearest the expected one), and a
+    decoded message of the largest kind takes less than ``message_bytes_max`` (measured with tracemalloc),
+    so the bound is the count times that. One vehicle keeps MAX_BUFFER."""
+    import tracemalloc
+
+    from services.common import schema
+    from services.common.dispatch import FLEET_BUFFER_BYTES, message_bytes_max, sequencer_buffer
+    from services.common.sequencer import MAX_BUFFER
+    shared = {"lock": threading.Lock(), "inside": 0, "max_inside": 0, "order": []}
+    spec = StageSpec("mu_sp", "mu_sp:test", ("state",), "mu", lambda vid: _GuardedCore(shared))
+    bus = FakeTransport()
+    r = StageRunner(spec, "*", realtime=False, log=lambda s: None, transport=bus, max_vehicles=1000)
+    share = sequencer_buffer(("state",), 1000)
+    assert r.max_buffer == share and 2 <= share < MAX_BUFFER
+    assert 2 * 1000 * share * message_bytes_max("state") <= FLEET_BUFFER_BYTES
+    one = StageRunner(spec, "ego", realtime=False, log=lambda s: None, transport=FakeTransport())
+    assert one.max_buffer == MAX_BUFFER
+
+    def padded(seq, vid):          # valid, at the topic's cap: 32 extra fields and long envelope strings
+        m = msgpack.unpackb(_state(seq))
+        m.update({f"x{j:02d}": float(j) for j in range(schema.MAX_EXTRA_FIELDS)})
+        m.update(run="r", impl="i" * 3600, src="s" * 3600)
+        return msgpack.packb(m)
+    assert schema.max_payload("state") - 200 < len(padded(0, "v")) <= schema.max_payload("state")
+    vids = [f"v{j}" for j in range(30)]
+    for vid in vids:
+        r.feed("state", f"vdse/{vid}/state", padded(0, vid))          # the start: stepped
+        for k in range(2, 200):                                       # seq 1 never comes: all buffered
+            assert r.feed("state", f"vdse/{vid}/state", padded(k, vid)) == vid
+    for vid in vids:
+        p = r.vehicles[vid].pending()
+        assert p["next"] == 1 and p["buffered"]["state"] == share, p
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        held = [schema.decode("state", padded(k, "v")) for k in range(200)]
+        per_message = (tracemalloc.get_traced_memory()[0] - before) / len(held)
+    finally:
+        tracemalloc.stop()
+    assert per_message <= message_bytes_max("state"), (per_message, message_bytes_max("state"))
+    print(f"decoded padded state message: {per_message:.0f} B, charged {message_bytes_max('state')} B")
+    r.close()
+    one.close()
+
+
 def test_realtime_input_older_than_skip_is_shed_then_the_fresh_one_steps():
     r, shared, bus = _runner(realtime=True)
     now = time.monotonic()

@@ -27,6 +27,7 @@ from typing import Callable, Iterator
 
 from services.common import schema
 from .admission import Admission
+from .sequencer import MAX_BUFFER, MIN_BUFFER
 from .transport import Transport
 
 CALLBACK_BUDGET_S = 0.005   # a callback thread processes the inbox this long at most, then hands it over
@@ -35,6 +36,7 @@ POLL_CAPACITY = 200_000     # poll mode: samples each subscriber's channel holds
 POLL_FLUSH = 64             # poll mode: the outputs of a burst are put together, at most this many at a time
 INBOX_BYTES = 64 * 2**20    # memory the inputs waiting in the inbox take at most (estimated: input_bytes)
 ENTRY_BYTES = 120           # a decoded message's map entry at most: key str (~60 B), float (24 B), slot (~40 B)
+FLEET_BUFFER_BYTES = 512 * 2**20   # a fleet stage's sequencers buffer this much at most (worst-case messages)
 SUSPECT_BUDGET_S = 0.005    # the main thread checks suspects this long at a time, then looks at the inbox again
 SUSPECT_SHARE = 0.25        # ... and spends at most this share of the time on them (the valid samples come first)
 
@@ -109,6 +111,52 @@ def input_bytes(item) -> int:
     ``ENTRY_BYTES`` per entry of its decoded map (measured with tracemalloc: 0.55-0.89 of this charge, from a
     plain state message of 511 B to one of 8 KB with 32 extra fields and long envelope strings)."""
     return 2 * len(item[2]) + ENTRY_BYTES * len(item[4])
+
+
+def message_bytes_max(topic: str) -> int:
+    """What one decoded message of ``topic`` takes in memory at most: its largest payload (no decoded value
+    takes more than its bytes on the wire) and ``ENTRY_BYTES`` per map entry, at most its topic's fields,
+    the envelope's and ``schema.MAX_EXTRA_FIELDS`` (the charge of :func:`input_bytes` without the payload
+    itself, which a sequencer does not keep).
+
+    Parameters
+    ----------
+    topic : str
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    entries = len(schema.FIELDS.get(topic, ())) + len(schema.ENVELOPE) + schema.MAX_EXTRA_FIELDS
+    return schema.max_payload(topic) + ENTRY_BYTES * entries
+
+
+def sequencer_buffer(topics, max_vehicles: int) -> int:
+    """Messages a vehicle's sequencer buffers per topic (:class:`VehicleSequencer`'s ``max_buffer``).
+
+    A stage of one vehicle keeps ``sequencer.MAX_BUFFER``; a fleet stage gives each of its ``max_vehicles``
+    the share of ``FLEET_BUFFER_BYTES`` that its topics' largest messages allow, counted twice (a vehicle
+    whose run was displaced keeps the old run's buffers aside for ``sequencer.QUIET_S``), and at least
+    ``sequencer.MIN_BUFFER``. So a fleet stage's sequencers hold at most ``FLEET_BUFFER_BYTES`` under any
+    flood, or ``MIN_BUFFER`` messages per vehicle and topic where the share is smaller (state_ckf: beyond
+    ~4,300 vehicles).
+
+    Parameters
+    ----------
+    topics : sequence of str
+        The topics a sequencer buffers (the primaries and the feedback).
+    max_vehicles : int
+        Vehicles the stage serves at most (1: a fixed vehicle id).
+
+    Returns
+    -------
+    int
+    """
+    if max_vehicles <= 1:
+        return MAX_BUFFER
+    worst = 2 * max_vehicles * sum(message_bytes_max(t) for t in topics)
+    return max(MIN_BUFFER, min(MAX_BUFFER, FLEET_BUFFER_BYTES // worst))
 
 
 class Dispatch:

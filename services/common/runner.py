@@ -39,7 +39,9 @@ last report, ``total``). The sequencer's conflicts (two sources, two copies of a
 reported the same way.
 
 Bounded state: at most ``max_vehicles`` vehicles per process (``--max-vehicles``; a fixed vehicle id is
-one); a vehicle with no input for ``vehicle_idle_s`` (``--vehicle-idle-s``) is evicted (its core, buffers,
+one), each buffering at most :func:`.dispatch.sequencer_buffer` messages per input topic (2000 for one
+vehicle; in a fleet stage its share of ``dispatch.FLEET_BUFFER_BYTES``, 512 MiB, at the topics' largest
+messages); a vehicle with no input for ``vehicle_idle_s`` (``--vehicle-idle-s``) is evicted (its core, buffers,
 last-value cache, token and publisher); while the process is full, messages of a new vehicle id are
 refused before decoding (counted ``refused_vehicles``). The stats queryable answers ``?summary`` with one
 map per process, ``?from=A;to=B`` with the vehicles whose ids are in [A, B] and ``?offset=N;limit=M``
@@ -71,7 +73,7 @@ import zenoh
 from services.common import cliargs, schema
 from .admission import REPORT_KEY_S, REPORT_KEYS, REPORT_RATE, SUSPECT_QUEUE, Admission, decode_valid, describe
 from .dispatch import (CALLBACK_BUDGET_S, INLINE_OFF_S, POLL_CAPACITY, POLL_FLUSH, SUSPECT_BUDGET_S, SUSPECT_SHARE,
-                       CallbackDispatch, Outbox, PollDispatch)
+                       CallbackDispatch, Outbox, PollDispatch, sequencer_buffer)
 from .lastvalue import SEED_ATTEMPTS, SEED_TIMEOUT, LastValueCache, fetch_seeds
 from .sequencer import VehicleSequencer
 from .stagestats import StageStats, pack_stats, select
@@ -178,6 +180,8 @@ class StageRunner:
         self.poll_s = float(poll_s)
         self.max_vehicles = 1 if "*" not in vehicle_id else int(max_vehicles)
         self.vehicle_idle_s = float(VEHICLE_IDLE_S if vehicle_idle_s is None else vehicle_idle_s)
+        topics = (*spec.primaries, *((spec.feedback,) if spec.feedback else ()))
+        self.max_buffer = sequencer_buffer(topics, self.max_vehicles)   # per vehicle and topic
         self.transport = transport
         self.log = log or (lambda s: print(f"[{spec.name}] {s}", file=sys.stderr, flush=True))
         self.src = schema.new_src()              # envelope "src" of outputs
@@ -450,7 +454,7 @@ class StageRunner:
                         seqr = self.vehicles[vid] = VehicleSequencer(
                             lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback,
                             self.realtime, self.spec.feedback_fields, seed=self.seeds.get(vid),
-                            output=self.spec.output)
+                            output=self.spec.output, max_buffer=self.max_buffer)
                 if seqr is not None:
                     self._active[vid] = now
                     seqr.hold = hold

@@ -46,7 +46,8 @@ Sequence discipline (the same in both modes)
     real samples late or stale; a stream that really jumps (or whose first message was forged) loses at
     most ``RESYNC_N - 1`` messages: that many samples in real time, that many re-sends in lockstep.
     In lockstep the buffer keeps the seqs nearest to the expected one (a full buffer drops the farthest),
-    so future seqs cannot push the real next sample out.
+    so future seqs cannot push the real next sample out. A buffer holds ``max_buffer`` messages per topic
+    (``MAX_BUFFER``; in a fleet stage the vehicle's share of the stage's byte budget, set by the runner).
 
 Source discipline (two sources or two copies of a stage on one vehicle)
     A new ``run`` id on a primary takes the vehicle over at once (a real restart of the source: the core
@@ -68,6 +69,7 @@ from typing import Any, Callable, Mapping
 from services.common.schema import ENVELOPE, payload_fields
 
 MAX_BUFFER = 2000       # messages buffered per topic and vehicle (lockstep: the nearest to the expected seq)
+MIN_BUFFER = 2          # ... at least, however many vehicles a fleet stage serves (its limit: the runner's)
 CACHE = 64
 WINDOW = 1000           # the largest seq jump accepted from the stream's reference [samples]
 RESYNC_N = 3            # this many out-of-window messages in a row on a topic, consistent among them: resync
@@ -79,9 +81,36 @@ _RUN_STATE = ("core", "run", "buf", "fb", "latest_fb", "resumed_from", "state", 
 
 
 class VehicleSequencer:
+    """One vehicle's sequencing of a stage's inputs (module docstring).
+
+    Parameters
+    ----------
+    make_core : callable
+        ``make_core()``: a fresh stage core (a new run resets to one).
+    primaries : tuple of str
+        The topics joined by seq; the first is the source's own key.
+    feedback : str, optional
+        The feedback topic (state_ckf: ``mu``).
+    realtime : bool
+        Real time instead of lockstep.
+    feedback_fields : tuple of str, optional
+        The feedback's fields the core takes (None: all but ``t``).
+    seed : dict, optional
+        Topic -> the latest message seen on the bus (see "Resume").
+    output : str, optional
+        The stage's output topic (its seed resumes the core).
+    max_buffer : int
+        Messages buffered per topic at most (``MAX_BUFFER``; a fleet stage gives each vehicle its share,
+        :func:`services.common.dispatch.sequencer_buffer`), at least ``MIN_BUFFER``.
+    """
+
     def __init__(self, make_core: Callable[[], Any], primaries: tuple[str, ...], feedback: str | None = None,
                  realtime: bool = False, feedback_fields: tuple[str, ...] | None = None,
-                 seed: dict[str, Mapping[str, Any]] | None = None, output: str | None = None):
+                 seed: dict[str, Mapping[str, Any]] | None = None, output: str | None = None,
+                 max_buffer: int = MAX_BUFFER):
+        if max_buffer < MIN_BUFFER:
+            raise ValueError(f"max_buffer {max_buffer!r}: expected >= {MIN_BUFFER}")
+        self.max_buffer = int(max_buffer)       # messages per topic (a fleet stage's share, the runner's)
         self.make_core = make_core
         self.seed = dict(seed or {})
         self.output = output
@@ -248,7 +277,7 @@ class VehicleSequencer:
             if self.realtime:
                 # real time steps with latest_fb only; fb serves the duplicate count: keep the newest CACHE
                 # (dropping the first inserted is O(1); min() over a full buffer cost ~25 us a message)
-                while len(self.fb) > CACHE:
+                while len(self.fb) > min(CACHE, self.max_buffer):
                     del self.fb[next(iter(self.fb))]
                 return []
             self._prune(self.fb)
@@ -294,7 +323,7 @@ class VehicleSequencer:
     def _prune(self, d: dict):
         """Bound a buffer: real time drops the oldest seq; lockstep the one farthest from the expected seq
         (so future seqs cannot push the real next sample out)."""
-        while len(d) > MAX_BUFFER:
+        while len(d) > self.max_buffer:
             if self.realtime:
                 d.pop(min(d))
             else:
