@@ -1,7 +1,7 @@
 """Every gap, everywhere: how the estimator recovers from a gap in its input (issue 18, target 1).
 
     python analysis/gap_sweep.py [--scenarios all] [--cars paper_car] [--rates 100] [--seed 0]
-                                 [--gaps 0.1,0.8,2,10,60] [--every 1.0]
+                                 [--gaps 0.1,0.8,2,10,60] [--every 1.0] [--out FILE]
 
 A gap of G s starting at t0 (:func:`vdse.pipeline.faults.with_gap`: up to 2 s of samples dropped, t moved
 on by the rest) is placed at every ``--every`` seconds of each scenario's log, for each G; the shipped
@@ -11,7 +11,9 @@ within 0.05 m/s of the run without the gap (the issue's target). Per case the sc
 recovery time: from the gap's end until v_X stays within 0.05 m/s for good.
 
 Prints the failing cases and, per scenario, the cases, the failures and the 95th percentile and the largest
-recovery time; writes them to ``analysis/results/gap_sweep.json`` with the machine (vdse/benchinfo.py).
+recovery time; writes them to ``analysis/results/gap_sweep.json`` (or ``--out``) with the machine
+(vdse/benchinfo.py). The 1 kHz sweep of the docs: ``--cars all --rates 1000 --every 2 --out
+analysis/results/gap_sweep_1khz.json``.
 """
 from __future__ import annotations
 
@@ -88,6 +90,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=cliargs.integer(0, 10**6), default=0)
     p.add_argument("--gaps", default="0.1,0.8,2,10,60")
     p.add_argument("--every", type=float, default=1.0, help="a gap starts every this many seconds [s]")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="write the JSON here (default analysis/results/gap_sweep.json)")
     args = p.parse_args(argv)
     gaps = [float(g) for g in args.gaps.split(",")]
     rates = [float(r) for r in args.rates.split(",")]
@@ -114,7 +118,7 @@ def main(argv=None) -> int:
     print(f"{passed} of {total} cases within {TOL} m/s of the run without the gap from {SETTLE:g} s after it")
     write_analysis(__file__, {"passed": passed, "cases": total, "tolerance_mps": TOL, "settle_s": SETTLE,
                               "gaps_s": gaps, "every_s": args.every, "seed": args.seed, "groups": groups,
-                              "failing": failing}, argv)
+                              "failing": failing}, argv, args.out)
     return 0
 
 
