@@ -10,6 +10,7 @@ Sources (``vdse/benchinfo.py`` writes them with the machine, CPU, load and commi
 * ``bench/results/evaluation.json``          - ``vdse evaluate --out DIR`` then ``cp DIR/targets.json bench/results/evaluation.json``
 * ``analysis/results/mu_observability.json`` - ``python analysis/mu_observability.py``
 * ``analysis/results/gap_sweep.json``        - ``python analysis/gap_sweep.py --cars all``
+* ``analysis/results/gap_sweep_1khz.json``   - ``python analysis/gap_sweep.py --cars all --rates 1000 --every 2 --out ...``
 * ``bench/results/{startup,pipeline_latency,scale,record_cost,view_latency,flood}.json`` - those benches
   (the ``performance`` block: one row per figure, from whichever of them exist)
 
@@ -31,6 +32,7 @@ SOURCES = {
     "evaluation_states": REPO / "bench" / "results" / "evaluation.json",
     "mu_observability": REPO / "analysis" / "results" / "mu_observability.json",
     "gap_sweep": REPO / "analysis" / "results" / "gap_sweep.json",
+    "gap_sweep_1khz": REPO / "analysis" / "results" / "gap_sweep_1khz.json",
     "pipeline_latency": REPO / "bench" / "results" / "pipeline_latency.json",
     "scale": REPO / "bench" / "results" / "scale.json",
     "performance": REPO / "bench" / "results",
@@ -168,6 +170,10 @@ def render_gap_sweep(doc: dict) -> str:
         out += ("\n\nThe largest misses:\n\n"
                 + table(["scenario", "car", "gap", "v_X off 2 s after", "back within 0.05 m/s after"], fail_rows))
     return out + "\n\n" + provenance(doc)
+
+
+def render_gap_sweep_1khz(doc: dict) -> str:
+    return render_gap_sweep(doc)
 
 
 def render_pipeline_latency(doc: dict) -> str:

@@ -198,6 +198,9 @@ def test_compiled_filter_step_equals_oracle(kind):
             z.append(0.0)
             R.append(ckf_core.per_sample_variance(par, sd * sd, 0.0, T))
         x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, xi)
+        u3 = new_record(MODEL_INPUTS)
+        u3[0] = u
+        ckf_core.forward_bound(par, u3[0], x_o)     # the kernel's rule after the update ("bounded")
         x_c, S_c = new[0]["x"], new[0]["S"]
         worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
                     np.max(np.abs(S_c - S_o)) / np.max(np.abs(S_o)))
@@ -313,8 +316,9 @@ def test_adaptive_noise_bounded_positive_definite():
 
 def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
     """split_accel_brake stops with the brake torque held: the RLS then reads T = F_X R as a braking force.
-    With the low-speed terms (defaults) v_X stays at the wheel speeds (0); without them (low_speed = 0)
-    Eq. 16 integrates that 'force' to about -1 m/s."""
+    With the low-speed terms (defaults) v_X stays at the wheel speeds (0); without them (low_speed = 0) and
+    without the forward bound Eq. 16 integrates that 'force' to about -1 m/s; the forward bound alone
+    (braking forces do not reverse the car) holds v_X at about 0 too."""
     from services.sensor_sim import core as sim
     from services.tire_force_rls.core import make_tire_force_estimator
     from services.common.logformat import MEASURED
@@ -337,7 +341,8 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
         return max(err)
 
     assert worst_at_stop(StateFilterConfig()) < 0.2
-    assert worst_at_stop(StateFilterConfig(low_speed=0.0)) > 0.5
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0, forward_only=False)) > 0.5
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0)) < 0.2
 
 
 def test_relaxation_gain_is_a_share_of_the_step():

@@ -80,7 +80,22 @@ when driving uphill or braking downhill, and with it beyond the gate (a grade st
 driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught: all
 four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the body
 does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells
-(docs/decisions.md). ``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
+(docs/decisions.md).
+
+Bounded (``forward_only``, ``wheel_gate_timeout``). A gate can lock itself out: once the prior has
+drifted further from every wheel than the gate allows, no wheel enters, and the gate only opens again if
+P_vx grows faster than the drift. With the paper's fixed Q (the SRCKF baseline) it does not: at the end of
+an ABS stop the held brake torque, which the RLS reads as a braking force, drove v_X to -189 m/s; after
+four wheels spun on ice, v_X stayed 3 m/s above them once they rolled freely again. Two rules keep every
+filter bounded. Braking forces stop a car, they do not reverse it: while no wheel turns backwards, v_X is
+not below minus the gate's margin (``wheel_gate_sigmas`` x ``wheel_speed_noise_std``). And a gate that has
+let no wheel in for ``wheel_gate_timeout`` (1 s) restarts v_X from the wheels as after a gap
+(:func:`restart_speed`, P_vx from that wheel's gate, uncorrelated with the other states, the outputs
+flagged ``recovering`` for ``recovery_time``). In the adaptive filter neither acts in normal driving
+(tests/test_bounded.py); the restart acts where all four wheels slip for longer than the timeout (TCS on
+ice), where v_X is not observed anyway.
+
+``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
 give the paper's filter exactly.
 
 Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
@@ -229,6 +244,12 @@ class StateFilterConfig:
         a_X by more than this over the last ``wheel_spin_time`` [m/s] (module docstring, "spin-up").
     wheel_spin_time : float
         The time constant of that comparison [s].
+    forward_only : bool
+        v_X is not below minus the gate's margin while no wheel turns backwards (module docstring,
+        "bounded").
+    wheel_gate_timeout : float
+        With no wheel in z_4 for this long, v_X restarts from the wheels as after a gap [s] (module
+        docstring, "bounded"; 0: never).
     low_speed : float
         Below this prior |v_X| [m/s] the low-speed terms apply (0: off, the paper).
     low_speed_q_vx : float
@@ -282,6 +303,8 @@ class StateFilterConfig:
     wheel_gate_slip_gain: float = field(default=0.2, metadata=_nonneg)
     wheel_spin_gate: float = field(default=0.5, metadata=_pos)
     wheel_spin_time: float = field(default=0.25, metadata=_pos)
+    forward_only: bool = True
+    wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
@@ -307,6 +330,7 @@ STATE = np.dtype([
     ("has_inputs", "f8"),         # 1 once u(k-1) and z(k-1) below are known (0 after a restart from outputs)
     ("t_prev", "f8"),             # time of x [s]
     ("recover_until", "f8"),      # [s] outputs flagged `recovering` until then
+    ("wheel_seen", "f8"),         # [s] the last update with a wheel in z_4 (or the start)
     ("x", "f8", (N_STATES,)),
     ("S", "f8", (N_STATES, N_STATES)),   # lower-triangular square root of P
     ("u_prev", MODEL_INPUTS),     # u(k-1)
@@ -478,6 +502,37 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     u.speed_row = 1.0
     sensor = par.wheel_speed_noise_std * 0.5
     return z / wsum, per_sample_variance(par, sd_min * sd_min, sensor, T)
+
+
+@njit
+def forward_bound(par, u, x):
+    """v_X >= -m, m = ``wheel_gate_sigmas`` x ``wheel_speed_noise_std``, while no wheel turns backwards
+    faster than m (module docstring, "bounded"): braking forces stop a car, they do not reverse it."""
+    veh = par.vehicle
+    m = par.wheel_gate_sigmas * par.wheel_speed_noise_std
+    for i in range(4):
+        if cg_speed(veh, i, u.omega[i] * veh.wheel_radius, u.cos_d, u.sin_d, u.yaw_rate_meas) < -m:
+            return
+    x[0] = max(x[0], -m)
+
+
+@njit
+def gate_watchdog(par, st, t, u, x, S):
+    """No wheel in z_4 for ``wheel_gate_timeout``: v_X restarts from the wheels (:func:`restart_speed`, as
+    after a gap), uncorrelated with the other states, and the outputs are flagged ``recovering`` (module
+    docstring, "bounded")."""
+    if par.wheel_gate_timeout <= 0.0 or t - st.wheel_seen <= par.wheel_gate_timeout:
+        return
+    v, sd = restart_speed(par, u, np.ones(4, dtype=np.bool_))
+    if math.isnan(v):
+        return
+    x[0] = v
+    for j in range(N_STATES):
+        S[0, j] = 0.0
+        S[j, 0] = 0.0
+    S[0, 0] = max(sd, par.wheel_speed_noise_std)
+    st.wheel_seen = t
+    st.recover_until = max(st.recover_until, t + par.recovery_time)
 
 
 # ---------------------------------------------------------------------------------------------- steps
@@ -667,8 +722,16 @@ def filter_step(par, st, inp, out):
     for j in range(N_STATES):
         var_vx += S[0, j] * S[0, j]
     if par.wheel_speed_measurement != 0.0:
+        if st.started == 0.0:
+            st.wheel_seen = t
+        else:
+            gate_watchdog(par, st, t, u, x, S)
+            var_vx = 0.0
+            for j in range(N_STATES):
+                var_vx += S[0, j] * S[0, j]
         z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], var_vx, T)
         if u.speed_row != 0.0:
+            st.wheel_seen = t
             z[m] = z4
             R[m] = r4
             m += 1
@@ -681,6 +744,8 @@ def filter_step(par, st, inp, out):
         m += 1
     st.rows = m
     update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
+    if par.wheel_speed_measurement != 0.0 and par.forward_only != 0.0:
+        forward_bound(par, u, st.x)
     write_outputs(par, st, t, u, inp, out)
     out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
     out.nis_dof = float(m)

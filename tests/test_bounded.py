@@ -1,0 +1,49 @@
+"""Every state filter stays bounded (issue 15, "no method diverges"): the paper-constant SRCKF, whose fixed Q
+lets its wheel gate lock itself out, is held by the two rules of state_ckf's module docstring, "bounded":
+braking forces do not reverse the car (``forward_only``) and a gate that let no wheel in for
+``wheel_gate_timeout`` restarts v_X from the wheels. Each case also runs with both rules off, so that the
+test fails if they stop acting; in normal driving they do not act at all."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from services.common.params import load_stage_config
+from services.state_ckf import core as state_ckf
+from vdse import evaluation as ev
+from vdse.estimator import Estimator
+
+
+def _replay(log, car, flt, rules):
+    vf = ev.shipped_cars()[car]
+    e = Estimator(vehicle_file=vf, state_filter=flt)
+    cfg = load_stage_config(state_ckf.StateFilterConfig, "state_filter", vf)
+    if not rules:
+        cfg = dataclasses.replace(cfg, forward_only=False, wheel_gate_timeout=0.0)
+    e.ckf = state_ckf.make_state_filter(flt, e.vehicle, cfg)
+    e.reset()
+    return e.replay(log)
+
+
+def _vx_rmse(est, log):
+    return float(np.sqrt(np.mean((np.asarray(est["vx"]) - np.asarray(log["true_vx"])) ** 2)))
+
+
+@pytest.mark.parametrize("scenario, car, rate, runaway", [
+    ("abs_split_mu_brake", "paper_car", 1000.0, 10.0),   # the held brake at standstill: -189 m/s without
+    ("tcs_ice_pull_away", "suv", 100.0, 1.5),            # 3 m/s above the wheels once they roll freely
+])
+def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway):
+    log = ev.simulate_cached(scenario, 0, rate, None, None, car)
+    bounded = _vx_rmse(_replay(log, car, "srckf", True), log)
+    unbounded = _vx_rmse(_replay(log, car, "srckf", False), log)
+    assert bounded <= 1.0, bounded              # vdse evaluate's "bounded": v_X RMSE <= 1 m/s
+    assert unbounded > runaway, unbounded       # without the rules the gate locks itself out
+
+
+def test_in_normal_driving_the_rules_change_nothing():
+    log = ev.simulate_cached("serpentine", 0, 100.0, None, None, "paper_car")
+    for flt in ("asrckf", "srckf"):
+        on, off = _replay(log, "paper_car", flt, True), _replay(log, "paper_car", flt, False)
+        for k in ("vx", "vy", "yaw_rate", "mu_fl"):
+            assert np.array_equal(np.asarray(on[k]), np.asarray(off[k])), (flt, k)
