@@ -34,3 +34,18 @@ def test_a_block_is_rendered_from_its_source(tmp_path, monkeypatch):
     missing = tmp_path / "none.json"
     monkeypatch.setitem(rr.SOURCES, "replay_speed", missing)
     assert "not measured" in rr.render_text(text)
+
+
+def test_the_commit_of_a_run_is_the_one_it_started_with(monkeypatch):
+    """A long bench or analysis writes its JSON at the end: the commit it names is the one checked out when
+    it first asked (its start), not the one checked out when it ends."""
+    from vdse import benchinfo
+    monkeypatch.setattr(benchinfo, "_COMMIT", None)
+    first = benchinfo.git_commit()
+    calls = []
+
+    def git_gone(*args, **kwargs):          # were git asked again, the commit would read "?"
+        calls.append(args)
+        raise OSError("no git")
+    monkeypatch.setattr(benchinfo.subprocess, "run", git_gone)
+    assert benchinfo.git_commit() == first and benchinfo.machine()["commit"] == first and not calls

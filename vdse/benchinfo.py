@@ -29,16 +29,25 @@ def cpu_model() -> str:
     return platform.processor() or "?"
 
 
+_COMMIT: str | None = None      # the code this process runs, read at the first git_commit()
+
+
 def git_commit() -> str:
-    """The checked-out commit, with "+dirty" when services/ or vdse/ have uncommitted changes."""
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--",
-                                "vdse", "services"], capture_output=True, text=True).stdout.strip()
-        return head + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "?"
+    """The commit of the code this process runs: the checked-out commit at the first call in the process,
+    with "+dirty" when services/ or vdse/ had uncommitted changes then. A bench or an analysis asks at its
+    start (:func:`machine_line`), so a long run that writes its JSON after a later commit still names the
+    code it ran."""
+    global _COMMIT
+    if _COMMIT is None:
+        try:
+            head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                  text=True, check=True).stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--",
+                                    "vdse", "services"], capture_output=True, text=True).stdout.strip()
+            _COMMIT = head + ("+dirty" if dirty else "")
+        except (OSError, subprocess.CalledProcessError):
+            _COMMIT = "?"
+    return _COMMIT
 
 
 def machine() -> dict[str, Any]:

@@ -57,6 +57,8 @@ def output_names(names, cars, figures: bool) -> list[str]:
 
 
 def run(args) -> int:
+    from ..benchinfo import git_commit
+    git_commit()        # targets.json names the code that ran, not what is checked out when it ends
     # every check before the first simulation: scenarios, cars, methods, the vehicle file, then the output paths
     names = ev.select_scenarios(args.scenarios)
     cars = ev.select_cars(args.cars)
