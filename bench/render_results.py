@@ -39,7 +39,7 @@ SOURCES = {
 }
 #: The benches of the ``performance`` block, in the order of its rows.
 PERFORMANCE = ("replay_speed", "startup", "pipeline_latency", "scale", "record_cost", "view_latency", "flood")
-BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
 
 
 def _f(v, nd=3, unit=""):
