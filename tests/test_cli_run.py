@@ -130,6 +130,15 @@ def test_run_prints_endpoints_progress_only_on_a_terminal_and_a_summary(terminal
             assert published == processed + republished, ln
 
 
+def _signal_state(pid: int) -> str:
+    """The blocked, ignored and caught signal masks of process ``pid`` (/proc), for a failure's message."""
+    try:
+        lines = open(f"/proc/{pid}/status").read().splitlines()
+    except OSError as e:
+        return str(e)
+    return "; ".join(ln for ln in lines if ln.startswith(("SigBlk", "SigIgn", "SigCgt")))
+
+
 def test_ctrl_c_writes_what_it_has(tmp_path):
     """SIGINT mid-run: exit 130, a message, and the samples estimated so far in estimates.csv (each equal
     to the replay of the same samples) with metrics.json and run.json marked interrupted."""
@@ -146,13 +155,14 @@ def test_ctrl_c_writes_what_it_has(tmp_path):
             time.sleep(0.1)
         assert "sensor_sim" in pids, "the run did not start"
         time.sleep(3.0)
+        sig_state = _signal_state(p.pid)
         p.send_signal(signal.SIGINT)
         stdout, stderr = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == 130, stderr
+    assert p.returncode == 130, (sig_state, stderr)
     assert "interrupted: wrote the" in stderr and "partial results" in stderr, stderr
     run = json.loads((out / "run.json").read_text())
     total = len(read_log(log)["t"])

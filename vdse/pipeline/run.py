@@ -235,6 +235,10 @@ def run(args) -> int:
     def on_term(signum, frame):     # SIGTERM: stop the stages like on Ctrl-C, never orphan them
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_term)
+    # SIGINT too, whatever this process inherited: a shell starts a background job with SIGINT ignored,
+    # and a parent may have left it blocked; vdse run is asked to stop by it (and then writes what it has)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     use_edge_runtime()              # this process's recorder session, and inherited by every stage
     zenoh.init_log_from_env_or("error")
     rc = 0
