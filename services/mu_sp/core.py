@@ -286,25 +286,9 @@ def similarity_model(par, mu, lam_eq):
 
 # ---------------------------------------------------------------------------------------------- posterior
 @njit
-def quantile(par, p, q):
-    """The q-quantile of the grid posterior p: point j's mass spread uniformly in log mu over its cell, the
-    cells bounded by the midpoints between the (log-spaced) points."""
-    n = p.shape[0]
-    d = par.log_grid[1] - par.log_grid[0]
-    acc = 0.0
-    for j in range(n):
-        nxt = acc + p[j]
-        if nxt >= q:
-            frac = (q - acc) / max(p[j], 1e-300)
-            return math.exp(par.log_grid[j] - 0.5 * d + frac * d)
-        acc = nxt
-    return math.exp(par.log_grid[n - 1] + 0.5 * d)
-
-
-@njit
 def interval_quantiles(par, p):
-    """The 5 %, 50 % and 95 % quantiles of the grid posterior p in one pass (each as :func:`quantile`, the
-    same arithmetic)."""
+    """The 5 %, 50 % and 95 % quantiles of the grid posterior p, in one pass: point j's mass spread uniformly
+    in log mu over its cell, the cells bounded by the midpoints between the (log-spaced) points."""
     n = p.shape[0]
     d = par.log_grid[1] - par.log_grid[0]
     qs = (0.05, 0.5, 0.95)
@@ -334,7 +318,7 @@ def mix_towards(p, g, h):
 def quantiles_on_grid(par, lo, med, hi, g):
     """A distribution on the grid with these 5 %, 50 % and 95 % quantiles (a posterior's summary: the track
     memory, a resume from a ``mu`` message): mass 5 %, 45 %, 45 %, 5 % spread uniformly in log mu below lo,
-    between lo and med, between med and hi and above hi (within the grid's cells, :func:`quantile`)."""
+    between lo and med, between med and hi and above hi (within the grid's cells, :func:`interval_quantiles`)."""
     d = par.log_grid[1] - par.log_grid[0]
     a = par.log_grid[0] - 0.5 * d
     b = par.log_grid[GRID_SIZE - 1] + 0.5 * d
@@ -501,7 +485,7 @@ def friction_step(par, st, inp, out):
                 force_var = (inp.fx_std[i] / fz) ** 2
             slip_var = 0.0
             if relation:                              # the slope at the previous posterior median (docstring)
-                med0 = quantile(par, st.posterior[i], 0.5)
+                med0 = interval_quantiles(par, st.posterior[i])[1]
                 slope = similarity_model(par, med0, lam_eq)[1] if par.method == METHOD_SP else med0 * par.ss_k0
                 slip_var = (slope * slip_std) ** 2
             for j in range(GRID_SIZE):
