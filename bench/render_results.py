@@ -172,8 +172,7 @@ def render_gap_sweep(doc: dict) -> str:
     return out + "\n\n" + provenance(doc)
 
 
-def render_gap_sweep_1khz(doc: dict) -> str:
-    return render_gap_sweep(doc)
+render_gap_sweep_1khz = render_gap_sweep
 
 
 def render_pipeline_latency(doc: dict) -> str:

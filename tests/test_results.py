@@ -40,7 +40,7 @@ def test_the_commit_of_a_run_is_the_one_it_started_with(monkeypatch):
     """A long bench or analysis writes its JSON at the end: the commit it names is the one checked out when
     it first asked (its start), not the one checked out when it ends."""
     from vdse import benchinfo
-    monkeypatch.setattr(benchinfo, "_COMMIT", None)
+    benchinfo.git_commit.cache_clear()
     first = benchinfo.git_commit()
     calls = []
 

@@ -5,6 +5,7 @@ A bench prints its figures and writes them as JSON (``bench/results/<name>.json`
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -29,25 +30,20 @@ def cpu_model() -> str:
     return platform.processor() or "?"
 
 
-_COMMIT: str | None = None      # the code this process runs, read at the first git_commit()
-
-
+@functools.cache
 def git_commit() -> str:
     """The commit of the code this process runs: the checked-out commit at the first call in the process,
     with "+dirty" when services/ or vdse/ had uncommitted changes then. A bench or an analysis asks at its
     start (:func:`machine_line`), so a long run that writes its JSON after a later commit still names the
     code it ran."""
-    global _COMMIT
-    if _COMMIT is None:
-        try:
-            head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                  text=True, check=True).stdout.strip()
-            dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--",
-                                    "vdse", "services"], capture_output=True, text=True).stdout.strip()
-            _COMMIT = head + ("+dirty" if dirty else "")
-        except (OSError, subprocess.CalledProcessError):
-            _COMMIT = "?"
-    return _COMMIT
+    try:
+        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--",
+                                "vdse", "services"], capture_output=True, text=True).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
 
 
 def machine() -> dict[str, Any]:

@@ -505,6 +505,15 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
 
 
 @njit
+def vx_variance(S):
+    """P_vx of the square root S (row 0 of S S^T)."""
+    v = 0.0
+    for j in range(S.shape[1]):
+        v += S[0, j] * S[0, j]
+    return v
+
+
+@njit
 def forward_bound(par, u, x):
     """v_X >= -m, m = ``wheel_gate_sigmas`` x ``wheel_speed_noise_std``, while no wheel turns backwards
     faster than m (module docstring, "bounded"): braking forces stop a car, they do not reverse it."""
@@ -662,10 +671,7 @@ def recovery_bound(par, u, excess, x, S):
     v, sd = restart_speed(par, u, counted)
     if math.isnan(v):
         return
-    var_vx = 0.0
-    for j in range(N_STATES):
-        var_vx += S[0, j] * S[0, j]
-    if v > x[0] + par.wheel_gate_sigmas * math.sqrt(var_vx + sd * sd):
+    if v > x[0] + par.wheel_gate_sigmas * math.sqrt(vx_variance(S) + sd * sd):
         x[0] = v
 
 
@@ -718,18 +724,12 @@ def filter_step(par, st, inp, out):
     z[2] = inp.yaw_rate
     measurement_noise(par, z, T, R)
     m = 3
-    var_vx = 0.0
-    for j in range(N_STATES):
-        var_vx += S[0, j] * S[0, j]
     if par.wheel_speed_measurement != 0.0:
         if st.started == 0.0:
             st.wheel_seen = t
         else:
             gate_watchdog(par, st, t, u, x, S)
-            var_vx = 0.0
-            for j in range(N_STATES):
-                var_vx += S[0, j] * S[0, j]
-        z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], var_vx, T)
+        z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], vx_variance(S), T)
         if u.speed_row != 0.0:
             st.wheel_seen = t
             z[m] = z4
