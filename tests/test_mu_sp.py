@@ -135,12 +135,18 @@ def test_interval_narrows_where_the_curves_separate(mu):
 
 def test_linear_region_claims_only_the_lower_bound():
     """In the linear region (slip 0.4 %) every mu explains the point: the interval stays wide (not valid),
-    holds the true mu, and its lower end rises to about the friction the tire uses."""
+    holds the true mu, and its lower end rises to the friction the tire uses, less 1.645 of that use's
+    uncertainty (the force's and the load's): the road carries what the tire transmits, whatever the
+    similarity relation's error. The slip's own uncertainty there (the v_X floor of 5 cm/s at 15 m/s is 83 %
+    of the slip) leaves the relation's one-sided hint (a low mu would put the point beyond the curve's
+    linear part) below that bound."""
     sp = SimilarityPrincipleFriction(load_vehicle())
     _, out = _run(sp, [_msg(sp.tire, 0.004, 0.0, 0.9, 0.01 * k) for k in range(300)])
-    use = _msg(sp.tire, 0.004, 0.0, 0.9, 0.0)["fx_fl"] / 2100.0
+    m = _msg(sp.tire, 0.004, 0.0, 0.9, 0.0)
+    use = m["fx_fl"] / 2100.0
+    bound = use - 1.6448536 * (m["fx_std_fl"] / 2100.0 + sp.config.load_std * use)
     assert out["mu_valid_fl"] == 0.0 and out["mu_lo_fl"] <= 0.9 <= out["mu_hi_fl"]
-    assert out["mu_lo_fl"] > use * 0.9, (use, out["mu_lo_fl"])      # the road carries what the tire uses
+    assert out["mu_lo_fl"] >= bound * (1 - 1e-6), (use, bound, out["mu_lo_fl"])   # the road carries what the tire uses
     assert out["mu_hi_fl"] > 1.1
 
 
@@ -274,3 +280,58 @@ def test_ray_tables_are_shared_per_tire_and_bounded():
     assert tires[0].params not in similarity._RAY_TABLES             # the oldest went
     again = similarity.RayTable.of(tires[0])
     assert again is not first and np.array_equal(again.slopes, first.slopes)
+
+
+def test_block2_rule_curve_follows_a_tire_whose_peak_is_not_a_line():
+    """Block II (between the peak point P and full sliding): the paper's Eq. 45 line is a fit of the baseline
+    curve. On the paper car's tire it is within 0.2 % of the curve; on the SUV's fitted tire (a rounder
+    peak) it is off by up to 6.6 %, and a point of that very tire read with the line gives a mu off by up to
+    2.9 % (Eq. 48-50's ray meets the line elsewhere than the curve). The default ``block2_rule = "curve"`` inverts on the curve itself: exact for every block-II
+    point."""
+    from vdse.evaluation import shipped_cars
+
+    veh = load_vehicle(shipped_cars()["suv"])
+    curve = SimilarityPrincipleFriction(veh)
+    line = SimilarityPrincipleFriction(veh, FrictionConfig(block2_rule="paper"))
+    errs = []
+    for mu in (0.2, 0.5, 0.85):
+        for frac in (0.2, 0.5, 0.8):
+            b = curve.baseline
+            target = b.p_slip * mu + frac * (min(1.0, mu) - b.p_slip * mu)
+            lam = np.linspace(1e-4, 0.99, 20001)
+            lam = float(lam[np.argmin(np.abs(curve.tire.equivalent_slip(lam, 0.0) - target))])
+            le, mu_u = _point(curve.tire, lam, 0.0, mu)
+            ec, bc = curve.mu_from_point(le, mu_u)
+            el, bl = line.mu_from_point(le, mu_u)
+            assert bc == 2 and bl == 2
+            assert abs(ec - mu) / mu < 1e-6, (mu, frac, ec)
+            errs.append(abs(el - mu) / mu)
+    print(f"SUV tire, block II, Eq. 45 line: worst relative error {max(errs):.3f}")
+    assert max(errs) > 0.02
+
+
+def _held_interval(cov_vx, seconds, mu=0.5, lam=0.03):
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    st = sp.initial_state()
+    out = None
+    for k in range(int(seconds * 100)):
+        m = _msg(sp.tire, lam, 0.0, mu, 0.01 * k)
+        m["cov"] = [cov_vx] + m["cov"][1:]
+        st, out = sp.step(st, m)
+    return out["mu_lo_fl"], out["mu_fl"], out["mu_hi_fl"]
+
+
+def test_a_slip_error_that_does_not_average_keeps_the_interval_wide():
+    """On the curve's rising part (slip 3 % on mu 0.5) the point tells mu through the slip. With the state
+    filter's v_X known to 0.1 m/s at 15 m/s (a slip error of 0.67 %, a fifth of the slip, correlated over
+    seconds: counted as not averaging) the interval stays about as wide after 30 s as after 3 s, and holds
+    the true mu; with v_X well known it is half as wide. (Counted as noise, the same slip error let the
+    half width shrink from 0.085 to 0.057 in ln mu: 0.67 of it, and to 1.2 x the well-known one.)"""
+    lo3, med3, hi3 = _held_interval(0.01, 3.0)
+    lo30, med30, hi30 = _held_interval(0.01, 30.0)
+    klo, kmed, khi = _held_interval(1e-6, 30.0)
+    half3, half30, known = (np.log(h / m) for h, m in ((hi3, med3), (hi30, med30), (khi, kmed)))
+    print(f"half width in ln mu: 3 s {half3:.3f}, 30 s {half30:.3f}; v_X known: {known:.3f}")
+    assert lo30 <= 0.5 <= hi30
+    assert half30 >= 0.8 * half3
+    assert half30 > 2.0 * known

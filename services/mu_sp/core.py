@@ -20,7 +20,8 @@ What the data says about mu, per sample (docs/decisions.md, "Friction as an inte
   the ice).
 * **The similarity principle** (SP): a tire on a road of peak friction mu uses
   mu'_utilize = mu psi(lambda'/mu) of its load at the equivalent slip lambda' (Eq. 44-50, psi the
-  partitioned baseline of Fig. 4; :func:`services.mu_sp.similarity.partitioned_baseline`), so the measured
+  partitioned baseline of Fig. 4, by default the baseline curve itself in every block:
+  :func:`services.mu_sp.similarity.partitioned_baseline`), so the measured
   point (lambda' of Eq. 46, mu'_utilize of Eq. 47) has the likelihood
   N(mu'_meas; mu psi(lambda'/mu), sigma^2) with sigma^2 from the force and load uncertainties, the slip's
   (sigma_lambda = sqrt(P_vx + ``speed_std_floor``^2) / v_X through dpsi/dx: the filter's P_vx does not hold
@@ -92,11 +93,22 @@ Errors that do not average. The tire model's error (``model_std``) and the load'
 largely systematic: the same tire on the same road at the same load is misread the same way every time, so
 no number of samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
 exact truth reads +2 %, its loads -1.3 % and its RLS forces +1.4 %: a 4-5 % bias of one sign, to which a
-posterior of many samples had shrunk to +-3 %). The reported interval is the posterior's widened in log mu by
-z sigma_sys in quadrature, sigma_sys = sqrt(model_std^2 + load_std^2), z = 1.645 (:func:`systematic_interval`;
-never beyond the prior's range). With the shipped 2 % each, the half width is at least 4.65 %: a valid (+-5 %)
-sample needs a posterior of its own within +-1.8 %, which only long, strong excitation gives
-(analysis/mu_observability.py bounds what any estimator could do).
+posterior of many samples had shrunk to +-3 %). So is the slip's error: the state filter's v_X error stays
+for seconds (under ABS on four wheels 0.2 m/s for 2 s). How far such an error moves mu depends on where the
+wheel works: per sample, at the previous posterior median, the sensitivity S = d ln mu' / d ln mu of the
+relation (1 beyond the peak, towards 0 in the linear region) turns the relative errors into a shift of
+ln mu, sigma_k = sqrt(model_std^2 + load_std^2 + (d_slip / mu')^2) / S, d_slip the residual's change for a
+slip error of one sigma_lambda (through lambda' and through cos eta: :func:`slip_effect`), and the sample's
+Fisher information I_k = w (S mu')^2 / sigma^2 weights it (:func:`systematic_share`). A fully correlated
+error moves every sample's reading alike, so the posterior is off by the information-weighted mean of the
+sigma_k of the samples it holds: sum I_k sigma_k / sum I_k, both sums fading with the posterior's held share
+(1 - the change probability) as the evidence does. The reported interval is the posterior's widened in log
+mu by z = 1.645 times that (at least sigma_0 = sqrt(model_std^2 + load_std^2)) in quadrature
+(:func:`systematic_interval`; never beyond the prior's range), its lower end never below this sample's own
+lower bound (the force the tire transmits now, observable whatever the relation's error). With the
+shipped 2 % each, the half width is at least 4.65 %: a valid (+-5 %) sample needs a posterior of its own
+within +-1.8 %, which only long, strong excitation beyond the peak gives (analysis/mu_observability.py
+bounds what any estimator could do).
 
 Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles widened by
 the systematic errors: a 90 % interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
@@ -177,6 +189,9 @@ class FrictionConfig:
         the outputs ``recovering`` for ``recovery_time`` [s] (module docstring, "Gaps").
     recovery_time : float
         [s].
+    block2_rule : str
+        "curve" (default: the baseline curve itself) or "paper" (Eq. 45's fitted line) between the peak
+        point P and full sliding (similarity.py).
     block3_rule : str
         "curve" (default) or "paper" (Eq. 50's k_mu) beyond full sliding (similarity.py).
     ss_slip_min, ss_slip_max : float
@@ -204,6 +219,7 @@ class FrictionConfig:
     transient_hold: float = field(default=0.3, metadata=_nonneg)
     gap_time: float = field(default=0.25, metadata=_pos)
     recovery_time: float = field(default=0.5, metadata=_nonneg)
+    block2_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
     block3_rule: str = field(default="curve", metadata={"choices": ("curve", "paper")})
     ss_slip_min: float = field(default=0.005, metadata=_nonneg)
     ss_slip_max: float = field(default=0.03, metadata=_nonneg)
@@ -227,6 +243,8 @@ STATE = np.dtype([
     ("hold_until", "f8"),                   # [s] gate 6: every wheel's relation unused until then
     ("change", "f8", (4,)),                 # this sample's probability that the road changed under the wheel
     ("mu_hi", "f8", (4,)),                  # the last upper bound (the axle's lateral lower bound)
+    ("sys_info", "f8", (4,)),               # the held evidence's information on ln mu (systematic_share)
+    ("sys_spread", "f8", (4,)),             # ... and its information-weighted systematic shift
     ("track_s", "f8", (2, TRACK_BINS)),     # front wheels: odometer of each bin (-inf: empty)
     ("track_post", "f8", (2, TRACK_BINS, 3)),  # ... the posterior's 5 %, 50 %, 95 % quantiles at its end
     ("track_head", "f8", (2,)),             # ... index of the newest bin
@@ -368,15 +386,75 @@ def update_posterior(p, loglik, g, h):
 
 
 @njit
-def systematic_interval(par, lo, med, hi):
+def slip_effect(par, mu, slip, tan_alpha, fx, fz, slip_std, util, model):
+    """How far a slip error of one ``slip_std`` moves the SP residual mu'_utilize - mu psi(lambda'/mu) at
+    ``mu``: through lambda' (the curve) and through cos eta (Eq. 47's mu'_utilize, under combined slip); the
+    larger of the two secants, the slip's magnitude that much larger or smaller (down to 0: where the error is
+    as large as the slip, the point tells next to nothing). The measured point's ``util`` and ``model`` =
+    mu psi at it are given."""
+    dev = 0.0
+    for step in (slip_std, -slip_std):
+        mag = max(abs(slip) + step, 0.0)
+        _, lam2, _, cos2, _ = theoretical_slip(par.tire.theta, mag if slip >= 0.0 else -mag, tan_alpha)
+        d = (equivalent_utilization(cos2, fx, fz) - util) - (similarity_prediction(par, mu, lam2) - model)
+        dev = max(dev, abs(d))
+    return dev
+
+
+@njit
+def systematic_share(par, w, model, sens, util, noise_var, slip_dev):
+    """What one sample's relation tells of ln mu, and how far its errors that do not average move it
+    (module docstring, "Errors that do not average"), at the previous posterior median.
+
+    Parameters
+    ----------
+    w : float
+        The sample's weight, min(1, dt / ``information_time``).
+    model : float
+        The relation's prediction mu' at the median.
+    sens : float
+        S = d ln mu' / d ln mu there, the relation's sensitivity to mu (1 - lambda' slope / mu' for SP).
+    util : float
+        The measured mu'_utilize.
+    noise_var : float
+        The sample's variance of mu'_utilize from the force noise and the slip.
+    slip_dev : float
+        The residual's change for a slip error of one standard deviation (:func:`slip_effect`): the v_X
+        error behind it is correlated over seconds, so it is counted as not averaging.
+
+    Returns
+    -------
+    (float, float)
+        The sample's Fisher information on ln mu, w (S mu')^2 / sigma^2, and its systematic shift of ln mu,
+        sqrt(model_std^2 + load_std^2 + (slip_dev / mu')^2) / S; (0, 0) where S <= 0.01 (the linear
+        region: no information).
+    """
+    if not (model > 0.0) or not (sens > 0.01):
+        return 0.0, 0.0
+    var = noise_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
+    info = w * (sens * model) ** 2 / var
+    rel_slip = slip_dev / model
+    return info, math.sqrt(par.model_std ** 2 + par.load_std ** 2 + rel_slip * rel_slip) / sens
+
+
+@njit
+def systematic_interval(par, lo, med, hi, spread_sum, info_sum, bound):
     """The 90 % interval with the errors that do not average: the posterior's (lo, med, hi) widened in log mu
-    by z sigma_sys in quadrature, sigma_sys = sqrt(model_std^2 + load_std^2) (module docstring), never
-    beyond the prior's range."""
-    z_sys = 1.6448536269514722 * math.sqrt(par.model_std ** 2 + par.load_std ** 2)
+    by z sigma_sys in quadrature (module docstring), sigma_sys = the information-weighted mean of the
+    systematic shifts of the samples the posterior holds (``spread_sum`` / ``info_sum``, from
+    :func:`systematic_share`), at least sigma_0 = sqrt(model_std^2 + load_std^2); never beyond the prior's
+    range. The lower end does not fall below this sample's own lower bound ``bound`` (what the tire
+    transmits now, less 1.645 of its uncertainty: observable whatever the relation's error), nor below the
+    posterior's widened by sigma_0 where that is lower."""
+    z = 1.6448536269514722
+    sigma0 = math.sqrt(par.model_std ** 2 + par.load_std ** 2)
+    sigma = max(sigma0, spread_sum / info_sum) if info_sum > 0.0 else sigma0
+    sigma = min(sigma, math.log(par.prior_hi / par.prior_lo))     # beyond it the prior's range bounds it
     d_lo = math.log(med / lo)
     d_hi = math.log(hi / med)
-    lo2 = med * math.exp(-math.sqrt(d_lo * d_lo + z_sys * z_sys))
-    hi2 = med * math.exp(math.sqrt(d_hi * d_hi + z_sys * z_sys))
+    lo0 = med * math.exp(-math.sqrt(d_lo * d_lo + (z * sigma0) ** 2))
+    lo2 = max(med * math.exp(-math.sqrt(d_lo * d_lo + (z * sigma) ** 2)), min(bound, lo0))
+    hi2 = med * math.exp(math.sqrt(d_hi * d_hi + (z * sigma) ** 2))
     return max(lo2, min(lo, par.prior_lo)), med, min(hi2, max(hi, par.prior_hi))
 
 
@@ -458,6 +536,9 @@ def friction_step(par, st, inp, out):
                                   st.track_post[i - 2, b, 2], g)
         for j in range(GRID_SIZE):
             loglik[j] = 0.0
+        info = 0.0
+        spread = 0.0
+        bound = 0.0
         if fz >= par.fz_min and moving:
             # the lower bound
             fy = 0.0
@@ -469,6 +550,7 @@ def friction_step(par, st, inp, out):
             use = math.sqrt(fx * fx + fy * fy) / fz
             var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
             use_std = math.sqrt(var_f) / fz + par.load_std * use
+            bound = use - 1.6448536269514722 * use_std
             # the method's relation
             settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
                            and abs(fx - st.fx_prev[i]) > par.max_force_rate * fz * dt)
@@ -484,10 +566,19 @@ def friction_step(par, st, inp, out):
                 util = abs(fx) / fz
                 force_var = (inp.fx_std[i] / fz) ** 2
             slip_var = 0.0
-            if relation:                              # the slope at the previous posterior median (docstring)
+            if relation:                              # at the previous posterior median (docstring)
                 med0 = interval_quantiles(par, st.posterior[i])[1]
-                slope = similarity_model(par, med0, lam_eq)[1] if par.method == METHOD_SP else med0 * par.ss_k0
-                slip_var = (slope * slip_std) ** 2
+                if par.method == METHOD_SP:
+                    model0, slope = similarity_model(par, med0, lam_eq)
+                    sens = 1.0 - lam_eq * slope / model0 if model0 > 0.0 else 0.0
+                    slip_dev = slip_effect(par, med0, slip, math.tan(inp.alpha[i]), fx, fz, slip_std, util, model0)
+                else:
+                    model0 = med0 * par.ss_k0 * abs(slip)
+                    sens = 1.0
+                    slip_dev = med0 * par.ss_k0 * slip_std
+                slip_var = slip_dev * slip_dev
+                info, spread = systematic_share(par, w, model0, sens, util, force_share * force_var + slip_var,
+                                                slip_dev)
             for j in range(GRID_SIZE):
                 mu = par.grid[j]
                 ll = lower_bound_loglik(par, mu, use, use_std)
@@ -501,10 +592,16 @@ def friction_step(par, st, inp, out):
                     ll += gaussian_loglik(util - model, var)
                 loglik[j] = w * ll
         st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
+        keep = 1.0 - st.change[i]                 # the held share of the posterior: so of its evidence
+        st.sys_info[i] *= keep
+        st.sys_spread[i] *= keep
+        if info > 0.0:
+            st.sys_info[i] += info
+            st.sys_spread[i] += info * spread
         q05, q50, q95 = interval_quantiles(par, st.posterior[i])
         if i < 2 and moving:
             track_record(par, st, i, q05, q50, q95)
-        lo, med, hi = systematic_interval(par, q05, q50, q95)
+        lo, med, hi = systematic_interval(par, q05, q50, q95, st.sys_spread[i], st.sys_info[i], bound)
         out.mu[i] = med
         out.mu_lo[i] = lo
         out.mu_hi[i] = hi

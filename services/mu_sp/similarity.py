@@ -22,6 +22,13 @@ For the Table 1 tire it is not (mu'_0(2) = 0.76 vs mu'_0(1) = 0.86), and the rul
 mu = 0.2 and 10 % at mu = 0.5 at lambda = 0.9 (tests/test_mu_sp.py prints it). ``block3_rule = "curve"`` (default) inverts the
 similarity relation mu'_utilize = mu mu'_0(lambda'/mu) on the baseline's descending branch beyond
 lambda'/mu = 1, which is the same principle applied to the curve itself; ``"paper"`` keeps Eq. 50.
+
+Block II. Eq. 45's line is a least-squares fit of the baseline between its peak and full sliding; where the
+curve is not straight there, the line misreads mu. On the paper car's tire it is within 0.2 % of the curve;
+on the SUV's fitted tire (a rounder peak) it is 6.6 % low at lambda'/mu = 0.1 and 5.7 % at 1, and under
+ABS on 0.2 the SUV's front-left mu read 9 % high for seconds, outside its interval on 28 % of the samples.
+``block2_rule = "curve"`` (default) uses the curve there too (the inversion then meets the curve where the
+ray does, by the same ray table as block III); ``"paper"`` keeps Eq. 45 and 49.
 """
 from __future__ import annotations
 
@@ -34,7 +41,8 @@ from scipy.optimize import brentq, minimize_scalar
 from services.common.jit import njit
 from services.common.tire import MagicFormulaTire, mu_x0
 
-#: ``FrictionConfig.block3_rule`` codes in the parameter record (the index of the choice).
+#: ``FrictionConfig.block2_rule`` and ``block3_rule`` codes in the parameter record (the index of the choice).
+BLOCK2_CURVE, BLOCK2_PAPER = 0.0, 1.0
 BLOCK3_CURVE, BLOCK3_PAPER = 0.0, 1.0
 
 
@@ -179,8 +187,8 @@ def mu_from_point(par, slopes, log_slips, lam_eq, mu_util):
     """Eq. 48-50: mu_max of a measured point (lambda', mu'_utilize) and its block (nan in block 0).
 
     The ray k = mu'_utilize / lambda' (Eq. 48) meets the baseline in A (block I, the curve itself below P,
-    Eq. 44 and 49) or B (block II, the fitted line, Eq. 45 and 49); mu_max = mu'_utilize / mu'_A or / mu'_B
-    (Eq. 50). Block III: the paper's k_mu mu'_utilize (``block3_rule = "paper"``) or the similarity relation
+    Eq. 44 and 49) or B (block II: the fitted line, Eq. 45 and 49, with ``block2_rule = "paper"``, else the
+    curve); mu_max = mu'_utilize / mu'_A or / mu'_B (Eq. 50). Block III: the paper's k_mu mu'_utilize (``block3_rule = "paper"``) or the similarity relation
     on the curve's descending branch (``"curve"``, the default; module docstring).
     """
     k = mu_util / max(lam_eq, 1e-9)
@@ -192,6 +200,8 @@ def mu_from_point(par, slopes, log_slips, lam_eq, mu_util):
         u = min(ray_slip(slopes, log_slips, kc), par.p_slip)
         return mu_util / (kc * u), block
     if block == 2:
+        if par.block2_rule != BLOCK2_PAPER:
+            return mu_util / mu_x0(par.tire, ray_slip(slopes, log_slips, k)), block
         kc = min(max(k, par.k_lambda2), par.k_lambda1)
         u = par.b_lambda / (kc - par.k_lambda)
         return mu_util / (kc * u), block
@@ -204,13 +214,16 @@ def mu_from_point(par, slopes, log_slips, lam_eq, mu_util):
 @njit
 def partitioned_baseline(par, x):
     """The partitioned baseline psi(x) of Fig. 4 at the normalised slip x = lambda' / mu (x >= 0): the curve
-    mu'_0 in block I (x <= lambda'_P), the fitted line of Eq. 45 in block II (up to full sliding, x = 1), and
+    mu'_0 in block I (x <= lambda'_P), in block II (up to full sliding, x = 1) the curve too
+    (``block2_rule = "curve"``, the default) or the fitted line of Eq. 45 (``"paper"``), and
     beyond it the curve itself (``block3_rule = "curve"``) or the line's value at 1 (``"paper"``: Eq. 50's
     k_mu = 1 / psi(1)). mu psi(lambda'/mu) is the utilisation the similarity principle predicts on a road of
     peak friction mu; inverting it for one point is Eq. 48-50 (:func:`mu_from_point`)."""
     if x <= par.p_slip:
         return mu_x0(par.tire, x)
     if x <= 1.0:
+        if par.block2_rule != BLOCK2_PAPER:
+            return mu_x0(par.tire, x)
         return par.k_lambda * x + par.b_lambda
     if par.block3_rule == BLOCK3_PAPER:
         return par.k_lambda2
