@@ -271,3 +271,57 @@ def test_a_payload_over_the_topic_cap_is_too_large_and_every_valid_message_is_fa
         with pytest.raises(schema.SchemaError) as e:
             schema.check_size(topic, data + b"\0" * cap)
         assert e.value.reason == "too_large"
+
+
+def test_encode_gives_the_bytes_of_make_message():
+    """encode's typed path (msgspec's conversion into the topic's output struct) writes the bytes of
+    make_message's map, and hands whatever it refuses to make_message (the same bytes, the same errors): on
+    the cores' outputs of every topic and on 3000 seeded random changes of them."""
+    import random
+
+    import numpy as np
+    rng = random.Random(11)
+    odd = [3, -7, 2**63 + 1, 10**400, True, np.float64(1.5), np.int64(2), "1.5", None, float("nan"),
+           float("inf"), -0.0, 5e-324, [1.0] * 9, [1] * 9, (0.5,) * 9, [1.0] * 3, [True] * 9]
+    envelopes = [dict(seq=1, stage="x", run="r", impl="i", src="s"), dict(seq=schema.MAX_SEQ, stage="x"),
+                 dict(seq=np.int64(3), stage=None, run=5), dict(seq="7", stage="y", src=""), dict(seq=1.5, stage="z")]
+
+    def both(topic, fields, kw):
+        out = []
+        for f in (lambda: schema.encode(topic, fields, **kw),
+                  lambda: schema._ENCODER.encode(schema.make_message(topic, fields, **kw))):
+            try:
+                out.append(f())
+            except Exception as e:  # noqa: BLE001 - the same exception, the same text
+                out.append((type(e), str(e)))
+        return out
+
+    for topic in schema.TOPICS:
+        base = {f.name: rng.uniform(-1, 1) for f in schema.FIELDS[topic]}
+        base.update({f.name: [rng.uniform(-1, 1) for _ in range(9)]
+                     for f in schema.FIELDS[topic] if f.kind == "floats9"})
+        a, b = both(topic, base, envelopes[0])
+        assert a == b and isinstance(a, bytes)
+        for _ in range(600):
+            fields = dict(base)
+            for _ in range(rng.choice((1, 1, 2))):
+                r = rng.random()
+                name = rng.choice(list(base))
+                if r < 0.15:
+                    fields.pop(name, None)
+                elif r < 0.25:
+                    fields[rng.choice(["extra", "seq", "run", "impl", "stage", "src", 5])] = rng.choice(odd[:10])
+                else:
+                    fields[name] = rng.choice(odd)
+            a, b = both(topic, fields, rng.choice(envelopes))
+            assert a == b, (topic, fields)
+
+
+def test_vehicle_of_memo_is_bounded():
+    for i in range(3 * schema._VEHICLE_OF_KEYS):
+        assert schema.vehicle_of(f"vdse/car{i}/state") == f"car{i}"
+    assert len(schema._VEHICLE_OF) <= schema._VEHICLE_OF_KEYS
+    long_key = "vdse/" + "x" * 500 + "/state"
+    assert schema.vehicle_of(long_key) == "x" * 500 and long_key not in schema._VEHICLE_OF
+    assert schema.vehicle_of("vdse/car7/state") == "car7" and schema.vehicle_of("other/x") == ""
+    assert schema.vehicle_of("vdse/only") == "" and schema.vehicle_of("vdse/only") == ""

@@ -34,9 +34,10 @@ class LastValueCache:
     def remember(self, vid: str, topic: str, seq: int, run, payload: bytes) -> None:
         """Keep ``payload`` as the latest of (vid, topic) unless an older seq of the same run. Call with the
         lock held."""
-        old = self.latest.get((vid, topic))
+        k = (vid, topic)
+        old = self.latest.get(k)
         if old is None or seq >= old[0] or run != old[2]:
-            self.latest[(vid, topic)] = (seq, payload, run)
+            self.latest[k] = (seq, payload, run)
 
     def forget(self, vid: str) -> None:
         """Drop what is kept for vehicle ``vid`` (evicted). Call with the lock held."""

@@ -223,6 +223,13 @@ class WireLayout:
                 self._lists.append((j, i, size))
             i += size or 1
         assert i + len(self._flags) == self.width
+        # unpack_buffer: per list field, the slots of the scalars before it and its own; then the rest
+        self._runs: list[tuple[slice, slice]] = []
+        k = 0
+        for _, slot, size in self._lists:
+            self._runs.append((slice(k, slot), slice(slot, slot + size)))
+            k = slot + size
+        self._rest = slice(k, None)
         self._get = _getter([key for key, _, _ in self._keys])
         self._struct = struct.Struct(f"={self.width}d")     # packs / unpacks the whole buffer at once
         opt = self.optional
@@ -313,13 +320,12 @@ class WireLayout:
             In the order of :attr:`names`.
         """
         flat = self._struct.unpack_from(buf)
-        if self._lists:
-            vals, k = [], 0
-            for j, i, size in self._lists:
-                vals += flat[i - (j - k):i]
-                vals.append(list(flat[i:i + size]))
-                k = j + 1
-            vals += flat[self._lists[-1][1] + self._lists[-1][2]:]
+        if self._runs:
+            vals = []
+            for scalars, lst in self._runs:
+                vals += flat[scalars]
+                vals.append(list(flat[lst]))
+            vals += flat[self._rest]
         else:
             vals = flat
         if into is None:

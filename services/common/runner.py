@@ -444,17 +444,12 @@ class StageRunner:
                 return None
             msg = item[4]
         now = time.monotonic()
+        events = ()
         try:
             with self._lock:        # one lock for the cache, the sequencer and its core (stats read them)
                 seqr = self.vehicles.get(vid)
-                if seqr is None:
-                    if len(self.vehicles) >= self.max_vehicles:
-                        seqr = None
-                    else:
-                        seqr = self.vehicles[vid] = VehicleSequencer(
-                            lambda: self.spec.make_core(vid), self.spec.primaries, self.spec.feedback,
-                            self.realtime, self.spec.feedback_fields, seed=self.seeds.get(vid),
-                            output=self.spec.output, max_buffer=self.max_buffer)
+                if seqr is None and len(self.vehicles) < self.max_vehicles:
+                    seqr = self.vehicles[vid] = self._new_sequencer(vid)
                 if seqr is not None:
                     self._active[vid] = now
                     seqr.hold = hold
@@ -464,8 +459,9 @@ class StageRunner:
                         seqr.hold = False
                     if seqr.took:       # only what the sequencer accepted can seed a restarted stage
                         self.cache.remember(vid, topic, msg["seq"], msg.get("run"), payload)
-                    events = list(seqr.events) if seqr.events else ()
-                    seqr.events.clear()
+                    if seqr.events:     # conflicts, resyncs (rare): reported below, outside the lock
+                        events = list(seqr.events)
+                        seqr.events.clear()
         except Exception as e:  # noqa: BLE001 - a core failure is counted, the stage keeps running
             self._error(vid, f"core error on {topic} seq {msg.get('seq')}: {type(e).__name__}: {e}")
             return vid
@@ -476,27 +472,38 @@ class StageRunner:
             self.admission.report(schema.key(vid, topic), kind, f"vdse/{vid}: {text}", {"reason": kind})
         if vid not in self._tokens and len(self._tokens) <= FLEET_TOKENS:
             self._tokens[vid] = self.transport.token(schema.alive_key(vid, self.spec.name))
-        self._publish(vid, seqr, results)
+        if results:
+            self._publish(vid, seqr, results)
         return vid
 
+    def _new_sequencer(self, vid: str) -> VehicleSequencer:
+        """The sequencer of a vehicle seen for the first time (its core made by the spec's factory)."""
+        spec = self.spec
+        return VehicleSequencer(lambda: self.spec.make_core(vid), spec.primaries, spec.feedback, self.realtime,
+                                spec.feedback_fields, seed=self.seeds.get(vid), output=spec.output,
+                                max_buffer=self.max_buffer)
+
     def _publish(self, vid, seqr, results):
-        outbox = self._outbox
+        """Encode and put (or queue) each of ``results``, the sequencer's ``(seq, outputs, envelope,
+        republished)``; keep the new ones as the output's last value; count them."""
+        spec, outbox, cache, counts = self.spec, self._outbox, self.cache, self.counts
+        output = spec.output
         for seq, out, env, republished in results:
             pub = self._pubs.get(vid)
             if pub is None:
-                pub = self._pubs[vid] = self.transport.publisher(schema.key(vid, self.spec.output))
+                pub = self._pubs[vid] = self.transport.publisher(schema.key(vid, output))
+            run = env.get("run")
             try:
-                data = schema.encode(self.spec.output, out, seq=seq, stage=self.spec.name,
-                                     run=env.get("run"), impl=self.spec.impl, src=self.src)
+                data = schema.encode(output, out, seq=seq, stage=spec.name, run=run, impl=spec.impl, src=self.src)
             except (KeyError, TypeError, ValueError) as e:
                 self._error(vid, f"cannot encode output seq {seq}: {e}")
                 continue
             put_now = outbox.put(vid, pub, data)    # else queued: put with the rest of the burst
             with self._lock:
                 if not republished:
-                    self.cache.remember(vid, self.spec.output, seq, env.get("run"), data)
+                    cache.remember(vid, output, seq, run, data)
                 if put_now:
-                    self.counts.published[vid] += 1
+                    counts.published[vid] += 1
                 if republished:
                     seqr.counters["republished"] += 1
         outbox.flush_if_full()

@@ -187,10 +187,24 @@ def stats_key(vehicle_id: str, stage: str) -> str:
     return f"vdse/{vehicle_id}/stats/{stage}"
 
 
+#: key -> vehicle id, :func:`vehicle_of`'s memo of str keys (a stage asks it several times per message): at
+#: most _VEHICLE_OF_KEYS keys of at most _VEHICLE_OF_KEY_LEN characters, emptied when full
+_VEHICLE_OF: dict[str, str] = {}
+_VEHICLE_OF_KEYS = 4096
+_VEHICLE_OF_KEY_LEN = 128
+
+
 def vehicle_of(key_expr: str) -> str:
-    """``vdse/<id>/...`` -> ``<id>``."""
-    parts = str(key_expr).split("/")
-    return parts[1] if len(parts) > 2 and parts[0] == "vdse" else ""
+    """``vdse/<id>/...`` -> ``<id>`` (any other key: "")."""
+    vid = _VEHICLE_OF.get(key_expr) if key_expr.__class__ is str else None
+    if vid is None:
+        parts = str(key_expr).split("/")
+        vid = parts[1] if len(parts) > 2 and parts[0] == "vdse" else ""
+        if key_expr.__class__ is str and len(key_expr) <= _VEHICLE_OF_KEY_LEN:
+            if len(_VEHICLE_OF) >= _VEHICLE_OF_KEYS:
+                _VEHICLE_OF.clear()
+            _VEHICLE_OF[key_expr] = vid
+    return vid
 
 
 class SchemaError(ValueError):
@@ -317,10 +331,8 @@ _TYPED = {t: _typed_decoder(t) for t in FIELDS}
 #: topic -> (name, field, lo, hi) in _full_validate's order; lo/hi only for plain float fields (else None)
 _SCAN = {t: tuple((f.name, f) + (_bounds(f)[1:] if f.kind == "float" else (None, None))
                   for f in ENVELOPE_FIELDS + FIELDS[t]) for t in FIELDS}
-_OPTIONAL = {t: _NAMES[t][2] for t in FIELDS}
 #: topic -> the most fields a message may have (its topic's, the envelope's and MAX_EXTRA_FIELDS)
 _MAX_FIELDS = {t: len(FIELDS[t]) + len(ENVELOPE) + MAX_EXTRA_FIELDS for t in FIELDS}
-_asdict = msgspec.structs.asdict
 _UNSET = msgspec.UNSET
 _MAP_FIRST = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}    # the first byte of a msgpack map
 
@@ -374,8 +386,14 @@ def validate(topic: str, msg: Any) -> dict:
 def check_size(topic: str, payload) -> None:
     """Raise ``SchemaError("too_large")`` when ``payload`` is longer than :data:`MAX_PAYLOAD` of ``topic``."""
     n = len(payload)
-    if n > max_payload(topic):
+    if n > MAX_PAYLOAD.get(topic, MAX_PAYLOAD_OTHER):
         raise SchemaError("too_large", f"payload of {n} bytes, at most {max_payload(topic)} accepted")
+
+
+#: The map of a typed decoder's struct, in its fields' order, the optional fields that were absent (``UNSET``)
+#: left out: :func:`msgspec.to_builtins` (the struct's values are floats, ints, strs and a list of floats, which
+#: it gives back as they are; the list as a new one).
+_typed_to_map = msgspec.to_builtins
 
 
 def decode_valid(topic: str, payload: bytes) -> dict | None:
@@ -389,16 +407,7 @@ def decode_valid(topic: str, payload: bytes) -> dict | None:
         return None
     if obj.schema != SCHEMA_VERSION:
         return None
-    return _typed_to_map(topic, obj)
-
-
-def _typed_to_map(topic: str, obj) -> dict:
-    """The map of a typed decoder's struct: the optional fields that were absent are left out."""
-    msg = _asdict(obj)
-    for n in ("run", "impl", "src", *_OPTIONAL[topic]):
-        if msg[n] is _UNSET:
-            del msg[n]
-    return msg
+    return _typed_to_map(obj)
 
 
 def decode(topic: str, payload: bytes) -> dict:
@@ -419,7 +428,7 @@ def decode(topic: str, payload: bytes) -> dict:
         pass
     else:
         if obj.schema == SCHEMA_VERSION:
-            return _typed_to_map(topic, obj)
+            return _typed_to_map(obj)
     try:
         msg = _DECODER.decode(payload)
     except Exception:  # noqa: BLE001 - not a map with string keys, or not msgpack: find out which
@@ -475,9 +484,44 @@ def new_src() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
 
 
+def _output_struct(topic: str) -> type:
+    """The message of ``topic`` as :func:`make_message` builds it, as a msgspec Struct for :func:`encode`: its
+    fields in that order (the required floats, the lists of floats, the optional floats, the envelope; an
+    optional one ``UNSET``, so left out, until given), no other field."""
+    floats, lists, optional = _NAMES[topic]
+    fields = [(n, float) for n in floats] + [(n, list[float]) for n in lists]
+    fields += [(n, Union[float, msgspec.UnsetType], msgspec.UNSET) for n in optional]
+    fields += [("seq", int, 0), ("schema", int, SCHEMA_VERSION), ("stage", str, "")]
+    fields += [(n, Union[str, msgspec.UnsetType], msgspec.UNSET) for n in ("run", "impl", "src")]
+    return msgspec.defstruct(f"{topic.title().replace('_', '')}Output", fields, forbid_unknown_fields=True)
+
+
+_OUTPUT = {t: _output_struct(t) for t in FIELDS}
+_convert = msgspec.convert
+
+
 def encode(topic: str, fields: Mapping[str, Any], *, seq: int, stage: str,
            run: str | None = None, impl: str | None = None, src: str | None = None) -> bytes:
-    """Encode a message of ``topic`` (float64 for every float: exact round trip)."""
+    """Encode a message of ``topic`` (float64 for every float: exact round trip).
+
+    The bytes of :func:`make_message`'s message. A dict of the topic's fields only, every number a float or
+    an int (what the stage cores output), is converted into the topic's :func:`_output_struct` by msgspec
+    (C), the envelope set on it, and encoded from it; any other map (with other fields, bools, numpy
+    scalars, ...: anything msgspec's conversion refuses) goes through :func:`make_message`."""
+    typ = _OUTPUT.get(topic) if fields.__class__ is dict else None
+    if typ is not None:
+        try:
+            msg = _convert(fields, typ)
+        except msgspec.ValidationError:
+            pass
+        else:
+            msg.seq = int(seq)
+            msg.schema = SCHEMA_VERSION
+            msg.stage = stage
+            msg.run = _UNSET if run is None else str(run)
+            msg.impl = _UNSET if impl is None else str(impl)
+            msg.src = _UNSET if src is None else str(src)
+            return _ENCODER.encode(msg)
     msg = make_message(topic, fields, seq=seq, stage=stage, run=run, impl=impl, src=src)
     return _ENCODER.encode(msg)
 

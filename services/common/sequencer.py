@@ -176,7 +176,10 @@ class VehicleSequencer:
         """The first producing process (``src``) of ``topic`` holds it until quiet for QUIET_S."""
         src = msg.get("src")
         cur = self.srcs.get(topic)
-        if cur is None or cur[0] == src:
+        if cur is not None and cur[0] == src:
+            cur[1] = now                        # the holder again (every message but the unusual ones)
+            return True
+        if cur is None:
             self.srcs[topic] = [src, now]
             return True
         if now - cur[1] >= QUIET_S:
@@ -280,7 +283,8 @@ class VehicleSequencer:
                 while len(self.fb) > min(CACHE, self.max_buffer):
                     del self.fb[next(iter(self.fb))]
                 return []
-            self._prune(self.fb)
+            if len(self.fb) > self.max_buffer:
+                self._prune(self.fb)
             return self._advance()
         if run is not None and run != self.run:
             if self.run is None and self.last is None and self.next is None:
@@ -304,25 +308,31 @@ class VehicleSequencer:
             if self.last is not None and seq <= self.last:
                 self.counters["late"] += 1
                 return []
-            self.buf[topic][seq] = msg
-            self._prune(self.buf[topic])
+            buf = self.buf
+            b = buf[topic]
+            b[seq] = msg
+            if len(b) > self.max_buffer:
+                self._prune(b)
             if self.hold:
                 return []
             # not holding, every complete sample is stepped as soon as it completes: so when this one
             # completes sample seq, seq is the newest complete sample (the general search is not needed)
-            if all(seq in self.buf[p] for p in self.primaries):
-                return self._step_newest(seq)
-            return []
+            for p in self.primaries:
+                if seq not in buf[p]:
+                    return []
+            return self._step_newest(seq)
         if self.next is not None and seq < self.next:
             self.counters["stale"] += 1
             return []
-        self.buf[topic][seq] = msg
-        self._prune(self.buf[topic])
+        b = self.buf[topic]
+        b[seq] = msg
+        if len(b) > self.max_buffer:
+            self._prune(b)
         return self._advance()
 
     def _prune(self, d: dict):
         """Bound a buffer: real time drops the oldest seq; lockstep the one farthest from the expected seq
-        (so future seqs cannot push the real next sample out)."""
+        (so future seqs cannot push the real next sample out). Called once it holds more than ``max_buffer``."""
         while len(d) > self.max_buffer:
             if self.realtime:
                 d.pop(min(d))
@@ -331,9 +341,12 @@ class VehicleSequencer:
                 d.pop(max(d, key=lambda s: abs(s - ref)))
 
     def _merged(self, k: int, fb: Mapping | None) -> dict:
+        """The core's inputs of sample ``k``: the primaries' messages merged in order without the envelope,
+        then the feedback ``fb``'s ``feedback_fields`` that it has (None: all its fields but ``t``)."""
+        buf = self.buf
         inputs: dict[str, Any] = {}
         for p in self.primaries:
-            inputs.update(self.buf[p][k])
+            inputs.update(buf[p][k])
         for e in ENVELOPE:
             inputs.pop(e, None)
         if fb is not None:
@@ -378,17 +391,19 @@ class VehicleSequencer:
         return fb
 
     def _step(self, k: int, fb: Mapping | None) -> tuple[int, dict, dict, bool]:
-        if self.counters["processed"] == 0 and self.resumed_from:
+        if self.resumed_from and self.counters["processed"] == 0:
             fb = self._check_seed(k, fb)
         inputs = self._merged(k, fb)
-        env = {"run": self.buf[self.primaries[0]][k].get("run")}
+        buf = self.buf
+        env = {"run": buf[self.primaries[0]][k].get("run")}
         self.state, out = self.core.step(self.state, inputs)
         out = dict(out)
         for p in self.primaries:
-            self.buf[p].pop(k, None)
-        self.cache[k] = (out, env)
-        while len(self.cache) > CACHE:
-            self.cache.popitem(last=False)
+            buf[p].pop(k, None)
+        cache = self.cache
+        cache[k] = (out, env)
+        while len(cache) > CACHE:
+            cache.popitem(last=False)
         self.counters["processed"] += 1
         self.last = k
         return (k, out, env, False)
@@ -402,8 +417,9 @@ class VehicleSequencer:
                     break
                 self.start = self.next = min(common)
             k = self.next
-            if not all(k in self.buf[p] for p in self.primaries):
-                break
+            for p in self.primaries:
+                if k not in self.buf[p]:
+                    return outs         # sample k is not complete yet
             fb = None
             if self.feedback is not None:
                 if k == self.start:
