@@ -310,12 +310,13 @@ def test_block2_rule_curve_follows_a_tire_whose_peak_is_not_a_line():
     assert max(errs) > 0.02
 
 
-def _held_interval(cov_vx, seconds, mu=0.5, lam=0.03):
+def _held_interval(cov_vx, seconds, mu=0.5, lam=0.03, rate=20.0):
+    """The interval after ``seconds`` of one steady point at ``rate`` (the stage weighs by dt: any rate)."""
     sp = SimilarityPrincipleFriction(load_vehicle())
     st = sp.initial_state()
     out = None
-    for k in range(int(seconds * 100)):
-        m = _msg(sp.tire, lam, 0.0, mu, 0.01 * k)
+    for k in range(int(seconds * rate)):
+        m = _msg(sp.tire, lam, 0.0, mu, k / rate)
         m["cov"] = [cov_vx] + m["cov"][1:]
         st, out = sp.step(st, m)
     return out["mu_lo_fl"], out["mu_fl"], out["mu_hi_fl"]
@@ -326,7 +327,7 @@ def test_a_slip_error_that_does_not_average_keeps_the_interval_wide():
     filter's v_X known to 0.1 m/s at 15 m/s (a slip error of 0.67 %, a fifth of the slip, correlated over
     seconds: counted as not averaging) the interval stays about as wide after 30 s as after 3 s, and holds
     the true mu; with v_X well known it is half as wide. (Counted as noise, the same slip error let the
-    half width shrink from 0.085 to 0.057 in ln mu: 0.67 of it, and to 1.2 x the well-known one.)"""
+    half width shrink from 0.084 to 0.055 in ln mu: 0.65 of it, and to 1.1 x the well-known one.)"""
     lo3, med3, hi3 = _held_interval(0.01, 3.0)
     lo30, med30, hi30 = _held_interval(0.01, 30.0)
     klo, kmed, khi = _held_interval(1e-6, 30.0)
