@@ -24,8 +24,10 @@ What the data says about mu, per sample (docs/decisions.md, "Friction as an inte
   :func:`services.mu_sp.similarity.partitioned_baseline`), so the measured
   point (lambda' of Eq. 46, mu'_utilize of Eq. 47) has the likelihood
   N(mu'_meas; mu psi(lambda'/mu), sigma^2) with sigma^2 from the force and load uncertainties, the slip's
-  (sigma_lambda = sqrt(P_vx + ``speed_std_floor``^2) / v_X through dpsi/dx: the filter's P_vx does not hold
-  the systematic part of its v_X error, a few cm/s, which at small slip is most of the slip), and
+  (sigma_lambda = sqrt(P_vx + ``speed_std_floor``^2) / v_X, taken through the relation as the larger secant
+  of the residual over +-sigma_lambda, through lambda' and through cos eta, :func:`slip_effect`: the
+  filter's P_vx does not hold the systematic part of its v_X error, a few cm/s, which at small slip is most
+  of the slip), and
   ``model_std`` x mu'_utilize for what the estimator's tire model does not know of the real tire. Where the curves of all mu coincide
   (small slip, the linear region) this likelihood is flat and the interval stays as it was: nothing is
   claimed that the data does not show. Inverting the relation for one point is Eq. 48-50 exactly, so the
@@ -40,8 +42,8 @@ with the weight w = min(1, dt / ``information_time``): the samples within that t
 observation does, and the interval narrows at the same rate per second at any sample rate. (Inflating
 each sample's variance by 1/w instead would give the same mean but over-count the likelihood's
 normalisation, which depends on mu through the slope of the curve: it pulled the posterior to the lowest
-mu in the linear region.) For the same reason the slip's share of sigma^2 takes the curve's slope at the
-previous posterior median, not at each mu of the grid: that slope differs across the grid by a factor of
+mu in the linear region.) For the same reason the slip's share of sigma^2 is taken at the previous
+posterior median, not at each mu of the grid: the curve's slope differs across the grid by a factor of
 up to 30 (the flat block III against the steep linear region), and the normalisation would otherwise prefer
 the flat curves of the low mu whenever the slip is uncertain. The RLS force's own noise does average out within that time (it is independent
 beyond ``force_noise_time``, the RLS memory): its variance enters x max(dt, force_noise_time) /
