@@ -283,8 +283,7 @@ class VehicleSequencer:
                 while len(self.fb) > min(CACHE, self.max_buffer):
                     del self.fb[next(iter(self.fb))]
                 return []
-            if len(self.fb) > self.max_buffer:
-                self._prune(self.fb)
+            self._prune(self.fb)
             return self._advance()
         if run is not None and run != self.run:
             if self.run is None and self.last is None and self.next is None:
@@ -309,10 +308,8 @@ class VehicleSequencer:
                 self.counters["late"] += 1
                 return []
             buf = self.buf
-            b = buf[topic]
-            b[seq] = msg
-            if len(b) > self.max_buffer:
-                self._prune(b)
+            buf[topic][seq] = msg
+            self._prune(buf[topic])
             if self.hold:
                 return []
             # not holding, every complete sample is stepped as soon as it completes: so when this one
@@ -324,15 +321,13 @@ class VehicleSequencer:
         if self.next is not None and seq < self.next:
             self.counters["stale"] += 1
             return []
-        b = self.buf[topic]
-        b[seq] = msg
-        if len(b) > self.max_buffer:
-            self._prune(b)
+        self.buf[topic][seq] = msg
+        self._prune(self.buf[topic])
         return self._advance()
 
     def _prune(self, d: dict):
         """Bound a buffer: real time drops the oldest seq; lockstep the one farthest from the expected seq
-        (so future seqs cannot push the real next sample out). Called once it holds more than ``max_buffer``."""
+        (so future seqs cannot push the real next sample out)."""
         while len(d) > self.max_buffer:
             if self.realtime:
                 d.pop(min(d))
