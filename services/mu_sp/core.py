@@ -139,6 +139,8 @@ _pos = {"lo": 0.0, "lo_open": True}
 
 #: Points of the grid over mu (log-spaced over the prior's support).
 GRID_SIZE = 96
+#: The standard normal's 95 % quantile: a 90 % interval is +-Z90 sigma.
+Z90 = 1.6448536269514722
 #: Distance bins of each front wheel's track memory.
 TRACK_BINS = 16
 
@@ -448,15 +450,14 @@ def systematic_interval(par, lo, med, hi, spread_sum, info_sum, bound):
     range. The lower end does not fall below this sample's own lower bound ``bound`` (what the tire
     transmits now, less 1.645 of its uncertainty: observable whatever the relation's error), nor below the
     posterior's widened by sigma_0 where that is lower."""
-    z = 1.6448536269514722
     sigma0 = math.sqrt(par.model_std ** 2 + par.load_std ** 2)
     sigma = max(sigma0, spread_sum / info_sum) if info_sum > 0.0 else sigma0
     sigma = min(sigma, math.log(par.prior_hi / par.prior_lo))     # beyond it the prior's range bounds it
     d_lo = math.log(med / lo)
     d_hi = math.log(hi / med)
-    lo0 = med * math.exp(-math.sqrt(d_lo * d_lo + (z * sigma0) ** 2))
-    lo2 = max(med * math.exp(-math.sqrt(d_lo * d_lo + (z * sigma) ** 2)), min(bound, lo0))
-    hi2 = med * math.exp(math.sqrt(d_hi * d_hi + (z * sigma) ** 2))
+    lo0 = med * math.exp(-math.sqrt(d_lo * d_lo + (Z90 * sigma0) ** 2))
+    lo2 = max(med * math.exp(-math.sqrt(d_lo * d_lo + (Z90 * sigma) ** 2)), min(bound, lo0))
+    hi2 = med * math.exp(math.sqrt(d_hi * d_hi + (Z90 * sigma) ** 2))
     return max(lo2, min(lo, par.prior_lo)), med, min(hi2, max(hi, par.prior_hi))
 
 
@@ -552,12 +553,13 @@ def friction_step(par, st, inp, out):
             use = math.sqrt(fx * fx + fy * fy) / fz
             var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
             use_std = math.sqrt(var_f) / fz + par.load_std * use
-            bound = use - 1.6448536269514722 * use_std
+            bound = use - Z90 * use_std
             # the method's relation
             settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
                            and abs(fx - st.fx_prev[i]) > par.max_force_rate * fz * dt)
             direction = sign(fx) == sign(slip) and fx != 0.0
-            s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, math.tan(inp.alpha[i]))
+            tan_alpha = math.tan(inp.alpha[i])
+            s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, tan_alpha)
             relation = settled and direction and not held
             if par.method == METHOD_SP:
                 relation = relation and cos_eta >= par.cos_eta_min
@@ -573,7 +575,7 @@ def friction_step(par, st, inp, out):
                 if par.method == METHOD_SP:
                     model0, slope = similarity_model(par, med0, lam_eq)
                     sens = 1.0 - lam_eq * slope / model0 if model0 > 0.0 else 0.0
-                    slip_dev = slip_effect(par, med0, slip, math.tan(inp.alpha[i]), fx, fz, slip_std, util, model0)
+                    slip_dev = slip_effect(par, med0, slip, tan_alpha, fx, fz, slip_std, util, model0)
                 else:
                     model0 = med0 * par.ss_k0 * abs(slip)
                     sens = 1.0
