@@ -17,8 +17,9 @@ settings) on
   force error of relative standard deviation ``s_F``, both first-order Gauss-Markov with a correlation time
   of ``--error-time`` (0.5 s: the filter's and the RLS's errors are slow, so they do not average away), and
   the stage told those standard deviations (``cov`` = s_v^2, ``fx_std`` = s_F |F_x|, ``speed_std_floor`` =
-  s_v), and the stage's ``model_std`` and ``load_std`` set to ``e`` of ``--stage-error`` (2 % shipped; a
-  smaller e says: if the tire model and the loads were that accurate).
+  s_v), and the stage's ``model_std``, ``load_std`` and ``force_std`` set to ``e`` of ``--stage-error`` (2 %,
+  2 % and 1.5 % shipped; a smaller e says: if the tire model, the loads and the torque report were that
+  accurate).
 
 and prints, per case, the share of observable samples and the recall, precision and interval coverage (worst
 wheel and mean of the wheels, over the samples `vdse evaluate` counts). The shipped estimator reports
@@ -190,7 +191,7 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-std", default="0.002,0.05", help="ground-speed errors to try [m/s]")
     ap.add_argument("--force-std", default="0.005,0.05", help="relative force errors to try")
     ap.add_argument("--stage-error", type=lambda v: [float(x) for x in v.split(",") if x], default=[0.02, 0.005],
-                    help="the stage's model_std = load_std for the truth cases (default 0.02,0.005)")
+                    help="the stage's model_std = load_std = force_std for the truth cases (default 0.02,0.005)")
     ap.add_argument("--error-time", type=float, default=0.5, help="correlation time of the input errors [s]")
     ap.add_argument("--model-error", type=lambda v: [float(x) for x in v.split(",") if x], default=[0.02, 0.01, 0.005],
                     help="relative errors of the tire model and of the loads for the recall bound "
@@ -223,7 +224,7 @@ def main(argv=None) -> int:
                     for f in sf:
                         cases[f"truth s_v {v:g} s_F {f:g} e {e:g}"] = (
                             truth_inputs(log, v, f, a.error_time, a.seed),
-                            dataclasses.replace(base, speed_std_floor=v, model_std=e, load_std=e))
+                            dataclasses.replace(base, speed_std_floor=v, model_std=e, load_std=e, force_std=e))
             for label, (cols, cfg) in cases.items():
                 s = summarize(est, log, run_friction(cols, vehicle, cfg), obs)
                 figures.setdefault(name, {}).setdefault(car, {})[label] = s

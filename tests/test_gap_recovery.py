@@ -259,21 +259,23 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # v_X, mu_fl, fx_fl and vy at four samples of the log above, computed by the code before the gap logic of
 # section 7 (commit a41c3bd): the gap logic must leave a log without gaps exactly as it was. mu_fl and, through
 # the interval fed back, v_X and v_Y at 2600 updated when the friction's likelihood took the slip's error
-# through both secants, block II the curve and the interval the systematic spread (the friction stage's
-# change, not the gap logic's: test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
+# through both secants, block II the curve and the interval the systematic spread, and again when the
+# prior became log-uniform on [0.05, 1.2] (the median with no information 0.245, was 0.65) and the errors
+# took the force's gain and the combined-slip correction (the friction stage's changes, not the gap
+# logic's: test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
 STORED = {
     ('vx', 500): 17.644244942140492,
     ('vx', 1500): 11.07227042717002,
-    ('vx', 2600): 14.73896142478946,
+    ('vx', 2600): 14.738986247732134,
     ('vx', 3900): 8.29574977865076,
     ('vy', 500): -0.00599966584187288,
     ('vy', 1500): 0.052889973693264446,
-    ('vy', 2600): -0.04406874875517849,
+    ('vy', 2600): -0.044251963678198065,
     ('vy', 3900): -0.09881451974778004,
-    ('mu_fl', 500): 0.7229608887268053,
-    ('mu_fl', 1500): 0.6331485575608959,
-    ('mu_fl', 2600): 0.8907755909363586,
-    ('mu_fl', 3900): 0.6642091618168487,
+    ('mu_fl', 500): 0.5062658529174738,
+    ('mu_fl', 1500): 0.3140893860677922,
+    ('mu_fl', 2600): 0.856972586311173,
+    ('mu_fl', 3900): 0.28273606541467694,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

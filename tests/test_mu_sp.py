@@ -1,4 +1,6 @@
 """Partitioned similarity principle (Eq. 37-50) and the slip-slope baseline."""
+import math
+
 import numpy as np
 import pytest
 
@@ -109,18 +111,23 @@ def test_no_information_gives_the_prior():
     """Before any informative sample the interval is the configured prior, and not valid."""
     sp = SimilarityPrincipleFriction(load_vehicle())
     _, out = sp.step(sp.initial_state(), _msg(sp.tire, 0.0, 0.0, 0.9, 0.0, vx=0.0))
-    assert out["mu_lo_fl"] == pytest.approx(0.1, rel=0.02) and out["mu_hi_fl"] == pytest.approx(1.2, rel=0.02)
+    c = sp.config
+    assert out["mu_lo_fl"] == pytest.approx(c.prior_lo, rel=0.02) and out["mu_hi_fl"] == pytest.approx(c.prior_hi, rel=0.02)
     assert out["mu_valid_fl"] == 0.0
 
 
+@pytest.mark.parametrize("errors", ("shipped", "calibrated"))
 @pytest.mark.parametrize("mu", (0.2, 0.5, 0.85))
-def test_interval_narrows_where_the_curves_separate(mu):
+def test_interval_narrows_where_the_curves_separate(mu, errors):
     """Beyond the linear region (slip 2.5 x mu: blocks II-III) the similarity relation tells mu: within three
-    seconds (12 information times) the interval holds the true mu, is valid (+-5 %) and its median is within
-    2 %; it never gets narrower than the errors that do not average (1.645 sqrt(model_std^2 + load_std^2))."""
-    sp = SimilarityPrincipleFriction(load_vehicle())
-    cfg = sp.config
-    floor = 1.6448536 * np.hypot(cfg.model_std, cfg.load_std)
+    seconds (12 information times) the interval holds the true mu and its median is within 2 %; it narrows
+    down to (within the grid's cell), and never below, the errors that do not average (1.645 sigma_0,
+    sigma_0 = sqrt(model_std^2 + load_std^2 + force_std^2)). With the shipped errors (2 %, 2 %, 1.5 %) that floor is 5.3 %, wider than the
+    +-5 % of ``mu_valid``: the flag stays 0 however long the excitation; with sensors and a tire known to 1 %
+    (floor 2.8 %) it is 1."""
+    cfg = FrictionConfig() if errors == "shipped" else FrictionConfig(model_std=0.01, load_std=0.01, force_std=0.01)
+    sp = SimilarityPrincipleFriction(load_vehicle(), cfg)
+    floor = 1.6448536 * math.sqrt(cfg.model_std ** 2 + cfg.load_std ** 2 + cfg.force_std ** 2)
     lam = min(0.9, 0.25 * mu)
     st = sp.initial_state()
     half = []
@@ -128,9 +135,12 @@ def test_interval_narrows_where_the_curves_separate(mu):
         st, out = sp.step(st, _msg(sp.tire, lam, 0.0, mu, 0.01 * k))
         half.append(np.log(out["mu_hi_fl"] / out["mu_fl"]))
     assert out["mu_lo_fl"] <= mu <= out["mu_hi_fl"]
-    assert out["mu_valid_fl"] == 1.0
     assert abs(out["mu_fl"] / mu - 1.0) < 0.02
     assert min(half) >= floor - 1e-9
+    cell = math.log(sp.grid[1] / sp.grid[0])       # a posterior in one cell spreads over it (interval_quantiles)
+    assert half[-1] <= math.hypot(floor, cell)
+    assert out["mu_valid_fl"] == (1.0 if floor < cfg.valid_width else 0.0)
+    assert (errors == "shipped") == (floor > cfg.valid_width)
 
 
 def test_linear_region_claims_only_the_lower_bound():
@@ -144,7 +154,7 @@ def test_linear_region_claims_only_the_lower_bound():
     _, out = _run(sp, [_msg(sp.tire, 0.004, 0.0, 0.9, 0.01 * k) for k in range(300)])
     m = _msg(sp.tire, 0.004, 0.0, 0.9, 0.0)
     use = m["fx_fl"] / 2100.0
-    bound = use - 1.6448536 * (m["fx_std_fl"] / 2100.0 + sp.config.load_std * use)
+    bound = use - 1.6448536 * (m["fx_std_fl"] / 2100.0 + math.hypot(sp.config.load_std, sp.config.force_std) * use)
     assert out["mu_valid_fl"] == 0.0 and out["mu_lo_fl"] <= 0.9 <= out["mu_hi_fl"]
     assert out["mu_lo_fl"] >= bound * (1 - 1e-6), (use, bound, out["mu_lo_fl"])   # the road carries what the tire uses
     assert out["mu_hi_fl"] > 1.1

@@ -9,7 +9,8 @@ differ only in the relation that ties a measured point to mu.
 What the data says about mu, per sample (docs/decisions.md, "Friction as an interval"):
 
 * **The road carries what the tire transmits**: mu >= sqrt(F_x^2 + F_y,min^2) / F_z, up to the uncertainty
-  of the forces (F_x from the RLS with its ``fx_std``, F_z from the loads with ``load_std``). This lower bound
+  of the forces (F_x from the RLS with its ``fx_std`` and ``force_std``, F_z from the loads with
+  ``load_std``). This lower bound
   is observable at every sample; the likelihood of a mu below it is the normal probability that the forces
   exceed it. F_y,min is what the wheel must carry at least of its axle's lateral force, m a_Y l_r / L on the
   front axle and m a_Y l_f / L on the rear (the measured a_Y; the yaw acceleration's share is left to
@@ -28,7 +29,8 @@ What the data says about mu, per sample (docs/decisions.md, "Friction as an inte
   of the residual over +-sigma_lambda, through lambda' and through cos eta, :func:`slip_effect`: the
   filter's P_vx does not hold the systematic part of its v_X error, a few cm/s, which at small slip is most
   of the slip), and
-  ``model_std`` x mu'_utilize for what the estimator's tire model does not know of the real tire. Where the curves of all mu coincide
+  the relation's error (:func:`relation_error`) x mu'_utilize for what the estimator's tire model does not
+  know of the real tire. Where the curves of all mu coincide
   (small slip, the linear region) this likelihood is flat and the interval stays as it was: nothing is
   claimed that the data does not show. Inverting the relation for one point is Eq. 48-50 exactly, so the
   grid's single-sample maximum is the paper's SP estimate.
@@ -91,26 +93,31 @@ always does). The outputs are flagged ``recovering`` for ``recovery_time`` (0.5 
 filter flags its own (1 s after its restart) the relations are not used (gate 7): what the interval shows
 then is the lower bound only, which is valid at once.
 
-Errors that do not average. The tire model's error (``model_std``) and the load's (``load_std``) are
-largely systematic: the same tire on the same road at the same load is misread the same way every time, so
+Errors that do not average. The tire model's error (``model_std``), the load's (``load_std``) and the
+force's (``force_std``: the torque report's gain, a per-wheel calibration error) are largely systematic: the same tire on the same road at the same load is misread the same way every time, so
 no number of samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
 exact truth reads +2 %, its loads -1.3 % and its RLS forces +1.4 %: a 4-5 % bias of one sign, to which a
 posterior of many samples had shrunk to +-3 %). So is the slip's error: the state filter's v_X error stays
 for seconds (under ABS on four wheels 0.2 m/s for 2 s). How far such an error moves mu depends on where the
 wheel works: per sample, at the previous posterior median, the sensitivity S = d ln mu' / d ln mu of the
 relation (1 beyond the peak, towards 0 in the linear region) turns the relative errors into a shift of
-ln mu, sigma_k = sqrt(model_std^2 + load_std^2 + (d_slip / mu')^2) / S, d_slip the residual's change for a
-slip error of one sigma_lambda (through lambda' and through cos eta: :func:`slip_effect`), and the sample's
+ln mu, sigma_k = sqrt(e_r^2 + load_std^2 + force_std^2 + (d_slip / mu')^2) / S, d_slip the residual's
+change for a slip error of one sigma_lambda (through lambda' and through cos eta: :func:`slip_effect`), e_r
+the relation's error: ``model_std`` and, under combined slip, ``combined_slip_std`` times the size of Eq. 47's
+correction 1 / cos(eta) - 1 (:func:`relation_error`: the paper's combined slip of Eq. 9 and a real tire's
+differ by about that much; on the simulator's tire, with Pacejka's weighting functions, SP fed the plant's
+exact truth under ABS on 0.2 at 0.9 deg of slip angle reads -2.9 %, and 0.0 % without them), and the sample's
 Fisher information I_k = w (S mu')^2 / sigma^2 weights it (:func:`systematic_share`). A fully correlated
 error moves every sample's reading alike, so the posterior is off by the information-weighted mean of the
 sigma_k of the samples it holds: sum I_k sigma_k / sum I_k, both sums fading with the posterior's held share
 (1 - the change probability) as the evidence does. The reported interval is the posterior's widened in log
-mu by z = 1.645 times that (at least sigma_0 = sqrt(model_std^2 + load_std^2)) in quadrature
-(:func:`systematic_interval`; never beyond the prior's range), its lower end never below this sample's own
-lower bound (the force the tire transmits now, observable whatever the relation's error). With the
-shipped 2 % each, the half width is at least 4.65 %: a valid (+-5 %) sample needs a posterior of its own
-within +-1.8 %, which only long, strong excitation beyond the peak gives (analysis/mu_observability.py
-bounds what any estimator could do).
+mu by z = 1.645 times that (at least sigma_0 = sqrt(model_std^2 + load_std^2 + force_std^2):
+:func:`systematic_floor`) in quadrature (:func:`systematic_interval`; never beyond the prior's range), its
+lower end never below this sample's own lower bound (the force the tire transmits now, observable whatever
+the relation's error). With the shipped 2 %, 2 % and 1.5 %, the half width is at least 5.27 %: wider than
+the +-5 % of ``mu_valid``, which therefore stays 0 with these errors, however long the excitation. It
+takes a tire, loads and torque report known to about 1 % each (analysis/mu_observability.py bounds what
+any estimator could do with what accuracy).
 
 Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles widened by
 the systematic errors: a 90 % interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
@@ -152,14 +159,21 @@ class FrictionConfig:
     Parameters
     ----------
     prior_lo, prior_hi : float
-        The 90 % interval with no information [-] (the prior is uniform over the range whose 5 % and 95 %
-        quantiles these are).
+        The 90 % interval with no information [-] (the prior is uniform in ln mu over the range whose 5 % and
+        95 % quantiles these are: :func:`prior_grid`). 0.05 is wet ice near 0 degC, 1.2 a dry, grippy
+        asphalt.
     valid_width : float
         ``mu_valid`` is 1 when the interval's half width is at most this share of the estimate [-].
     model_std : float
         Relative error of the similarity relation (the estimator's tire against the real one) [-].
     load_std : float
         Relative error of the vertical load of Eq. 8 [-].
+    force_std : float
+        Relative error of the RLS longitudinal force that does not average: the drive and brake torque
+        report's gain error and the rolling radius' [-] (the shipped sensor model's torque gain is 1.5 %).
+    combined_slip_std : float
+        Relative error of the combined-slip correction 1/cos(eta) - 1 of Eq. 47 (Eq. 9's combined slip
+        against the real tire's) [-]: 1, the correction is known to within its own size.
     lateral_force_std : float
         Relative error of the axle side force m a_Y l / L (the lower bound; the yaw acceleration's share) [-].
     speed_std_floor : float
@@ -202,11 +216,13 @@ class FrictionConfig:
         The slip-slope baseline's low-slip region [-].
     """
 
-    prior_lo: float = field(default=0.1, metadata={"lo": 0.02, "hi": 1.0})
+    prior_lo: float = field(default=0.05, metadata={"lo": 0.02, "hi": 1.0})
     prior_hi: float = field(default=1.2, metadata={"lo": 0.2, "hi": 2.0})
     valid_width: float = field(default=0.05, metadata=_pos)
     model_std: float = field(default=0.02, metadata=_nonneg)
     load_std: float = field(default=0.02, metadata=_nonneg)
+    force_std: float = field(default=0.015, metadata=_nonneg)
+    combined_slip_std: float = field(default=1.0, metadata=_nonneg)
     lateral_force_std: float = field(default=0.15, metadata=_nonneg)
     speed_std_floor: float = field(default=0.05, metadata=_nonneg)
     information_time: float = field(default=0.25, metadata=_pos)
@@ -406,7 +422,21 @@ def slip_effect(par, mu, slip, tan_alpha, fx, fz, slip_std, util, model):
 
 
 @njit
-def systematic_share(par, w, model, sens, util, noise_var, slip_dev):
+def measurement_error(par):
+    """Relative error of the measured friction use |F| / F_z that does not average: the load's
+    (``load_std``) and the force's (``force_std``) in quadrature."""
+    return math.hypot(par.load_std, par.force_std)
+
+
+@njit
+def relation_error(par, cos_eta):
+    """Relative error of the relation's prediction mu': the tire model's (``model_std``) and, under combined
+    slip, ``combined_slip_std`` times the size of Eq. 47's correction 1 / cos(eta) - 1, in quadrature."""
+    return math.hypot(par.model_std, par.combined_slip_std * (1.0 / max(cos_eta, 1e-6) - 1.0))
+
+
+@njit
+def systematic_share(par, w, model, sens, util, noise_var, slip_dev, model_rel):
     """What one sample's relation tells of ln mu, and how far its errors that do not average move it
     (module docstring, "Errors that do not average"), at the previous posterior median.
 
@@ -425,20 +455,30 @@ def systematic_share(par, w, model, sens, util, noise_var, slip_dev):
     slip_dev : float
         The residual's change for a slip error of one standard deviation (:func:`slip_effect`): the v_X
         error behind it is correlated over seconds, so it is counted as not averaging.
+    model_rel : float
+        The relation's relative error at this point (:func:`relation_error`).
 
     Returns
     -------
     (float, float)
         The sample's Fisher information on ln mu, w (S mu')^2 / sigma^2, and its systematic shift of ln mu,
-        sqrt(model_std^2 + load_std^2 + (slip_dev / mu')^2) / S; (0, 0) where S <= 0.01 (the linear
-        region: no information).
+        sqrt(model_rel^2 + e_m^2 + (slip_dev / mu')^2) / S, e_m the measurement's (:func:`measurement_error`);
+        (0, 0) where S <= 0.01 (the linear region: no information).
     """
     if not (model > 0.0) or not (sens > 0.01):
         return 0.0, 0.0
-    var = noise_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
+    meas = measurement_error(par)
+    var = noise_var + (model_rel * model) ** 2 + (meas * util) ** 2
     info = w * (sens * model) ** 2 / var
     rel_slip = slip_dev / model
-    return info, math.sqrt(par.model_std ** 2 + par.load_std ** 2 + rel_slip * rel_slip) / sens
+    return info, math.sqrt(model_rel ** 2 + meas ** 2 + rel_slip * rel_slip) / sens
+
+
+@njit
+def systematic_floor(par):
+    """sigma_0 = sqrt(model_std^2 + e_m^2) (:func:`measurement_error`): the least systematic error of ln mu
+    that any held evidence carries (module docstring, "Errors that do not average")."""
+    return math.hypot(par.model_std, measurement_error(par))
 
 
 @njit
@@ -446,11 +486,11 @@ def systematic_interval(par, lo, med, hi, spread_sum, info_sum, bound):
     """The 90 % interval with the errors that do not average: the posterior's (lo, med, hi) widened in log mu
     by z sigma_sys in quadrature (module docstring), sigma_sys = the information-weighted mean of the
     systematic shifts of the samples the posterior holds (``spread_sum`` / ``info_sum``, from
-    :func:`systematic_share`), at least sigma_0 = sqrt(model_std^2 + load_std^2); never beyond the prior's
+    :func:`systematic_share`), at least sigma_0 (:func:`systematic_floor`); never beyond the prior's
     range. The lower end does not fall below this sample's own lower bound ``bound`` (what the tire
     transmits now, less 1.645 of its uncertainty: observable whatever the relation's error), nor below the
     posterior's widened by sigma_0 where that is lower."""
-    sigma0 = math.sqrt(par.model_std ** 2 + par.load_std ** 2)
+    sigma0 = systematic_floor(par)
     sigma = max(sigma0, spread_sum / info_sum) if info_sum > 0.0 else sigma0
     sigma = min(sigma, math.log(par.prior_hi / par.prior_lo))     # beyond it the prior's range bounds it
     d_lo = math.log(med / lo)
@@ -552,7 +592,7 @@ def friction_step(par, st, inp, out):
                 fy = max(0.0, axle - st.mu_hi[other] * inp.fz[other])
             use = math.sqrt(fx * fx + fy * fy) / fz
             var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
-            use_std = math.sqrt(var_f) / fz + par.load_std * use
+            use_std = math.sqrt(var_f) / fz + measurement_error(par) * use
             bound = use - Z90 * use_std
             # the method's relation
             settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
@@ -570,6 +610,8 @@ def friction_step(par, st, inp, out):
                 util = abs(fx) / fz
                 force_var = (inp.fx_std[i] / fz) ** 2
             slip_var = 0.0
+            model_rel = relation_error(par, cos_eta)
+            meas = measurement_error(par)
             if relation:                              # at the previous posterior median (docstring)
                 med0 = interval_quantiles(par, st.posterior[i])[1]
                 if par.method == METHOD_SP:
@@ -582,7 +624,7 @@ def friction_step(par, st, inp, out):
                     slip_dev = med0 * par.ss_k0 * slip_std
                 slip_var = slip_dev * slip_dev
                 info, spread = systematic_share(par, w, model0, sens, util, force_share * force_var + slip_var,
-                                                slip_dev)
+                                                slip_dev, model_rel)
             for j in range(GRID_SIZE):
                 mu = par.grid[j]
                 ll = lower_bound_loglik(par, mu, use, use_std)
@@ -591,8 +633,7 @@ def friction_step(par, st, inp, out):
                         model = similarity_prediction(par, mu, lam_eq)
                     else:
                         model = mu * par.ss_k0 * abs(slip)
-                    var = (force_share * force_var + (par.model_std * model) ** 2 + (par.load_std * util) ** 2
-                           + slip_var)
+                    var = force_share * force_var + (model_rel * model) ** 2 + (meas * util) ** 2 + slip_var
                     ll += gaussian_loglik(util - model, var)
                 loglik[j] = w * ll
         st.change[i] = update_posterior(st.posterior[i], loglik, g, hi_)
@@ -627,11 +668,13 @@ def friction_step_on_buffers(par, st, inp, out):
 
 # ---------------------------------------------------------------------------------------------- stage core
 def prior_grid(lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """The grid over mu and the uniform prior whose 5 % and 95 % quantiles are [lo, hi].
+    """The grid over mu and the prior, uniform in ln mu, whose 5 % and 95 % quantiles are [lo, hi].
 
-    The prior is uniform on [a, b] = [lo - (hi - lo)/18, hi + (hi - lo)/18]; GRID_SIZE log-spaced points
-    whose cells (bounded by the geometric midpoints) tile [a, b] carry its mass in proportion to each
-    cell's width.
+    The prior is uniform in ln mu on [a, b] = [lo / (hi/lo)^(1/18), hi (hi/lo)^(1/18)] (no preference for an
+    order of magnitude: ice, snow, wet and dry asphalt alike); GRID_SIZE log-spaced points whose cells
+    (bounded by the geometric midpoints) tile [a, b] carry equal masses. (Uniform in mu, as before, put 5 %
+    below 0.1 only with a support down to 0.04, and the 5 % quantile of an interval relaxing towards it
+    reached an ice road's 0.1 only in the limit.)
 
     Parameters
     ----------
@@ -643,13 +686,13 @@ def prior_grid(lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
     (numpy.ndarray, numpy.ndarray)
         The grid points and the prior's masses (summing to 1).
     """
-    pad = (hi - lo) / 18.0
-    a, b = max(lo - pad, 1e-3), hi + pad
+    pad = (hi / lo) ** (1.0 / 18.0)
+    a, b = lo / pad, hi * pad
     r = (b / a) ** (1.0 / GRID_SIZE)                  # cell ratio: GRID_SIZE cells tile [a, b]
     edges = a * r ** np.arange(GRID_SIZE + 1)
     grid = np.sqrt(edges[1:] * edges[:-1])
-    prior = np.diff(edges)
-    return grid, prior / prior.sum()
+    prior = np.full(GRID_SIZE, 1.0 / GRID_SIZE)
+    return grid, prior
 
 
 class SimilarityPrincipleFriction:
@@ -699,7 +742,8 @@ class SimilarityPrincipleFriction:
 
     def initial_state(self, from_outputs: Mapping[str, float] | None = None) -> np.ndarray:
         """The state before the first sample (every wheel at the prior), or resumed from a ``mu`` message
-        (each wheel's posterior one with its median and interval).
+        (each wheel's posterior one with its median and interval, less the least systematic widening
+        sigma_0 that the message's interval holds and the next step adds again).
 
         Parameters
         ----------
@@ -721,9 +765,17 @@ class SimilarityPrincipleFriction:
         keys = [f"mu_{w}" for w in _W] + [f"mu_lo_{w}" for w in _W] + [f"mu_hi_{w}" for w in _W]
         if from_outputs is not None and all(k in from_outputs for k in keys):
             g = np.empty(GRID_SIZE)
+            par = self.params[0]
+            z0 = Z90 * systematic_floor(par)
             for i, w in enumerate(_W):
-                quantiles_on_grid(self.params[0], float(from_outputs[f"mu_lo_{w}"]), float(from_outputs[f"mu_{w}"]),
-                                  float(from_outputs[f"mu_hi_{w}"]), g)
+                lo, med, hi = (float(from_outputs[f"{k}_{w}"]) for k in ("mu_lo", "mu", "mu_hi"))
+                if not 0.0 < lo <= med <= hi < math.inf:        # not an interval: this wheel starts at the prior
+                    continue
+                d_lo = math.log(med / lo)
+                d_hi = math.log(hi / med)
+                lo = med * math.exp(-math.sqrt(max(d_lo * d_lo - z0 * z0, 0.0)))
+                hi = med * math.exp(math.sqrt(max(d_hi * d_hi - z0 * z0, 0.0)))
+                quantiles_on_grid(par, lo, med, hi, g)
                 s["posterior"][i] = g
         return st
 
