@@ -621,16 +621,20 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "feedback": ("The friction fed back moved the tire model away from the reference road where the data did "
                  "not show the road to be different.", "Feedback by the interval (the default) keeps mu_0 while "
                  "the data allow it."),
-    "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the loads, the forces "
-                    "and the slip; where the car's tire or the estimator's v_X differ from the truth by more "
-                    "(a fitted tire, a load model and an RLS force that all read high, v_X lost with every wheel "
-                    "spinning on ice), the truth falls out of it.", "A better tire fit (a larger model_std for a poorly fitted tire), "
+    "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the combined slip, the "
+                    "loads, the torque report's gain and the slip; each is one draw per run, so a 90 % interval "
+                    "misses on about one run in ten (worst of 10 seeds: an exact interval passes all ten with "
+                    "probability 0.35), and where the car's tire or the estimator's v_X differ from the truth by "
+                    "more (v_X lost with every wheel spinning on ice), the truth falls out of it.",
+                    "A better tire fit (a larger model_std for a poorly fitted tire), a calibrated torque report, "
                     "and a v_X reference where every wheel slips."),
-    "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model and the loads (model_std, "
-                  "load_std) do not average over samples and alone take most of that width. "
+    "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model, the loads and the torque "
+                  "report (model_std, load_std, force_std: 2 %, 2 %, 1.5 %) do not average over samples and alone "
+                  "take 5.27 % of it, so no sample is valid with them. "
                   "analysis/mu_observability.py bounds the recall of any similarity-relation estimator with exact "
                   "inputs for a given model accuracy (docs/evaluation.md, 'Friction: what can be known').",
-                  "A tire model and loads known to 1 % (a tire fitted on the car's own data, load sensing) and "
+                  "A tire model, loads and torque report known to 1 % (a tire fitted on the car's own data, load "
+                  "sensing, a per-wheel torque calibration) and "
                   "the lateral force in the relation (the SP stage reads F_X only)."),
     "mu_precision": ("Valid samples off by more than 5 %: the interval was narrower than the real error.",
                      "Larger stated errors."),

@@ -72,7 +72,11 @@ Gates (the relation does not hold, so the sample tells nothing of mu beyond the 
     (Eq. 47 divides |F_X| by cos eta);
  4. the force acts in the direction of the slip (driving force with driving slip);
  5. the force is settled: |dF_X/dt| <= ``max_force_rate`` x F_z per second (the RLS force lags a fast
-    change, and a lagging force read against the current slip gives a wrong mu);
+    change, and a lagging force read against the current slip gives a wrong mu). An unsettled F_X is left
+    out of the lower bound too, which then counts the axle's side force only: at the onset of hard
+    braking the RLS forces of the rolling wheels lag by ~1 kN, and a wheel that locks meanwhile takes the
+    body's force less theirs (tire_force_rls, "Locked wheels"), 2.8 times its own on split mu (SUV, seed 8:
+    -2.1 kN against -0.75 kN), a bound above the road's 0.2 that held the interval above it for 1.5 s;
  6. optional, off by default (``transient_rate`` = 0): the vehicle is not in a longitudinal force
     transient: no sample within the last ``transient_hold`` s had |d(sum F_X)/dt| > ``transient_rate`` x
     sum F_z per second. It was made for the v_X error at brake onset (the state filter integrates v_X from
@@ -583,20 +587,22 @@ def friction_step(par, st, inp, out):
         spread = 0.0
         bound = 0.0
         if fz >= par.fz_min and moving:
-            # the lower bound
+            # gate 5: a force that changes fast lags (the RLS memory) and is not what the tire transmits now
+            settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
+                           and abs(fx - st.fx_prev[i]) > par.max_force_rate * fz * dt)
+            # the lower bound: the side force the axle needs, and F_x where it is settled
             fy = 0.0
             if inp.has_ay != 0.0:
                 other = i ^ 1                        # the other wheel of the axle
                 share = par.lr if i < 2 else par.lf
                 axle = par.mass * abs(inp.ay) * share / par.wheelbase
                 fy = max(0.0, axle - st.mu_hi[other] * inp.fz[other])
-            use = math.sqrt(fx * fx + fy * fy) / fz
-            var_f = inp.fx_std[i] ** 2 + (par.lateral_force_std * fy) ** 2
+            fx_b = fx if settled else 0.0
+            use = math.sqrt(fx_b * fx_b + fy * fy) / fz
+            var_f = (inp.fx_std[i] ** 2 if settled else 0.0) + (par.lateral_force_std * fy) ** 2
             use_std = math.sqrt(var_f) / fz + measurement_error(par) * use
             bound = use - Z90 * use_std
             # the method's relation
-            settled = not (par.max_force_rate >= 0.0 and st.has_fx != 0.0 and dt > 0.0
-                           and abs(fx - st.fx_prev[i]) > par.max_force_rate * fz * dt)
             direction = sign(fx) == sign(slip) and fx != 0.0
             tan_alpha = math.tan(inp.alpha[i])
             s, lam_eq, _, cos_eta, _ = theoretical_slip(par.tire.theta, slip, tan_alpha)
