@@ -222,7 +222,8 @@ def compute_metrics(est: Mapping[str, np.ndarray], log: Mapping[str, np.ndarray]
                     d["recall"] = float((valid & good)[obs].mean()) if obs.any() else None
                     d["width_observable"] = float(width[obs].mean()) if obs.any() else None
                 if all(f"true_{q}_{w}" in g for q in ("fx", "fy", "fz")):
-                    use = np.hypot(g[f"true_fx_{w}"], g[f"true_fy_{w}"]) / (mu_t * g[f"true_fz_{w}"])
+                    with np.errstate(invalid="ignore", divide="ignore"):   # a lost sample's row is NaN: not
+                        use = np.hypot(g[f"true_fx_{w}"], g[f"true_fy_{w}"]) / (mu_t * g[f"true_fz_{w}"])  # excited
                     d["detection"] = detection_events(t, mu_t, lo, hi, use)
             out["mu"][w] = d
         if f"true_fx_{w}" in g:
