@@ -47,7 +47,7 @@ def test_parametrisations_round_trip():
     for mode in ("grouped", "full"):
         back = from_theta(to_theta(cfg, mode), cfg, mode)
         for f in ("c_q", "d_q", "kappa", "rho", "c_r1", "d_r1", "c_r21", "d_r21", "c_r22", "d_r22", "c_r3", "d_r3"):
-            np.testing.assert_allclose(getattr(back, f), getattr(cfg, f), rtol=1e-12)
+            np.testing.assert_allclose(getattr(back, f), getattr(cfg, f), rtol=1e-12, atol=1e-14)  # 0 -> 1e-15
     th = to_theta(cfg, "grouped")
     th[0] += np.log(10.0)
     scaled = from_theta(th, cfg, "grouped")

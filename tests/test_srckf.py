@@ -303,7 +303,8 @@ def test_adaptive_noise_bounded_positive_definite():
             Q, R = adaptive_noise(cfg, z, z, mu)
             assert np.all(Q >= np.array(cfg.q_min)) and np.all(Q <= np.array(cfg.q_max))
             assert np.all(R >= np.array(cfg.r_min)) and np.all(R <= np.array(cfg.r_max))
-    # Eq. 21-22 directions: Q grows with excitation and falls with mu; R falls with excitation. The shipped
+    # Eq. 21-22 directions: Q grows with excitation and falls with mu (the lateral rows: v_X's has kappa 0,
+    # its model takes the RLS forces: StateFilterConfig, "kappa, rho"); R falls with excitation. The shipped
     # (calibrated) constants put R at the Eq. 35 bounds in every state and Q_r at q_max already at moderate
     # excitation, so the directions are checked with hand-set constants inside the bounds
     cfg = dataclasses.replace(cfg, c_q=(1e-4,) * 9, d_q=(1e-3, 1e-3, 1e-5), c_r1=1e-2, d_r1=10.0,
@@ -311,7 +312,7 @@ def test_adaptive_noise_bounded_positive_definite():
     Q0, R0 = adaptive_noise(cfg, [0, 0, 0], [0, 0, 0], 1.0)
     Q1, R1 = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 1.0)
     Q2, _ = adaptive_noise(cfg, [2, 3, 0.3], [2, 3, 0.3], 0.3)
-    assert np.all(Q1 > Q0) and np.all(R1 < R0) and np.all(Q2 > Q1)
+    assert np.all(Q1 > Q0) and np.all(R1 < R0) and np.all(Q2[1:] > Q1[1:]) and Q2[0] == Q1[0]
 
 
 def test_brake_held_at_standstill_does_not_drive_vx_below_zero():

@@ -198,7 +198,11 @@ class StateFilterConfig:
     d_q : (3,) float
         Eq. 21's constant density.
     kappa, rho : (3,) float
-        Eq. 21's friction terms [-].
+        Eq. 21's friction terms [-]. The v_X row has kappa = 0, rho = 1 (our change; the paper has 0.5, 0.5
+        on every row, the same q on the reference road mu_0 = 1): its model (Eq. 16) takes the RLS forces,
+        not the tire model, so how well mu is known does not change its error; with 0.5 the friction fed
+        back made v_X worse wherever it was low (mu_step_braking: 7 % on the paper car at 100 Hz, the true
+        mu too), since 1 / (0.5 mu + 0.5) raised Q_vx by half on 0.3.
     c_r1, d_r1, c_r21, d_r21, c_r22, d_r22, c_r3, d_r3 : float
         Eq. 22: R_1 = c_r1 (d_r1 - |a_X|), R_2 = c_r21 (d_r21 - |a_Y|) + c_r22 (d_r22 - |r|),
         R_3 = c_r3 (d_r3 - |r|) (variances; d in the unit of the measurement).
@@ -270,8 +274,8 @@ class StateFilterConfig:
                               4.3707054582765655e-06, 1.0926763645691412e-05, 4.370705458276565e-05,
                               0.38565471550196326, 0.7713094310039265, 7.713094310039265)
     d_q: tuple[float, float, float] = (0.022043278432596253, 2.1853527291382824e-05, 3.856547155019632)
-    kappa: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    rho: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    kappa: tuple[float, float, float] = (0.0, 0.5, 0.5)
+    rho: tuple[float, float, float] = (1.0, 0.5, 0.5)
     c_r1: float = field(default=0.15269430265030284, metadata=_nonneg)
     d_r1: float = field(default=2652.7308130342244, metadata=_nonneg)
     c_r21: float = field(default=22.43577039303612, metadata=_nonneg)
