@@ -123,7 +123,8 @@ standstill, so the wheel speeds hold v_X; a row z_5: v_Y = 0 is measured with a 
 continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
 there: the friction stage ignores them).
 
-Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21. The tire's
+Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21 (on the
+rows of v_Y and r: v_X's model takes the RLS forces, so its q does not depend on mu, ``kappa``). The tire's
 Magic Formula describes it on its reference road (mu_0 = ``initial_mu`` = 1, Table 1); the similarity
 scaling of Eq. 4 moves the curve to another road, and that changes the force well below the limit too
 (F_y = mu Y_0(alpha/mu)). A wrong mu therefore biases F_y at every slip angle, whichever way it errs. By
