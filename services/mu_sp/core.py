@@ -98,8 +98,9 @@ filter flags its own (1 s after its restart) the relations are not used (gate 7)
 then is the lower bound only, which is valid at once.
 
 Errors that do not average. The tire model's error (``model_std``), the load's (``load_std``) and the
-force's (``force_std``: the torque report's gain, a per-wheel calibration error) are largely systematic: the same tire on the same road at the same load is misread the same way every time, so
-no number of samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
+force's (``force_std``: the torque report's gain, a per-wheel calibration error) are largely systematic:
+the same tire on the same road at the same load is misread the same way every time, so no number of
+samples narrows the interval below them (on the SUV, whose tire is fitted, SP on the plant's
 exact truth reads +2 %, its loads -1.3 % and its RLS forces +1.4 %: a 4-5 % bias of one sign, to which a
 posterior of many samples had shrunk to +-3 %). So is the slip's error: the state filter's v_X error stays
 for seconds (under ABS on four wheels 0.2 m/s for 2 s). How far such an error moves mu depends on where the
