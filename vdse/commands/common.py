@@ -124,11 +124,13 @@ def metrics_summary(metrics: dict) -> str:
     for w in sorted(set(metrics.get("mu", {})) | set(metrics.get("fx", {})), key="fl fr rl rr".split().index):
         m = metrics.get("mu", {}).get(w, {})
         fx = metrics.get("fx", {}).get(w, {}).get("rmse")
-        wheels.append([w, _pct(m.get("coverage")), str(m.get("counted", "n/a")), _pct(m.get("p95_rel_err")),
-                       _pct(m.get("max_rel_err")), "n/a" if fx is None else f"{fx:.1f}"])
+        wheels.append([w, _pct(m.get("interval_coverage")), _pct(m.get("width")), _pct(m.get("coverage")),
+                       str(m.get("counted", "n/a")), _pct(m.get("p95_rel_err")), _pct(m.get("max_rel_err")),
+                       "n/a" if fx is None else f"{fx:.1f}"])
     if not wheels:
         return state
-    return state + "\n\n" + tabulate(wheels, headers=["wheel", "mu flagged", "mu counted", "mu p95 err",
-                                                      "mu max err", "fx RMSE [N]"],
-                                     colalign=("left", "right", "right", "right", "right", "right"),
-                                     disable_numparse=True)
+    # the interval first (what a controller acts on), then the paper's statistics of the flagged samples
+    return state + "\n\n" + tabulate(wheels, headers=["wheel", "true mu in interval", "interval width",
+                                                      "mu flagged", "mu counted", "mu p95 err", "mu max err",
+                                                      "fx RMSE [N]"],
+                                     colalign=("left",) + ("right",) * 7, disable_numparse=True)
