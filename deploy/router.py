@@ -11,7 +11,6 @@ loopback without authentication prints a warning (``services/common/zconfig.py``
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
