@@ -1,6 +1,6 @@
 """Round-trip latency of valid samples while a flood of malformed messages arrives on every input key.
 
-    python bench/flood.py [--rate 100] [--duration 10] [--flood 10000] [--poll-ms 0] [--numba]
+    python bench/flood.py [--rate 100] [--duration 10] [--flood 10000] [--repeat 5] [--poll-ms 0]
 
 Processes (loopback, each a Zenoh peer on its own port connected to every other one, as `vdse run`):
 
@@ -13,11 +13,14 @@ Processes (loopback, each a Zenoh peer on its own port connected to every other 
   (seeded; random bytes, wrong types, missing fields, NaN, out-of-range values, bad version, truncated,
   trailing bytes), each built from a real message of that key.
 
-Phases: warm-up (own run id); ``quiet`` (``--duration`` s, no flood); ``flood`` (``--duration`` s with the
-flooder running; a new run id). Printed and written (bench/results/flood.json, vdse/benchinfo.py): per
-phase the samples sent, the mu back, round trip p50 / p99 / max [ms]; the flood rate achieved per key; per
-stage the peak memory (VmHWM) and CPU during the flood, its rejected counters. Target (issue 18): flooded
-p99 <= 20 ms.
+Phases: warm-up (own run id); ``quiet`` (``--duration`` s, no flood); ``--repeat`` times ``flood``
+(``--duration`` s with a fresh flooder running; a new run id each). One flooded phase's p99 on the shared
+2-core machine varies by about a factor 2 from run to run (the flooder, the source and three stages share the
+cores), so the figure is the p99 of every flooded sample of all repeats pooled, and each repeat's own
+figures are listed beside it (``flood_runs``). Printed and written (bench/results/flood.json,
+vdse/benchinfo.py): per phase the samples sent, the mu back, round trip p50 / p99 / max [ms]; the flood rate
+achieved per key (the slowest repeat's); per stage the peak memory (VmHWM) and CPU during the floods, its
+rejected counters. Target (issue 18): flooded p99 <= 20 ms.
 """
 from __future__ import annotations
 
@@ -121,7 +124,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per phase (default 10)")
     ap.add_argument("--flood", type=int, default=10_000, help="malformed messages per key per second")
     ap.add_argument("--poll-ms", type=float, default=0.0, help="stages in poll mode (default 0: callbacks)")
-    ap.add_argument("--numba", action="store_true", help="stages with --backend numba")
+    ap.add_argument("--repeat", type=int, default=5, help="flooded phases, each with a fresh flooder (default 5)")
     ap.add_argument("--keys", default=",".join(KEYS), help="keys flooded (default: all four)")
     ap.add_argument("--seed", type=int, default=18)
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/flood.json)")
@@ -144,6 +147,8 @@ def main() -> int:
     zenoh.init_log_from_env_or("error")
     print(machine_line())
 
+    if args.repeat < 1:
+        raise SystemExit("--repeat must be >= 1")
     n_needed = int(args.rate * (2 * args.duration + 3)) + 10
     scn = sim.load_scenario("serpentine")
     import dataclasses
@@ -158,7 +163,7 @@ def main() -> int:
         return loopback_args(port[n], [p for m, p in port.items() if m != n])
 
     tmp = Path(tempfile.mkdtemp(prefix="vdse_flood_"))
-    extra = (["--backend", "numba"] if args.numba else []) + (["--poll-ms", str(args.poll_ms)] if args.poll_ms else [])
+    extra = ["--poll-ms", str(args.poll_ms)] if args.poll_ms else []
     procs = [supervisor.start(s, zargs(s) + ["--vehicle-id", VID, "--realtime"] + extra, tmp / "logs")
              for s in STAGES]
     arrivals: dict[tuple, float] = {}
@@ -203,6 +208,13 @@ def main() -> int:
                 raise SystemExit("stages not alive:\n" + "\n".join(p.tail() for p in procs))
             time.sleep(0.5)
             k_next = 0
+            latencies: dict[str, list] = {}
+
+            def summary(n, lat):
+                a = np.array(lat) if lat else np.array([np.nan])
+                return {"sent": n, "back": len(lat), "lost": n - len(lat),
+                        "p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
+                        "max_ms": round(float(np.max(a)), 2)}
 
             def drive(run, seconds):
                 nonlocal k_next
@@ -222,10 +234,8 @@ def main() -> int:
                     ks.append(seq)
                 time.sleep(1.0)           # the last samples come back
                 lat = [(arrivals[(run, s)] - sent_t[(run, s)]) * 1e3 for s in ks if (run, s) in arrivals]
-                a = np.array(lat) if lat else np.array([np.nan])
-                return {"sent": n, "back": len(lat), "lost": n - len(lat),
-                        "p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
-                        "max_ms": round(float(np.max(a)), 2)}
+                latencies[run] = lat
+                return summary(n, lat)
 
             end = time.monotonic() + 180          # the stages load their kernels after their token is up
             while not all(t in last_msgs for t in ("tire_force", "state", "mu")):
@@ -243,24 +253,34 @@ def main() -> int:
             bpath.write_text(json.dumps(bases))
             phases["quiet"] = drive("quiet-" + uuid.uuid4().hex[:6], args.duration)
             print("quiet:", phases["quiet"], flush=True)
-            fl = subprocess.Popen([sys.executable, __file__, "--flooder", "--flood", str(args.flood),
-                                   "--seed", str(args.seed), "--bases", str(bpath), "--keys", args.keys,
-                                   "--zconfig", _config_json(port, "flooder")],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                  env={**os.environ, "PYTHONPATH": str(REPO)})
-            assert fl.stdout.readline().strip() == "ready"
-            time.sleep(1.0)               # the flood is established
-            cpu0 = {p.name: proc_cpu_s(p.popen.pid) for p in procs}
-            w0 = time.monotonic()
-            phases["flood"] = drive("flood-" + uuid.uuid4().hex[:6], args.duration)
-            wall = time.monotonic() - w0
-            cpu = {p.name: round((proc_cpu_s(p.popen.pid) - cpu0[p.name]) / wall, 2) for p in procs}
+            runs, floods, cpu_s, wall = [], [], dict.fromkeys(STAGES, 0.0), 0.0
+            for r in range(args.repeat):
+                fl = subprocess.Popen([sys.executable, __file__, "--flooder", "--flood", str(args.flood),
+                                       "--seed", str(args.seed + r), "--bases", str(bpath), "--keys", args.keys,
+                                       "--zconfig", _config_json(port, "flooder")],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                      env={**os.environ, "PYTHONPATH": str(REPO)})
+                assert fl.stdout.readline().strip() == "ready"
+                time.sleep(1.0)               # the flood is established
+                cpu0 = {p.name: proc_cpu_s(p.popen.pid) for p in procs}
+                w0 = time.monotonic()
+                run = "flood-" + uuid.uuid4().hex[:6]
+                runs.append(drive(run, args.duration))
+                wall += time.monotonic() - w0
+                for p in procs:
+                    cpu_s[p.name] += proc_cpu_s(p.popen.pid) - cpu0[p.name]
+                fl_cpu = proc_cpu_s(fl.pid)
+                out, _ = fl.communicate("", timeout=30)
+                fl = None
+                flood = json.loads(out.strip().splitlines()[-1])
+                flood["cpu_s"] = fl_cpu
+                floods.append(flood)
+                print(f"flood {r + 1} of {args.repeat}:", runs[-1], flush=True)
+            pooled = [x for run in latencies if run.startswith("flood-") for x in latencies[run]]
+            phases["flood"] = summary(sum(x["sent"] for x in runs), pooled)
+            print("flood, all repeats pooled:", phases["flood"], flush=True)
+            cpu = {name: round(c / wall, 2) for name, c in cpu_s.items()}
             mem = {p.name: proc_mem_mb(p.popen.pid) for p in procs}
-            fl_cpu = proc_cpu_s(fl.pid)
-            out, _ = fl.communicate("", timeout=30)
-            flood = json.loads(out.strip().splitlines()[-1])
-            flood["cpu_s"] = fl_cpu
-            print("flood:", phases["flood"], flush=True)
             stats = {}
             for r in session.get(f"vdse/{VID}/stats/*", timeout=5.0):
                 if r.ok is not None:
@@ -275,10 +295,11 @@ def main() -> int:
         if fl is not None and fl.poll() is None:
             fl.kill()
         supervisor.stop_all(procs)
-    rate = {k: round(v / flood["seconds"]) for k, v in flood["sent"].items()}
+    rate = {k: min(round(f["sent"][k] / f["seconds"]) for f in floods) for k in floods[0]["sent"]}
     figures = {"rate_hz": args.rate, "duration_s": args.duration, "flood_per_key_per_s": args.flood,
-               "flood_achieved_per_key_per_s": rate, "poll_ms": args.poll_ms, "numba": args.numba,
-               "quiet": phases["quiet"], "flood": phases["flood"], "stage_cpu_cores_during_flood": cpu,
+               "flood_achieved_per_key_per_s": rate, "poll_ms": args.poll_ms, "repeat": args.repeat,
+               "quiet": phases["quiet"], "flood": phases["flood"], "flood_runs": runs,
+               "stage_cpu_cores_during_flood": cpu,
                "stage_memory_mb": mem, "stages": stats, "target_p99_ms": TARGET_P99_MS,
                "met": bool(phases["flood"]["p99_ms"] <= TARGET_P99_MS and phases["flood"]["lost"] == 0)}
     print(json.dumps({k: figures[k] for k in ("flood_achieved_per_key_per_s", "stage_cpu_cores_during_flood",

@@ -224,9 +224,12 @@ def _perf_rows(name: str, f: dict) -> list[list[str]]:
     if name == "flood":
         q, fl = g("quiet", {}), g("flood", {})
         per_key = min((g("flood_achieved_per_key_per_s") or {"?": 0}).values())
+        runs = g("flood_runs") or []
+        r99 = [r.get("p99_ms", float("nan")) for r in runs]
         return [[f"round trip p99 of valid samples at {g('rate_hz'):g} Hz, quiet (lost {q.get('lost')})",
                  f"{q.get('p99_ms', float('nan')):.1f} ms", ""],
-                [f"... under {per_key:,} malformed messages/s on every key (lost {fl.get('lost')})",
+                [f"... under {per_key:,} malformed messages/s on every key (lost {fl.get('lost')})"
+                 + (f", {len(runs)} runs pooled (each run's p99 {min(r99):.1f}-{max(r99):.1f} ms)" if runs else ""),
                  f"{fl.get('p99_ms', float('nan')):.1f} ms", f"<= {g('target_p99_ms', 20):g} ms"]]
     return [[f"{name}: {k}", str(v), ""] for k, v in f.items() if not isinstance(v, (dict, list))]
 
