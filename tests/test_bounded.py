@@ -30,7 +30,7 @@ def _vx_rmse(est, log):
 
 
 @pytest.mark.parametrize("scenario, car, rate, runaway", [
-    ("abs_split_mu_brake", "paper_car", 1000.0, 10.0),   # the held brake at standstill: -189 m/s without
+    ("abs_split_mu_brake", "paper_car", 1000.0, 10.0),   # the held brake at standstill: 44 m/s RMSE without
     ("tcs_ice_pull_away", "suv", 100.0, 1.5),            # 3 m/s above the wheels once they roll freely
 ])
 def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway):

@@ -262,21 +262,22 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # through both secants, block II the curve and the interval the systematic spread, and again when the
 # prior became log-uniform on [0.05, 1.2] (the median with no information 0.245, was 0.65) and the errors
 # took the force's gain and the combined-slip correction, and the lower bound an unsettled F_x no more,
-# and when v_X's process noise stopped depending on mu (changes of the friction stage and the state
+# and when v_X's process noise stopped depending on mu, and when the wheel-speed row's slip correction
+# became the tire curve's inverse at the friction fed back (changes of the friction stage and the state
 # filter, not of the gap logic: test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
 STORED = {
-    ('vx', 500): 17.644244942140492,
-    ('vx', 1500): 11.07227042717002,
-    ('vx', 2600): 14.738562160344701,
-    ('vx', 3900): 8.29574977865076,
-    ('vy', 500): -0.00599966584187288,
-    ('vy', 1500): 0.052889973693264446,
-    ('vy', 2600): -0.04437332034561383,
-    ('vy', 3900): -0.09881451974778004,
-    ('mu_fl', 500): 0.5037073119841172,
-    ('mu_fl', 1500): 0.3134087948869556,
-    ('mu_fl', 2600): 0.8609801776747229,
-    ('mu_fl', 3900): 0.2826007631155664,
+    ('vx', 500): 17.644255892681315,
+    ('vx', 1500): 11.072269586277933,
+    ('vx', 2600): 14.769637501132706,
+    ('vx', 3900): 8.295749646154604,
+    ('vy', 500): -0.005998475340338405,
+    ('vy', 1500): 0.05289001462912951,
+    ('vy', 2600): -0.04561938588571641,
+    ('vy', 3900): -0.09881452384453973,
+    ('mu_fl', 500): 0.4810557463425831,
+    ('mu_fl', 1500): 0.3134124182116992,
+    ('mu_fl', 2600): 0.8350415782000685,
+    ('mu_fl', 3900): 0.28260054966506715,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

@@ -427,8 +427,7 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
         mf = MagicFormulaTire(tire)
     except ValueError as e:
         raise ConfigError(f"{source}: the fitted longitudinal curve is invalid: {e}") from None
-    peak_slip = float(minimize_scalar(lambda x: -float(mf.mu_x0(x)), bounds=(1e-4, 1.0), method="bounded",
-                                      options={"xatol": 1e-10}).x)
+    peak_slip = mf.peak_slip()
     peak_alpha = float(minimize_scalar(lambda x: -float(mf.fy0_mag(x, fz0)), bounds=(1e-4, 1.0),
                                        method="bounded", options={"xatol": 1e-10}).x)
     peak_mu_long = float(mf.mu_x0(peak_slip))

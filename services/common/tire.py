@@ -85,10 +85,65 @@ def lateral_shape(b, fz):
 
 
 @njit
+def magic_formula_slope(x, B, C, D, E):
+    """dY_0/dx of Eq. 3 (:func:`magic_formula`)."""
+    bx = B * x
+    phi = bx - E * (bx - math.atan(bx))
+    dphi = B - E * (B - B / (1.0 + bx * bx))
+    return D * math.cos(C * math.atan(phi)) * C / (1.0 + phi * phi) * dphi
+
+
+@njit
 def mu_x0(tire, u):
     """The normalised pure longitudinal curve mu'_0(lambda) = F_x0/F_z at mu = 1 (odd in slip), frozen at
     the nominal load (module docstring); Eq. 44's baseline curve."""
     return magic_formula(u, tire.bx, tire.cx, tire.dx_per_fz, tire.ex)
+
+
+@njit
+def pure_slip_of_utilization(tire, utilization, mu, peak_slip):
+    """The slip ratio |lambda| at which the tire carries F_x = ``utilization`` F_z in pure slip on a road of
+    peak friction ``mu``: the inverse of Eq. 4 on the rising branch of the normalised curve,
+    lambda = mu x with mu'_0(x) = utilization / mu (x in [0, ``peak_slip``]); mu ``peak_slip`` where the
+    force reaches the road's peak or beyond it (the slip is then only bounded below).
+
+    Parameters
+    ----------
+    tire : record of :data:`TIRE`
+    utilization : float
+        |F_x| / F_z [-].
+    mu : float
+        Peak friction (held at >= MU_EPS).
+    peak_slip : float
+        The slip of the peak of :func:`mu_x0` (mu = 1; :meth:`MagicFormulaTire.peak_slip`).
+
+    Returns
+    -------
+    float
+        |lambda| [-], to 1e-10 of the curve's slip.
+    """
+    mu_s = max(mu, MU_EPS)
+    y = abs(utilization) / mu_s
+    if y >= mu_x0(tire, peak_slip):
+        return mu_s * peak_slip
+    lo = 0.0
+    hi = peak_slip
+    x = min(y / max(magic_formula_slope(0.0, tire.bx, tire.cx, tire.dx_per_fz, tire.ex), 1e-9), peak_slip)
+    for _ in range(50):         # Newton kept inside the bracket (bisection where it would leave it)
+        f = mu_x0(tire, x) - y
+        if f > 0.0:
+            hi = x
+        else:
+            lo = x
+        d = magic_formula_slope(x, tire.bx, tire.cx, tire.dx_per_fz, tire.ex)
+        xn = x - f / d if d > 0.0 else 0.5 * (lo + hi)
+        if not (lo < xn < hi):
+            xn = 0.5 * (lo + hi)
+        if abs(xn - x) <= 1e-10:
+            x = xn
+            break
+        x = xn
+    return mu_s * x
 
 
 @njit
@@ -251,6 +306,18 @@ class MagicFormulaTire:
         """Normalised pure longitudinal curve mu'_0(lambda) = F_x0/F_z at mu = 1 (:func:`mu_x0`)."""
         c = self.longitudinal
         return magic_formula_of(slip, c.B, c.C, c.D, c.E)
+
+    def peak_slip(self) -> float:
+        """The slip of the maximum of :meth:`mu_x0` (a bounded scalar search on [1e-4, 1], to 1e-10).
+
+        Returns
+        -------
+        float
+            lambda at the peak of the normalised curve [-].
+        """
+        from scipy.optimize import minimize_scalar
+        return float(minimize_scalar(lambda x: -float(self.mu_x0(x)), bounds=(1e-4, 1.0), method="bounded",
+                                     options={"xatol": 1e-10}).x)
 
     def fx0(self, slip, fz):
         """Pure longitudinal force at mu = 1 [N]: F_z mu'_0(lambda)."""

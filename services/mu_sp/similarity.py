@@ -36,7 +36,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq, minimize_scalar
+from scipy.optimize import brentq
 
 from services.common.jit import njit
 from services.common.tire import MagicFormulaTire, mu_x0
@@ -62,9 +62,8 @@ class SimilarityBaseline:
 
 def derive_baseline(tire: MagicFormulaTire, n_fit: int = 2001) -> SimilarityBaseline:
     f = tire.mu_x0
-    res = minimize_scalar(lambda x: -float(f(x)), bounds=(1e-4, 1.0), method="bounded",
-                          options={"xatol": 1e-10})
-    peak_slip, peak_mu = float(res.x), float(f(res.x))
+    peak_slip = tire.peak_slip()
+    peak_mu = float(f(peak_slip))
     lam = np.linspace(peak_slip, 1.0, n_fit)
     k_lambda, b_lambda = np.polyfit(lam, f(lam), 1)
     g = lambda x: float(f(x)) - (k_lambda * x + b_lambda)

@@ -50,18 +50,21 @@ Extension: a wheel-speed measurement of v_X (``wheel_speed_measurement``, on by 
 nothing observes v_X: the F_X come from the RLS and a_X = sum(F)/m does not depend on v_X, so v_X is
 integrated open loop and drifts with any force bias (drag, rolling resistance, torque gain error). We add
 z_4, the wheels' speeds omega_i R / (1 + lambda_i) mapped to the CG (Eq. 6 with the measured yaw rate),
-lambda_i = F_X,i / (C_0 F_z,i) the small-slip ratio of the force the wheel carries (C_0 the tire's initial
-slip stiffness; clipped to +-5 %), and h_4(X) = the same map of the wheels' v_X,w. Which wheels, by the
-wheels' own evidence (not by an assumed friction): a wheel enters when its corrected speed agrees with the
-prior v_X, |v_i - v_X-| <= ``wheel_gate_sigmas`` sqrt(P_vx- + g_i^2), with
-g_i = ``wheel_speed_noise_std`` + ``wheel_gate_slip_gain`` |v_i| |lambda_i| (the small-slip correction is
+lambda_i the slip that the force the wheel carries explains on the road as the friction stage knows it
+(:func:`explained_slip`): the tire's pure-slip curve (Eq. 4, the similarity scaling) inverted at
+|F_X,i| / F_z,i and the friction estimate mu_i, with a standard deviation s_i from the ends of mu's 90 %
+interval (the linear slip F_X / (C_0 F_z) of the first version read a wheel held by ABS near the peak of a
+0.3 road at half its slip, and v_X 0.1-0.2 m/s low: the curve bends there), and h_4(X) = the same map of
+the wheels' v_X,w. Which wheels, by the wheels' own evidence: a wheel enters when its corrected speed
+agrees with the prior v_X, |v_i - v_X-| <= ``wheel_gate_sigmas`` sqrt(P_vx- + g_i^2), with
+g_i = ``wheel_speed_noise_std`` + |v_i| (``wheel_gate_slip_gain`` |lambda_i| + s_i) (the slip correction is
 trusted to that share of itself; a wheel whose slip goes beyond what its force explains is out, not merely
 down-weighted: its error has a sign, and even a small weight biases v_X). The prior is Eq. 17's
 integration of the forces, corrected by a_X: so a wheel whose slip the force it carries does not explain
 (a wheel held by ABS at -8 % slip on ice, a spinning wheel, a locked one) stays out, and a wheel that rolls
 freely (an in-wheel motor at zero torque: lambda_i ~ 0) counts most. z_4 is the mean of the wheels that
-enter, weighted by 1/sigma_i^2, sigma_i = ``wheel_speed_noise_std`` + ``wheel_slip_std_gain`` |v_i|
-|lambda_i|, with sigma_4 = the smallest sigma_i (the wheels' errors share the tire model, so averaging does not
+enter, weighted by 1/sigma_i^2, sigma_i = ``wheel_speed_noise_std`` + |v_i| (``wheel_slip_std_gain``
+|lambda_i| + s_i), with sigma_4 = the smallest sigma_i (the wheels' errors share the tire model, so averaging does not
 make them independent). It fails where every wheel slips more than its force
 explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
 enters, z_4 is left out, and v_X follows Eq. 17 (forces from the RLS and the measured torques, corrected by
@@ -150,7 +153,8 @@ from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
-from services.common.tire import TIRE, lateral_shape, mu_x0, tire_record
+from services.common.tire import (TIRE, MagicFormulaTire, lateral_shape, mu_x0, pure_slip_of_utilization, sign,
+                                  tire_record)
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load
 
 from .model import (ALPHA, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles, measurement_model,
@@ -320,11 +324,14 @@ class StateFilterConfig:
 
 
 #: The filter's parameters: the vehicle, its tire, the config and two derived values.
-PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "slip_stiffness",
+PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "peak_slip",
                                                 "adaptive_noise"))
 FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
+
+#: The standard normal's 95 % quantile: a 90 % interval is +-Z90 sigma.
+Z90 = 1.6448536269514722
 
 #: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest).
 MAX_ROWS = 5
@@ -430,13 +437,13 @@ def model_inputs(par, inp, u):
         else:
             m = inp.mu[i]
         u.mu[i] = max(min(max(m, par.mu_min), par.mu_max), floor)
+        explained_slip(par, inp, u, i, floor)
         B, C, D, E = lateral_shape(par.tire.b, u.fz[i])
         u.lateral[i, 0] = B
         u.lateral[i, 1] = C
         u.lateral[i, 2] = D
         u.lateral[i, 3] = E
     for i in range(4):              # after every F_z: cg_speed needs the whole u
-        u.small_slip[i] = small_slip(par, u, i)
         u.wheel_speed[i] = wheel_cg_speed(par, u, i)
     u.speed_row = 0.0
     u.rest_row = 0.0
@@ -444,16 +451,51 @@ def model_inputs(par, inp, u):
 
 
 @njit
-def small_slip(par, u, i):
-    """lambda_i = F_X,i / (C_0 F_z,i), the slip the force wheel i carries explains, clipped to +-5 %."""
-    return min(max(u.fx[i] / (par.slip_stiffness * max(u.fz[i], 1.0)), -0.05), 0.05)
+def explained_slip(par, inp, u, i, floor):
+    """lambda_i, the slip the force wheel i carries explains on the road the friction stage knows, and its
+    standard deviation from what it does not know (module docstring): the tire's pure-slip curve inverted at
+    the utilization |F_X,i| / F_z,i (:func:`~services.common.tire.pure_slip_of_utilization`) at the friction
+    estimate mu_i (the slip's median) and at the interval's ends mu_hi (the least slip) and mu_lo (the most);
+    sd = (lambda(mu_lo) - lambda(mu_hi)) / (2 x 1.645), the interval being a 90 % one. Every mu is held in
+    [``mu_min``, ``mu_max``], at >= ``floor`` (the road carries the measured acceleration) and at >= the
+    utilization over the curve's peak (the road carries this wheel's force), so the slip falls with mu
+    (at the peak it is the peak's slip, a lower bound of a slip beyond it), and the utilization at <= the
+    interval's upper end times the peak (a force beyond what any plausible road carries is an RLS transient,
+    as when a wheel locks). Below ``low_speed`` of the wheel's own speed omega_i R both fade linearly to 0:
+    a brake held at or near rest carries its force without the rolling slip the curve describes. Without a
+    friction message (or ``mu_feedback = "off"``) mu_i = ``initial_mu`` and sd = 0. Sets ``u.small_slip[i]``
+    and ``u.slip_sd[i]``."""
+    if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
+        mc = lo = hi = par.initial_mu
+    elif inp.has_mu_lo != 0.0 and inp.has_mu_hi != 0.0:
+        lo = inp.mu_lo[i]
+        hi = inp.mu_hi[i]
+        mc = min(max(inp.mu[i], lo), hi)
+    else:
+        mc = lo = hi = inp.mu[i]
+    util = abs(u.fx[i]) / max(u.fz[i], 1.0)
+    peak = mu_x0(par.tire, par.peak_slip)
+    hi = max(min(max(hi, par.mu_min), par.mu_max), floor)
+    util = min(util, hi * peak)     # beyond the highest road's peak: not the road's force (a transient)
+    carried = max(floor, util / peak)
+    mc = min(max(min(max(mc, par.mu_min), par.mu_max), carried), hi)
+    lo = min(max(min(max(lo, par.mu_min), par.mu_max), carried), hi)
+    roll = min(abs(u.omega[i]) * par.vehicle.wheel_radius / par.low_speed, 1.0) if par.low_speed > 0.0 else 1.0
+    lam = pure_slip_of_utilization(par.tire, util, mc, par.peak_slip)
+    u.small_slip[i] = sign(u.fx[i]) * lam * roll
+    if hi > lo:
+        least = pure_slip_of_utilization(par.tire, util, hi, par.peak_slip)
+        most = pure_slip_of_utilization(par.tire, util, lo, par.peak_slip)
+        u.slip_sd[i] = (most - least) / (2.0 * Z90) * roll
+    else:
+        u.slip_sd[i] = 0.0
 
 
 @njit
 def wheel_cg_speed(par, u, i):
     """Wheel i's speed omega_i R / (1 + lambda_i) mapped to the CG (Eq. 6 with the measured yaw rate) [m/s]."""
     veh = par.vehicle
-    return cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + small_slip(par, u, i)), u.cos_d, u.sin_d,
+    return cg_speed(veh, i, u.omega[i] * veh.wheel_radius / (1.0 + u.small_slip[i]), u.cos_d, u.sin_d,
                     u.yaw_rate_meas)
 
 
@@ -472,10 +514,12 @@ def wheel_excess_update(par, st, u, ax, T, restart):
 
 
 @njit
-def wheel_gate_std(par, v, lam):
-    """g_i, the standard deviation of a wheel's slip-corrected speed ``v`` in the wheel gate (module
-    docstring): the sensor's noise and ``wheel_gate_slip_gain`` of the small-slip correction ``lam``."""
-    return par.wheel_speed_noise_std + par.wheel_gate_slip_gain * abs(v) * abs(lam)
+def wheel_gate_std(par, u, i):
+    """g_i, the standard deviation of wheel i's slip-corrected speed v_i in the wheel gate (module
+    docstring): the sensor's noise, ``wheel_gate_slip_gain`` of the slip correction lambda_i and the slip's
+    own standard deviation on the road as known (:func:`explained_slip`), both times |v_i|."""
+    v = abs(u.wheel_speed[i])
+    return par.wheel_speed_noise_std + v * (par.wheel_gate_slip_gain * abs(u.small_slip[i]) + u.slip_sd[i])
 
 
 @njit
@@ -487,10 +531,9 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     wsum = 0.0
     sd_min = math.inf
     for i in range(4):
-        lam = u.small_slip[i]
         v = u.wheel_speed[i]
-        sd = par.wheel_speed_noise_std + par.wheel_slip_std_gain * abs(v) * abs(lam)
-        gd = wheel_gate_std(par, v, lam)
+        sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
+        gd = wheel_gate_std(par, u, i)
         u.speed_weights[i] = 0.0
         spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
             (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0)
@@ -647,7 +690,7 @@ def restart_speed(par, u, counted):
         return math.nan, 0.0
     order = np.argsort(key)
     k = order[2] if braking else order[1]
-    return u.wheel_speed[k], wheel_gate_std(par, u.wheel_speed[k], u.small_slip[k])
+    return u.wheel_speed[k], wheel_gate_std(par, u, k)
 
 
 @njit
@@ -672,7 +715,7 @@ def recovery_bound(par, u, excess, x, S):
     for i in range(4):                 # not a wheel spun up beyond every steady one: overshooting the road
         v = u.wheel_speed[i]
         counted[i] = not (excess[i] > par.wheel_spin_gate
-                          and v > steady + par.wheel_gate_sigmas * wheel_gate_std(par, v, u.small_slip[i]))
+                          and v > steady + par.wheel_gate_sigmas * wheel_gate_std(par, u, i))
     v, sd = restart_speed(par, u, counted)
     if math.isnan(v):
         return
@@ -754,7 +797,7 @@ def filter_step(par, st, inp, out):
     write_outputs(par, st, t, u, inp, out)
     out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
     out.nis_dof = float(m)
-    self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, st.x[0],
+    self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, u.small_slip, st.x[0],
                       st.x[1], step if not gap else 0.0)
     st.started = 1.0
     st.has_inputs = 1.0
@@ -771,12 +814,6 @@ def filter_step_on_buffers(par, st, inp, out):
 
 
 # ---------------------------------------------------------------------------------------------- stage core
-def slip_stiffness(tire_rec) -> float:
-    """C_0 = d mu'_0 / d lambda at 0 [1/unit slip], by a forward difference over 1e-6."""
-    h = 1e-6
-    return float(mu_x0(tire_rec[0], h)) / h
-
-
 class SRCKFStateFilter:
     """The state-filter role with the fixed Q and R of the paper's baseline (``q_fixed``, ``r_fixed``).
 
@@ -795,9 +832,9 @@ class SRCKFStateFilter:
         self.vehicle = vehicle or load_vehicle()
         self.config = config or StateFilterConfig()
         tire = tire_record(self.vehicle.tire)
-        self.slip_stiffness = slip_stiffness(tire)
+        self.peak_slip = MagicFormulaTire(self.vehicle.tire).peak_slip()
         self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0],
-                                  tire=tire[0], slip_stiffness=self.slip_stiffness,
+                                  tire=tire[0], peak_slip=self.peak_slip,
                                   adaptive_noise=1.0 if (self.adaptive and self.config.adaptive) else 0.0)
         self._kernel_step = KernelStep(filter_step_on_buffers, self.params, INPUTS, OUTPUTS)
 

@@ -66,8 +66,9 @@ def static_cornering_stiffness(par, front):
 
 
 @njit
-def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, vy, T):
-    """One sample into the three fits (module docstring)."""
+def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, slip, vx, vy, T):
+    """One sample into the three fits (module docstring); ``slip`` is each wheel's explained slip (the
+    wheel-speed row's correction, ``core.explained_slip``)."""
     veh = par.vehicle
     if not (vx > MIN_SPEED) or T <= 0.0:
         sc.win_open = 0.0
@@ -75,11 +76,10 @@ def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, vy, T):
     use_max = 0.0
     for i in range(4):
         use_max = max(use_max, abs(fx[i]) / max(fz[i], 1.0))
-    # wheel radius: windows of rolling with little slip (small-slip correction as in the wheel-speed row)
+    # wheel radius: windows of rolling with little slip (slip-corrected as in the wheel-speed row)
     v_wheel = 0.0
     for i in range(4):
-        lam = min(max(fx[i] / (par.slip_stiffness * max(fz[i], 1.0)), -0.05), 0.05)
-        v_wheel += 0.25 * omega[i] * veh.wheel_radius / (1.0 + lam)
+        v_wheel += 0.25 * omega[i] * veh.wheel_radius / (1.0 + slip[i])
     free = use_max < FREE_USE and abs(ay) < LINEAR_AY
     if sc.win_open == 0.0:
         if free:
