@@ -22,10 +22,10 @@ def test_the_inverse_gives_the_slip_that_carries_the_force(mu):
     for share in (0.0, 0.01, 0.2, 0.5, 0.8, 0.95, 0.999):
         lam = share * mu * PEAK
         util = mu * mu_x0(REC, lam / mu)              # Eq. 4: the force this slip carries on this road
-        assert pure_slip_of_utilization(REC, util, mu, PEAK) == pytest.approx(lam, abs=1e-9)
+        assert pure_slip_of_utilization(REC, util, mu) == pytest.approx(lam, abs=1e-9)
     top = mu * mu_x0(REC, PEAK)
     for util in (top, 1.5 * top):
-        assert pure_slip_of_utilization(REC, util, mu, PEAK) == pytest.approx(mu * PEAK, rel=1e-12)
+        assert pure_slip_of_utilization(REC, util, mu) == pytest.approx(mu * PEAK, rel=1e-12)
 
 
 def test_the_slip_falls_with_mu_and_bends_beyond_the_linear_slip():
@@ -33,7 +33,7 @@ def test_the_slip_falls_with_mu_and_bends_beyond_the_linear_slip():
     F_X / (C_0 F_z) (the first version's correction, which read ABS near the peak of 0.3 at half its slip)."""
     c0 = mu_x0(REC, 1e-7) / 1e-7
     util = 0.27
-    slips = [pure_slip_of_utilization(REC, util, mu, PEAK) for mu in (1.2, 0.6, 0.35, 0.3, 0.28)]
+    slips = [pure_slip_of_utilization(REC, util, mu) for mu in (1.2, 0.6, 0.35, 0.3, 0.28)]
     assert all(a < b for a, b in zip(slips, slips[1:])), slips
     assert slips[0] == pytest.approx(util / c0, rel=0.1)          # far from the peak: nearly linear
     assert slips[-2] > 1.8 * util / c0                            # at 0.9 of the 0.3 road's peak
@@ -64,10 +64,10 @@ def test_the_filter_corrects_by_the_curve_at_the_friction_fed_back():
     lam, sd, fz, fx = _slips()
     util = np.abs(fx) / fz
     for i in range(4):
-        want = pure_slip_of_utilization(REC, util[i], 0.3, PEAK)
+        want = pure_slip_of_utilization(REC, util[i], 0.3)
         assert lam[i] == pytest.approx(-want, rel=1e-9)          # braking: negative slip, at the estimate
-        spread = (pure_slip_of_utilization(REC, util[i], 0.28, PEAK)
-                  - pure_slip_of_utilization(REC, util[i], 0.32, PEAK)) / (2 * state_ckf.Z90)
+        spread = (pure_slip_of_utilization(REC, util[i], 0.28)
+                  - pure_slip_of_utilization(REC, util[i], 0.32)) / (2 * state_ckf.Z90)
         assert sd[i] == pytest.approx(spread, rel=1e-9) and sd[i] > 0.0
 
 
@@ -76,7 +76,7 @@ def test_without_friction_the_correction_is_the_reference_road_and_exact():
     cfg = dataclasses.replace(state_ckf.StateFilterConfig(), mu_feedback="off")
     lam, sd, fz, fx = _slips(cfg)
     for i in range(4):
-        want = pure_slip_of_utilization(REC, abs(fx[i]) / fz[i], cfg.initial_mu, PEAK)
+        want = pure_slip_of_utilization(REC, abs(fx[i]) / fz[i], cfg.initial_mu)
         assert lam[i] == pytest.approx(-want, rel=1e-9)
     assert np.all(sd == 0.0)
 

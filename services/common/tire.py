@@ -48,9 +48,16 @@ SLIP_EPS = 1e-9
 #: Smallest peak friction the similarity scaling divides by.
 MU_EPS = 1e-3
 
+#: Points of the tire record's inverse table of the normalised curve (:func:`pure_slip_of_utilization`).
+INVERSE_POINTS = 129
+
 #: The record type of :class:`TireParams` plus the longitudinal shape at the nominal load
-#: (``bx``, ``cx``, ``dx_per_fz``, ``ex``) and the peak-slip ratio ``theta`` = theta_X / theta_Y.
-TIRE = config_dtype(TireParams, extra=("bx", "cx", "dx_per_fz", "ex", "theta"))
+#: (``bx``, ``cx``, ``dx_per_fz``, ``ex``), the peak-slip ratio ``theta`` = theta_X / theta_Y, the peak of
+#: the normalised curve (``peak_slip``, ``peak_mu``) and its inverse on the rising branch, ``inverse_slip``[k]
+#: = the slip x with mu'_0(x) = peak_mu (1 - q_k^2), q_k = k / (INVERSE_POINTS - 1) (in q the inverse is
+#: smooth up to the peak, where the slip's derivative in mu'_0 is infinite).
+TIRE = config_dtype(TireParams, extra=("bx", "cx", "dx_per_fz", "ex", "theta", "peak_slip", "peak_mu",
+                                       ("inverse_slip", (INVERSE_POINTS,))))
 
 
 @njit
@@ -101,11 +108,13 @@ def mu_x0(tire, u):
 
 
 @njit
-def pure_slip_of_utilization(tire, utilization, mu, peak_slip):
+def pure_slip_of_utilization(tire, utilization, mu):
     """The slip ratio |lambda| at which the tire carries F_x = ``utilization`` F_z in pure slip on a road of
     peak friction ``mu``: the inverse of Eq. 4 on the rising branch of the normalised curve,
-    lambda = mu x with mu'_0(x) = utilization / mu (x in [0, ``peak_slip``]); mu ``peak_slip`` where the
-    force reaches the road's peak or beyond it (the slip is then only bounded below).
+    lambda = mu x with mu'_0(x) = utilization / mu (x in [0, ``tire.peak_slip``]); mu ``tire.peak_slip``
+    where the force reaches the road's peak or beyond it (the slip is then only bounded below). From the
+    record's inverse table (linear in q = sqrt(1 - mu'_0 / peak_mu)), polished by two Newton steps kept
+    between the table's neighbours.
 
     Parameters
     ----------
@@ -114,33 +123,28 @@ def pure_slip_of_utilization(tire, utilization, mu, peak_slip):
         |F_x| / F_z [-].
     mu : float
         Peak friction (held at >= MU_EPS).
-    peak_slip : float
-        The slip of the peak of :func:`mu_x0` (mu = 1; :meth:`MagicFormulaTire.peak_slip`).
 
     Returns
     -------
     float
-        |lambda| [-], to 1e-10 of the curve's slip.
+        |lambda| [-], within 1e-9 of the curve's slip (tests/test_explained_slip.py).
     """
     mu_s = max(mu, MU_EPS)
     y = abs(utilization) / mu_s
-    if y >= mu_x0(tire, peak_slip):
-        return mu_s * peak_slip
-    lo = 0.0
-    hi = peak_slip
-    x = min(y / max(magic_formula_slope(0.0, tire.bx, tire.cx, tire.dx_per_fz, tire.ex), 1e-9), peak_slip)
-    for _ in range(50):         # Newton kept inside the bracket (bisection where it would leave it)
-        f = mu_x0(tire, x) - y
-        if f > 0.0:
-            hi = x
-        else:
-            lo = x
+    if y >= tire.peak_mu:
+        return mu_s * tire.peak_slip
+    q = math.sqrt(1.0 - y / tire.peak_mu) * (INVERSE_POINTS - 1)
+    k = min(int(q), INVERSE_POINTS - 2)
+    f = q - k
+    hi = tire.inverse_slip[k]           # q grows as the slip falls: entry k is the larger slip
+    lo = tire.inverse_slip[k + 1]
+    x = hi + f * (lo - hi)
+    for _ in range(2):
         d = magic_formula_slope(x, tire.bx, tire.cx, tire.dx_per_fz, tire.ex)
-        xn = x - f / d if d > 0.0 else 0.5 * (lo + hi)
-        if not (lo < xn < hi):
-            xn = 0.5 * (lo + hi)
-        if abs(xn - x) <= 1e-10:
-            x = xn
+        if d <= 0.0:
+            break
+        xn = x - (mu_x0(tire, x) - y) / d
+        if not (lo <= xn <= hi):
             break
         x = xn
     return mu_s * x
@@ -248,7 +252,34 @@ def tire_record(p: TireParams) -> np.ndarray:
     if not (E < 1.0 and D > 0 and B > 0):
         raise ValueError(f"longitudinal MF at nominal load {p.nominal_load} N is invalid: "
                          f"B={B:.4g}, D={D:.4g}, E={E:.4g} (need B, D > 0, E < 1)")
-    return pack_config(TIRE, p, bx=B, cx=C, dx_per_fz=D / p.nominal_load, ex=E, theta=p.theta_x / p.theta_y)
+    dpf = D / p.nominal_load
+    peak_slip = _peak_slip(B, C, dpf, E)
+    peak_mu = magic_formula(peak_slip, B, C, dpf, E)
+    return pack_config(TIRE, p, bx=B, cx=C, dx_per_fz=dpf, ex=E, theta=p.theta_x / p.theta_y, peak_slip=peak_slip,
+                       peak_mu=peak_mu, inverse_slip=_inverse_table(B, C, dpf, E, peak_slip, peak_mu))
+
+
+def _peak_slip(B, C, D, E) -> float:
+    """The slip of the maximum of the curve (B, C, D, E) on [1e-4, 1] (a bounded scalar search, to 1e-10)."""
+    from scipy.optimize import minimize_scalar
+    return float(minimize_scalar(lambda x: -magic_formula(x, B, C, D, E), bounds=(1e-4, 1.0), method="bounded",
+                                 options={"xatol": 1e-10}).x)
+
+
+def _inverse_table(B, C, D, E, peak_slip, peak_mu) -> np.ndarray:
+    """``TIRE.inverse_slip``: the rising branch's slip at mu'_0 = peak_mu (1 - q^2) on INVERSE_POINTS q in
+    [0, 1], by bisection (60 halvings of [0, peak_slip], all points at once)."""
+    target = peak_mu * (1.0 - np.linspace(0.0, 1.0, INVERSE_POINTS) ** 2)
+    lo = np.zeros(INVERSE_POINTS)
+    hi = np.full(INVERSE_POINTS, peak_slip)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = magic_formula_of(mid, B, C, D, E) > target
+        hi = np.where(above, mid, hi)
+        lo = np.where(above, lo, mid)
+    out = 0.5 * (lo + hi)
+    out[0], out[-1] = peak_slip, 0.0
+    return out
 
 
 #: :func:`magic_formula` over arrays.
@@ -308,16 +339,15 @@ class MagicFormulaTire:
         return magic_formula_of(slip, c.B, c.C, c.D, c.E)
 
     def peak_slip(self) -> float:
-        """The slip of the maximum of :meth:`mu_x0` (a bounded scalar search on [1e-4, 1], to 1e-10).
+        """The slip of the maximum of :meth:`mu_x0` (the record's ``peak_slip``: a bounded scalar search on
+        [1e-4, 1], to 1e-10).
 
         Returns
         -------
         float
             lambda at the peak of the normalised curve [-].
         """
-        from scipy.optimize import minimize_scalar
-        return float(minimize_scalar(lambda x: -float(self.mu_x0(x)), bounds=(1e-4, 1.0), method="bounded",
-                                     options={"xatol": 1e-10}).x)
+        return float(self.record[0]["peak_slip"])
 
     def fx0(self, slip, fz):
         """Pure longitudinal force at mu = 1 [N]: F_z mu'_0(lambda)."""

@@ -153,8 +153,7 @@ from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
-from services.common.tire import (TIRE, MagicFormulaTire, lateral_shape, mu_x0, pure_slip_of_utilization, sign,
-                                  tire_record)
+from services.common.tire import TIRE, lateral_shape, pure_slip_of_utilization, sign, tire_record
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load
 
 from .model import (ALPHA, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles, measurement_model,
@@ -323,9 +322,8 @@ class StateFilterConfig:
 
 
 
-#: The filter's parameters: the vehicle, its tire, the config and two derived values.
-PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "peak_slip",
-                                                "adaptive_noise"))
+#: The filter's parameters: the vehicle, its tire, the config and a derived value.
+PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", TIRE), "adaptive_noise"))
 FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
@@ -474,18 +472,18 @@ def explained_slip(par, inp, u, i, floor):
     else:
         mc = lo = hi = inp.mu[i]
     util = abs(u.fx[i]) / max(u.fz[i], 1.0)
-    peak = mu_x0(par.tire, par.peak_slip)
+    peak = par.tire.peak_mu
     hi = max(min(max(hi, par.mu_min), par.mu_max), floor)
     util = min(util, hi * peak)     # beyond the highest road's peak: not the road's force (a transient)
     carried = max(floor, util / peak)
     mc = min(max(min(max(mc, par.mu_min), par.mu_max), carried), hi)
     lo = min(max(min(max(lo, par.mu_min), par.mu_max), carried), hi)
     roll = min(abs(u.omega[i]) * par.vehicle.wheel_radius / par.low_speed, 1.0) if par.low_speed > 0.0 else 1.0
-    lam = pure_slip_of_utilization(par.tire, util, mc, par.peak_slip)
+    lam = pure_slip_of_utilization(par.tire, util, mc)
     u.small_slip[i] = sign(u.fx[i]) * lam * roll
     if hi > lo:
-        least = pure_slip_of_utilization(par.tire, util, hi, par.peak_slip)
-        most = pure_slip_of_utilization(par.tire, util, lo, par.peak_slip)
+        least = pure_slip_of_utilization(par.tire, util, hi)
+        most = pure_slip_of_utilization(par.tire, util, lo)
         u.slip_sd[i] = (most - least) / (2.0 * Z90) * roll
     else:
         u.slip_sd[i] = 0.0
@@ -832,9 +830,8 @@ class SRCKFStateFilter:
         self.vehicle = vehicle or load_vehicle()
         self.config = config or StateFilterConfig()
         tire = tire_record(self.vehicle.tire)
-        self.peak_slip = MagicFormulaTire(self.vehicle.tire).peak_slip()
         self.params = pack_config(PARAMS, self.config, vehicle=vehicle_record(self.vehicle.vehicle)[0],
-                                  tire=tire[0], peak_slip=self.peak_slip,
+                                  tire=tire[0],
                                   adaptive_noise=1.0 if (self.adaptive and self.config.adaptive) else 0.0)
         self._kernel_step = KernelStep(filter_step_on_buffers, self.params, INPUTS, OUTPUTS)
 
