@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 GRAVITY = 9.81
+#: The standard normal's 95 % quantile: a 90 % interval is +-Z90 sigma (the friction interval's).
+Z90 = 1.6448536269514722
 
 #: The log/wire name of each wheel, in the order used by every array in the project.
 WHEELS = ("fl", "fr", "rl", "rr")

@@ -140,7 +140,7 @@ from services.common.jit import njit
 from services.common.layout import (KernelStep, WireLayout, as_record, config_dtype, new_record, pack_config,
                                     topic_layout)
 from services.common.logformat import per_wheel
-from services.common.params import WHEELS, VehicleConfig, load_vehicle
+from services.common.params import WHEELS, Z90, VehicleConfig, load_vehicle
 from services.common.tire import TIRE, MagicFormulaTire, equivalent_utilization, sign, theoretical_slip
 
 from .similarity import RayTable, SimilarityBaseline, derive_baseline, mu_from_point, partitioned_baseline
@@ -151,8 +151,6 @@ _pos = {"lo": 0.0, "lo_open": True}
 
 #: Points of the grid over mu (log-spaced over the prior's support).
 GRID_SIZE = 96
-#: The standard normal's 95 % quantile: a 90 % interval is +-Z90 sigma.
-Z90 = 1.6448536269514722
 #: Distance bins of each front wheel's track memory.
 TRACK_BINS = 16
 

@@ -150,7 +150,7 @@ from services.common.jit import njit
 from services.common.layout import (KernelStep, WireLayout, as_record, choice_index, config_dtype, new_record,
                                     pack_config, topic_layout)
 from services.common.logformat import per_wheel
-from services.common.params import GRAVITY, WHEELS, VehicleConfig, load_vehicle
+from services.common.params import GRAVITY, WHEELS, Z90, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
 from services.common.tire import TIRE, lateral_shape, pure_slip_of_utilization, sign, tire_record
@@ -327,9 +327,6 @@ PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", T
 FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
-
-#: The standard normal's 95 % quantile: a 90 % interval is +-Z90 sigma.
-Z90 = 1.6448536269514722
 
 #: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest).
 MAX_ROWS = 5
