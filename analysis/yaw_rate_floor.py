@@ -1,16 +1,18 @@
-"""Why the yaw-rate target ("RMSE below the gyro's noise", issue 15) is missed: the gyro's per-run offset.
+"""Why the yaw-rate target ("RMSE below the gyro's noise", issue 15) is missed, and the feedback target on
+straight braking: the gyro's per-run offset.
 
     python analysis/yaw_rate_floor.py [--scenarios evaluation] [--cars paper_car,suv] [--rates 100,1000]
                                       [--seeds 10]
 
 The simulated yaw-rate sensor (services/sensor_sim/sensors.py) reads ``truth + offset + white noise``,
 quantised; the offset is drawn once per run (1-sigma 0.2 deg/s, the white noise 0.3 deg/s RMS per sample),
-as a real gyro's turn-on bias is. Nothing the estimator measures while the car moves separates a constant
-gyro offset from the yaw rate itself: the other yaw references carry their own per-run errors of the same
-size (a_y / v_x: the accelerometer's offset, 0.05 m/s^2 / 20 m/s = 0.14 deg/s; the steering-model yaw rate:
-the steering-angle offset, 0.5 deg at the wheel rim ~ 0.25 deg/s at 20 m/s; the left-right wheel-speed
-difference: a 0.5 % rolling-radius difference ~ 3.8 deg/s at 20 m/s over a 1.5 m track). Only standstill
-tells it (the yaw rate is then zero), and the evaluation scenarios start at speed.
+as a real gyro's turn-on bias is. The state filter estimates the offset (a state of its own, services/
+state_ckf/core.py, "Gyro offset"), but while the car moves only through references of the yaw rate that carry
+their own per-run errors of the same size (a_y / v_x: the accelerometer's offset, 0.05 m/s^2 / 20 m/s =
+0.14 deg/s; the steering-model yaw rate: the steering-angle offset, 0.5 deg at the wheel rim ~ 0.25 deg/s at
+20 m/s; the left-right wheel-speed difference: a 0.5 % rolling-radius difference ~ 3.8 deg/s at 20 m/s over
+a 1.5 m track), so it learns the offset to about their size. Only standstill tells it exactly (the yaw rate
+is then zero), and most evaluation scenarios start at speed and end before or at the stop.
 
 Per scenario, car, rate and seed the script replays the shipped estimator (ASRCKF+SP, each car's vehicle
 file) on the log twice:
@@ -19,10 +21,12 @@ file) on the log twice:
 * ``offset known``: the same log with the gyro's true offset of that run subtracted from the yaw-rate column
   (what a gyro calibrated at standstill, or by the end-of-line test, would give);
 
-and prints the offset, both yaw-rate RMSEs and the target. The RMSE as logged is about
-sqrt(offset^2 + filtered noise^2): the filter passes a constant offset through (its mean error equals the
-offset), so with a 0.2 deg/s 1-sigma offset a run exceeds 0.3 deg/s with a probability of 13 %, and the worst
-of 10 seeds does in 76 % of evaluations, whatever the filter. The figures are written to
+and prints the offset, both yaw-rate RMSEs and the target; the RMSE as logged is about
+sqrt(offset left^2 + filtered noise^2). The offset also reaches the sideslip (v_Y' = a_Y - r v_X leans by
+the yaw-rate error times v_X, and softer tires need a larger v_Y to explain it), more so the lower the
+friction fed back: so each run is also replayed without the friction feedback (``ASRCKF no-fb``), and per
+group the ratio of the seed-mean beta RMSE with and without feedback (the ``feedback`` target of
+`vdse evaluate`, at most 1.05) is given as logged and with the offset known. The figures are written to
 ``analysis/results/yaw_rate_floor.json`` with the machine (vdse/benchinfo.py).
 """
 from __future__ import annotations
@@ -43,6 +47,8 @@ from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
 METHOD = "ASRCKF+SP"
+NO_FEEDBACK = "ASRCKF no-fb"
+FEEDBACK_MAX = 1.05                 # vdse evaluate's feedback target: own mu at most 5 % worse than none
 
 
 def gyro_offset(log) -> float:
@@ -61,10 +67,28 @@ def gyro_offset(log) -> float:
     return float(np.mean(np.asarray(log["yaw_rate"]) - np.asarray(log["true_yaw_rate"])))
 
 
-def yaw_rate_rmse(log, vehicle_file) -> float:
-    """The estimator's yaw-rate RMSE [rad/s] on ``log``, as `vdse evaluate` computes it."""
-    est = ev.run_method(log, METHOD, vehicle_file=vehicle_file)
-    return vm.compute_metrics(est, log)["state"]["yaw_rate_rmse"]
+def state_rmse(log, vehicle_file, method: str = METHOD) -> tuple[float, float]:
+    """``method``'s yaw-rate RMSE [rad/s] and beta RMSE [deg] on ``log``, as `vdse evaluate` computes them.
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+        A simulated log with its truth columns.
+    vehicle_file : path or None
+        The car's vehicle file.
+    method : str
+        A method of ``vdse.evaluation.METHODS``.
+
+    Returns
+    -------
+    (float, float)
+    """
+    st = vm.compute_metrics(ev.run_method(log, method, vehicle_file=vehicle_file), log)["state"]
+    return st["yaw_rate_rmse"], st["beta_rmse_deg"]
+
+
+def _mean(rows, key):
+    return float(np.mean([r[key] for r in rows]))
 
 
 def main(argv=None) -> int:
@@ -83,7 +107,7 @@ def main(argv=None) -> int:
     print(machine_line())
     print(f"target: yaw-rate RMSE <= {math.degrees(GYRO_NOISE):.2f} deg/s (the gyro's white noise); {METHOD}")
     print(f"{'scenario':24s} {'car':10s} {'rate':>6s} {'seed':>4s} {'offset':>8s} {'as logged':>10s} "
-          f"{'offset known':>12s}   [deg/s]")
+          f"{'offset known':>12s}   [deg/s]; beta RMSE with / without feedback, as logged and offset known [deg]")
     rows = []
     for name in scenarios:
         for car, vfile in cars.items():
@@ -91,13 +115,20 @@ def main(argv=None) -> int:
                 for seed in seeds:
                     log = ev.simulate_cached(name, seed=seed, rate_hz=rate, car=car)
                     off = gyro_offset(log)
-                    logged = yaw_rate_rmse(log, vfile)
-                    known = yaw_rate_rmse({**log, "yaw_rate": np.asarray(log["yaw_rate"]) - off}, vfile)
+                    known_log = {**log, "yaw_rate": np.asarray(log["yaw_rate"]) - off}
+                    logged, beta = state_rmse(log, vfile)
+                    known, beta_known = state_rmse(known_log, vfile)
+                    _, beta_off = state_rmse(log, vfile, NO_FEEDBACK)
+                    _, beta_off_known = state_rmse(known_log, vfile, NO_FEEDBACK)
                     rows.append({"scenario": name, "car": car, "rate_hz": rate, "seed": seed,
                                  "offset_deg_s": math.degrees(off), "rmse_deg_s": math.degrees(logged),
-                                 "rmse_offset_known_deg_s": math.degrees(known)})
+                                 "rmse_offset_known_deg_s": math.degrees(known),
+                                 "beta_deg": beta, "beta_no_feedback_deg": beta_off,
+                                 "beta_offset_known_deg": beta_known,
+                                 "beta_no_feedback_offset_known_deg": beta_off_known})
                     print(f"{name:24s} {car:10s} {rate:6.0f} {seed:4d} {math.degrees(off):+8.3f} "
-                          f"{math.degrees(logged):10.3f} {math.degrees(known):12.3f}", flush=True)
+                          f"{math.degrees(logged):10.3f} {math.degrees(known):12.3f}   "
+                          f"{beta:.4f} / {beta_off:.4f}, {beta_known:.4f} / {beta_off_known:.4f}", flush=True)
     target = math.degrees(GYRO_NOISE)
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -106,15 +137,27 @@ def main(argv=None) -> int:
     for (name, car, rate), rs in groups.items():
         worst = max(r["rmse_deg_s"] for r in rs)
         worst_known = max(r["rmse_offset_known_deg_s"] for r in rs)
+        fb = _mean(rs, "beta_deg") / _mean(rs, "beta_no_feedback_deg")
+        fb_known = _mean(rs, "beta_offset_known_deg") / _mean(rs, "beta_no_feedback_offset_known_deg")
         summary.append({"scenario": name, "car": car, "rate_hz": rate, "seeds": len(rs),
                         "worst_rmse_deg_s": worst, "worst_rmse_offset_known_deg_s": worst_known,
-                        "worst_abs_offset_deg_s": max(abs(r["offset_deg_s"]) for r in rs)})
+                        "worst_abs_offset_deg_s": max(abs(r["offset_deg_s"]) for r in rs),
+                        "feedback_beta_ratio": fb, "feedback_beta_ratio_offset_known": fb_known})
+        if fb > FEEDBACK_MAX or fb_known > FEEDBACK_MAX:
+            print(f"feedback: {name} / {car} / {rate:g} Hz: beta with / without feedback {fb:.3f} as logged, "
+                  f"{fb_known:.3f} with the offset known")
     n = len(summary)
     met = sum(s["worst_rmse_deg_s"] <= target for s in summary)
     met_known = sum(s["worst_rmse_offset_known_deg_s"] <= target for s in summary)
+    fb_met = sum(s["feedback_beta_ratio"] <= FEEDBACK_MAX for s in summary)
+    fb_met_known = sum(s["feedback_beta_ratio_offset_known"] <= FEEDBACK_MAX for s in summary)
     print(f"worst of {len(seeds)} seeds below {target:.2f} deg/s: as logged {met} of {n} groups, "
           f"offset known {met_known} of {n}")
+    print(f"beta with feedback at most {FEEDBACK_MAX:g} x without (seed mean): as logged {fb_met} of {n} groups, "
+          f"offset known {fb_met_known} of {n}")
     figures = {"target_deg_s": target, "method": METHOD, "groups_met": met, "groups_met_offset_known": met_known,
+               "feedback_max": FEEDBACK_MAX, "feedback_groups_met": fb_met,
+               "feedback_groups_met_offset_known": fb_met_known,
                "groups": n, "summary": summary, "runs": rows}
     write_analysis(__file__, figures, argv, a.out)
     return 0

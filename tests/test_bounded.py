@@ -30,7 +30,9 @@ def _vx_rmse(est, log):
 
 
 @pytest.mark.parametrize("scenario, car, rate, runaway", [
-    ("abs_split_mu_brake", "paper_car", 1000.0, 10.0),   # the held brake at standstill: 44 m/s RMSE without
+    # the held brake at standstill reverses the car without the rules: v_X at -19 m/s by the log's end, its
+    # RMSE beyond the 1 m/s bar (1.3 m/s; 44 m/s before the gyro-offset state's z_6 row slowed the run-away)
+    ("abs_split_mu_brake", "paper_car", 1000.0, 1.0),
     ("tcs_ice_pull_away", "suv", 100.0, 1.5),            # 3 m/s above the wheels once they roll freely
 ])
 def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway):

@@ -263,21 +263,22 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # prior became log-uniform on [0.05, 1.2] (the median with no information 0.245, was 0.65) and the errors
 # took the force's gain and the combined-slip correction, and the lower bound an unsettled F_x no more,
 # and when v_X's process noise stopped depending on mu, and when the wheel-speed row's slip correction
-# became the tire curve's inverse at the friction fed back (changes of the friction stage and the state
-# filter, not of the gap logic: test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
+# became the tire curve's inverse at the friction fed back, and when the gyro's offset became a state of
+# the filter (changes of the friction stage and the state filter, not of the gap logic:
+# test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
 STORED = {
-    ('vx', 500): 17.6442558926817,
-    ('vx', 1500): 11.072269586277933,
-    ('vx', 2600): 14.769637501088043,
-    ('vx', 3900): 8.295749646160091,
-    ('vy', 500): -0.005998475340232803,
-    ('vy', 1500): 0.05289001462912929,
-    ('vy', 2600): -0.04561938588430992,
-    ('vy', 3900): -0.0988145238435731,
-    ('mu_fl', 500): 0.48105574639738957,
-    ('mu_fl', 1500): 0.3134124182116353,
-    ('mu_fl', 2600): 0.8350415782291375,
-    ('mu_fl', 3900): 0.28260054966505677,
+    ('vx', 500): 17.64424214340193,
+    ('vx', 1500): 11.072541715373712,
+    ('vx', 2600): 14.768035753688185,
+    ('vx', 3900): 8.295600321707461,
+    ('vy', 500): 0.006562188813792675,
+    ('vy', 1500): 0.059973717635483294,
+    ('vy', 2600): -0.02949604814279008,
+    ('vy', 3900): -0.09421666276641627,
+    ('mu_fl', 500): 0.4919119898655503,
+    ('mu_fl', 1500): 0.31340920277827006,
+    ('mu_fl', 2600): 0.8332536322421475,
+    ('mu_fl', 3900): 0.28242203962924056,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

@@ -122,11 +122,12 @@ def test_sigkill_restart_resumes_from_bus(victim, tmp_path):
                 assert t_first - t_alive <= DEADLINE, f"outputs back {t_first - t_alive:.2f} s after the stage was alive"
                 st = _stats(session, victim)
                 assert st["pid"] == new.popen.pid
-                # re-initialised from the latest estimate on the bus, not from zero. A SIGKILL can land between
-                # the victim's last put reaching this watcher and reaching the stage whose cache answers the
-                # restarted stage's query, so "latest" is the last seq or the one before it.
+                # re-initialised from the latest estimate on the bus, not from zero. The victim's last put goes
+                # to each peer over its own link, and a SIGKILL can land between the two: the stage whose cache
+                # answers the restarted stage's query may hold one seq less than this watcher, or one more, so
+                # "latest" is the watcher's last seq give or take one.
                 resumed = st["resumed_from"].get(OUTPUT[victim])
-                assert resumed is not None and last_out["seq"] - 1 <= resumed <= last_out["seq"], \
+                assert resumed is not None and abs(resumed - last_out["seq"]) <= 1, \
                     (st["resumed_from"], last_out["seq"])
                 assert first["seq"] >= last_out["seq"]
                 # the run completes with no gap

@@ -128,7 +128,7 @@ def _model_functions(par):
         return Xp
 
     def h(X, u):
-        Z = np.empty((X.shape[0], 3 + int(u["speed_row"]) + int(u["rest_row"])))
+        Z = np.empty((X.shape[0], 3 + int(u["speed_row"]) + int(u["rest_row"]) + int(u["rest_yaw_row"])))
         measurement_model(par, u, np.ascontiguousarray(X), Z)
         return Z
     return f, h
@@ -150,20 +150,23 @@ def _random_inputs(rng, t, mu=True):
 def test_compiled_filter_step_equals_oracle(kind):
     """filter_step against the oracle predict/update with the same model, noise and inputs, one step from
     each of 200 random states (x, S) of all N_STATES (body states and relaxed slip angles) and input pairs
-    (the rows z_4 and z_5 as the kernel chose them)."""
+    (the rows z_4, z_5 and z_6 as the kernel chose them)."""
     from services.state_ckf.model import N_STATES
     rng = np.random.default_rng(11)
     filt = ckf_core.make_state_filter(kind, load_vehicle())
     par = filt.params[0]
     f, h = _model_functions(par)
     xi = srckf.unit_cubature_points(N_STATES)
-    scale = np.array([0.3, 0.1, 0.01, 0.01, 0.01, 0.01, 0.01])
+    scale = np.array([0.3, 0.1, 0.01, 0.01, 0.01, 0.01, 0.01, 0.003])    # ..., the gyro offset
     worst = 0.0
+    rest_yaw_rows = 0
     for trial in range(200):
         prev, cur = _random_inputs(rng, 1.0), _random_inputs(rng, 1.01, mu=trial % 3 != 0)
-        if trial % 5 == 0:                            # now and then a car at walking pace (the z_5 row)
-            for w in ("fl", "fr", "rl", "rr"):
+        if trial % 5 == 0:                            # now and then a car at walking pace (the z_5 row), and
+            for w in ("fl", "fr", "rl", "rr"):        # rolling as Ackermann says (the z_6 row, gated)
                 prev[f"omega_{w}"] = cur[f"omega_{w}"] = rng.uniform(0.0, 4.0)
+            for d in (prev, cur):
+                d["steer"], d["yaw_rate"] = rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01)
         st = filt.initial_state()
         st, _ = filt.step(st, prev)                   # u(k-1), z(k-1) and t_prev of a real step
         s = st[0]
@@ -197,6 +200,11 @@ def test_compiled_filter_step_equals_oracle(kind):
             sd = par["rest_vy_std"] / (1.0 - abs(x_p[0]) / par["low_speed"])
             z.append(0.0)
             R.append(ckf_core.per_sample_variance(par, sd * sd, 0.0, T))
+        if u["rest_yaw_row"]:
+            rest_yaw_rows += 1
+            sd = par["rest_yaw_rate_std"] / (1.0 - abs(x_p[0]) / par["low_speed"])
+            z.append(0.0)
+            R.append(ckf_core.per_sample_variance(par, sd * sd, 0.0, T))
         x_o, S_o, *_ = srckf.update(x_p, S_p, np.array(z), h, np.diag(np.sqrt(R)), u, xi)
         u3 = new_record(MODEL_INPUTS)
         u3[0] = u
@@ -205,6 +213,7 @@ def test_compiled_filter_step_equals_oracle(kind):
         worst = max(worst, np.max(np.abs(x_c - x_o) / np.maximum(1.0, np.abs(x_o))),
                     np.max(np.abs(S_c - S_o)) / np.max(np.abs(S_o)))
     assert worst < 1e-9, worst
+    assert rest_yaw_rows > 0            # the z_6 row was compared too
 
 
 def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
@@ -215,10 +224,10 @@ def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
     f, h = _model_functions(par)
     from services.state_ckf.model import N_STATES
     xi = srckf.unit_cubature_points(N_STATES)
-    Q = np.diag([1e-4, 1e-4, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    Q = np.diag([1e-4, 1e-4, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-10])
     R = np.diag([1e-2, 1e-2, 1e-5])
-    x_s = np.array([15.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0])
-    S = np.diag([0.5, 0.2, 0.02, 0.01, 0.01, 0.01, 0.01])
+    x_s = np.array([15.0, 0.1, 0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+    S = np.diag([0.5, 0.2, 0.02, 0.01, 0.01, 0.01, 0.01, 0.005])
     x_d, P = x_s.copy(), S @ S.T
     u = new_record(MODEL_INPUTS)[0]
     worst = 0.0
@@ -288,11 +297,12 @@ def test_asrckf_adapts_and_differs_from_srckf():
 
 
 def _noise(cfg, z_q, z_r, mu):
+    from services.state_ckf.model import N_STATES
     par = ASRCKFStateFilter(load_vehicle(), cfg).params[0]
-    Q, R = np.empty(3), np.empty(3)
+    Q, R = np.empty(N_STATES), np.empty(3)
     ckf_core.process_noise(par, np.asarray(z_q, float), mu, 100.0, 1.0, Q)    # far above low_speed; Q per 1 s
     ckf_core.measurement_noise(par, np.asarray(z_r, float), par["measurement_correlation_time"], R)
-    return Q, R
+    return Q[:3], R
 
 
 def test_adaptive_noise_bounded_positive_definite():

@@ -98,8 +98,8 @@ flagged ``recovering`` for ``recovery_time``). In the adaptive filter neither ac
 (tests/test_bounded.py); the restart acts where all four wheels slip for longer than the timeout (TCS on
 ice), where v_X is not observed anyway.
 
-``wheel_speed_measurement = false``, ``low_speed = 0`` and the tire's ``relaxation_length = 0``
-give the paper's filter exactly.
+``wheel_speed_measurement = false``, ``low_speed = 0``, ``yaw_rate_offset_std = 0`` and the tire's
+``relaxation_length = 0`` give the paper's filter exactly.
 
 Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
 0.45 m for the paper car). A tire
@@ -125,6 +125,28 @@ standstill, so the wheel speeds hold v_X; a row z_5: v_Y = 0 is measured with a 
 (no step when the car leaves that regime); beta is atan2(v_Y, max(|v_X|, low_speed)), 0 at rest and
 continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
 there: the friction stage ignores them).
+
+Extension: gyro offset (``yaw_rate_offset_std``, ``yaw_rate_offset_drift``). A MEMS gyro reads
+r + b_r, b_r a turn-on offset of a few tenths of a deg/s that wanders slowly; Eq. 18 takes the reading for r.
+The filter then passes b_r through to its yaw rate, and through the lateral model into the sideslip: with
+r off by b_r, v_Y' = a_Y - r v_X leans by b_r v_X, and the filter holds v_Y where the tires' force explains
+that lean, so the sideslip error grows as the tires it believes get softer (the friction it is fed lower:
+with the offset in, the true mu made beta worse than no feedback on mu_step_braking; with it known, the
+feedback helped). b_r is a state (model.py, ``GYRO_OFFSET``): z_3 = r + b_r, a random walk of density
+``yaw_rate_offset_drift``^2 started at 0 with ``yaw_rate_offset_std`` (a datasheet's turn-on offset, not the
+simulator's) and kept across a gap (it is the sensor's). While the car moves it is seen through the lateral
+model, as far as the other references of r allow: a_Y / v_X carries the accelerometer's offset
+(0.05 m/s^2 / 20 m/s = 0.14 deg/s), the steering model the steering angle's, so the offset is learned to
+about their size, not exactly (``analysis/yaw_rate_floor.py`` shows what is left, as logged and with the
+offset known). At low speed a row z_6 ties r to the kinematic yaw rate of rolling without slip,
+r = v_X tan(delta) / (l_f + l_r) (0 at rest), with the standard deviation ``rest_yaw_rate_std`` /
+(1 - |v_X|/low_speed), as z_5 does v_Y: at a stop the gyro reads its offset alone. z_6 is measured only while
+the gyro agrees with it (less the prior offset, within ``wheel_gate_sigmas`` standard deviations of the
+offset, the gyro's noise and the row's own): at the end of a split-mu stop the car pivots about its locked
+wheels at up to ~30 deg/s below 1 m/s, and a row that held it to Ackermann's yaw rate put the pivot into
+the offset (yaw-rate RMSE 4.4 deg/s on abs_split_mu_brake). ``yaw_rate_offset_std = 0`` gives the paper's
+filter (b_r = 0, no z_6). The ``state`` message carries r, not b_r; a filter resumed from it starts b_r at
+0 again.
 
 Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21 (on the
 rows of v_Y and r: v_X's model takes the RLS forces, so its q does not depend on mu, ``kappa``). The tire's
@@ -156,8 +178,8 @@ from services.common.srckf import (cubature_points_into, measurement_update, nor
 from services.common.tire import TIRE, lateral_shape, pure_slip_of_utilization, sign, tire_record
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load
 
-from .model import (ALPHA, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles, measurement_model,
-                    process_model)
+from .model import (ALPHA, GYRO_OFFSET, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles,
+                    kinematic_yaw_rate, measurement_model, process_model)
 from .selfcheck import SELF_CHECK, self_check_messages, self_check_summary, self_check_update
 
 _pos = {"lo": 0.0, "lo_open": True}
@@ -264,6 +286,14 @@ class StateFilterConfig:
         Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``).
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
+    rest_yaw_rate_std : float
+        sigma of the z_6 row (r = v_X tan(delta) / L, the kinematic yaw rate) at standstill [rad/s].
+    yaw_rate_offset_std : float
+        The gyro's turn-on offset, 1-sigma [rad/s]: the standard deviation of the offset state b_r at the
+        start (module docstring, "Gyro offset"; 0: no offset state, the paper's filter).
+    yaw_rate_offset_drift : float
+        How fast the offset wanders, as a random walk [rad/s per sqrt(s)] (its density is the square; not
+        used with ``yaw_rate_offset_std = 0``).
     max_step : float
         A longer step is predicted in sub-steps of at most this [s].
     gap_time : float
@@ -316,6 +346,9 @@ class StateFilterConfig:
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
+    rest_yaw_rate_std: float = field(default=0.002, metadata=_pos)
+    yaw_rate_offset_std: float = field(default=math.radians(0.3), metadata=_nonneg)
+    yaw_rate_offset_drift: float = field(default=1e-4, metadata=_nonneg)
     max_step: float = field(default=0.02, metadata=_pos)
     gap_time: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": MAX_GAP_TIME})
     recovery_time: float = field(default=1.0, metadata=_nonneg)
@@ -328,8 +361,8 @@ FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
 
-#: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest).
-MAX_ROWS = 5
+#: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest), z_6 (r at rest).
+MAX_ROWS = 6
 
 #: The filter's state: x = [v_X, v_Y, r, alpha_r,fl..rr], its square root S, and what the next step needs of this one.
 STATE = np.dtype([
@@ -368,7 +401,8 @@ INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
     """Q(k-1) for a step of T s, diagonal: T x the density of Eq. 21 (adaptive) or ``q_fixed``, bounded by
     Eq. 35, plus the low-speed term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior); the
-    relaxed slip angles T x ``slip_angle_q``."""
+    relaxed slip angles T x ``slip_angle_q``; the gyro offset T x ``yaw_rate_offset_drift``^2 (0 without an
+    offset state, ``yaw_rate_offset_std = 0``)."""
     for i in range(3):
         if par.adaptive_noise == 0.0:
             q = par.q_fixed[i]
@@ -379,8 +413,10 @@ def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
         if i == 0 and par.low_speed > 0.0:
             q += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
         Q[i] = q * T
-    for i in range(3, Q.shape[0]):
+    for i in range(ALPHA, ALPHA + 4):
         Q[i] = par.slip_angle_q * T
+    drift = par.yaw_rate_offset_drift if par.yaw_rate_offset_std > 0.0 else 0.0    # 0: no offset state
+    Q[GYRO_OFFSET] = drift * drift * T
 
 
 @njit
@@ -442,6 +478,7 @@ def model_inputs(par, inp, u):
         u.wheel_speed[i] = wheel_cg_speed(par, u, i)
     u.speed_row = 0.0
     u.rest_row = 0.0
+    u.rest_yaw_row = 0.0
     u.relax = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
 
 
@@ -554,6 +591,30 @@ def vx_variance(S):
     for j in range(S.shape[1]):
         v += S[0, j] * S[0, j]
     return v
+
+
+@njit
+def rest_yaw_rate_agrees(par, u, gyro, x, S):
+    """Whether the low-speed row z_6 (r = the kinematic yaw rate) holds (module docstring, "Gyro offset"):
+    the gyro, less the prior offset, within ``wheel_gate_sigmas`` standard deviations (the offset's, the
+    gyro's noise and z_6's own) of the kinematic yaw rate at the prior v_X. A car that slides at low speed
+    (it pivots about its locked wheels at the end of a split-mu stop) does not roll as Ackermann says."""
+    if par.yaw_rate_offset_std <= 0.0:
+        return False
+    kin = kinematic_yaw_rate(par.vehicle, x[0], u.steer)
+    sb = offset_std(S)
+    sd = math.sqrt(sb * sb + par.yaw_rate_noise_std * par.yaw_rate_noise_std
+                   + par.rest_yaw_rate_std * par.rest_yaw_rate_std)
+    return abs(gyro - x[GYRO_OFFSET] - kin) <= par.wheel_gate_sigmas * sd
+
+
+@njit
+def offset_std(S):
+    """The gyro offset's standard deviation in the square root S (its row's norm)."""
+    v = 0.0
+    for j in range(S.shape[1]):
+        v += S[GYRO_OFFSET, j] * S[GYRO_OFFSET, j]
+    return math.sqrt(v)
 
 
 @njit
@@ -745,8 +806,11 @@ def filter_step(par, st, inp, out):
             x[0], vx_sd = restart_speed(par, u, np.ones(4, dtype=np.bool_))
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
-        x[1] = inp.yaw_rate * par.vehicle.lr if gap else 0.0
-        x[2] = inp.yaw_rate
+        # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
+        x[GYRO_OFFSET] = st.x[GYRO_OFFSET] if gap else 0.0
+        S[GYRO_OFFSET, GYRO_OFFSET] = offset_std(st.S) if gap else par.yaw_rate_offset_std
+        x[1] = (inp.yaw_rate - x[GYRO_OFFSET]) * par.vehicle.lr if gap else 0.0
+        x[2] = inp.yaw_rate - x[GYRO_OFFSET]
         start_slip_angles(par, u, x, S)
         for i in range(3):
             S[i, i] = par.initial_std[i]
@@ -785,6 +849,12 @@ def filter_step(par, st, inp, out):
         R[m] = per_sample_variance(par, sd * sd, 0.0, T)
         u.rest_row = 1.0
         m += 1
+        if rest_yaw_rate_agrees(par, u, inp.yaw_rate, x, S):
+            sd = par.rest_yaw_rate_std / fade
+            z[m] = 0.0
+            R[m] = per_sample_variance(par, sd * sd, 0.0, T)
+            u.rest_yaw_row = 1.0
+            m += 1
     st.rows = m
     update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
     if par.wheel_speed_measurement != 0.0 and par.forward_only != 0.0:
@@ -851,10 +921,12 @@ class SRCKFStateFilter:
             s = st[0]
             s["started"] = 1.0
             # the body states and their covariance from the message; the relaxed slip angles start at the
-            # message's (kinematic) slip angles, or 0 (a message without them)
+            # message's (kinematic) slip angles, or 0 (a message without them); the gyro offset at 0 with
+            # its turn-on standard deviation (the message does not carry it)
             alpha = [float(from_outputs.get(f"alpha_{w}", 0.0)) for w in WHEELS]
-            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")] + alpha
-            S = np.diag([*self.config.initial_std, *([self.config.initial_slip_angle_std] * 4)])
+            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")] + alpha + [0.0]
+            S = np.diag([*self.config.initial_std, *([self.config.initial_slip_angle_std] * 4),
+                         self.config.yaw_rate_offset_std])
             cov = from_outputs.get("cov")
             if cov is not None and len(cov) == 9:
                 P = np.asarray(cov, dtype=float).reshape(3, 3)

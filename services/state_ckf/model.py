@@ -1,5 +1,5 @@
-"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r, alpha_r,fl..rr],
-Z = [a_X, a_Y, r] (and the rows z_4, z_5 of our extensions), as compiled kernels at one state.
+"""The state filter's process and measurement models (Eq. 16-18) on X = [v_X, v_Y, r, alpha_r,fl..rr, b_r],
+Z = [a_X, a_Y, r + b_r] (and the rows z_4, z_5, z_6 of our extensions), as compiled kernels at one state.
 
 The longitudinal tire forces come from the RLS stage (inputs); the lateral forces are computed at each
 cubature point from the lateral Magic Formula with the combined slip of Eq. 9, the slip ratios of Eq. 5 at
@@ -8,7 +8,8 @@ MF with the latest mu_max"), at the slip angle the contact patch carries: with t
 on (``relaxation_length`` sigma > 0), the relaxed slip angle alpha_r,i, a state of its own (Eq. R1, ours:
 d alpha_r / dt = |v_xw| / sigma (alpha - alpha_r), discretised exactly over a step as
 alpha_r(k+1) = alpha_r(k) + g (alpha(k+1) - alpha_r(k)), g = 1 - exp(-|v_xw| T / sigma)); without it, the
-kinematic slip angle of Eq. 7 (the paper), and the alpha_r states then only follow it.
+kinematic slip angle of Eq. 7 (the paper), and the alpha_r states then only follow it. The gyro reads
+r + b_r: b_r, its offset, is a state of its own (a random walk, core.py "Gyro offset"; ours).
 
 Everything a model evaluation needs besides the state is the record :data:`MODEL_INPUTS` (u(k)).
 """
@@ -23,10 +24,13 @@ from services.common.tire import lateral_force
 from services.common.vehicle import (aerodynamic_drag, cg_speed, force_in_body, slip_angle_tangent, slip_ratio,
                                      wheel_velocity, yaw_moment)
 
-#: The state: v_X, v_Y [m/s], r [rad/s], then the relaxed slip angle of each wheel fl, fr, rl, rr [rad].
-N_STATES = 7
+#: The state: v_X, v_Y [m/s], r [rad/s], the relaxed slip angle of each wheel fl, fr, rl, rr [rad], then the
+#: gyro's offset b_r [rad/s].
+N_STATES = 8
 #: Index of the first relaxed slip angle in the state.
 ALPHA = 3
+#: Index of the gyro offset in the state.
+GYRO_OFFSET = 7
 
 #: u(k): the inputs of one sample as the models read them.
 MODEL_INPUTS = np.dtype([
@@ -44,6 +48,7 @@ MODEL_INPUTS = np.dtype([
     ("speed_row", "f8"),          # 1: the wheel-speed row z_4 is measured (weights below)
     ("speed_weights", "f8", (4,)),  # each wheel's weight in z_4 (they sum to 1)
     ("rest_row", "f8"),           # 1: the low-speed row z_5 (v_Y = 0) is measured
+    ("rest_yaw_row", "f8"),       # 1: the low-speed row z_6 (r = the kinematic yaw rate) is measured
     ("relax", "f8"),              # 1: F_y at the state's relaxed slip angles (Eq. R1), 0: at the kinematic ones
 ])
 
@@ -110,6 +115,13 @@ def kinematic_slip_angles(par, u, vx, vy, r, alpha, v_xw):
 
 
 @njit
+def kinematic_yaw_rate(veh, vx, steer):
+    """The yaw rate of rolling without slip at low speed (Ackermann): r = v_X tan(delta) / (l_f + l_r) [rad/s];
+    0 at rest (z_6, core.py "Gyro offset")."""
+    return vx * math.tan(steer) / (veh.lf + veh.lr)
+
+
+@njit
 def process_model(par, u, X, Xp):
     """Eq. 17 (explicit Euler over T = u.dt) at every point: [v_X, v_Y, r](k+1) = [v_X, v_Y, r](k) +
     T [r v_Y + a_X, -r v_X + a_Y, M_z/I_z], F_y at the point's relaxed slip angles; then Eq. R1 from the new
@@ -130,20 +142,22 @@ def process_model(par, u, X, Xp):
         for i in range(4):
             g = relaxation_gain(T, v[i], sigma) if sigma > 0.0 else 1.0
             Xp[p, ALPHA + i] = relaxed_slip_angle(X[p, ALPHA + i], g, a[i])
+        Xp[p, GYRO_OFFSET] = X[p, GYRO_OFFSET]
 
 
 @njit
 def measurement_model(par, u, X, Z):
-    """Eq. 18 at every point: Z = [a_X, a_Y, r]; with ``u.speed_row`` a further column, the weighted mean of
-    the wheels' v_xw (Eq. 6) mapped to the CG (z_4, our extension, see core.py); with ``u.rest_row`` a last
-    column, v_Y (z_5, held to 0 at low speed). Points as rows (p, m)."""
+    """Eq. 18 at every point: Z = [a_X, a_Y, r + b_r] (the gyro reads the yaw rate plus its offset); with
+    ``u.speed_row`` a further column, the weighted mean of the wheels' v_xw (Eq. 6) mapped to the CG (z_4, our
+    extension, see core.py); with ``u.rest_row`` a further column, v_Y (z_5, held to 0 at low speed); with
+    ``u.rest_yaw_row`` a last one, r minus the kinematic yaw rate (z_6, held to 0 at low speed). Points as rows (p, m)."""
     w = np.empty((4, 4))
     veh = par.vehicle
     for p in range(X.shape[0]):
         ax, ay, _ = body_accelerations(par, u, X[p], w[0], w[1], w[2], w[3])
         Z[p, 0] = ax
         Z[p, 1] = ay
-        Z[p, 2] = X[p, 2]
+        Z[p, 2] = X[p, 2] + X[p, GYRO_OFFSET]
         j = 3
         if u.speed_row != 0.0:
             v = 0.0
@@ -154,3 +168,6 @@ def measurement_model(par, u, X, Z):
             j += 1
         if u.rest_row != 0.0:
             Z[p, j] = X[p, 1]
+            j += 1
+        if u.rest_yaw_row != 0.0:
+            Z[p, j] = X[p, 2] - kinematic_yaw_rate(veh, X[p, 0], u.steer)
