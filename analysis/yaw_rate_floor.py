@@ -2,7 +2,7 @@
 straight braking: the gyro's per-run offset.
 
     python analysis/yaw_rate_floor.py [--scenarios evaluation] [--cars paper_car,suv] [--rates 100,1000]
-                                      [--seeds 10]
+                                      [--seeds 10] [--jobs N]
 
 The simulated yaw-rate sensor (services/sensor_sim/sensors.py) reads ``truth + offset + white noise``,
 quantised; the offset is drawn once per run (1-sigma 0.2 deg/s, the white noise 0.3 deg/s RMS per sample),
@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,24 @@ def state_rmse(log, vehicle_file, method: str = METHOD) -> tuple[float, float]:
     return st["yaw_rate_rmse"], st["beta_rmse_deg"]
 
 
+def one_run(job) -> dict:
+    """One log (scenario, car, vehicle file, rate, seed) replayed as logged and with its offset known, each
+    with and without the friction feedback: its row of the JSON."""
+    name, car, vfile, rate, seed = job
+    log = ev.simulate_cached(name, seed=seed, rate_hz=rate, car=car)
+    off = gyro_offset(log)
+    known_log = {**log, "yaw_rate": np.asarray(log["yaw_rate"]) - off}
+    logged, beta = state_rmse(log, vfile)
+    known, beta_known = state_rmse(known_log, vfile)
+    _, beta_off = state_rmse(log, vfile, NO_FEEDBACK)
+    _, beta_off_known = state_rmse(known_log, vfile, NO_FEEDBACK)
+    return {"scenario": name, "car": car, "rate_hz": rate, "seed": seed,
+            "offset_deg_s": math.degrees(off), "rmse_deg_s": math.degrees(logged),
+            "rmse_offset_known_deg_s": math.degrees(known),
+            "beta_deg": beta, "beta_no_feedback_deg": beta_off,
+            "beta_offset_known_deg": beta_known, "beta_no_feedback_offset_known_deg": beta_off_known}
+
+
 def _mean(rows, key):
     return float(np.mean([r[key] for r in rows]))
 
@@ -99,6 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=cliargs.integer(1, 1000), default=len(ev.SEEDS), metavar="N",
                     help="sensor-noise seeds 0..N-1 (as vdse evaluate)")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--jobs", type=cliargs.integer(1, 64), default=1, metavar="N", help="parallel replays")
     a = ap.parse_args(argv)
     scenarios = ev.select_scenarios(a.scenarios)
     cars = ev.select_cars(a.cars)
@@ -108,27 +128,16 @@ def main(argv=None) -> int:
     print(f"target: yaw-rate RMSE <= {math.degrees(GYRO_NOISE):.2f} deg/s (the gyro's white noise); {METHOD}")
     print(f"{'scenario':24s} {'car':10s} {'rate':>6s} {'seed':>4s} {'offset':>8s} {'as logged':>10s} "
           f"{'offset known':>12s}   [deg/s]; beta RMSE with / without feedback, as logged and offset known [deg]")
+    jobs = [(name, car, vfile, rate, seed) for name in scenarios for car, vfile in cars.items()
+            for rate in rates for seed in seeds]
     rows = []
-    for name in scenarios:
-        for car, vfile in cars.items():
-            for rate in rates:
-                for seed in seeds:
-                    log = ev.simulate_cached(name, seed=seed, rate_hz=rate, car=car)
-                    off = gyro_offset(log)
-                    known_log = {**log, "yaw_rate": np.asarray(log["yaw_rate"]) - off}
-                    logged, beta = state_rmse(log, vfile)
-                    known, beta_known = state_rmse(known_log, vfile)
-                    _, beta_off = state_rmse(log, vfile, NO_FEEDBACK)
-                    _, beta_off_known = state_rmse(known_log, vfile, NO_FEEDBACK)
-                    rows.append({"scenario": name, "car": car, "rate_hz": rate, "seed": seed,
-                                 "offset_deg_s": math.degrees(off), "rmse_deg_s": math.degrees(logged),
-                                 "rmse_offset_known_deg_s": math.degrees(known),
-                                 "beta_deg": beta, "beta_no_feedback_deg": beta_off,
-                                 "beta_offset_known_deg": beta_known,
-                                 "beta_no_feedback_offset_known_deg": beta_off_known})
-                    print(f"{name:24s} {car:10s} {rate:6.0f} {seed:4d} {math.degrees(off):+8.3f} "
-                          f"{math.degrees(logged):10.3f} {math.degrees(known):12.3f}   "
-                          f"{beta:.4f} / {beta_off:.4f}, {beta_known:.4f} / {beta_off_known:.4f}", flush=True)
+    with ProcessPoolExecutor(a.jobs) as pool:       # the order of the jobs, whatever finishes first
+        for r in pool.map(one_run, jobs):
+            rows.append(r)
+            print(f"{r['scenario']:24s} {r['car']:10s} {r['rate_hz']:6.0f} {r['seed']:4d} {r['offset_deg_s']:+8.3f} "
+                  f"{r['rmse_deg_s']:10.3f} {r['rmse_offset_known_deg_s']:12.3f}   "
+                  f"{r['beta_deg']:.4f} / {r['beta_no_feedback_deg']:.4f}, "
+                  f"{r['beta_offset_known_deg']:.4f} / {r['beta_no_feedback_offset_known_deg']:.4f}", flush=True)
     target = math.degrees(GYRO_NOISE)
     groups: dict[tuple, list[dict]] = {}
     for r in rows:

@@ -11,7 +11,8 @@ Measures, on one core, in this process:
   per second of the log;
 * ``ukf``: one predict + update of FilterPy's UnscentedKalmanFilter (Merwe sigma points) on the paper's 3-state
   model (the filter's own process and measurement kernels, called per sigma point, with F_y at the kinematic
-  slip angles; the estimator's filter carries the four relaxed slip angles too, 7 states), per sample;
+  slip angles; the estimator's filter carries the four relaxed slip angles and the gyro offset too, 8 states),
+  per sample;
 * ``ratio``: replay microseconds per sample / UKF microseconds per step (the issue's target: <= 0.35).
 
 Prints the figures and writes them to bench/results/replay_speed.json (vdse/benchinfo.py).
@@ -39,7 +40,7 @@ def _best(fn, runs):
 
 def ukf_step_us(log, n: int) -> float:
     """Microseconds per predict+update of FilterPy's UKF on the paper's 3-state model (the filter's process and
-    measurement kernels with F_y at the kinematic slip angles: the estimator's own filter has 7 states)."""
+    measurement kernels with F_y at the kinematic slip angles: the estimator's own filter has 8 states)."""
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
     from services.common.layout import new_record

@@ -364,7 +364,8 @@ FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
 #: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest), z_6 (r at rest).
 MAX_ROWS = 6
 
-#: The filter's state: x = [v_X, v_Y, r, alpha_r,fl..rr], its square root S, and what the next step needs of this one.
+#: The filter's state: x = [v_X, v_Y, r, alpha_r,fl..rr, b_r], its square root S, and what the next step needs
+#: of this one.
 STATE = np.dtype([
     ("started", "f8"),            # 1 once x holds an estimate
     ("has_inputs", "f8"),         # 1 once u(k-1) and z(k-1) below are known (0 after a restart from outputs)

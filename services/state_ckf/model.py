@@ -150,7 +150,8 @@ def measurement_model(par, u, X, Z):
     """Eq. 18 at every point: Z = [a_X, a_Y, r + b_r] (the gyro reads the yaw rate plus its offset); with
     ``u.speed_row`` a further column, the weighted mean of the wheels' v_xw (Eq. 6) mapped to the CG (z_4, our
     extension, see core.py); with ``u.rest_row`` a further column, v_Y (z_5, held to 0 at low speed); with
-    ``u.rest_yaw_row`` a last one, r minus the kinematic yaw rate (z_6, held to 0 at low speed). Points as rows (p, m)."""
+    ``u.rest_yaw_row`` a last one, r minus the kinematic yaw rate (z_6, held to 0 at low speed). Points as rows
+    (p, m)."""
     w = np.empty((4, 4))
     veh = par.vehicle
     for p in range(X.shape[0]):
