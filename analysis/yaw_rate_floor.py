@@ -19,7 +19,8 @@ file) on the log twice:
 
 * ``as logged``: the log as `vdse evaluate` replays it;
 * ``offset known``: the same log with the gyro's true offset of that run subtracted from the yaw-rate column
-  (what a gyro calibrated at standstill, or by the end-of-line test, would give);
+  (what a gyro calibrated at standstill, or by the end-of-line test, would give), replayed by a filter that
+  takes the gyro for r (``yaw_rate_offset_std = 0``: nothing left to learn);
 
 and prints the offset, both yaw-rate RMSEs and the target; the RMSE as logged is about
 sqrt(offset left^2 + filtered noise^2). The offset also reaches the sideslip (v_Y' = a_Y - r v_X leans by
@@ -32,6 +33,7 @@ group the ratio of the seed-mean beta RMSE with and without feedback (the ``feed
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -42,9 +44,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import cliargs  # noqa: E402
+from services.state_ckf import core as state_ckf  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
+from vdse.estimator import Estimator  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
 METHOD = "ASRCKF+SP"
@@ -68,7 +72,7 @@ def gyro_offset(log) -> float:
     return float(np.mean(np.asarray(log["yaw_rate"]) - np.asarray(log["true_yaw_rate"])))
 
 
-def state_rmse(log, vehicle_file, method: str = METHOD) -> tuple[float, float]:
+def state_rmse(log, vehicle_file, method: str = METHOD, offset_known: bool = False) -> tuple[float, float]:
     """``method``'s yaw-rate RMSE [rad/s] and beta RMSE [deg] on ``log``, as `vdse evaluate` computes them.
 
     Parameters
@@ -79,12 +83,26 @@ def state_rmse(log, vehicle_file, method: str = METHOD) -> tuple[float, float]:
         The car's vehicle file.
     method : str
         A method of ``vdse.evaluation.METHODS``.
+    offset_known : bool
+        The gyro's offset is known (the log's yaw rate corrected by the caller): the filter takes the gyro
+        for r, with no offset state (``yaw_rate_offset_std = 0``).
 
     Returns
     -------
     (float, float)
     """
-    st = vm.compute_metrics(ev.run_method(log, method, vehicle_file=vehicle_file), log)["state"]
+    if not offset_known:
+        est = ev.run_method(log, method, vehicle_file=vehicle_file)
+    else:
+        m = ev.METHODS[method]
+        fb = None if m.feedback in ("interval", "truth") else m.feedback
+        e = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file,
+                      mu_feedback=fb)
+        e.ckf = state_ckf.make_state_filter(m.state_filter, e.vehicle,
+                                            dataclasses.replace(e.ckf.config, yaw_rate_offset_std=0.0))
+        e.reset()
+        est = e.replay(log, given_mu=ev.true_mu(log) if m.feedback == "truth" else None)
+    st = vm.compute_metrics(est, log)["state"]
     return st["yaw_rate_rmse"], st["beta_rmse_deg"]
 
 
@@ -96,9 +114,9 @@ def one_run(job) -> dict:
     off = gyro_offset(log)
     known_log = {**log, "yaw_rate": np.asarray(log["yaw_rate"]) - off}
     logged, beta = state_rmse(log, vfile)
-    known, beta_known = state_rmse(known_log, vfile)
+    known, beta_known = state_rmse(known_log, vfile, offset_known=True)
     _, beta_off = state_rmse(log, vfile, NO_FEEDBACK)
-    _, beta_off_known = state_rmse(known_log, vfile, NO_FEEDBACK)
+    _, beta_off_known = state_rmse(known_log, vfile, NO_FEEDBACK, offset_known=True)
     return {"scenario": name, "car": car, "rate_hz": rate, "seed": seed,
             "offset_deg_s": math.degrees(off), "rmse_deg_s": math.degrees(logged),
             "rmse_offset_known_deg_s": math.degrees(known),
