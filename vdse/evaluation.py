@@ -611,16 +611,21 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "beta_rmse": ("The filter's lateral tire model (the paper's combined slip, the estimator's tire) is not the "
                   "plant's; near the limit and on a car with a fitted tire the difference shows in v_Y.",
                   "A tire model closer to the car's (a better fit), or a measurement of v_Y (GNSS, optical)."),
-    "yaw_rate_rmse": ("The filter follows the gyro (R_3 small); a miss would mean the model pulls r.",
-                      "A larger weight of the gyro."),
+    "yaw_rate_rmse": ("The gyro's per-run offset: the filter estimates it, exactly at a stop, but while the car "
+                      "moves only through a_Y / v_X and the steering model, which carry offsets of their own "
+                      "(analysis/yaw_rate_floor.py replays every log with the offset known).",
+                      "A gyro calibrated at standstill or at the end of line, or the offset learnt at the stops of "
+                      "a previous drive, kept."),
     "rate_ratio": ("The per-second tuning makes the information rate the same at every rate; what is left is the "
                    "models' own discretisation (Euler sub-steps, the differentiator of the RLS).",
                    "A continuous-time (exact) discretisation of the process model."),
     "bounded": ("A method drifted beyond 1 m/s v_X RMSE or 5 deg of sideslip.",
                 "The sensor-noise floor on R and the per-second Q keep the baseline bounded; see the run's log."),
-    "feedback": ("The friction fed back moved the tire model away from the reference road where the data did "
-                 "not show the road to be different.", "Feedback by the interval (the default) keeps mu_0 while "
-                 "the data allow it."),
+    "feedback": ("What is left of the gyro's offset leans v_Y (v_Y' = a_Y - r v_X), and the more so the softer "
+                 "the tires the filter believes: a low mu fed back, the true one as much as the own "
+                 "(analysis/yaw_rate_floor.py: with the offset known the feedback never hurts).",
+                 "A calibrated gyro (as for yaw_rate_rmse); the feedback by the interval (the default) already "
+                 "keeps mu_0 while the data allow it."),
     "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the combined slip, the "
                     "loads, the torque report's gain and the slip; each is one draw per run, so a 90 % interval "
                     "misses on about one run in ten (worst of 10 seeds: an exact interval passes all ten with "
