@@ -33,7 +33,6 @@ group the ratio of the seed-mean beta RMSE with and without feedback (the ``feed
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -44,11 +43,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import cliargs  # noqa: E402
-from services.state_ckf import core as state_ckf  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
-from vdse.estimator import Estimator  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
 METHOD = "ASRCKF+SP"
@@ -91,17 +88,8 @@ def state_rmse(log, vehicle_file, method: str = METHOD, offset_known: bool = Fal
     -------
     (float, float)
     """
-    if not offset_known:
-        est = ev.run_method(log, method, vehicle_file=vehicle_file)
-    else:
-        m = ev.METHODS[method]
-        fb = None if m.feedback in ("interval", "truth") else m.feedback
-        e = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file,
-                      mu_feedback=fb)
-        e.ckf = state_ckf.make_state_filter(m.state_filter, e.vehicle,
-                                            dataclasses.replace(e.ckf.config, yaw_rate_offset_std=0.0))
-        e.reset()
-        est = e.replay(log, given_mu=ev.true_mu(log) if m.feedback == "truth" else None)
+    est = ev.run_method(log, method, vehicle_file=vehicle_file,
+                        state_filter_overrides={"yaw_rate_offset_std": 0.0} if offset_known else None)
     st = vm.compute_metrics(est, log)["state"]
     return st["yaw_rate_rmse"], st["beta_rmse_deg"]
 

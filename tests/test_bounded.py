@@ -3,26 +3,16 @@ lets its wheel gate lock itself out, is held by the two rules of state_ckf's mod
 braking forces do not reverse the car (``forward_only``) and a gate that let no wheel in for
 ``wheel_gate_timeout`` restarts v_X from the wheels. Each case also runs with both rules off, so that the
 test fails if they stop acting; in normal driving they do not act at all."""
-import dataclasses
-
 import numpy as np
 import pytest
 
-from services.common.params import load_stage_config
-from services.state_ckf import core as state_ckf
 from vdse import evaluation as ev
 from vdse.estimator import Estimator
 
 
 def _replay(log, car, flt, rules):
-    vf = ev.shipped_cars()[car]
-    e = Estimator(vehicle_file=vf, state_filter=flt)
-    cfg = load_stage_config(state_ckf.StateFilterConfig, "state_filter", vf)
-    if not rules:
-        cfg = dataclasses.replace(cfg, forward_only=False, wheel_gate_timeout=0.0)
-    e.ckf = state_ckf.make_state_filter(flt, e.vehicle, cfg)
-    e.reset()
-    return e.replay(log)
+    off = None if rules else {"forward_only": False, "wheel_gate_timeout": 0.0}
+    return Estimator(vehicle_file=ev.shipped_cars()[car], state_filter=flt, state_filter_overrides=off).replay(log)
 
 
 def _vx_rmse(est, log):

@@ -199,16 +199,22 @@ class Estimator:
         A vehicle TOML; its [rls], [state_filter] and [friction] sections configure the stages.
     mu_feedback : str, optional
         Overrides the state filter's ``mu_feedback`` ("upper", "estimate" or "off").
+    state_filter_overrides : mapping, optional
+        Further ``StateFilterConfig`` fields to override (e.g. ``{"yaw_rate_offset_std": 0.0}``).
     """
 
     def __init__(self, vehicle: VehicleConfig | None = None, state_filter: str = "asrckf", mu_method: str = "sp",
-                 vehicle_file: str | Path | None = None, mu_feedback: str | None = None):
+                 vehicle_file: str | Path | None = None, mu_feedback: str | None = None,
+                 state_filter_overrides: Mapping[str, object] | None = None):
         import dataclasses
         self.vehicle = vehicle or load_vehicle(vehicle_file)
         self.rls = rls.make_tire_force_estimator(self.vehicle, load_stage_config(rls.RLSConfig, "rls", vehicle_file))
         ckf_cfg = load_stage_config(state_ckf.StateFilterConfig, "state_filter", vehicle_file)
+        overrides = dict(state_filter_overrides or {})
         if mu_feedback is not None:
-            ckf_cfg = dataclasses.replace(ckf_cfg, mu_feedback=mu_feedback)
+            overrides["mu_feedback"] = mu_feedback
+        if overrides:
+            ckf_cfg = dataclasses.replace(ckf_cfg, **overrides)
         self.ckf = state_ckf.make_state_filter(state_filter, self.vehicle, ckf_cfg)
         self.friction = mu_sp.make_friction_estimator(
             mu_method, self.vehicle, load_stage_config(mu_sp.FrictionConfig, "friction", vehicle_file))

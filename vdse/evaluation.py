@@ -189,14 +189,16 @@ def true_mu(log: Mapping[str, np.ndarray]) -> np.ndarray:
 
 
 def run_method(log: Mapping[str, np.ndarray], method: str, vehicle_file=None,
-               checks: dict | None = None) -> dict[str, np.ndarray]:
+               checks: dict | None = None, state_filter_overrides: Mapping | None = None) -> dict[str, np.ndarray]:
     """The estimate columns of ``method`` (a key of :data:`METHODS`) replayed on ``log`` (``checks``: filled
-    with the state filter's self-checks of the vehicle file)."""
+    with the state filter's self-checks of the vehicle file; ``state_filter_overrides``: further
+    ``StateFilterConfig`` fields, as :class:`~vdse.estimator.Estimator` takes them)."""
     from .estimator import Estimator
 
     m = METHODS[method]
     fb = None if m.feedback in ("interval", "truth") else m.feedback
-    est = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file, mu_feedback=fb)
+    est = Estimator(state_filter=m.state_filter, mu_method=m.mu_method, vehicle_file=vehicle_file, mu_feedback=fb,
+                    state_filter_overrides=state_filter_overrides)
     cols = est.replay(log, given_mu=true_mu(log) if m.feedback == "truth" else None)
     if checks is not None:
         checks.update(est.self_checks())

@@ -586,12 +586,18 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
 
 
 @njit
-def vx_variance(S):
-    """P_vx of the square root S (row 0 of S S^T)."""
+def state_variance(S, i):
+    """P_ii of the square root S (the squared norm of row i)."""
     v = 0.0
     for j in range(S.shape[1]):
-        v += S[0, j] * S[0, j]
+        v += S[i, j] * S[i, j]
     return v
+
+
+@njit
+def vx_variance(S):
+    """P_vx of the square root S."""
+    return state_variance(S, 0)
 
 
 @njit
@@ -603,19 +609,9 @@ def rest_yaw_rate_agrees(par, u, gyro, x, S):
     if par.yaw_rate_offset_std <= 0.0:
         return False
     kin = kinematic_yaw_rate(par.vehicle, x[0], u.steer)
-    sb = offset_std(S)
-    sd = math.sqrt(sb * sb + par.yaw_rate_noise_std * par.yaw_rate_noise_std
+    sd = math.sqrt(state_variance(S, GYRO_OFFSET) + par.yaw_rate_noise_std * par.yaw_rate_noise_std
                    + par.rest_yaw_rate_std * par.rest_yaw_rate_std)
     return abs(gyro - x[GYRO_OFFSET] - kin) <= par.wheel_gate_sigmas * sd
-
-
-@njit
-def offset_std(S):
-    """The gyro offset's standard deviation in the square root S (its row's norm)."""
-    v = 0.0
-    for j in range(S.shape[1]):
-        v += S[GYRO_OFFSET, j] * S[GYRO_OFFSET, j]
-    return math.sqrt(v)
 
 
 @njit
@@ -808,10 +804,14 @@ def filter_step(par, st, inp, out):
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
-        x[GYRO_OFFSET] = st.x[GYRO_OFFSET] if gap else 0.0
-        S[GYRO_OFFSET, GYRO_OFFSET] = offset_std(st.S) if gap else par.yaw_rate_offset_std
-        x[1] = (inp.yaw_rate - x[GYRO_OFFSET]) * par.vehicle.lr if gap else 0.0
+        if gap:
+            x[GYRO_OFFSET] = st.x[GYRO_OFFSET]
+            S[GYRO_OFFSET, GYRO_OFFSET] = math.sqrt(state_variance(st.S, GYRO_OFFSET))
+        else:
+            x[GYRO_OFFSET] = 0.0
+            S[GYRO_OFFSET, GYRO_OFFSET] = par.yaw_rate_offset_std
         x[2] = inp.yaw_rate - x[GYRO_OFFSET]
+        x[1] = x[2] * par.vehicle.lr if gap else 0.0
         start_slip_angles(par, u, x, S)
         for i in range(3):
             S[i, i] = par.initial_std[i]
