@@ -264,21 +264,22 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # took the force's gain and the combined-slip correction, and the lower bound an unsettled F_x no more,
 # and when v_X's process noise stopped depending on mu, and when the wheel-speed row's slip correction
 # became the tire curve's inverse at the friction fed back, and when the gyro's offset became a state of
-# the filter (changes of the friction stage and the state filter, not of the gap logic:
+# the filter, and (by <= 5e-11) when the tire's peak slip came from a golden-section search (2.4e-9 from
+# scipy's bounded search, which stops at its tolerance) (changes of the friction stage and the state filter, not of the gap logic:
 # test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
 STORED = {
-    ('vx', 500): 17.64424214340193,
+    ('vx', 500): 17.644242143401932,
     ('vx', 1500): 11.072541715373712,
-    ('vx', 2600): 14.768035753688185,
+    ('vx', 2600): 14.768035753722765,
     ('vx', 3900): 8.295600321707461,
-    ('vy', 500): 0.006562188813792675,
-    ('vy', 1500): 0.059973717635483294,
-    ('vy', 2600): -0.02949604814279008,
-    ('vy', 3900): -0.09421666276641627,
-    ('mu_fl', 500): 0.4919119898655503,
-    ('mu_fl', 1500): 0.31340920277827006,
-    ('mu_fl', 2600): 0.8332536322421475,
-    ('mu_fl', 3900): 0.28242203962924056,
+    ('vy', 500): 0.006562188813828988,
+    ('vy', 1500): 0.05997371763545802,
+    ('vy', 2600): -0.029496048144089005,
+    ('vy', 3900): -0.09421666276643083,
+    ('mu_fl', 500): 0.49191198986561063,
+    ('mu_fl', 1500): 0.31340920277825446,
+    ('mu_fl', 2600): 0.8332536322035026,
+    ('mu_fl', 3900): 0.28242203962923745,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

@@ -17,7 +17,6 @@ import math
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from .jit import njit
 
@@ -92,6 +91,7 @@ def update(x_pred, S_pred, z, h: Callable, S_R, u=None, xi=None):
     chi = (X - x_pred).T / np.sqrt(2 * n)              # step 14
     P_xz = chi @ zeta.T                                # step 15
     # step 16: K = (P_xz / S_Z^T) / S_Z, i.e. K S_Z S_Z^T = P_xz, by two triangular solves
+    from scipy.linalg import solve_triangular     # here: the stages import this module for its kernels only
     W = solve_triangular(S_Z, P_xz.T, lower=True)      # S_Z W = P_xz^T
     K = solve_triangular(S_Z.T, W, lower=False).T      # S_Z^T K^T = W
     x = x_pred + K @ (z - z_pred)                      # step 17

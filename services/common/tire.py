@@ -50,6 +50,8 @@ MU_EPS = 1e-3
 
 #: Points of the tire record's inverse table of the normalised curve (:func:`pure_slip_of_utilization`).
 INVERSE_POINTS = 129
+#: Points of the grid on which :func:`_peak_slip` brackets the curve's maximum (a spacing of 1e-3 in slip).
+PEAK_GRID = 1000
 
 #: The record type of :class:`TireParams` plus the longitudinal shape at the nominal load
 #: (``bx``, ``cx``, ``dx_per_fz``, ``ex``), the peak-slip ratio ``theta`` = theta_X / theta_Y, the peak of
@@ -260,10 +262,25 @@ def tire_record(p: TireParams) -> np.ndarray:
 
 
 def _peak_slip(B, C, D, E) -> float:
-    """The slip of the maximum of the curve (B, C, D, E) on [1e-4, 1] (a bounded scalar search, to 1e-10)."""
-    from scipy.optimize import minimize_scalar
-    return float(minimize_scalar(lambda x: -magic_formula(x, B, C, D, E), bounds=(1e-4, 1.0), method="bounded",
-                                 options={"xatol": 1e-10}).x)
+    """The slip of the maximum of the curve (B, C, D, E) on [1e-4, 1]: the best point of a grid of
+    PEAK_GRID points, then a golden-section search of the interval between its neighbours, to 1e-10.
+    (numpy only: scipy's import costs a stage ~0.2 s of its start.)"""
+    x = np.linspace(1e-4, 1.0, PEAK_GRID)
+    k = int(np.argmax(magic_formula_of(x, B, C, D, E)))
+    a, b = float(x[max(k - 1, 0)]), float(x[min(k + 1, PEAK_GRID - 1)])
+    g = 0.5 * (math.sqrt(5.0) - 1.0)
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = magic_formula(c, B, C, D, E), magic_formula(d, B, C, D, E)
+    while b - a > 1e-10:
+        if fc >= fd:                  # the maximum is in [a, d]
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = magic_formula(c, B, C, D, E)
+        else:                         # ... in [c, b]
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = magic_formula(d, B, C, D, E)
+    return 0.5 * (a + b)
 
 
 def _inverse_table(B, C, D, E, peak_slip, peak_mu) -> np.ndarray:
@@ -339,8 +356,8 @@ class MagicFormulaTire:
         return magic_formula_of(slip, c.B, c.C, c.D, c.E)
 
     def peak_slip(self) -> float:
-        """The slip of the maximum of :meth:`mu_x0` (the record's ``peak_slip``: a bounded scalar search on
-        [1e-4, 1], to 1e-10).
+        """The slip of the maximum of :meth:`mu_x0` (the record's ``peak_slip``: a grid and a golden-section
+        search on [1e-4, 1], to 1e-10).
 
         Returns
         -------

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq
 
 from services.common.jit import njit
 from services.common.tire import MagicFormulaTire, mu_x0
@@ -68,7 +67,11 @@ def derive_baseline(tire: MagicFormulaTire, n_fit: int = 2001) -> SimilarityBase
     k_lambda, b_lambda = np.polyfit(lam, f(lam), 1)
     g = lambda x: float(f(x)) - (k_lambda * x + b_lambda)
     if g(peak_slip) > 0:     # the line passes below the peak: it meets the rising branch before it
-        p_slip = brentq(g, 1e-6, peak_slip, xtol=1e-14)
+        lo, hi = 1e-6, peak_slip      # g(lo) < 0 < g(hi): bisection to the last bit (scipy costs a stage ~0.2 s of its start)
+        for _ in range(64):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if g(mid) < 0 else (lo, mid)
+        p_slip = 0.5 * (lo + hi)
     else:                    # the line passes above the peak: use the peak itself
         p_slip = peak_slip
     p_mu = float(k_lambda * p_slip + b_lambda)
