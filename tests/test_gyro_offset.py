@@ -1,7 +1,8 @@
 """The gyro's offset as a state of the state filter (services/state_ckf/core.py, "Gyro offset"): at rest the
 gyro reads its offset alone (the z_6 row), the paper's filter (``yaw_rate_offset_std = 0``) takes the gyro for
-r, a gap keeps what was learned, and a car that pivots at the end of a split-mu stop does not teach it a
-wrong one (z_6's gate)."""
+r, a gap keeps what was learned, so does a filter resumed from its own last ``state`` message (which
+carries the offset), and a car that pivots at the end of a split-mu stop does not teach it a wrong one
+(z_6's gate)."""
 from __future__ import annotations
 
 import dataclasses
@@ -34,14 +35,17 @@ def _at_rest(n=500, dt=0.01, seed=4, gap_at=None, gap=0.0):
     return rows
 
 
-def _run(rows, config=None):
+def _run(rows, config=None, seed=None):
+    """The offset state and the yaw rate output per row (``seed``: resumed from that ``state`` message),
+    and the last output message."""
     filt = ckf.make_state_filter("asrckf", load_vehicle(), config)
-    st = filt.initial_state()
-    offsets, yaw = [], []
+    st = filt.initial_state(seed)
+    offsets, yaw, out = [], [], None
     for row in rows:
         st, out = filt.step(st, row)
         offsets.append(float(st[0]["x"][GYRO_OFFSET]))
         yaw.append(out["yaw_rate"])
+    _run.last = out
     return np.array(offsets), np.array(yaw)
 
 
@@ -56,6 +60,7 @@ def test_at_rest_the_gyro_reads_its_offset():
 def test_without_the_offset_state_the_gyro_is_taken_for_the_yaw_rate():
     b, r = _run(_at_rest(), dataclasses.replace(ckf.StateFilterConfig(), yaw_rate_offset_std=0.0))
     assert np.all(b == 0.0)
+    assert _run.last["yaw_rate_offset"] == 0.0 and _run.last["yaw_rate_offset_std"] == 0.0
     assert abs(np.mean(r[-100:]) - OFFSET) < math.radians(0.1), math.degrees(np.mean(r[-100:]))
 
 
@@ -63,6 +68,36 @@ def test_a_gap_keeps_the_offset_learned():
     b, _ = _run(_at_rest(n=600, gap_at=5.0, gap=1.0))      # the step at 5 s is a gap (1 s > gap_time)
     k = 500                                                  # the first sample after the gap
     assert abs(b[k] - b[k - 1]) < 0.02 * OFFSET, (math.degrees(b[k - 1]), math.degrees(b[k]))
+
+
+def test_the_state_message_carries_the_offset_and_a_resume_keeps_it():
+    rows = _at_rest(n=800)
+    b, _ = _run(rows[:500])
+    msg = dict(_run.last)
+    assert msg["yaw_rate_offset"] == b[-1]
+    assert 0.0 < msg["yaw_rate_offset_std"] < 0.5 * ckf.StateFilterConfig().yaw_rate_offset_std   # learned
+    # resumed 2 s later (a restarted stage): the offset it had, its std grown by the random walk over the 2 s
+    later = [dict(r, t=r["t"] + 2.0) for r in rows[500:]]
+    filt = ckf.make_state_filter("asrckf", load_vehicle())
+    st, out = filt.step(filt.initial_state(msg), later[0])
+    drift = ckf.StateFilterConfig().yaw_rate_offset_drift
+    assert abs(out["yaw_rate_offset"] - msg["yaw_rate_offset"]) < 0.02 * OFFSET
+    grown = math.hypot(msg["yaw_rate_offset_std"], drift * math.sqrt(2.01))
+    assert out["yaw_rate_offset_std"] <= grown + 1e-12
+    assert out["yaw_rate_offset_std"] > 0.8 * grown      # one update at rest narrows it a little
+    # a seed without the fields (another implementation of the stage) starts at 0 again
+    no_offset = {k: v for k, v in msg.items() if not k.startswith("yaw_rate_offset")}
+    b2, _ = _run(later[:1], seed=no_offset)
+    assert abs(b2[0]) < 0.2 * OFFSET
+
+
+def test_a_seed_with_an_implausible_offset_is_refused():
+    b, _ = _run(_at_rest(n=200))
+    filt = ckf.make_state_filter("asrckf", load_vehicle())
+    live = dict(_at_rest(n=1)[0], t=5.0)
+    assert filt.seed_consistent(_run.last, live) is None
+    forged = dict(_run.last, yaw_rate_offset=0.2, yaw_rate_offset_std=1e-6)      # 11.5 deg/s
+    assert "gyro offset" in filt.seed_consistent(forged, live)
 
 
 def test_a_car_pivoting_at_a_split_mu_stop_stays_out_of_the_offset():

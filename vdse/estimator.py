@@ -57,6 +57,8 @@ def estimate_row(state, mu, row):
     row.cov_vy_yaw_rate = state.cov[5]
     row.nis = state.nis
     row.nis_dof = state.nis_dof
+    row.yaw_rate_offset = state.yaw_rate_offset
+    row.yaw_rate_offset_std = state.yaw_rate_offset_std
     row.low_speed = state.low_speed
     # 1.0 while the state or the friction estimate settles after an input gap (NaN: neither stage says)
     if state.recovering == 1.0 or mu.recovering == 1.0:

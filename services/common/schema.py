@@ -147,7 +147,9 @@ STATE = (_f("t", unit="s"),
          _opt("ay", -50.0, 50.0, "m/s^2", "the measured lateral acceleration of this sample (the axles' side force)"),
          _opt("recovering", *_FLAG, "-", "1.0 while the estimate settles after an input gap"),
          _opt("nis", 0.0, _BIG, "-", "normalised innovation squared of this update (chi-square with nis_dof degrees)"),
-         _opt("nis_dof", 0.0, 10.0, "-", "number of measurement rows of this update"))
+         _opt("nis_dof", 0.0, 10.0, "-", "number of measurement rows of this update"),
+         _opt("yaw_rate_offset", -0.5, 0.5, "rad/s", "the gyro's offset as the filter knows it (the gyro reads yaw_rate + this)"),
+         _opt("yaw_rate_offset_std", 0.0, 0.5, "rad/s", "standard deviation of yaw_rate_offset (0: not estimated, taken as 0)"))
 
 MU = (_f("t", unit="s"),
       *(_f(n, 0.0, 5.0, "-", "peak friction coefficient, best estimate") for n in per_wheel("mu")),

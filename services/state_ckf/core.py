@@ -145,8 +145,10 @@ the gyro agrees with it (less the prior offset, within ``wheel_gate_sigmas`` sta
 offset, the gyro's noise and the row's own): at the end of a split-mu stop the car pivots about its locked
 wheels at up to ~30 deg/s below 1 m/s, and a row that held it to Ackermann's yaw rate put the pivot into
 the offset (yaw-rate RMSE 4.4 deg/s on abs_split_mu_brake). ``yaw_rate_offset_std = 0`` gives the paper's
-filter (b_r = 0, no z_6). The ``state`` message carries r, not b_r; a filter resumed from it starts b_r at
-0 again.
+filter (b_r = 0, no z_6). The ``state`` message carries b_r and its standard deviation
+(``yaw_rate_offset``, ``yaw_rate_offset_std``), so a filter resumed from it keeps what it had learned
+(:meth:`SRCKFStateFilter.seed_offset`; a seed whose offset is beyond ``wheel_gate_sigmas`` turn-on offsets is
+refused, :meth:`SRCKFStateFilter.seed_consistent`).
 
 Friction feedback (``mu_feedback``). The friction stage's mu enters F_y (Eq. 17-18) and Eq. 21 (on the
 rows of v_Y and r: v_X's model takes the RLS forces, so its q does not depend on mu, ``kappa``). The tire's
@@ -702,6 +704,8 @@ def write_outputs(par, st, t, u, inp, out):
     out.ay = inp.ay
     out.recovering = 1.0 if t < st.recover_until or inp.recovering != 0.0 else 0.0
     S = st.S
+    out.yaw_rate_offset = x[GYRO_OFFSET]
+    out.yaw_rate_offset_std = math.sqrt(state_variance(S, GYRO_OFFSET))
     for i in range(3):
         for j in range(3):
             acc = 0.0
@@ -804,9 +808,11 @@ def filter_step(par, st, inp, out):
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
+        # grown by the random walk over the gap (a restart from outputs comes here too)
         if gap:
+            drift = par.yaw_rate_offset_drift if par.yaw_rate_offset_std > 0.0 else 0.0
             x[GYRO_OFFSET] = st.x[GYRO_OFFSET]
-            S[GYRO_OFFSET, GYRO_OFFSET] = math.sqrt(state_variance(st.S, GYRO_OFFSET))
+            S[GYRO_OFFSET, GYRO_OFFSET] = math.sqrt(state_variance(st.S, GYRO_OFFSET) + drift * drift * max(T, 0.0))
         else:
             x[GYRO_OFFSET] = 0.0
             S[GYRO_OFFSET, GYRO_OFFSET] = par.yaw_rate_offset_std
@@ -922,12 +928,14 @@ class SRCKFStateFilter:
             s = st[0]
             s["started"] = 1.0
             # the body states and their covariance from the message; the relaxed slip angles start at the
-            # message's (kinematic) slip angles, or 0 (a message without them); the gyro offset at 0 with
-            # its turn-on standard deviation (the message does not carry it)
+            # message's (kinematic) slip angles, or 0 (a message without them); the gyro offset from the
+            # message (yaw_rate_offset with its std, grown by its random walk over the time to the first live
+            # sample), or at 0 with its turn-on standard deviation (a message without it, or from a filter
+            # without an offset state: std 0)
             alpha = [float(from_outputs.get(f"alpha_{w}", 0.0)) for w in WHEELS]
-            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")] + alpha + [0.0]
-            S = np.diag([*self.config.initial_std, *([self.config.initial_slip_angle_std] * 4),
-                         self.config.yaw_rate_offset_std])
+            offset, offset_std = self.seed_offset(from_outputs)
+            s["x"] = [float(from_outputs[k]) for k in ("vx", "vy", "yaw_rate")] + alpha + [offset]
+            S = np.diag([*self.config.initial_std, *([self.config.initial_slip_angle_std] * 4), offset_std])
             cov = from_outputs.get("cov")
             if cov is not None and len(cov) == 9:
                 P = np.asarray(cov, dtype=float).reshape(3, 3)
@@ -953,6 +961,31 @@ class SRCKFStateFilter:
         """
         return self._kernel_step(state, inputs)
 
+
+    def seed_offset(self, from_outputs: Mapping[str, float]) -> tuple[float, float]:
+        """The gyro offset a resume starts from, and its standard deviation [rad/s]: the seed's
+        ``yaw_rate_offset`` and ``yaw_rate_offset_std`` where it has them (std > 0), else 0 with
+        ``yaw_rate_offset_std`` (the turn-on offset); (0, 0) for a filter without an offset state.
+
+        Parameters
+        ----------
+        from_outputs : mapping
+            A ``state`` message's fields.
+
+        Returns
+        -------
+        (float, float)
+        """
+        prior = self.config.yaw_rate_offset_std
+        if prior <= 0.0:
+            return 0.0, 0.0
+        try:
+            b, sd = float(from_outputs["yaw_rate_offset"]), float(from_outputs["yaw_rate_offset_std"])
+        except (KeyError, TypeError, ValueError):
+            return 0.0, prior
+        if not (math.isfinite(b) and math.isfinite(sd) and sd > 0.0):
+            return 0.0, prior
+        return b, sd
 
     def seed_consistent(self, from_outputs: Mapping[str, float], inputs: Mapping[str, float]) -> str | None:
         """Whether a resume seed (the filter's own last message on the bus) fits the first live sample: its
@@ -982,6 +1015,11 @@ class SRCKFStateFilter:
                     f"(+- {tol:.3g})")
         if not abs(r - r_meas) <= SEED_YAW_RATE_TOL:
             return f"its yaw rate {r:.4g} rad/s is {abs(r - r_meas):.3g} rad/s from the gyro's ({r_meas:.4g})"
+        b, _ = self.seed_offset(from_outputs)
+        limit = self.config.wheel_gate_sigmas * self.config.yaw_rate_offset_std
+        if abs(b) > limit:
+            return (f"its gyro offset {b:.3g} rad/s is beyond {self.config.wheel_gate_sigmas:g} x the turn-on "
+                    f"offset ({limit:.3g} rad/s)")
         return None
 
     def self_checks(self, state: np.ndarray) -> dict:
