@@ -1,8 +1,10 @@
 """Every state filter stays bounded (issue 15, "no method diverges"): the paper-constant SRCKF, whose fixed Q
 lets its wheel gate lock itself out, is held by the two rules of state_ckf's module docstring, "bounded":
 braking forces do not reverse the car (``forward_only``) and a gate that let no wheel in for
-``wheel_gate_timeout`` restarts v_X from the wheels. Each case also runs with both rules off, so that the
-test fails if they stop acting; in normal driving they do not act at all."""
+``wheel_gate_timeout`` restarts v_X from the wheels; and by the kinematic reference (``wheel_drift_gate``),
+which measures v_X when no wheel does and holds it on its own. Each case also runs with the rules off (the
+reference alone must hold it) and with the rules and the reference off, so that the test fails if they stop
+acting; in normal driving they do not act at all."""
 import numpy as np
 import pytest
 
@@ -10,8 +12,11 @@ from vdse import evaluation as ev
 from vdse.estimator import Estimator
 
 
-def _replay(log, car, flt, rules):
-    off = None if rules else {"forward_only": False, "wheel_gate_timeout": 0.0}
+RULES_OFF = {"forward_only": False, "wheel_gate_timeout": 0.0}
+
+
+def _replay(log, car, flt, rules, reference=True):
+    off = None if rules else dict(RULES_OFF, **({} if reference else {"wheel_drift_gate": 0.0}))
     return Estimator(vehicle_file=ev.shipped_cars()[car], state_filter=flt, state_filter_overrides=off).replay(log)
 
 
@@ -28,14 +33,16 @@ def _vx_rmse(est, log):
 def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway):
     log = ev.simulate_cached(scenario, 0, rate, None, None, car)
     bounded = _vx_rmse(_replay(log, car, "srckf", True), log)
-    unbounded = _vx_rmse(_replay(log, car, "srckf", False), log)
+    reference_only = _vx_rmse(_replay(log, car, "srckf", False), log)
+    unbounded = _vx_rmse(_replay(log, car, "srckf", False, reference=False), log)
     assert bounded <= 1.0, bounded              # vdse evaluate's "bounded": v_X RMSE <= 1 m/s
-    assert unbounded > runaway, unbounded       # without the rules the gate locks itself out
+    assert reference_only <= 1.0, reference_only
+    assert unbounded > runaway, unbounded       # without them the gate locks itself out
 
 
 def test_in_normal_driving_the_rules_change_nothing():
     log = ev.simulate_cached("serpentine", 0, 100.0, None, None, "paper_car")
     for flt in ("asrckf", "srckf"):
-        on, off = _replay(log, "paper_car", flt, True), _replay(log, "paper_car", flt, False)
+        on, off = _replay(log, "paper_car", flt, True), _replay(log, "paper_car", flt, False, reference=False)
         for k in ("vx", "vy", "yaw_rate", "mu_fl"):
             assert np.array_equal(np.asarray(on[k]), np.asarray(off[k])), (flt, k)

@@ -128,7 +128,7 @@ def _model_functions(par):
         return Xp
 
     def h(X, u):
-        Z = np.empty((X.shape[0], 3 + int(u["speed_row"]) + int(u["rest_row"]) + int(u["rest_yaw_row"])))
+        Z = np.empty((X.shape[0], 3 + int(u["speed_row"]) + int(u["ref_row"]) + int(u["rest_row"]) + int(u["rest_yaw_row"])))
         measurement_model(par, u, np.ascontiguousarray(X), Z)
         return Z
     return f, h
@@ -150,7 +150,7 @@ def _random_inputs(rng, t, mu=True):
 def test_compiled_filter_step_equals_oracle(kind):
     """filter_step against the oracle predict/update with the same model, noise and inputs, one step from
     each of 200 random states (x, S) of all N_STATES (body states and relaxed slip angles) and input pairs
-    (the rows z_4, z_5 and z_6 as the kernel chose them)."""
+    (the rows z_4 or the kinematic reference's, z_5 and z_6 as the kernel chose them)."""
     from services.state_ckf.model import N_STATES
     rng = np.random.default_rng(11)
     filt = ckf_core.make_state_filter(kind, load_vehicle())
@@ -159,7 +159,7 @@ def test_compiled_filter_step_equals_oracle(kind):
     xi = srckf.unit_cubature_points(N_STATES)
     scale = np.array([0.3, 0.1, 0.01, 0.01, 0.01, 0.01, 0.01, 0.003])    # ..., the gyro offset
     worst = 0.0
-    rest_yaw_rows = 0
+    rest_yaw_rows = ref_rows = 0
     for trial in range(200):
         prev, cur = _random_inputs(rng, 1.0), _random_inputs(rng, 1.01, mu=trial % 3 != 0)
         if trial % 5 == 0:                            # now and then a car at walking pace (the z_5 row), and
@@ -196,6 +196,10 @@ def test_compiled_filter_step_equals_oracle(kind):
                                                       float((S_p @ S_p.T)[0, 0]), T)
             z.append(z4)
             R.append(r4)
+        elif u["ref_row"]:                            # no wheel: the kinematic reference measured instead
+            ref_rows += 1
+            z.append(u["ref_speed"])
+            R.append(ckf_core.per_sample_variance(par, u["ref_var"], 0.0, T))
         if u["rest_row"]:
             sd = par["rest_vy_std"] / (1.0 - abs(x_p[0]) / par["low_speed"])
             z.append(0.0)
@@ -214,6 +218,7 @@ def test_compiled_filter_step_equals_oracle(kind):
                     np.max(np.abs(S_c - S_o)) / np.max(np.abs(S_o)))
     assert worst < 1e-9, worst
     assert rest_yaw_rows > 0            # the z_6 row was compared too
+    assert ref_rows > 0                 # ... and the kinematic reference's row
 
 
 def test_square_root_factor_matches_dense_ckf_on_vehicle_model():
@@ -397,16 +402,21 @@ def test_normalized_innovation_squared_is_the_quadratic_form():
 def test_a_pull_away_on_ice_keeps_the_spinning_wheels_out(tmp_path):
     """tcs_ice_pull_away: all four wheels spin up together at t ~ 0.8-1 s with the car at walking pace, inside
     the wide low-speed gate. The spin-up gate (wheel speed change against the measured a_X) keeps them out of
-    z_4; without it (``wheel_spin_gate`` = 10^6 m/s) v_X follows them. Measured (seeds 0-2, 100 Hz and 1 kHz):
+    z_4, on its own (the kinematic reference off) and with the reference; without both (``wheel_spin_gate`` =
+    10^6 m/s, ``wheel_drift_gate`` = 0) v_X follows them. Measured (seeds 0-2, 100 Hz and 1 kHz):
     0.33-0.34 m/s worst error after 1.5 s with the gate, 1.13-1.45 m/s without; the bounds leave room for
     rounding and tire-model differences, not for the failure."""
     from vdse import evaluation as ev
     from vdse.estimator import Estimator
 
     log = ev.simulate_cached("tcs_ice_pull_away", seed=0, rate_hz=100.0, duration=4.0)
-    off = tmp_path / "no_spin_gate.toml"
-    off.write_text("[state_filter]\nwheel_spin_gate = 1e6\n")
+    gate_only = tmp_path / "spin_gate_only.toml"              # the kinematic reference off: the spin gate alone
+    gate_only.write_text("[state_filter]\nwheel_drift_gate = 0.0\n")
+    off = tmp_path / "no_gate.toml"
+    off.write_text("[state_filter]\nwheel_spin_gate = 1e6\nwheel_drift_gate = 0.0\n")
     after = log["t"] > 1.5
-    err_gate = np.abs(Estimator().replay(log)["vx"] - log["true_vx"])[after].max()
+    err_gate = np.abs(Estimator(vehicle_file=gate_only).replay(log)["vx"] - log["true_vx"])[after].max()
     err_none = np.abs(Estimator(vehicle_file=off).replay(log)["vx"] - log["true_vx"])[after].max()
+    err_both = np.abs(Estimator().replay(log)["vx"] - log["true_vx"])[after].max()
     assert err_gate < 0.5 < 1.0 < err_none, (err_gate, err_none)
+    assert err_both < 0.5, err_both

@@ -67,9 +67,7 @@ enter, weighted by 1/sigma_i^2, sigma_i = ``wheel_speed_noise_std`` + |v_i| (``w
 |lambda_i| + s_i), with sigma_4 = the smallest sigma_i (the wheels' errors share the tire model, so averaging does not
 make them independent). It fails where every wheel slips more than its force
 explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
-enters, z_4 is left out, and v_X follows Eq. 17 (forces from the RLS and the measured torques, corrected by
-a_X) until a wheel rolls freely again; P_vx grows meanwhile, which widens the gate, so a prior that drifted
-is caught up with.
+enters, and the kinematic reference (below) takes z_4's place until a wheel rolls freely again.
 
 Spin-up (``wheel_spin_gate``, ``wheel_spin_time``). Below ``low_speed`` the gate is wide (Q_vx grows there),
 and at a pull-away on ice every wheel spins up together (+2 m/s in 0.1 s with the car at 0.1 m/s): the gate
@@ -80,10 +78,27 @@ against itself: its speed change against the measured a_X. e_i <- (e_i + dv_i - 
 while driving, behind while braking: spinning or locking) stays out of z_4. Per-sample noise does not
 accumulate in e_i (0.02 m/s at the shipped sensors); a grade adds g sin(theta) tau to it against the force
 when driving uphill or braking downhill, and with it beyond the gate (a grade steeper than 20 %) when
-driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught: all
-four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the body
-does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells
-(docs/decisions.md).
+driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught by
+it: all four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the
+body does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells.
+
+Kinematic reference (``wheel_drift_gate``, ``free_rolling_utilization``, ``accel_offset_std``,
+``accel_bias_drift``). What does tell is the accelerometer, on a path of its own: v_k' = a_X - b + r v_Y,
+b the accelerometer's bias (its offset and the road's grade g sin(theta), one number: it measures both), in a
+two-state Kalman filter (:func:`reference_predict`, :func:`reference_update`) whose b is a random walk of
+density ``accel_bias_drift``^2 started at 0 with ``accel_offset_std`` (a datasheet's turn-on offset) and kept
+across a gap. It is corrected by the wheels that roll freely (at most ``free_rolling_utilization`` of their
+load in force, in z_4 this sample: an in-wheel motor near zero torque) and by v = 0 at a stop (every wheel at
+0, the prior below ``low_speed`` and a_X less b within its noise: four wheels locked in a slide read 0 as well,
+but decelerate the car). It acts twice: a wheel whose slip-corrected speed runs ahead of v_k (driving) or
+behind it (braking) by more than ``wheel_drift_gate`` and ``wheel_gate_sigmas`` sqrt(P_k + g_i^2) stays out
+of z_4 and of the watchdog's restart (:func:`drifting`); and when no wheel enters z_4, v_k is measured in its
+place, with its variance P_k (per sample as z_4's). Without it, TCS at 12 % on ice carried v_X 0.5-1 m/s above
+the car within 10 s, and at the end of a split-mu stop the forces of Eq. 17, which lag when the wheels lock,
+took v_X 0.9 m/s below it within 0.15 s. What it cannot know: b is learned only while a wheel rolls freely or
+the car stands, so a run that never does, or a grade that changes during a long slip of all four wheels,
+leaves b off by up to its random walk; P_k counts that (after 5 s of slip its standard deviation is
+~0.1 m/s), so a drift is caught once it exceeds 3 x that. ``wheel_drift_gate = 0`` turns it off.
 
 Bounded (``forward_only``, ``wheel_gate_timeout``). A gate can lock itself out: once the prior has
 drifted further from every wheel than the gate allows, no wheel enters, and the gate only opens again if
@@ -98,8 +113,8 @@ flagged ``recovering`` for ``recovery_time``). In the adaptive filter neither ac
 (tests/test_bounded.py); the restart acts where all four wheels slip for longer than the timeout (TCS on
 ice), where v_X is not observed anyway.
 
-``wheel_speed_measurement = false``, ``low_speed = 0``, ``yaw_rate_offset_std = 0`` and the tire's
-``relaxation_length = 0`` give the paper's filter exactly.
+``wheel_speed_measurement = false``, ``wheel_drift_gate = 0``, ``low_speed = 0``, ``yaw_rate_offset_std = 0``
+and the tire's ``relaxation_length = 0`` give the paper's filter exactly.
 
 Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
 0.45 m for the paper car). A tire
@@ -276,6 +291,19 @@ class StateFilterConfig:
         a_X by more than this over the last ``wheel_spin_time`` [m/s] (module docstring, "spin-up").
     wheel_spin_time : float
         The time constant of that comparison [s].
+    wheel_drift_gate : float
+        A wheel stays out of z_4 while its speed runs ahead of (driving) or behind (braking) the kinematic
+        reference by more than this, or more than ``wheel_gate_sigmas`` of the reference's and the wheel's
+        standard deviation [m/s] (module docstring, "Kinematic reference"; 0: no reference, the filter of
+        the gates above alone).
+    free_rolling_utilization : float
+        A wheel that transmits at most this |F_x| / F_z rolls freely: its speed teaches the kinematic
+        reference [-].
+    accel_offset_std : float
+        The accelerometer's turn-on offset, 1-sigma [m/s^2]: the reference's bias at the start.
+    accel_bias_drift : float
+        How fast the reference's bias (the accelerometer's offset and the road's grade, g sin theta)
+        wanders, as a random walk [m/s^2 per sqrt(s)].
     forward_only : bool
         v_X is not below minus the gate's margin while no wheel turns backwards (module docstring,
         "bounded").
@@ -343,6 +371,10 @@ class StateFilterConfig:
     wheel_gate_slip_gain: float = field(default=0.2, metadata=_nonneg)
     wheel_spin_gate: float = field(default=0.5, metadata=_pos)
     wheel_spin_time: float = field(default=0.25, metadata=_pos)
+    wheel_drift_gate: float = field(default=0.15, metadata=_nonneg)
+    free_rolling_utilization: float = field(default=0.05, metadata=_nonneg)
+    accel_offset_std: float = field(default=0.05, metadata=_pos)
+    accel_bias_drift: float = field(default=0.01, metadata=_nonneg)
     forward_only: bool = True
     wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
@@ -385,6 +417,8 @@ STATE = np.dtype([
     ("check", SELF_CHECK),        # the self-checks of the vehicle file (selfcheck.py)
     ("wheel_speed_prev", "f8", (4,)),  # each wheel's slip-corrected CG speed of the previous sample [m/s]
     ("wheel_excess", "f8", (4,)),      # its change beyond the integrated a_X, fading with wheel_spin_time [m/s]
+    ("ref", "f8", (2,)),               # the kinematic reference: speed [m/s] and the accelerometer's bias [m/s^2]
+    ("ref_P", "f8", (2, 2)),           # its covariance
 ])
 
 #: Inputs: the sensors, the RLS forces (with their std and their ``recovering`` flag) and (optional) the friction
@@ -480,6 +514,7 @@ def model_inputs(par, inp, u):
     for i in range(4):              # after every F_z: cg_speed needs the whole u
         u.wheel_speed[i] = wheel_cg_speed(par, u, i)
     u.speed_row = 0.0
+    u.ref_row = 0.0
     u.rest_row = 0.0
     u.rest_yaw_row = 0.0
     u.relax = 1.0 if par.tire.relaxation_length > 0.0 else 0.0
@@ -549,6 +584,92 @@ def wheel_excess_update(par, st, u, ax, T, restart):
 
 
 @njit
+def reference_start(par, st, v, v_sd, keep_bias, T):
+    """The kinematic reference at a (re)start: speed v with standard deviation v_sd; the bias kept (its
+    variance grown by its random walk over T) or 0 with ``accel_offset_std``."""
+    if keep_bias:
+        st.ref_P[1, 1] += par.accel_bias_drift * par.accel_bias_drift * max(T, 0.0)
+    else:
+        st.ref[1] = 0.0
+        st.ref_P[1, 1] = par.accel_offset_std * par.accel_offset_std
+    st.ref[0] = v
+    st.ref_P[0, 0] = v_sd * v_sd
+    st.ref_P[0, 1] = 0.0
+    st.ref_P[1, 0] = 0.0
+
+
+@njit
+def reference_predict(par, st, ax, r, vy, T):
+    """The kinematic reference over T: v' = a_X - b + r v_Y (the accelerometer, less its bias), b a random
+    walk of density ``accel_bias_drift``^2; the accelerometer's noise integrated as white."""
+    if T <= 0.0:
+        return
+    st.ref[0] += (ax - st.ref[1] + r * vy) * T
+    P = st.ref_P
+    p00 = P[0, 0] - 2.0 * T * P[0, 1] + T * T * P[1, 1] + (par.accel_noise_std * T) ** 2
+    p01 = P[0, 1] - T * P[1, 1]
+    P[0, 0] = p00
+    P[0, 1] = p01
+    P[1, 0] = p01
+    P[1, 1] += par.accel_bias_drift * par.accel_bias_drift * T
+
+
+@njit
+def reference_update(par, st, u, ax, vx_prior, T):
+    """The kinematic reference corrected by the wheels that roll freely (|F_x| / F_z at most
+    ``free_rolling_utilization``, in z_4 this sample, within the gate of the reference), by the mean of their
+    slip-corrected speeds, or by v = 0 when the car stands (every wheel within ``wheel_gate_sigmas`` of the
+    wheel speed noise of 0, the prior below ``low_speed`` and the accelerometer, less its bias, within
+    ``wheel_gate_sigmas`` of its noise of 0: four wheels locked in a slide read 0 too, but decelerate the
+    car); the variance per sample as z_4's."""
+    z = 0.0
+    n = 0
+    sd = par.wheel_speed_noise_std
+    rest = abs(vx_prior) < par.low_speed and abs(ax - st.ref[1]) <= par.wheel_gate_sigmas * par.accel_noise_std
+    for i in range(4):
+        v = u.wheel_speed[i]
+        if abs(v) > par.wheel_gate_sigmas * par.wheel_speed_noise_std:
+            rest = False
+        free = abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
+        if free and u.speed_weights[i] > 0.0 and abs(v - st.ref[0]) <= par.wheel_gate_sigmas * math.sqrt(
+                st.ref_P[0, 0] + wheel_gate_std(par, u, i) ** 2):
+            z += v
+            n += 1
+    if rest:
+        z, n = 0.0, 1
+    if n == 0:
+        return
+    z /= n
+    R = per_sample_variance(par, sd * sd, 0.5 * sd, T)
+    P = st.ref_P
+    s = P[0, 0] + R
+    k0 = P[0, 0] / s
+    k1 = P[1, 0] / s
+    e = z - st.ref[0]
+    st.ref[0] += k0 * e
+    st.ref[1] += k1 * e
+    p00 = (1.0 - k0) * P[0, 0]
+    p01 = (1.0 - k0) * P[0, 1]
+    p11 = P[1, 1] - k1 * P[0, 1]
+    P[0, 0] = p00
+    P[0, 1] = p01
+    P[1, 0] = p01
+    P[1, 1] = p11
+
+
+@njit
+def drifting(par, st, u, i):
+    """Whether wheel i's slip-corrected speed runs ahead of (driving) or behind (braking) the kinematic
+    reference by more than ``wheel_drift_gate`` and ``wheel_gate_sigmas`` of their standard deviations."""
+    if par.wheel_drift_gate <= 0.0:
+        return False
+    d = u.wheel_speed[i] - st.ref[0]
+    g = max(par.wheel_drift_gate,
+            par.wheel_gate_sigmas * math.sqrt(st.ref_P[0, 0] + wheel_gate_std(par, u, i) ** 2))
+    return (d > g and u.fx[i] > 0.0) or (d < -g and u.fx[i] < 0.0)
+
+
+@njit
 def wheel_gate_std(par, u, i):
     """g_i, the standard deviation of wheel i's slip-corrected speed v_i in the wheel gate (module
     docstring): the sensor's noise, ``wheel_gate_slip_gain`` of the slip correction lambda_i and the slip's
@@ -571,7 +692,7 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
         gd = wheel_gate_std(par, u, i)
         u.speed_weights[i] = 0.0
         spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
-            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0)
+            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0) or u.wheel_drift[i] != 0.0
         if not spinning and abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + gd * gd):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w
@@ -635,7 +756,10 @@ def gate_watchdog(par, st, t, u, x, S):
     docstring, "bounded")."""
     if par.wheel_gate_timeout <= 0.0 or t - st.wheel_seen <= par.wheel_gate_timeout:
         return
-    v, sd = restart_speed(par, u, np.ones(4, dtype=np.bool_))
+    counted = np.ones(4, dtype=np.bool_)
+    for i in range(4):
+        counted[i] = u.wheel_drift[i] == 0.0
+    v, sd = restart_speed(par, u, counted)
     if math.isnan(v):
         return
     x[0] = v
@@ -822,12 +946,15 @@ def filter_step(par, st, inp, out):
         for i in range(3):
             S[i, i] = par.initial_std[i]
         S[0, 0] = vx_sd
+        reference_start(par, st, x[0], vx_sd, gap, T)
         T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:
         x[:] = st.x
         S[:, :] = st.S
+        reference_start(par, st, x[0], math.sqrt(vx_variance(S)), False, 0.0)
         T = par.measurement_correlation_time
     else:
+        reference_predict(par, st, st.z_prev[0], st.x[2], st.x[1], T)
         predict(par, st, t, x, S)
         if t < st.recover_until:
             recovery_bound(par, u, st.wheel_excess, x, S)
@@ -838,6 +965,10 @@ def filter_step(par, st, inp, out):
     z[2] = inp.yaw_rate
     measurement_noise(par, z, T, R)
     m = 3
+    u.ref_speed = st.ref[0]
+    u.ref_var = st.ref_P[0, 0]
+    for i in range(4):
+        u.wheel_drift[i] = 1.0 if drifting(par, st, u, i) else 0.0
     if par.wheel_speed_measurement != 0.0:
         if st.started == 0.0:
             st.wheel_seen = t
@@ -848,6 +979,13 @@ def filter_step(par, st, inp, out):
             st.wheel_seen = t
             z[m] = z4
             R[m] = r4
+            m += 1
+        elif par.wheel_drift_gate > 0.0 and st.started != 0.0:
+            # no wheel tells v_X: the kinematic reference does, as sure as it is (its variance per sample
+            # as z_4's, so the same per second at any rate)
+            u.ref_row = 1.0
+            z[m] = u.ref_speed
+            R[m] = per_sample_variance(par, u.ref_var, 0.0, T)
             m += 1
     if par.low_speed > 0.0 and abs(x[0]) < par.low_speed:
         fade = 1.0 - abs(x[0]) / par.low_speed
@@ -866,10 +1004,12 @@ def filter_step(par, st, inp, out):
     update(par, st, t, u, z[:m], R[:m], x, S, st.x, st.S, st.innovation[:m], st.innovation_std[:m, :m])
     if par.wheel_speed_measurement != 0.0 and par.forward_only != 0.0:
         forward_bound(par, u, st.x)
+    if par.wheel_drift_gate > 0.0:
+        reference_update(par, st, u, inp.ax, st.x[0], T)
     write_outputs(par, st, t, u, inp, out)
     out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
     out.nis_dof = float(m)
-    self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, u.small_slip, st.x[0],
+    self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, st.x[0],
                       st.x[1], step if not gap else 0.0)
     st.started = 1.0
     st.has_inputs = 1.0

@@ -47,6 +47,10 @@ MODEL_INPUTS = np.dtype([
     ("wheel_speed", "f8", (4,)),  # omega_i R / (1 + lambda_i) mapped to the CG (core.wheel_cg_speed) [m/s]
     ("speed_row", "f8"),          # 1: the wheel-speed row z_4 is measured (weights below)
     ("speed_weights", "f8", (4,)),  # each wheel's weight in z_4 (they sum to 1)
+    ("ref_row", "f8"),            # 1: no wheel in z_4, v_X measured by the kinematic reference instead (core.py)
+    ("ref_speed", "f8"),          # the kinematic reference's speed at this step's prior [m/s]
+    ("ref_var", "f8"),            # ... and its variance [(m/s)^2]
+    ("wheel_drift", "f8", (4,)),  # 1: wheel i runs away from the kinematic reference (core.drifting)
     ("rest_row", "f8"),           # 1: the low-speed row z_5 (v_Y = 0) is measured
     ("rest_yaw_row", "f8"),       # 1: the low-speed row z_6 (r = the kinematic yaw rate) is measured
     ("relax", "f8"),              # 1: F_y at the state's relaxed slip angles (Eq. R1), 0: at the kinematic ones
@@ -149,7 +153,7 @@ def process_model(par, u, X, Xp):
 def measurement_model(par, u, X, Z):
     """Eq. 18 at every point: Z = [a_X, a_Y, r + b_r] (the gyro reads the yaw rate plus its offset); with
     ``u.speed_row`` a further column, the weighted mean of the wheels' v_xw (Eq. 6) mapped to the CG (z_4, our
-    extension, see core.py); with ``u.rest_row`` a further column, v_Y (z_5, held to 0 at low speed); with
+    extension, see core.py), or with ``u.ref_row`` instead v_X (the kinematic reference's row); with ``u.rest_row`` a further column, v_Y (z_5, held to 0 at low speed); with
     ``u.rest_yaw_row`` a last one, r minus the kinematic yaw rate (z_6, held to 0 at low speed). Points as rows
     (p, m)."""
     w = np.empty((4, 4))
@@ -166,6 +170,9 @@ def measurement_model(par, u, X, Z):
                 if u.speed_weights[i] > 0.0:
                     v += u.speed_weights[i] * cg_speed(veh, i, w[0, i], u.cos_d, u.sin_d, u.yaw_rate_meas)
             Z[p, j] = v
+            j += 1
+        elif u.ref_row != 0.0:
+            Z[p, j] = X[p, 0]
             j += 1
         if u.rest_row != 0.0:
             Z[p, j] = X[p, 1]

@@ -7,8 +7,10 @@ a right vehicle file:
 
 * **wheel radius**: over windows of ``WINDOW`` s of rolling with little slip (every wheel below ``FREE_USE``
   of its load in longitudinal force, |a_Y| below ``LINEAR_AY``, v_X above ``MIN_SPEED``), the change of the
-  mean wheel speed omega R_conf / (1 + lambda_i) (the small-slip correction of the wheel-speed row) against
-  the change of speed integrated from the accelerometer (a_X + r v_Y), fitted as dv_wheel = k dv_imu + c (c
+  mean wheel speed omega R_conf / (1 + lambda_i) (lambda_i the slip its force explains on the reference road,
+  ``initial_mu``: not on the friction estimated, which reads a wrong radius as slip) against
+  the change of speed integrated from the accelerometer (a_X; r v_Y is below ~0.01 m/s^2 there, and the
+  filter's v_Y, which depends on the vehicle file under test, stays out), fitted as dv_wheel = k dv_imu + c (c
   takes the accelerometer's offset); R_true / R_conf = 1 / k;
 * **mass**: in quasi-steady traction and braking without much slip (every wheel below ``LINEAR_USE``, the
   low-passed |a_X| above ``MIN_AX`` and changing by less than ``MAX_JERK``), the RLS forces less the drag
@@ -32,7 +34,7 @@ import math
 import numpy as np
 
 from services.common.jit import njit
-from services.common.tire import lateral_shape
+from services.common.tire import lateral_shape, pure_slip_of_utilization, sign
 from services.common.vehicle import aerodynamic_drag, vertical_load
 
 WINDOW = 2.0          # [s] windows of the radius check
@@ -66,9 +68,8 @@ def static_cornering_stiffness(par, front):
 
 
 @njit
-def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, slip, vx, vy, T):
-    """One sample into the three fits (module docstring); ``slip`` is each wheel's explained slip (the
-    wheel-speed row's correction, ``core.explained_slip``)."""
+def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, vy, T):
+    """One sample into the three fits (module docstring)."""
     veh = par.vehicle
     if not (vx > MIN_SPEED) or T <= 0.0:
         sc.win_open = 0.0
@@ -76,10 +77,14 @@ def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, slip, vx, vy,
     use_max = 0.0
     for i in range(4):
         use_max = max(use_max, abs(fx[i]) / max(fz[i], 1.0))
-    # wheel radius: windows of rolling with little slip (slip-corrected as in the wheel-speed row)
+    # wheel radius: windows of rolling with little slip, each wheel corrected by the slip its force explains
+    # on the reference road (initial_mu), not on the friction estimated: with a wrong radius every wheel
+    # seems to slip, the friction stage reads that as a road, and its correction would blur the fit
     v_wheel = 0.0
     for i in range(4):
-        v_wheel += 0.25 * omega[i] * veh.wheel_radius / (1.0 + slip[i])
+        use = min(abs(fx[i]) / max(fz[i], 1.0), par.initial_mu * par.tire.peak_mu)
+        lam = sign(fx[i]) * pure_slip_of_utilization(par.tire, use, par.initial_mu)
+        v_wheel += 0.25 * omega[i] * veh.wheel_radius / (1.0 + lam)
     free = use_max < FREE_USE and abs(ay) < LINEAR_AY
     if sc.win_open == 0.0:
         if free:
@@ -88,7 +93,7 @@ def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, slip, vx, vy,
             sc.win_v0 = v_wheel
             sc.win_imu = 0.0
     else:
-        sc.win_imu += (ax + r * vy) * T
+        sc.win_imu += ax * T
         if not free:
             sc.win_open = 0.0
         elif t - sc.win_t >= WINDOW:

@@ -1,0 +1,66 @@
+"""The state filter's kinematic reference (services/state_ckf/core.py, "Kinematic reference"): at a stop it
+learns the accelerometer's offset, and four wheels that hold a steady slip together (TCS on ice) stay out of
+the v_X measurement, which they pulled along without it."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from services.common.params import WHEELS, load_vehicle
+from services.state_ckf import core as ckf
+
+DT = 0.01                 # [s], 100 Hz
+OFFSET = 0.08             # [m/s^2], the accelerometer's offset (1.6 x the shipped 1-sigma)
+ACCEL = 0.8               # [m/s^2], the pull-away's acceleration (ice: mu 0.1 carries ~1 m/s^2)
+SLIP = 0.12               # every wheel's slip while it pulls away (TCS holding 12 %)
+REST = 1.0                # [s] at a stop before it
+
+
+def _pull_away(duration=6.0, seed=3):
+    """Sensor and force rows: REST s at a stop, then ACCEL with every wheel at SLIP; the truth v_X."""
+    veh = load_vehicle()
+    m, radius = veh.vehicle.mass, veh.vehicle.wheel_radius
+    rng = np.random.default_rng(seed)
+    rows, truth = [], []
+    for k in range(int(duration / DT)):
+        t = k * DT
+        a = ACCEL if t >= REST else 0.0
+        v = ACCEL * max(t - REST, 0.0)
+        row = {"t": t, "ax": a + OFFSET + rng.normal(0.0, 0.08), "ay": rng.normal(0.0, 0.08),
+               "yaw_rate": rng.normal(0.0, 0.005), "steer": 0.0}
+        for w in WHEELS:
+            row[f"omega_{w}"] = (1.0 + SLIP) * v / radius + rng.normal(0.0, 0.05)
+            row[f"fx_{w}"] = m * a / 4.0
+        rows.append(row)
+        truth.append(v)
+    return rows, np.array(truth)
+
+
+def _run(rows, **overrides):
+    filt = ckf.make_state_filter("asrckf", load_vehicle(), dataclasses.replace(ckf.StateFilterConfig(), **overrides))
+    st = filt.initial_state()
+    vx, bias, ref_rows = [], [], 0
+    for row in rows:
+        st, out = filt.step(st, row)
+        vx.append(out["vx"])
+        bias.append(float(st[0]["ref"][1]))
+        ref_rows += int(st[0]["u"]["ref_row"])
+    return np.array(vx), np.array(bias), ref_rows
+
+
+def test_at_a_stop_the_reference_learns_the_accelerometers_offset():
+    rows, _ = _pull_away(duration=REST)
+    _, bias, _ = _run(rows)
+    # 1 s of samples with 0.08 m/s^2 of noise each: the mean to ~0.01 (the prior at 0 +- 0.05 pulls a little)
+    assert abs(bias[-1] - OFFSET) < 0.025, bias[-1]
+
+
+def test_four_wheels_at_a_steady_slip_do_not_carry_v_x_along():
+    rows, truth = _pull_away()
+    vx, _, ref_rows = _run(rows)
+    vx_off, _, ref_rows_off = _run(rows, wheel_drift_gate=0.0)
+    end = truth[-1]                                    # 4 m/s; the wheels read 12 % more (0.48 m/s)
+    assert abs(vx_off[-1] - end) > 0.3, vx_off[-1]     # without the reference the filter follows them
+    assert abs(vx[-1] - end) < 0.1, vx[-1]             # with it, v_X is the integrated acceleration
+    assert ref_rows > 0 and ref_rows_off == 0          # no wheel in z_4: the reference was measured instead
