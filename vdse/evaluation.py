@@ -608,8 +608,11 @@ def mu_table(res: Results) -> str:
 #: target key -> (why it is missed, what would reach it), printed in the report for each missed key.
 MISS_NOTES: dict[str, tuple[str, str]] = {
     "vx_rmse": ("v_X is observed through the wheels only where their slip is explained by the force they carry;"
-                " under ABS or TCS on every wheel it runs on Eq. 17 (RLS forces corrected by a_X).",
-                "An independent v_X reference (GNSS, optical) during full braking."),
+                " under ABS or TCS on every wheel through the accelerometer integrated (the kinematic reference),"
+                " whose bias is learned only at a stop or while a wheel rolls freely, so its error grows with the"
+                " time all four slip.",
+                "An independent v_X reference (GNSS, optical), or a momentary torque release on one in-wheel"
+                " motor during a long slip of all four."),
     "beta_rmse": ("The filter's lateral tire model (the paper's combined slip, the estimator's tire) is not the "
                   "plant's; near the limit and on a car with a fitted tire the difference shows in v_Y.",
                   "A tire model closer to the car's (a better fit), or a measurement of v_Y (GNSS, optical)."),
@@ -625,14 +628,17 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                 "The sensor-noise floor on R and the per-second Q keep the baseline bounded; see the run's log."),
     "feedback": ("What is left of the gyro's offset leans v_Y (v_Y' = a_Y - r v_X), and the more so the softer "
                  "the tires the filter believes: a low mu fed back, the true one as much as the own "
-                 "(analysis/yaw_rate_floor.py: with the offset known the feedback never hurts).",
+                 "(analysis/yaw_rate_floor.py: with the offset known the feedback never hurts). On ice under "
+                 "TCS the slip puts every tire at its combined-slip limit, where the filter's lateral model "
+                 "with the road's mu is soft (the true mu hurts as much).",
                  "A calibrated gyro (as for yaw_rate_rmse); the feedback by the interval (the default) already "
                  "keeps mu_0 while the data allow it."),
     "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the combined slip, the "
                     "loads, the torque report's gain and the slip; each is one draw per run, so a 90 % interval "
                     "misses on about one run in ten (worst of 10 seeds: an exact interval passes all ten with "
                     "probability 0.35), and where the car's tire or the estimator's v_X differ from the truth by "
-                    "more (v_X lost with every wheel spinning on ice), the truth falls out of it.",
+                    "more (v_X 0.3-0.5 m/s off on the worst seeds with every wheel spinning on ice), the truth "
+                    "falls out of it.",
                     "A better tire fit (a larger model_std for a poorly fitted tire), a calibrated torque report, "
                     "and a v_X reference where every wheel slips."),
     "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model, the loads and the torque "
