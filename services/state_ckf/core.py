@@ -584,6 +584,14 @@ def wheel_excess_update(par, st, u, ax, T, restart):
 
 
 @njit
+def within_gate(par, u, i, v_ref, var_ref):
+    """Whether wheel i's slip-corrected speed is within ``wheel_gate_sigmas`` standard deviations of a
+    reference speed of variance var_ref (its own: :func:`wheel_gate_std`)."""
+    g = wheel_gate_std(par, u, i)
+    return abs(u.wheel_speed[i] - v_ref) <= par.wheel_gate_sigmas * math.sqrt(var_ref + g * g)
+
+
+@njit
 def reference_start(par, st, v, v_sd, keep_bias, T):
     """The kinematic reference at a (re)start: speed v with standard deviation v_sd; the bias kept (its
     variance grown by its random walk over T) or 0 with ``accel_offset_std``."""
@@ -631,8 +639,7 @@ def reference_update(par, st, u, ax, vx_prior, T):
         if abs(v) > par.wheel_gate_sigmas * par.wheel_speed_noise_std:
             rest = False
         free = abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
-        if free and u.speed_weights[i] > 0.0 and abs(v - st.ref[0]) <= par.wheel_gate_sigmas * math.sqrt(
-                st.ref_P[0, 0] + wheel_gate_std(par, u, i) ** 2):
+        if free and u.speed_weights[i] > 0.0 and within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
             z += v
             n += 1
     if rest:
@@ -664,9 +671,9 @@ def drifting(par, st, u, i):
     if par.wheel_drift_gate <= 0.0:
         return False
     d = u.wheel_speed[i] - st.ref[0]
-    g = max(par.wheel_drift_gate,
-            par.wheel_gate_sigmas * math.sqrt(st.ref_P[0, 0] + wheel_gate_std(par, u, i) ** 2))
-    return (d > g and u.fx[i] > 0.0) or (d < -g and u.fx[i] < 0.0)
+    if abs(d) <= par.wheel_drift_gate or within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
+        return False
+    return (d > 0.0 and u.fx[i] > 0.0) or (d < 0.0 and u.fx[i] < 0.0)
 
 
 @njit
@@ -689,11 +696,10 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
     for i in range(4):
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
-        gd = wheel_gate_std(par, u, i)
         u.speed_weights[i] = 0.0
         spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
             (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0) or u.wheel_drift[i] != 0.0
-        if not spinning and abs(v - vx_prior) <= par.wheel_gate_sigmas * math.sqrt(var_vx_prior + gd * gd):
+        if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w
             z += w * v
@@ -1010,7 +1016,7 @@ def filter_step(par, st, inp, out):
     out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
     out.nis_dof = float(m)
     self_check_update(par, st.check, t, inp.ax, inp.ay, inp.yaw_rate, inp.steer, inp.omega, u.fx, u.fz, st.x[0],
-                      st.x[1], step if not gap else 0.0)
+                      step if not gap else 0.0)
     st.started = 1.0
     st.has_inputs = 1.0
     st.t_prev = t

@@ -68,7 +68,20 @@ def static_cornering_stiffness(par, front):
 
 
 @njit
-def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, vy, T):
+def free_rolling_speed(par, omega, fx, fz):
+    """The mean wheel speed of the radius check [m/s]: each wheel corrected by the slip its force explains on
+    the reference road (``initial_mu``), not on the friction estimated: with a wrong radius every wheel seems
+    to slip, the friction stage reads that as a road, and its correction would blur the fit."""
+    v = 0.0
+    for i in range(4):
+        use = min(abs(fx[i]) / max(fz[i], 1.0), par.initial_mu * par.tire.peak_mu)
+        lam = sign(fx[i]) * pure_slip_of_utilization(par.tire, use, par.initial_mu)
+        v += 0.25 * omega[i] * par.vehicle.wheel_radius / (1.0 + lam)
+    return v
+
+
+@njit
+def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, T):
     """One sample into the three fits (module docstring)."""
     veh = par.vehicle
     if not (vx > MIN_SPEED) or T <= 0.0:
@@ -77,26 +90,20 @@ def self_check_update(par, sc, t, ax, ay, r, steer, omega, fx, fz, vx, vy, T):
     use_max = 0.0
     for i in range(4):
         use_max = max(use_max, abs(fx[i]) / max(fz[i], 1.0))
-    # wheel radius: windows of rolling with little slip, each wheel corrected by the slip its force explains
-    # on the reference road (initial_mu), not on the friction estimated: with a wrong radius every wheel
-    # seems to slip, the friction stage reads that as a road, and its correction would blur the fit
-    v_wheel = 0.0
-    for i in range(4):
-        use = min(abs(fx[i]) / max(fz[i], 1.0), par.initial_mu * par.tire.peak_mu)
-        lam = sign(fx[i]) * pure_slip_of_utilization(par.tire, use, par.initial_mu)
-        v_wheel += 0.25 * omega[i] * veh.wheel_radius / (1.0 + lam)
+    # wheel radius: windows of rolling with little slip (the wheel speed only where a window opens or ends)
     free = use_max < FREE_USE and abs(ay) < LINEAR_AY
     if sc.win_open == 0.0:
         if free:
             sc.win_open = 1.0
             sc.win_t = t
-            sc.win_v0 = v_wheel
+            sc.win_v0 = free_rolling_speed(par, omega, fx, fz)
             sc.win_imu = 0.0
     else:
         sc.win_imu += ax * T
         if not free:
             sc.win_open = 0.0
         elif t - sc.win_t >= WINDOW:
+            v_wheel = free_rolling_speed(par, omega, fx, fz)
             x = sc.win_imu
             y = v_wheel - sc.win_v0
             sc.r_n += 1.0
