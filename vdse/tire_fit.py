@@ -56,10 +56,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares, minimize_scalar
+from scipy.optimize import least_squares
 
 from services.common.params import ConfigError, TireParams
-from services.common.tire import MagicFormulaTire, lateral_coefficients, longitudinal_coefficients, magic_formula_of
+from services.common.tire import (MagicFormulaTire, curve_peak, lateral_coefficients, longitudinal_coefficients,
+                                  magic_formula_of)
 
 COLUMNS = ("fz", "slip", "alpha", "fx", "fy")
 CONVENTIONS = ("vdse", "iso")
@@ -428,8 +429,7 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
     except ValueError as e:
         raise ConfigError(f"{source}: the fitted longitudinal curve is invalid: {e}") from None
     peak_slip = mf.peak_slip()
-    peak_alpha = float(minimize_scalar(lambda x: -float(mf.fy0_mag(x, fz0)), bounds=(1e-4, 1.0),
-                                       method="bounded", options={"xatol": 1e-10}).x)
+    peak_alpha = curve_peak(lambda x: mf.fy0_mag(x, fz0))
     peak_mu_long = float(mf.mu_x0(peak_slip))
     peak_mu_lat = float(mf.fy0_mag(peak_alpha, fz0)) / fz0
     for what, pk, unit, data_max in (("peak slip ratio", peak_slip, "", float(np.abs(s_l).max())),

@@ -50,7 +50,7 @@ MU_EPS = 1e-3
 
 #: Points of the tire record's inverse table of the normalised curve (:func:`pure_slip_of_utilization`).
 INVERSE_POINTS = 129
-#: Points of the grid on which :func:`_peak_slip` brackets the curve's maximum (a spacing of 1e-3 in slip).
+#: Points of the grid on which :func:`curve_peak` brackets the curve's maximum (a spacing of 1e-3 in slip).
 PEAK_GRID = 1000
 
 #: The record type of :class:`TireParams` plus the longitudinal shape at the nominal load
@@ -261,26 +261,43 @@ def tire_record(p: TireParams) -> np.ndarray:
                        peak_mu=peak_mu, inverse_slip=_inverse_table(B, C, dpf, E, peak_slip, peak_mu))
 
 
-def _peak_slip(B, C, D, E) -> float:
-    """The slip of the maximum of the curve (B, C, D, E) on [1e-4, 1]: the best point of a grid of
-    PEAK_GRID points, then a golden-section search of the interval between its neighbours, to 1e-10.
-    (numpy only: scipy's import costs a stage ~0.2 s of its start.)"""
-    x = np.linspace(1e-4, 1.0, PEAK_GRID)
-    k = int(np.argmax(magic_formula_of(x, B, C, D, E)))
+def curve_peak(f, lo: float = 1e-4, hi: float = 1.0) -> float:
+    """The argument of the maximum of a tire curve ``f`` on [lo, hi]: the best point of a grid of PEAK_GRID
+    points, then a golden-section search of the interval between its neighbours, to 1e-10 (numpy only:
+    scipy's import costs a stage ~0.2 s of its start).
+
+    Parameters
+    ----------
+    f : callable
+        The curve, on arrays and on scalars (e.g. :data:`magic_formula_of` at fixed coefficients).
+    lo, hi : float
+        The interval searched (slip ratio, or slip angle [rad]).
+
+    Returns
+    -------
+    float
+    """
+    x = np.linspace(lo, hi, PEAK_GRID)
+    k = int(np.argmax(f(x)))
     a, b = float(x[max(k - 1, 0)]), float(x[min(k + 1, PEAK_GRID - 1)])
     g = 0.5 * (math.sqrt(5.0) - 1.0)
     c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = magic_formula(c, B, C, D, E), magic_formula(d, B, C, D, E)
+    fc, fd = float(f(c)), float(f(d))
     while b - a > 1e-10:
         if fc >= fd:                  # the maximum is in [a, d]
             b, d, fd = d, c, fc
             c = b - g * (b - a)
-            fc = magic_formula(c, B, C, D, E)
+            fc = float(f(c))
         else:                         # ... in [c, b]
             a, c, fc = c, d, fd
             d = a + g * (b - a)
-            fd = magic_formula(d, B, C, D, E)
+            fd = float(f(d))
     return 0.5 * (a + b)
+
+
+def _peak_slip(B, C, D, E) -> float:
+    """The slip of the maximum of the curve (B, C, D, E) on [1e-4, 1] (:func:`curve_peak`)."""
+    return curve_peak(lambda x: magic_formula_of(x, B, C, D, E))
 
 
 def _inverse_table(B, C, D, E, peak_slip, peak_mu) -> np.ndarray:
