@@ -23,7 +23,8 @@ decodes, steps and publishes the inbox in arrival order, for at most ``CALLBACK_
 the rest and the inputs of the next ``INLINE_OFF_S`` go to the main thread (:meth:`.dispatch.Dispatch.pump`).
 So a core never runs concurrently with itself, no thread is woken per message at a normal load, and no
 callback is kept from its subscriber for long.
-Before any input is processed, one core is stepped on a synthetic sample (warm-up, in :meth:`StageRunner.start`).
+Before any input is processed, one core is stepped on a synthetic sample (warm-up, in a thread that
+:meth:`StageRunner.run` starts before the session opens and :meth:`StageRunner.start` joins).
 
 Bad input never waits in the inbox in front of the valid samples. In the callback (or, in poll mode, at
 the drain) a payload longer than ``schema.MAX_PAYLOAD`` of its topic is rejected without being decoded;
@@ -198,6 +199,7 @@ class StageRunner:
         self.dispatch = (PollDispatch(*parts, self.poll_s, ring=realtime) if poll_s else CallbackDispatch(*parts))
         self._active: dict[str, float] = {}      # vid -> monotonic time of its last valid input
         self._pubs: dict[str, Any] = {}          # vid -> data publisher of its output
+        self._warm: threading.Thread | None = None   # the warm-up, from :meth:`run` or :meth:`start`
         self._tokens: dict[str, Any] = {}        # vid -> liveliness token
         self._subs: list = []
         self._queryables: list = []
@@ -236,7 +238,12 @@ class StageRunner:
 
     # -- life cycle --------------------------------------------------------------------------------
     def run(self, conf: zenoh.Config, stop: threading.Event | None = None) -> int:
-        """Open a Zenoh session on ``conf`` and :meth:`serve` on it until ``stop`` is set; 0 once closed."""
+        """Open a Zenoh session on ``conf`` and :meth:`serve` on it until ``stop`` is set; 0 once closed.
+
+        The warm-up (loading the kernels, CPU) begins before the session opens: a peer's ``zenoh.open`` waits
+        for its peers (zenoh's ``scouting/delay``, 0.5 s by default) with the GIL released, and the warm-up
+        runs in that wait instead of after it."""
+        self._begin_warm_up()
         with zenoh.open(conf) as session:
             self.transport = ZenohTransport(session, realtime=self.realtime)
             self.serve(stop)
@@ -282,8 +289,7 @@ class StageRunner:
         self._queryables = [t.queryable(schema.stats_key(vid, spec.name), self._on_stats_query)]
         # the warm-up (CPU: loading the kernels) while the seeds are fetched (waiting for replies), both
         # before our own last-value queryables and token exist
-        warm = threading.Thread(target=self._warm_up, name="warm-up", daemon=True)
-        warm.start()
+        warm = self._warm or self._begin_warm_up()
         try:
             self.seeds.update(fetch_seeds(t, vid, spec.output, spec.impl, spec.feedback, self.log))
         finally:
@@ -309,6 +315,13 @@ class StageRunner:
         with self.dispatch.exclusive(5.0):      # let a callback that is processing finish
             for obj in list(self._tokens.values()) + self._queryables + list(self._pubs.values()):
                 _undeclare(obj)
+
+    def _begin_warm_up(self) -> threading.Thread:
+        """Start :meth:`_warm_up` in a thread of its own (once); :meth:`start` joins it."""
+        if self._warm is None:
+            self._warm = threading.Thread(target=self._warm_up, name="warm-up", daemon=True)
+            self._warm.start()
+        return self._warm
 
     def _warm_up(self) -> None:
         """Build one core and step it once on a synthetic sample before any input is processed: the JIT
