@@ -182,3 +182,51 @@ def test_ctrl_c_writes_what_it_has(tmp_path):
             alive = False
         assert not alive, f"{name} (pid {pid}) still running"
     assert np.all(np.diff(est["t"]) > 0)
+
+
+class _FakeProc:
+    """A stage process whose CPU time the test sets (None: not readable, as without /proc)."""
+
+    def __init__(self, name, cpu=0.0):
+        self.name, self.cpu = name, cpu
+
+    def cpu_seconds(self):
+        return self.cpu
+
+
+def test_the_start_waits_while_the_stages_work_and_gives_up_once_they_stop_working():
+    """A cold compile cache on a slow machine takes longer than any fixed wait; a hung stage must still be
+    noticed: the start counts as stalled only after START_STALL_S without START_WORK_S of CPU in all."""
+    from vdse.pipeline.run import START_STALL_S, START_WORK_S, StartWatch
+    now = [0.0]
+    procs = [_FakeProc("tire_force_rls"), _FakeProc("state_ckf")]
+    watch = StartWatch(procs, clock=lambda: now[0])
+    for _ in range(100):                      # 100 s of compiling: one CPU second per second in state_ckf
+        now[0] += 1.0
+        procs[1].cpu += 1.0
+        assert not watch.stalled()
+    procs[1].cpu += 0.9 * START_WORK_S       # then (hung) less than START_WORK_S over the stall window
+    now[0] += START_STALL_S - 0.5
+    assert not watch.stalled()
+    now[0] += 1.0
+    assert watch.stalled()
+    blind = StartWatch([_FakeProc("mu_sp", cpu=None)], clock=lambda: now[0])
+    now[0] += 10 * START_STALL_S
+    assert not blind.stalled()                 # not readable: only the overall limit applies
+
+
+def test_a_stage_process_reports_the_cpu_time_it_uses(tmp_path):
+    if not os.path.exists("/proc/self/stat"):
+        pytest.skip("no /proc here: the start then waits START_BLIND_S")
+    busy = subprocess.Popen([sys.executable, "-c", "import time\nt = time.process_time()\n"
+                             "while time.process_time() - t < 0.6: pass\ntime.sleep(30)"])
+    try:
+        proc = supervisor.Proc("busy", busy)
+        deadline = time.monotonic() + 30.0
+        while (proc.cpu_seconds() or 0.0) < 0.5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert 0.5 <= proc.cpu_seconds() < 5.0
+    finally:
+        busy.kill()
+        busy.wait()
+    assert supervisor.Proc("gone", busy).cpu_seconds() is None

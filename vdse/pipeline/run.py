@@ -94,10 +94,73 @@ def _check(procs) -> None:
                             + (f"; last output:\n{tail}" if tail else ""))
 
 
-def wait_alive(session, vehicle_id: str, stages, procs, timeout: float) -> None:
-    """Wait for the liveliness tokens of ``stages``; StageDied when one of ``procs`` dies or on ``timeout`` s."""
+#: the stages' start may take this long [s] when it keeps working (a cold compile cache on a slow or busy
+#: machine: every kernel is compiled, ~35 s on a quiet 2-core machine)
+START_LIMIT_S = 600.0
+#: ... but not this long [s] without working: no stage used START_WORK_S of CPU in that time
+START_STALL_S = 20.0
+START_WORK_S = 0.5
+#: a start without /proc (macOS, Windows), where the work cannot be seen, waits this long [s]
+START_BLIND_S = 180.0
+
+
+class StartWatch:
+    """Whether the stages' start still works: their processes' CPU time grew by ``work_s`` within the last
+    ``stall_s`` seconds (a stage compiling its kernels uses ~1 CPU second per second; a hung one ~0).
+
+    Parameters
+    ----------
+    procs : list of supervisor.Proc
+        The stage processes.
+    stall_s, work_s : float
+        The window [s] and the CPU time [s] in it that count as working.
+    clock : callable, optional
+        Monotonic seconds (default ``time.monotonic``).
+    """
+
+    def __init__(self, procs, stall_s: float = START_STALL_S, work_s: float = START_WORK_S, clock=time.monotonic):
+        self.procs, self.stall_s, self.work_s, self.clock = procs, stall_s, work_s, clock
+        self.t0 = clock()
+        self.mark_t, self.mark_cpu = self.t0, self.cpu()
+
+    def cpu(self) -> float | None:
+        """CPU seconds of all ``procs``; None when one cannot be read."""
+        cpus = [p.cpu_seconds() for p in self.procs]
+        return None if any(c is None for c in cpus) else sum(cpus)
+
+    def stalled(self) -> bool:
+        """True when the stages have not worked for ``stall_s`` s (never where the CPU time is not readable:
+        then only the caller's limit applies)."""
+        now, cpu = self.clock(), self.cpu()
+        if cpu is None or self.mark_cpu is None:
+            return False
+        if cpu - self.mark_cpu >= self.work_s:
+            self.mark_t, self.mark_cpu = now, cpu
+            return False
+        return now - self.mark_t > self.stall_s
+
+
+def wait_alive(session, vehicle_id: str, stages, procs, limit_s: float = START_LIMIT_S,
+               stall_s: float = START_STALL_S) -> None:
+    """Wait for the liveliness tokens of ``stages`` while their processes work (:class:`StartWatch`): up to
+    ``limit_s`` s in all (``START_BLIND_S`` where the CPU time cannot be read), or until one of ``procs`` dies,
+    or for ``stall_s`` s without work; then StageDied. Says once, after 5 s, that a first run compiles."""
+    watch = StartWatch(procs, stall_s)
+    limit_s = limit_s if watch.mark_cpu is not None else min(limit_s, START_BLIND_S)
+    said = [False]
+
+    def check() -> None:
+        _check(procs)
+        waited = watch.clock() - watch.t0
+        if not said[0] and waited > 5.0:
+            said[0] = True
+            _say("waiting for the stages to serve (a first run compiles the kernels into numba's cache, "
+                 "~35 s on a quiet 2-core machine; later starts take ~2 s)")
+        if watch.stalled():
+            raise StageDied(f"stages not alive after {waited:.1f} s, and their processes have not worked for "
+                            f"{stall_s:g} s (hung?): {[p.name for p in procs]}")
     try:
-        supervisor.wait_tokens(session, f"vdse/{vehicle_id}/alive/*", stages, timeout, lambda: _check(procs))
+        supervisor.wait_tokens(session, f"vdse/{vehicle_id}/alive/*", stages, limit_s, check)
     except TimeoutError as e:
         raise StageDied(f"stages {e}") from None
 
@@ -258,7 +321,7 @@ def run(args) -> int:
             sim = None
             try:
                 try:
-                    wait_alive(session, vid, STAGES, procs, 60.0)
+                    wait_alive(session, vid, STAGES, procs)
                     src = ["--log", str(args.log)] if args.log else ["--scenario", args.scenario, "--seed", str(args.seed)]
                     sim_args = zargs("sensor_sim") + common + src + [
                         "--rate", repr(args.rate), "--resend-timeout", repr(args.resend_timeout),

@@ -26,6 +26,16 @@ class Proc:
     def alive(self) -> bool:
         return self.popen.poll() is None
 
+    def cpu_seconds(self) -> float | None:
+        """CPU time [s] the process has used so far (user + system), from ``/proc``; None where there is
+        no ``/proc`` (macOS, Windows) or the process is gone."""
+        try:
+            with open(f"/proc/{self.popen.pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime, stime
+        except (OSError, IndexError, ValueError):
+            return None
+
     def tail(self, n: int = 20) -> str:
         if self.log_path and self.log_path.exists():
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
