@@ -64,3 +64,28 @@ def test_four_wheels_at_a_steady_slip_do_not_carry_v_x_along():
     assert abs(vx_off[-1] - end) > 0.3, vx_off[-1]     # without the reference the filter follows them
     assert abs(vx[-1] - end) < 0.1, vx[-1]             # with it, v_X is the integrated acceleration
     assert ref_rows > 0 and ref_rows_off == 0          # no wheel in z_4: the reference was measured instead
+
+
+def test_the_state_message_carries_the_bias_and_a_resume_keeps_it():
+    """A restarted stage resumes from its last ``state`` message: the accelerometer bias learned at the stop
+    (ax_bias, ax_bias_std) comes back with its std grown by the random walk over the time to the first live
+    sample; a message without it starts at 0 with the turn-on ``accel_offset_std``."""
+    rows, _ = _pull_away(duration=REST + 1.0)
+    filt = ckf.make_state_filter("asrckf", load_vehicle())
+    st = filt.initial_state()
+    for row in rows[:int(REST / DT)]:
+        st, out = filt.step(st, row)
+    msg = dict(out)
+    assert msg["ax_bias"] == float(st[0]["ref"][1]) and abs(msg["ax_bias"] - OFFSET) < 0.025
+    config = ckf.StateFilterConfig()
+    assert 0.0 < msg["ax_bias_std"] < 0.5 * config.accel_offset_std                  # learned
+    later = [dict(r, t=r["t"] + 0.5) for r in rows[int(REST / DT):]]                 # resumed 0.5 s later
+    resumed = ckf.make_state_filter("asrckf", load_vehicle())
+    st2, out2 = resumed.step(resumed.initial_state(msg), later[0])
+    assert abs(out2["ax_bias"] - msg["ax_bias"]) < 0.01
+    grown = np.hypot(msg["ax_bias_std"], config.accel_bias_drift * np.sqrt(0.51))
+    assert 0.8 * grown < out2["ax_bias_std"] <= grown + 1e-12
+    no_bias = {k: v for k, v in msg.items() if not k.startswith("ax_bias")}
+    _, out3 = resumed.step(resumed.initial_state(no_bias), later[0])
+    assert abs(out3["ax_bias"]) < 0.5 * OFFSET
+    assert out3["ax_bias_std"] > 0.8 * config.accel_offset_std

@@ -59,6 +59,8 @@ def estimate_row(state, mu, row):
     row.nis_dof = state.nis_dof
     row.yaw_rate_offset = state.yaw_rate_offset
     row.yaw_rate_offset_std = state.yaw_rate_offset_std
+    row.ax_bias = state.ax_bias
+    row.ax_bias_std = state.ax_bias_std
     row.low_speed = state.low_speed
     # 1.0 while the state or the friction estimate settles after an input gap (NaN: neither stage says)
     if state.recovering == 1.0 or mu.recovering == 1.0:

@@ -33,7 +33,8 @@ TRUTH = ("true_vx", "true_vy", "true_yaw_rate", "true_beta",
 
 #: Estimate columns written by `vdse replay` and `vdse run`.
 ESTIMATES = ("t", "vx", "vy", "yaw_rate", "beta", "vx_std", "vy_std", "yaw_rate_std", "cov_vx_vy", "cov_vx_yaw_rate",
-             "cov_vy_yaw_rate", "nis", "nis_dof", "yaw_rate_offset", "yaw_rate_offset_std", "low_speed", "recovering",
+             "cov_vy_yaw_rate", "nis", "nis_dof", "yaw_rate_offset", "yaw_rate_offset_std",
+             "ax_bias", "ax_bias_std", "low_speed", "recovering",
              *per_wheel("fx"), *per_wheel("fz"), *per_wheel("slip"), *per_wheel("alpha"),
              *per_wheel("mu"), *per_wheel("mu_lo"), *per_wheel("mu_hi"), *per_wheel("mu_valid"), *per_wheel("fy"),
              *per_wheel("fx_std"))

@@ -149,7 +149,9 @@ STATE = (_f("t", unit="s"),
          _opt("nis", 0.0, _BIG, "-", "normalised innovation squared of this update (chi-square with nis_dof degrees)"),
          _opt("nis_dof", 0.0, 10.0, "-", "number of measurement rows of this update"),
          _opt("yaw_rate_offset", -0.5, 0.5, "rad/s", "the gyro's offset as the filter knows it (the gyro reads yaw_rate + this)"),
-         _opt("yaw_rate_offset_std", 0.0, 0.5, "rad/s", "standard deviation of yaw_rate_offset (0: not estimated, taken as 0)"))
+         _opt("yaw_rate_offset_std", 0.0, 0.5, "rad/s", "standard deviation of yaw_rate_offset (0: not estimated, taken as 0)"),
+         _opt("ax_bias", -2.5, 2.5, "m/s^2", "the longitudinal accelerometer's bias as the filter knows it, the road's grade in it (a_x reads the car's acceleration + this; +-2.5: a 25 % grade)"),
+         _opt("ax_bias_std", 0.0, 2.5, "m/s^2", "standard deviation of ax_bias (0: not estimated)"))
 
 MU = (_f("t", unit="s"),
       *(_f(n, 0.0, 5.0, "-", "peak friction coefficient, best estimate") for n in per_wheel("mu")),

@@ -836,6 +836,8 @@ def write_outputs(par, st, t, u, inp, out):
     S = st.S
     out.yaw_rate_offset = x[GYRO_OFFSET]
     out.yaw_rate_offset_std = math.sqrt(state_variance(S, GYRO_OFFSET))
+    out.ax_bias = st.ref[1]
+    out.ax_bias_std = math.sqrt(max(st.ref_P[1, 1], 0.0))
     for i in range(3):
         for j in range(3):
             acc = 0.0
@@ -954,10 +956,10 @@ def filter_step(par, st, inp, out):
         S[0, 0] = vx_sd
         reference_start(par, st, x[0], vx_sd, gap, T)
         T = par.measurement_correlation_time
-    elif st.has_inputs == 0.0:
+    elif st.has_inputs == 0.0:     # restarted from outputs: the reference's bias from them (initial_state)
         x[:] = st.x
         S[:, :] = st.S
-        reference_start(par, st, x[0], math.sqrt(vx_variance(S)), False, 0.0)
+        reference_start(par, st, x[0], math.sqrt(vx_variance(S)), True, T)
         T = par.measurement_correlation_time
     else:
         reference_predict(par, st, st.z_prev[0], st.x[2], st.x[1], T)
@@ -1032,6 +1034,33 @@ def filter_step_on_buffers(par, st, inp, out):
 
 
 # ---------------------------------------------------------------------------------------------- stage core
+def seeded_estimate(from_outputs: Mapping[str, float], key: str, prior_std: float) -> tuple[float, float]:
+    """A sensor bias a resume starts from: the message's ``key`` and ``key``_std where both are finite and
+    the std is > 0, else (0, ``prior_std``).
+
+    Parameters
+    ----------
+    from_outputs : mapping
+        A ``state`` message's fields.
+    key : str
+        The field, e.g. ``"yaw_rate_offset"``.
+    prior_std : float
+        The turn-on standard deviation.
+
+    Returns
+    -------
+    (float, float)
+        The value and its standard deviation.
+    """
+    try:
+        b, sd = float(from_outputs[key]), float(from_outputs[f"{key}_std"])
+    except (KeyError, TypeError, ValueError):
+        return 0.0, prior_std
+    if not (math.isfinite(b) and math.isfinite(sd) and sd > 0.0):
+        return 0.0, prior_std
+    return b, sd
+
+
 class SRCKFStateFilter:
     """The state-filter role with the fixed Q and R of the paper's baseline (``q_fixed``, ``r_fixed``).
 
@@ -1088,6 +1117,11 @@ class SRCKFStateFilter:
                 S[:3, :3] = np.linalg.cholesky(0.5 * (P + P.T) + 1e-12 * np.eye(3))
             s["S"] = S
             s["t_prev"] = float(from_outputs.get("t", np.nan))
+            # the kinematic reference at v_X, its bias from the message (ax_bias with its std; its random
+            # walk over the time to the first live sample is added there), or 0 with accel_offset_std
+            bias, bias_std = self.seed_ax_bias(from_outputs)
+            s["ref"] = [s["x"][0], bias]
+            s["ref_P"] = np.diag([S[0, 0] ** 2, bias_std ** 2])
         return st
 
     def step(self, state: np.ndarray, inputs: Mapping[str, float]) -> tuple[np.ndarray, dict]:
@@ -1123,15 +1157,23 @@ class SRCKFStateFilter:
         (float, float)
         """
         prior = self.config.yaw_rate_offset_std
-        if prior <= 0.0:
-            return 0.0, 0.0
-        try:
-            b, sd = float(from_outputs["yaw_rate_offset"]), float(from_outputs["yaw_rate_offset_std"])
-        except (KeyError, TypeError, ValueError):
-            return 0.0, prior
-        if not (math.isfinite(b) and math.isfinite(sd) and sd > 0.0):
-            return 0.0, prior
-        return b, sd
+        return (0.0, 0.0) if prior <= 0.0 else seeded_estimate(from_outputs, "yaw_rate_offset", prior)
+
+    def seed_ax_bias(self, from_outputs: Mapping[str, float]) -> tuple[float, float]:
+        """The kinematic reference's accelerometer bias a resume starts from, and its standard deviation
+        [m/s^2]: the seed's ``ax_bias`` and ``ax_bias_std`` where it has them (std > 0), else 0 with
+        ``accel_offset_std`` (the turn-on offset).
+
+        Parameters
+        ----------
+        from_outputs : mapping
+            A ``state`` message's fields.
+
+        Returns
+        -------
+        (float, float)
+        """
+        return seeded_estimate(from_outputs, "ax_bias", self.config.accel_offset_std)
 
     def seed_consistent(self, from_outputs: Mapping[str, float], inputs: Mapping[str, float]) -> str | None:
         """Whether a resume seed (the filter's own last message on the bus) fits the first live sample: its
