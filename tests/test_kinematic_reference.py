@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from services.common.params import WHEELS, load_vehicle
 from services.state_ckf import core as ckf
@@ -17,14 +18,14 @@ SLIP = 0.12               # every wheel's slip while it pulls away (TCS holding 
 REST = 1.0                # [s] at a stop before it
 
 
-def _pull_away(duration=6.0, seed=3):
+def _pull_away(duration=6.0, seed=3, dt=DT):
     """Sensor and force rows: REST s at a stop, then ACCEL with every wheel at SLIP; the truth v_X."""
     veh = load_vehicle()
     m, radius = veh.vehicle.mass, veh.vehicle.wheel_radius
     rng = np.random.default_rng(seed)
     rows, truth = [], []
-    for k in range(int(duration / DT)):
-        t = k * DT
+    for k in range(int(round(duration / dt))):
+        t = k * dt
         a = ACCEL if t >= REST else 0.0
         v = ACCEL * max(t - REST, 0.0)
         row = {"t": t, "ax": a + OFFSET + rng.normal(0.0, 0.08), "ay": rng.normal(0.0, 0.08),
@@ -56,6 +57,22 @@ def test_at_a_stop_the_reference_learns_the_accelerometers_offset():
     assert abs(bias[-1] - OFFSET) < 0.025, bias[-1]
 
 
+@pytest.mark.parametrize("dt", [0.01, 0.001])
+def test_standing_the_accelerometer_reads_its_bias_alone(dt):
+    """At a stop a_X = b + noise (a zero-acceleration update beside v = 0): after REST s the bias is known to
+    about the accelerometer's noise over the samples, sigma_a sqrt(tau_m / REST) (per sample R = sigma_a^2
+    tau_m / T, so the same at 100 Hz and 1 kHz), not to the ~0.02 m/s^2 that v = 0 alone teaches in 1 s."""
+    rows, _ = _pull_away(duration=REST, dt=dt)
+    filt = ckf.make_state_filter("asrckf", load_vehicle())
+    st = filt.initial_state()
+    for row in rows:
+        st, out = filt.step(st, row)
+    config = ckf.StateFilterConfig()
+    floor = config.accel_noise_std * np.sqrt(config.measurement_correlation_time / REST)       # 0.008
+    assert out["ax_bias_std"] < 1.3 * floor, out["ax_bias_std"]
+    assert abs(out["ax_bias"] - OFFSET) < 3.0 * floor, out["ax_bias"]
+
+
 def test_four_wheels_at_a_steady_slip_do_not_carry_v_x_along():
     rows, truth = _pull_away()
     vx, _, ref_rows = _run(rows)
@@ -64,6 +81,7 @@ def test_four_wheels_at_a_steady_slip_do_not_carry_v_x_along():
     assert abs(vx_off[-1] - end) > 0.3, vx_off[-1]     # without the reference the filter follows them
     assert abs(vx[-1] - end) < 0.1, vx[-1]             # with it, v_X is the integrated acceleration
     assert ref_rows > 0 and ref_rows_off == 0          # no wheel in z_4: the reference was measured instead
+
 
 
 def test_the_state_message_carries_the_bias_and_a_resume_keeps_it():

@@ -88,9 +88,10 @@ b the accelerometer's bias (its offset and the road's grade g sin(theta), one nu
 two-state Kalman filter (:func:`reference_predict`, :func:`reference_update`) whose b is a random walk of
 density ``accel_bias_drift``^2 started at 0 with ``accel_offset_std`` (a datasheet's turn-on offset) and kept
 across a gap. It is corrected by the wheels that roll freely (at most ``free_rolling_utilization`` of their
-load in force, in z_4 this sample: an in-wheel motor near zero torque) and by v = 0 at a stop (every wheel at
-0, the prior below ``low_speed`` and a_X less b within its noise: four wheels locked in a slide read 0 as well,
-but decelerate the car). It acts twice: a wheel whose slip-corrected speed runs ahead of v_k (driving) or
+load in force, in z_4 this sample: an in-wheel motor near zero torque) and by v = 0 and a_X = b at a stop
+(every wheel at 0, the prior below ``low_speed`` and a_X less b within its noise: four wheels locked in a
+slide read 0 as well, but decelerate the car; the accelerometer then measures b directly, as an inertial
+navigator's zero-velocity and zero-acceleration updates do). It acts twice: a wheel whose slip-corrected speed runs ahead of v_k (driving) or
 behind it (braking) by more than ``wheel_drift_gate`` and ``wheel_gate_sigmas`` sqrt(P_k + g_i^2) stays out
 of z_4 and of the watchdog's restart (:func:`drifting`); and when no wheel enters z_4, v_k is measured in its
 place, with its variance P_k (per sample as z_4's). Without it, TCS at 12 % on ice carried v_X 0.5-1 m/s above
@@ -629,7 +630,8 @@ def reference_update(par, st, u, ax, vx_prior, T):
     slip-corrected speeds, or by v = 0 when the car stands (every wheel within ``wheel_gate_sigmas`` of the
     wheel speed noise of 0, the prior below ``low_speed`` and the accelerometer, less its bias, within
     ``wheel_gate_sigmas`` of its noise of 0: four wheels locked in a slide read 0 too, but decelerate the
-    car); the variance per sample as z_4's."""
+    car), with the variance per sample as z_4's; and standing, b by a_X (the accelerometer's noise per
+    sample)."""
     z = 0.0
     n = 0
     sd = par.wheel_speed_noise_std
@@ -644,20 +646,30 @@ def reference_update(par, st, u, ax, vx_prior, T):
             n += 1
     if rest:
         z, n = 0.0, 1
+        # standing, the car does not accelerate either: a_X reads b alone (a zero-acceleration update, as an
+        # inertial navigator's at a stop), with the accelerometer's noise per sample
+        a_sd = par.accel_noise_std
+        reference_correct(st, 0.0, 1.0, ax, per_sample_variance(par, a_sd * a_sd, a_sd, T))
     if n == 0:
         return
-    z /= n
-    R = per_sample_variance(par, sd * sd, 0.5 * sd, T)
+    reference_correct(st, 1.0, 0.0, z / n, per_sample_variance(par, sd * sd, 0.5 * sd, T))
+
+
+@njit
+def reference_correct(st, h0, h1, z, R):
+    """The kinematic reference's Kalman update with one scalar measurement z = h0 v_k + h1 b (variance R)."""
     P = st.ref_P
-    s = P[0, 0] + R
-    k0 = P[0, 0] / s
-    k1 = P[1, 0] / s
-    e = z - st.ref[0]
+    ph0 = P[0, 0] * h0 + P[0, 1] * h1          # P h
+    ph1 = P[1, 0] * h0 + P[1, 1] * h1
+    s = h0 * ph0 + h1 * ph1 + R
+    k0 = ph0 / s
+    k1 = ph1 / s
+    e = z - (h0 * st.ref[0] + h1 * st.ref[1])
     st.ref[0] += k0 * e
     st.ref[1] += k1 * e
-    p00 = (1.0 - k0) * P[0, 0]
-    p01 = (1.0 - k0) * P[0, 1]
-    p11 = P[1, 1] - k1 * P[0, 1]
+    p00 = P[0, 0] - k0 * ph0                    # P - K (P h)^T
+    p01 = P[0, 1] - k0 * ph1
+    p11 = P[1, 1] - k1 * ph1
     P[0, 0] = p00
     P[0, 1] = p01
     P[1, 0] = p01
