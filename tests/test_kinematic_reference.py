@@ -83,6 +83,21 @@ def test_four_wheels_at_a_steady_slip_do_not_carry_v_x_along():
     assert ref_rows > 0 and ref_rows_off == 0          # no wheel in z_4: the reference was measured instead
 
 
+def test_on_the_reference_alone_v_x_is_as_uncertain_as_the_reference():
+    """The reference's row, per sample, takes its samples as independent, but its error is one slow drift:
+    the state message's P_vx is not below the reference's own P_k while v_X rests on it."""
+    rows, truth = _pull_away()
+    filt = ckf.make_state_filter("asrckf", load_vehicle())
+    st = filt.initial_state()
+    on_ref = 0
+    for k, row in enumerate(rows):
+        st, out = filt.step(st, row)
+        if st[0]["u"]["ref_row"]:
+            on_ref += 1
+            assert out["cov"][0] >= st[0]["ref_P"][0, 0] - 1e-15
+            assert abs(out["vx"] - truth[k]) < 3.0 * np.sqrt(out["cov"][0])
+    assert on_ref > 100
+
 
 def test_the_state_message_carries_the_bias_and_a_resume_keeps_it():
     """A restarted stage resumes from its last ``state`` message: the accelerometer bias learned at the stop

@@ -856,6 +856,15 @@ def write_outputs(par, st, t, u, inp, out):
             for m in range(N_STATES):
                 acc += S[i, m] * S[j, m]
             out.cov[3 * i + j] = acc
+    if u.ref_row != 0.0 and st.ref_P[0, 0] > out.cov[0]:
+        # v_X from the kinematic reference alone: known no better than the reference. Its row, per sample,
+        # takes the samples as independent, but the reference's error is one slow drift, so the filter's own
+        # P_vx shrinks below it; the v_X row and column are scaled up to P_k (the correlations kept)
+        c = math.sqrt(st.ref_P[0, 0] / max(out.cov[0], 1e-300))
+        out.cov[0] = st.ref_P[0, 0]
+        for j in (1, 2):
+            out.cov[j] *= c
+            out.cov[3 * j] *= c
 
 
 @njit
