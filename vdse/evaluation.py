@@ -609,9 +609,11 @@ def mu_table(res: Results) -> str:
 MISS_NOTES: dict[str, tuple[str, str]] = {
     "vx_rmse": ("v_X is observed through the wheels only where their slip is explained by the force they carry;"
                 " under ABS or TCS on every wheel through the accelerometer integrated (the kinematic reference),"
-                " whose bias is learned only at a stop or while a wheel rolls freely, so its error grows with the"
-                " time all four slip.",
-                "An independent v_X reference (GNSS, optical), or a momentary torque release on one in-wheel"
+                " whose bias is learned only at a stop (to its noise over the stop: ~0.01 m/s^2 in 0.7 s) or"
+                " while a wheel rolls freely, so its error grows with the time all four slip"
+                " (analysis/accel_bias_floor.py: with the offset known every such group meets the bar).",
+                "An accelerometer calibrated at the end of line or its bias kept from earlier stops, an"
+                " independent v_X reference (GNSS, optical), or a momentary torque release on one in-wheel"
                 " motor during a long slip of all four."),
     "beta_rmse": ("The filter's lateral tire model (the paper's combined slip, the estimator's tire) is not the "
                   "plant's; near the limit and on a car with a fitted tire the difference shows in v_Y.",
@@ -636,11 +638,10 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the combined slip, the "
                     "loads, the torque report's gain and the slip; each is one draw per run, so a 90 % interval "
                     "misses on about one run in ten (worst of 10 seeds: an exact interval passes all ten with "
-                    "probability 0.35), and where the car's tire or the estimator's v_X differ from the truth by "
-                    "more (v_X 0.3-0.5 m/s off on the worst seeds with every wheel spinning on ice), the truth "
-                    "falls out of it.",
-                    "A better tire fit (a larger model_std for a poorly fitted tire), a calibrated torque report, "
-                    "and a v_X reference where every wheel slips."),
+                    "probability 0.35), and where the car's tire or the torque report differ from the model by "
+                    "more (a 2.4-sigma gain error on one wheel), the truth falls out of it.",
+                    "A better tire fit (a larger model_std for a poorly fitted tire) and a calibrated torque "
+                    "report."),
     "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model, the loads and the torque "
                   "report (model_std, load_std, force_std: 2 %, 2 %, 1.5 %) do not average over samples and alone "
                   "take 5.27 % of it, so no sample is valid with them. "
