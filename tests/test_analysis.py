@@ -86,3 +86,20 @@ def test_the_stage_on_exact_truth_covers_the_true_mu(mo, log):
         mu = log[f"true_mu_{w}"]
         inside = (out[f"mu_lo_{w}"] <= mu) & (mu <= out[f"mu_hi_{w}"])
         assert inside[len(mu) // 3:].mean() > 0.6
+
+
+def test_the_accelerometer_offset_is_read_from_the_log_and_a_known_offset_is_subtracted(log):
+    """analysis/accel_bias_floor.py: the offset of a run is the mean of the measured a_X less the truth's
+    d v_X/dt - r v_Y; a log whose a_X carries 0.07 m/s^2 more reads 0.07 more, and the replay with the offset
+    known does not learn a bias (accel_offset_std = accel_bias_drift = 0)."""
+    spec = importlib.util.spec_from_file_location("accel_bias_floor", ROOT / "analysis" / "accel_bias_floor.py")
+    abf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(abf)
+    base = abf.accel_offset(log)
+    assert abs(base) < 0.2                                      # a 1-sigma 0.05 m/s^2 draw, plus noise
+    shifted = {**log, "ax": np.asarray(log["ax"]) + 0.07}
+    assert abs(abf.accel_offset(shifted) - base - 0.07) < 1e-9
+    known = {**log, "ax": np.asarray(log["ax"]) - base}
+    assert abs(abf.accel_offset(known)) < 1e-9
+    est = ev.run_method(known, abf.METHOD, state_filter_overrides={"accel_offset_std": 0.0, "accel_bias_drift": 0.0})
+    assert np.all(np.asarray(est["ax_bias"]) == 0.0) and np.all(np.asarray(est["ax_bias_std"]) == 0.0)
