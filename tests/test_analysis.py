@@ -103,3 +103,17 @@ def test_the_accelerometer_offset_is_read_from_the_log_and_a_known_offset_is_sub
     assert abs(abf.accel_offset(known)) < 1e-9
     est = ev.run_method(known, abf.METHOD, state_filter_overrides={"accel_offset_std": 0.0, "accel_bias_drift": 0.0})
     assert np.all(np.asarray(est["ax_bias"]) == 0.0) and np.all(np.asarray(est["ax_bias_std"]) == 0.0)
+
+
+def test_at_the_combined_slip_limit_on_ice_the_plant_has_the_least_lateral_stiffness():
+    """analysis/lateral_stiffness.py's claim (the `feedback` miss note): at 12 % slip on mu 0.1 the plant's
+    tire is the softest, the filter with the road's mu next, without feedback (mu_0 = 1) 10x stiffer; in pure
+    slip all three agree within 10 % (the reference road)."""
+    spec = importlib.util.spec_from_file_location("lateral_stiffness", ROOT / "analysis" / "lateral_stiffness.py")
+    ls = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ls)
+    for car, vfile in ev.select_cars("all").items():
+        s = ls.stiffness(car, vfile, 0.12, 0.1, 3500.0)
+        assert abs(s["plant"]) < abs(s["filter_road_mu"]) < 0.2 * abs(s["filter_mu0"]), (car, s)
+        pure = ls.stiffness(car, vfile, 0.0, 0.1, 3500.0)
+        assert abs(pure["filter_road_mu"] / pure["plant"] - 1.0) < 0.1, (car, pure)
