@@ -31,16 +31,15 @@ from __future__ import annotations
 
 import argparse
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.common import cliargs  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
+from analysis.replays import add_replay_arguments, replay_jobs, run_jobs  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 VX_TARGET = 0.05                    # [m/s], vdse evaluate's vx_rmse bar
@@ -101,33 +100,16 @@ def one_run(job) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", default=DEFAULT_SCENARIOS)
-    ap.add_argument("--cars", default="all")
-    ap.add_argument("--rates", default="100,1000", help="comma-separated log rates [Hz]")
-    ap.add_argument("--seeds", type=cliargs.integer(1, 1000), default=len(ev.SEEDS), metavar="N",
-                    help="sensor-noise seeds 0..N-1 (as vdse evaluate)")
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--jobs", type=cliargs.integer(1, 64), default=1, metavar="N", help="parallel replays")
+    add_replay_arguments(ap, DEFAULT_SCENARIOS)
     a = ap.parse_args(argv)
-    scenarios = ev.select_scenarios(a.scenarios)
-    cars = ev.select_cars(a.cars)
-    rates = [float(r) for r in a.rates.split(",")]
-    seeds = list(range(a.seeds))
+    jobs, seeds = replay_jobs(a)
     print(machine_line())
     print(f"target: v_X RMSE <= {VX_TARGET:g} m/s, worst of {len(seeds)} seeds; {METHOD}")
     print(f"{'scenario':24s} {'car':10s} {'rate':>6s} {'seed':>4s} {'offset':>8s} {'as logged':>10s} "
           f"{'offset known':>12s}   [m/s^2; m/s]")
-    jobs = [(name, car, vfile, rate, seed) for name in scenarios for car, vfile in cars.items()
-            for rate in rates for seed in seeds]
-    rows = []
-    with ProcessPoolExecutor(a.jobs) as pool:       # the order of the jobs, whatever finishes first
-        for r in pool.map(one_run, jobs):
-            rows.append(r)
-            print(f"{r['scenario']:24s} {r['car']:10s} {r['rate_hz']:6.0f} {r['seed']:4d} {r['offset_m_s2']:+8.4f} "
-                  f"{r['vx_rmse']:10.4f} {r['vx_rmse_offset_known']:12.4f}", flush=True)
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["scenario"], r["car"], r["rate_hz"]), []).append(r)
+    rows, groups = run_jobs(one_run, jobs, a.jobs, lambda r: print(
+        f"{r['scenario']:24s} {r['car']:10s} {r['rate_hz']:6.0f} {r['seed']:4d} {r['offset_m_s2']:+8.4f} "
+        f"{r['vx_rmse']:10.4f} {r['vx_rmse_offset_known']:12.4f}", flush=True))
     summary = []
     for (name, car, rate), rs in groups.items():
         summary.append({"scenario": name, "car": car, "rate_hz": rate, "seeds": len(rs),

@@ -35,16 +35,15 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.common import cliargs  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse import metrics as vm  # noqa: E402
+from analysis.replays import add_replay_arguments, replay_jobs, run_jobs  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
@@ -118,36 +117,19 @@ def _mean(rows, key):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", default="evaluation")
-    ap.add_argument("--cars", default="all")
-    ap.add_argument("--rates", default="100,1000", help="comma-separated log rates [Hz]")
-    ap.add_argument("--seeds", type=cliargs.integer(1, 1000), default=len(ev.SEEDS), metavar="N",
-                    help="sensor-noise seeds 0..N-1 (as vdse evaluate)")
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--jobs", type=cliargs.integer(1, 64), default=1, metavar="N", help="parallel replays")
+    add_replay_arguments(ap)
     a = ap.parse_args(argv)
-    scenarios = ev.select_scenarios(a.scenarios)
-    cars = ev.select_cars(a.cars)
-    rates = [float(r) for r in a.rates.split(",")]
-    seeds = list(range(a.seeds))
+    jobs, seeds = replay_jobs(a)
     print(machine_line())
     print(f"target: yaw-rate RMSE <= {math.degrees(GYRO_NOISE):.2f} deg/s (the gyro's white noise); {METHOD}")
     print(f"{'scenario':24s} {'car':10s} {'rate':>6s} {'seed':>4s} {'offset':>8s} {'as logged':>10s} "
           f"{'offset known':>12s}   [deg/s]; beta RMSE with / without feedback, as logged and offset known [deg]")
-    jobs = [(name, car, vfile, rate, seed) for name in scenarios for car, vfile in cars.items()
-            for rate in rates for seed in seeds]
-    rows = []
-    with ProcessPoolExecutor(a.jobs) as pool:       # the order of the jobs, whatever finishes first
-        for r in pool.map(one_run, jobs):
-            rows.append(r)
-            print(f"{r['scenario']:24s} {r['car']:10s} {r['rate_hz']:6.0f} {r['seed']:4d} {r['offset_deg_s']:+8.3f} "
-                  f"{r['rmse_deg_s']:10.3f} {r['rmse_offset_known_deg_s']:12.3f}   "
-                  f"{r['beta_deg']:.4f} / {r['beta_no_feedback_deg']:.4f}, "
-                  f"{r['beta_offset_known_deg']:.4f} / {r['beta_no_feedback_offset_known_deg']:.4f}", flush=True)
+    rows, groups = run_jobs(one_run, jobs, a.jobs, lambda r: print(
+        f"{r['scenario']:24s} {r['car']:10s} {r['rate_hz']:6.0f} {r['seed']:4d} {r['offset_deg_s']:+8.3f} "
+        f"{r['rmse_deg_s']:10.3f} {r['rmse_offset_known_deg_s']:12.3f}   "
+        f"{r['beta_deg']:.4f} / {r['beta_no_feedback_deg']:.4f}, "
+        f"{r['beta_offset_known_deg']:.4f} / {r['beta_no_feedback_offset_known_deg']:.4f}", flush=True))
     target = math.degrees(GYRO_NOISE)
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["scenario"], r["car"], r["rate_hz"]), []).append(r)
     summary = []
     for (name, car, rate), rs in groups.items():
         worst = max(r["rmse_deg_s"] for r in rs)
