@@ -617,7 +617,9 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                 " motor during a long slip of all four."),
     "beta_rmse": ("The filter's lateral tire model (the paper's combined slip, the estimator's tire) is not the "
                   "plant's; near the limit and on a car with a fitted tire the difference shows in v_Y.",
-                  "A tire model closer to the car's (a better fit), or a measurement of v_Y (GNSS, optical)."),
+                  "A tire model closer to the car's (a better fit), the road's mu where only lateral force shows"
+                  " it (on wet_limit_cornering the true mu fed back gives 0.03 deg: the SP stage reads F_X only),"
+                  " or a measurement of v_Y (GNSS, optical)."),
     "yaw_rate_rmse": ("The gyro's per-run offset: the filter estimates it, exactly at a stop, but while the car "
                       "moves only through a_Y / v_X and the steering model, which carry offsets of their own "
                       "(analysis/yaw_rate_floor.py replays every log with the offset known).",
