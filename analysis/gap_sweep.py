@@ -8,7 +8,11 @@ on by the rest) is placed at every ``--every`` seconds of each scenario's log, f
 estimator (ASRCKF+SP, the car's vehicle file, :class:`vdse.estimator.Estimator`) replays the log with the
 gap and without it. A case passes when no output is NaN and, from 2 s after the gap's end on, v_X stays
 within 0.05 m/s of the run without the gap (the issue's target). Per case the script also records the
-recovery time: from the gap's end until v_X stays within 0.05 m/s for good.
+recovery time: from the gap's end until v_X stays within 0.05 m/s for good; and, against the truth, how much
+larger the gapped run's v_X error is than the run's without the gap from 2 s after on (``excess``): where
+v_X rests on an estimate that is itself uncertain (the kinematic reference at the end of an ABS stop, whose
+accelerometer bias the gap's restart re-learns), two runs differ by that uncertainty without either being
+worse, so a case that misses the first criterion may still pass this one (``passed_truth``).
 
 Prints the failing cases and, per scenario, the cases, the failures and the 95th percentile and the largest
 recovery time; writes them to ``analysis/results/gap_sweep.json`` (or ``--out``) with the machine
@@ -63,6 +67,31 @@ def recovery(t, vx, vx_ref, t_end):
     return worst, rec
 
 
+def excess_error(t, vx, vx_ref, truth, t_end):
+    """How much larger |v_X - truth| is with the gap than without it, at worst, from ``SETTLE`` s after the
+    gap's end [m/s] (negative: smaller everywhere).
+
+    Parameters
+    ----------
+    t, vx : arrays
+        The run with the gap (its time and v_X).
+    vx_ref : array
+        v_X of the run without the gap at the same samples.
+    truth : array
+        The true v_X at the same samples.
+    t_end : float
+        The gap's end in the gapped log's time [s].
+
+    Returns
+    -------
+    float
+    """
+    late = t > t_end + SETTLE
+    if not late.any():
+        return float("nan")
+    return float(np.max(np.abs(vx - truth)[late] - np.abs(vx_ref - truth)[late]))
+
+
 def sweep(scenario: str, car: str, vehicle_file, rate: float, seed: int, gaps, every: float):
     """The cases of one log: a list of dicts (t0, gap, error, recovery, finite, passed)."""
     log = ev.simulate_cached(scenario, seed, rate, None, None, car)
@@ -75,10 +104,12 @@ def sweep(scenario: str, car: str, vehicle_file, rate: float, seed: int, gaps, e
             est = Estimator(vehicle_file=vehicle_file).replay(gapped)
             finite = all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in est.values())
             t_end = float(t0) + gap
-            err, rec = recovery(np.asarray(est["t"]), np.asarray(est["vx"]), np.asarray(ref["vx"])[keep], t_end)
-            ok = finite and err <= TOL
-            cases.append({"t0": float(t0), "gap": gap, "error": err, "recovery": rec, "finite": finite,
-                          "passed": bool(ok)})
+            t_est, vx, vx_ref = np.asarray(est["t"]), np.asarray(est["vx"]), np.asarray(ref["vx"])[keep]
+            err, rec = recovery(t_est, vx, vx_ref, t_end)
+            excess = excess_error(t_est, vx, vx_ref, np.asarray(log["true_vx"])[keep], t_end)
+            cases.append({"t0": float(t0), "gap": gap, "error": err, "recovery": rec, "excess": excess,
+                          "finite": finite, "passed": bool(finite and err <= TOL),
+                          "passed_truth": bool(finite and excess <= TOL)})
     return cases
 
 
@@ -104,19 +135,26 @@ def main(argv=None) -> int:
                 rec = np.array([c["recovery"] for c in cases])
                 bad = [c for c in cases if not c["passed"]]
                 g = {"scenario": scenario, "car": car, "rate": rate, "cases": len(cases), "failed": len(bad),
+                     "failed_truth": sum(not c["passed_truth"] for c in cases),
                      "recovery_p95": float(np.percentile(rec, 95)) if rec.size else None,
                      "recovery_max": float(rec.max()) if rec.size else None}
                 groups.append(g)
                 failing += [{"scenario": scenario, "car": car, "rate": rate, **c} for c in bad]
                 print(f"{scenario:24s} {car:10s} {rate:6g} Hz: {len(cases) - len(bad)}/{len(cases)} pass, "
-                      f"recovery p95 {g['recovery_p95']:.2f} s, max {g['recovery_max']:.2f} s", flush=True)
+                      f"recovery p95 {g['recovery_p95']:.2f} s, max {g['recovery_max']:.2f} s; against the truth "
+                      f"{len(cases) - g['failed_truth']}/{len(cases)}", flush=True)
                 for c in bad:
                     print(f"    gap {c['gap']:g} s at {c['t0']:g} s: v_X {c['error']:.3f} m/s off 2 s after, "
-                          f"back after {c['recovery']:.2f} s{'' if c['finite'] else ', NaN'}")
+                          f"back after {c['recovery']:.2f} s{'' if c['finite'] else ', NaN'}; error against the "
+                          f"truth {c['excess']:+.3f} m/s beside the run without the gap")
     total = sum(g["cases"] for g in groups)
     passed = total - sum(g["failed"] for g in groups)
+    passed_truth = total - sum(g["failed_truth"] for g in groups)
     print(f"{passed} of {total} cases within {TOL} m/s of the run without the gap from {SETTLE:g} s after it")
-    write_analysis(__file__, {"passed": passed, "cases": total, "tolerance_mps": TOL, "settle_s": SETTLE,
+    print(f"{passed_truth} of {total} cases whose v_X error against the truth is at most {TOL} m/s larger than "
+          f"without the gap from {SETTLE:g} s after it")
+    write_analysis(__file__, {"passed": passed, "passed_truth": passed_truth, "cases": total,
+                              "tolerance_mps": TOL, "settle_s": SETTLE,
                               "gaps_s": gaps, "every_s": args.every, "seed": args.seed, "groups": groups,
                               "failing": failing}, argv, args.out)
     return 0

@@ -157,15 +157,20 @@ def render_mu_observability(doc: dict) -> str:
 
 def render_gap_sweep(doc: dict) -> str:
     f = doc["figures"]
+    truth = "passed_truth" in f         # sweeps from before the figure against the truth lack it
     rows = [[g["scenario"], g["car"], f"{g['rate']:g} Hz", f"{g['cases'] - g['failed']} / {g['cases']}",
+             *([f"{g['cases'] - g['failed_truth']} / {g['cases']}"] if truth else []),
              _f(g["recovery_p95"], 2, " s"), _f(g["recovery_max"], 2, " s")] for g in f["groups"]]
     worst = sorted(f["failing"], key=lambda c: -c["error"])[:10]
     fail_rows = [[c["scenario"], c["car"], f"{c['gap']:g} s at {c['t0']:g} s", _f(c["error"], 3, " m/s"),
                   _f(c["recovery"], 2, " s")] for c in worst]
     out = (f"**{f['passed']} of {f['cases']}** cases with v_X within {f['tolerance_mps']:g} m/s of the run without "
            f"the gap from {f['settle_s']:g} s after it (gaps of {', '.join(f'{g:g}' for g in f['gaps_s'])} s "
-           f"every {f['every_s']:g} s, seed {f['seed']}).\n\n"
-           + table(["scenario", "car", "rate", "pass", "recovery p95", "recovery max"], rows))
+           f"every {f['every_s']:g} s, seed {f['seed']})"
+           + (f"; **{f['passed_truth']} of {f['cases']}** whose v_X error against the truth is at most "
+              f"{f['tolerance_mps']:g} m/s larger than without the gap" if truth else "") + ".\n\n"
+           + table(["scenario", "car", "rate", "pass", *(["pass vs truth"] if truth else []),
+                    "recovery p95", "recovery max"], rows))
     if fail_rows:
         out += ("\n\nThe largest misses:\n\n"
                 + table(["scenario", "car", "gap", "v_X off 2 s after", "back within 0.05 m/s after"], fail_rows))
