@@ -95,7 +95,7 @@ def _check(procs) -> None:
 
 
 #: the stages' start may take this long [s] when it keeps working (a cold compile cache on a slow or busy
-#: machine: every kernel is compiled, ~35 s on a quiet 2-core machine)
+#: machine: every kernel is compiled; bench/startup.py's replay_cold_s measures how long)
 START_LIMIT_S = 600.0
 #: ... but not this long [s] without working: no stage used START_WORK_S of CPU in that time
 START_STALL_S = 20.0
@@ -155,7 +155,7 @@ def wait_alive(session, vehicle_id: str, stages, procs, limit_s: float = START_L
         if not said[0] and waited > 5.0:
             said[0] = True
             _say("waiting for the stages to serve (a first run compiles the kernels into numba's cache, "
-                 "~35 s on a quiet 2-core machine; later starts take ~2 s)")
+                 "which takes a while; later starts load it)")
         if watch.stalled():
             raise StageDied(f"stages not alive after {waited:.1f} s, and their processes have not worked for "
                             f"{stall_s:g} s (hung?): {[p.name for p in procs]}")
