@@ -122,3 +122,52 @@ def test_the_state_message_carries_the_bias_and_a_resume_keeps_it():
     _, out3 = resumed.step(resumed.initial_state(no_bias), later[0])
     assert abs(out3["ax_bias"]) < 0.5 * OFFSET
     assert out3["ax_bias_std"] > 0.8 * config.accel_offset_std
+
+
+def _cruise(speed, duration, dt, seed=5, t0=0.0):
+    """Sensor rows of a car that rolls at a constant speed, its wheels free (no force)."""
+    radius = load_vehicle().vehicle.wheel_radius
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(int(round(duration / dt))):
+        row = {"t": t0 + k * dt, "ax": rng.normal(0.0, 0.08), "ay": rng.normal(0.0, 0.08),
+               "yaw_rate": rng.normal(0.0, 0.005), "steer": 0.0}
+        for w in WHEELS:
+            row[f"omega_{w}"] = speed / radius + rng.normal(0.0, 0.05)
+            row[f"fx_{w}"] = 0.0
+        rows.append(row)
+    return rows
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.001])
+def test_a_reference_locked_out_by_free_rolling_wheels_restarts_from_them(dt):
+    """A reference that is wrong and sure of it (restarted from braked wheels after a gap) turns away the
+    wheels that roll freely, and its drift gate then keeps every driven wheel out of z_4: v_X followed it
+    0.6 m/s below the car for 9 s (the gap sweep, abs_curve_low_mu_patch). Free-rolling wheels in z_4 that
+    it turns away for ``reference_restart_time`` restart it; not before, and never with it at 0."""
+    speed, wrong = 10.0, 0.6
+    rows = _cruise(speed, 2.0, dt)
+    config = ckf.StateFilterConfig()
+    ends = {}
+    for restart_time in (config.reference_restart_time, 0.0):
+        filt = ckf.make_state_filter("asrckf", load_vehicle(),
+                                     dataclasses.replace(config, reference_restart_time=restart_time))
+        st = filt.initial_state()
+        for row in rows[:int(round(1.0 / dt))]:
+            st, _ = filt.step(st, row)
+        assert abs(st[0]["ref"][0] - speed) < 0.05
+        st[0]["ref"][0] -= wrong                   # wrong by 0.6 m/s, sure to 0.03
+        st[0]["ref_P"][0, 0] = 0.03 ** 2
+        refs = []
+        for row in rows[int(round(1.0 / dt)):]:
+            st, out = filt.step(st, row)
+            refs.append(float(st[0]["ref"][0]))
+            assert abs(out["vx"] - speed) < 0.1    # the wheels keep v_X, z_4 takes them
+        refs = np.array(refs)
+        ends[restart_time] = refs
+    on = ends[config.reference_restart_time]
+    before = int(0.9 * config.reference_restart_time / dt)
+    assert np.all(np.abs(on[:before] - speed) > 0.5 * wrong)           # not before the time
+    assert np.all(np.abs(on[int(2 * config.reference_restart_time / dt):] - speed) < 0.05)
+    assert np.all(np.abs(ends[0.0] - speed) > 0.5 * wrong)           # locked out without it
+

@@ -83,7 +83,7 @@ it: all four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): th
 body does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells.
 
 Kinematic reference (``wheel_drift_gate``, ``free_rolling_utilization``, ``accel_offset_std``,
-``accel_bias_drift``). What does tell is the accelerometer, on a path of its own: v_k' = a_X - b + r v_Y,
+``accel_bias_drift``, ``reference_restart_time``). What does tell is the accelerometer, on a path of its own: v_k' = a_X - b + r v_Y,
 b the accelerometer's bias (its offset and the road's grade g sin(theta), one number: it measures both), in a
 two-state Kalman filter (:func:`reference_predict`, :func:`reference_update`) whose b is a random walk of
 density ``accel_bias_drift``^2 started at 0 with ``accel_offset_std`` (a datasheet's turn-on offset) and kept
@@ -99,7 +99,12 @@ the car within 10 s, and at the end of a split-mu stop the forces of Eq. 17, whi
 took v_X 0.9 m/s below it within 0.15 s. What it cannot know: b is learned only while a wheel rolls freely or
 the car stands, so a run that never does, or a grade that changes during a long slip of all four wheels,
 leaves b off by up to its random walk; P_k counts that (after 5 s of slip its standard deviation is
-~0.1 m/s), so a drift is caught once it exceeds 3 x that. ``wheel_drift_gate = 0`` turns it off.
+~0.1 m/s), so a drift is caught once it exceeds 3 x that. A reference can lock itself out as the wheel
+gate can: restarted after a gap from a braked wheel (:func:`restart_speed`), it was 0.7 m/s below the car and
+sure to 0.06 m/s, turned away the wheels once they rolled freely, and its drift gate then kept every driven
+wheel out of z_4, so v_X followed it 0.6 m/s low for 9 s (abs_curve_low_mu_patch, a 0.8 s gap at 10 s). So
+free-rolling wheels in z_4 that its gate turns away on every sample for ``reference_restart_time`` restart
+its speed from them (the bias kept), as the wheel gate's watchdog restarts v_X. ``wheel_drift_gate = 0`` turns it off.
 
 Bounded (``forward_only``, ``wheel_gate_timeout``). A gate can lock itself out: once the prior has
 drifted further from every wheel than the gate allows, no wheel enters, and the gate only opens again if
@@ -305,6 +310,10 @@ class StateFilterConfig:
     accel_bias_drift : float
         How fast the reference's bias (the accelerometer's offset and the road's grade, g sin theta)
         wanders, as a random walk [m/s^2 per sqrt(s)].
+    reference_restart_time : float
+        Wheels that roll freely and are in z_4, but that the reference's gate has turned away on every
+        sample for this long, restart its speed from them [s] (module docstring, "Kinematic reference"; 0:
+        never). As long as the spin-up's memory (``wheel_spin_time``): a wheel's transient is over by then.
     forward_only : bool
         v_X is not below minus the gate's margin while no wheel turns backwards (module docstring,
         "bounded").
@@ -376,6 +385,7 @@ class StateFilterConfig:
     free_rolling_utilization: float = field(default=0.05, metadata=_nonneg)
     accel_offset_std: float = field(default=0.05, metadata=_pos)
     accel_bias_drift: float = field(default=0.01, metadata=_nonneg)
+    reference_restart_time: float = field(default=0.25, metadata=_nonneg)
     forward_only: bool = True
     wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
@@ -420,6 +430,7 @@ STATE = np.dtype([
     ("wheel_excess", "f8", (4,)),      # its change beyond the integrated a_X, fading with wheel_spin_time [m/s]
     ("ref", "f8", (2,)),               # the kinematic reference: speed [m/s] and the accelerometer's bias [m/s^2]
     ("ref_P", "f8", (2, 2)),           # its covariance
+    ("ref_rejected", "f8"),            # [s] its gate has turned away every free-rolling wheel in z_4 this long
 ])
 
 #: Inputs: the sensors, the RLS forces (with their std and their ``recovering`` flag) and (optional) the friction
@@ -624,7 +635,7 @@ def reference_predict(par, st, ax, r, vy, T):
 
 
 @njit
-def reference_update(par, st, u, ax, vx_prior, T):
+def reference_update(par, st, u, ax, vx_prior, T, step):
     """The kinematic reference corrected by the wheels that roll freely (|F_x| / F_z at most
     ``free_rolling_utilization``, in z_4 this sample, within the gate of the reference), by the mean of their
     slip-corrected speeds, or by v = 0 when the car stands (every wheel within ``wheel_gate_sigmas`` of the
@@ -634,6 +645,9 @@ def reference_update(par, st, u, ax, vx_prior, T):
     sample)."""
     z = 0.0
     n = 0
+    zc = 0.0          # the free-rolling wheels in z_4 that the gate turned away: their speeds, their largest gate std
+    nc = 0
+    gc = 0.0
     sd = par.wheel_speed_noise_std
     rest = abs(vx_prior) < par.low_speed and abs(ax - st.ref[1]) <= par.wheel_gate_sigmas * par.accel_noise_std
     for i in range(4):
@@ -641,9 +655,24 @@ def reference_update(par, st, u, ax, vx_prior, T):
         if abs(v) > par.wheel_gate_sigmas * par.wheel_speed_noise_std:
             rest = False
         free = abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
-        if free and u.speed_weights[i] > 0.0 and within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
-            z += v
-            n += 1
+        if free and u.speed_weights[i] > 0.0:
+            if within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
+                z += v
+                n += 1
+            else:
+                zc += v
+                nc += 1
+                gc = max(gc, wheel_gate_std(par, u, i))
+    if rest or n > 0 or nc == 0:
+        st.ref_rejected = 0.0
+    else:
+        st.ref_rejected += step
+        if par.reference_restart_time > 0.0 and st.ref_rejected > par.reference_restart_time:
+            # locked out: the wheels that roll freely, and that z_4 took, have disagreed with it for
+            # reference_restart_time; it restarts from them (the bias kept), as the filter's gate does
+            reference_start(par, st, zc / nc, gc, True, 0.0)
+            st.ref_rejected = 0.0
+            return
     if rest:
         z, n = 0.0, 1
         # standing, the car does not accelerate either: a_X reads b alone (a zero-acceleration update, as an
@@ -1034,7 +1063,7 @@ def filter_step(par, st, inp, out):
     if par.wheel_speed_measurement != 0.0 and par.forward_only != 0.0:
         forward_bound(par, u, st.x)
     if par.wheel_drift_gate > 0.0:
-        reference_update(par, st, u, inp.ax, st.x[0], T)
+        reference_update(par, st, u, inp.ax, st.x[0], T, step if not gap else 0.0)
     write_outputs(par, st, t, u, inp, out)
     out.nis = normalized_innovation_squared(st.innovation[:m], st.innovation_std[:m, :m])
     out.nis_dof = float(m)
