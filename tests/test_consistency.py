@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from vdse.consistency import cov_from_rows, error_stats, nees, nis
+from vdse.consistency import chi2_quantile, cov_from_rows, error_stats, nees, nis
 
 
 def random_spd(rng, n_samples, n):
@@ -14,6 +14,13 @@ def random_spd(rng, n_samples, n):
 def gaussian_errors(rng, covs):
     chol = np.linalg.cholesky(covs)
     return np.einsum("...ij,...j->...i", chol, rng.normal(size=covs.shape[:-1]))
+
+
+def test_chi2_quantile_is_scipys():
+    # the bounds' quantile without scipy.stats: the same function of the incomplete gamma inverse, to rounding
+    p = np.array([1e-9, 0.025, 0.5, 0.975, 1.0 - 1e-9])
+    for dof in (1, 2, 3, 7.5, 30, 4000, 1.2e6):
+        np.testing.assert_allclose(chi2_quantile(p, dof), chi2.ppf(p, dof), rtol=1e-12)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -21,15 +21,34 @@ bad input.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 #: Two-sided probability of the bounds.
 LEVEL = 0.95
 
 
+def chi2_quantile(p, dof):
+    """The chi-square distribution's p-quantile with ``dof`` degrees of freedom, 2 P^-1(dof / 2, p) (P the
+    regularised lower incomplete gamma function): what ``scipy.stats.chi2.ppf`` computes, without the
+    ~0.5 s that importing ``scipy.stats`` adds to every command that reports consistency.
+
+    Parameters
+    ----------
+    p : float or array
+        Probability in [0, 1].
+    dof : float or array
+        Degrees of freedom (> 0).
+
+    Returns
+    -------
+    float or array
+    """
+    return 2.0 * gammaincinv(np.asarray(dof, dtype=float) / 2.0, p)
+
+
 def _bounds(dof: float, scale: float, level: float = LEVEL) -> tuple[float, float]:
     a = (1.0 - level) / 2.0
-    return float(chi2.ppf(a, dof) / scale), float(chi2.ppf(1.0 - a, dof) / scale)
+    return float(chi2_quantile(a, dof) / scale), float(chi2_quantile(1.0 - a, dof) / scale)
 
 
 def _quadratic(v: np.ndarray, c: np.ndarray, what: str) -> np.ndarray:
@@ -204,7 +223,7 @@ def nis_of_values(values, dof, level: float = LEVEL) -> dict:
     if not v.size:
         return {"inside": None, "mean_per_dof": None, "mean_bounds": None, "samples": 0, "verdict": None}
     a = (1.0 - level) / 2.0
-    lo, hi = chi2.ppf(a, d), chi2.ppf(1.0 - a, d)
+    lo, hi = chi2_quantile(a, d), chi2_quantile(1.0 - a, d)
     total = float(d.sum())
     mlo, mhi = _bounds(total, total, level)
     ratio = float(v.sum() / total)

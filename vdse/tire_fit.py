@@ -56,7 +56,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from services.common.params import ConfigError, TireParams
 from services.common.tire import (MagicFormulaTire, curve_peak, lateral_coefficients, longitudinal_coefficients,
@@ -367,6 +366,8 @@ def fit_tire(samples: dict[str, np.ndarray], reference: TireParams | None = None
             warnings.append(msg)
         else:
             raise ConfigError(f"{source}: {msg} (allow_bound / --allow-bound makes this a warning)")
+
+    from scipy.optimize import least_squares    # here: every command's parser imports this module (~0.2 s)
 
     # ---- longitudinal: (B, C, D/Fz, E) at the nominal load ----
     s_l, fz_l, fx_l = samples["slip"][lon_rows], fz[lon_rows], samples["fx"][lon_rows]
