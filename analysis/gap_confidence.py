@@ -22,13 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from analysis.gap_sweep import SETTLE, gapped_replay  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 from vdse.estimator import Estimator  # noqa: E402
-from vdse.pipeline.faults import with_gap  # noqa: E402
 
-SETTLE = 2.0        # s after the gap's end, as the sweep
-DROPPED_MAX = 2.0   # s of samples dropped at most, as the sweep
 Z_BOUND = 3.0       # |error| / std beyond which a consistent filter's sample is rare (0.3 %)
 
 
@@ -78,8 +76,7 @@ def main(argv=None) -> int:
         if key not in logs:
             logs[key] = ev.simulate_cached(c["scenario"], fig["seed"], c["rate"], None, None, c["car"])
         log = logs[key]
-        gapped, keep = with_gap(log, c["t0"], c["gap"], DROPPED_MAX)
-        est = Estimator(vehicle_file=cars[c["car"]]).replay(gapped)
+        est, keep = gapped_replay(log, cars[c["car"]], c["t0"], c["gap"])
         err, std, z = worst_z(est, np.asarray(log["true_vx"])[keep], c["t0"] + c["gap"])
         cases.append({"scenario": c["scenario"], "car": c["car"], "rate": c["rate"], "t0": c["t0"],
                       "gap": c["gap"], "error": err, "vx_std": std, "z": z})

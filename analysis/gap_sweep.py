@@ -92,6 +92,28 @@ def excess_error(t, vx, vx_ref, truth, t_end):
     return float(np.max(np.abs(vx - truth)[late] - np.abs(vx_ref - truth)[late]))
 
 
+def gapped_replay(log, vehicle_file, t0: float, gap: float):
+    """The shipped estimator's replay of ``log`` with a gap of ``gap`` s at ``t0``
+    (:func:`vdse.pipeline.faults.with_gap`, at most ``DROPPED_MAX`` s of samples dropped).
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+        A simulated log.
+    vehicle_file : path or None
+        The car's vehicle file.
+    t0, gap : float
+        The gap's start and length [s].
+
+    Returns
+    -------
+    (dict, array)
+        The replay's outputs and the indices of the log's samples that it kept.
+    """
+    gapped, keep = with_gap(log, float(t0), gap, DROPPED_MAX)
+    return Estimator(vehicle_file=vehicle_file).replay(gapped), keep
+
+
 def sweep(scenario: str, car: str, vehicle_file, rate: float, seed: int, gaps, every: float):
     """The cases of one log: a list of dicts (t0, gap, error, recovery, finite, passed)."""
     log = ev.simulate_cached(scenario, seed, rate, None, None, car)
@@ -100,8 +122,7 @@ def sweep(scenario: str, car: str, vehicle_file, rate: float, seed: int, gaps, e
     cases = []
     for t0 in np.arange(every, t[-1] - DROPPED_MAX - SETTLE - 0.5, every):
         for gap in gaps:
-            gapped, keep = with_gap(log, float(t0), gap, DROPPED_MAX)
-            est = Estimator(vehicle_file=vehicle_file).replay(gapped)
+            est, keep = gapped_replay(log, vehicle_file, t0, gap)
             finite = all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in est.values())
             t_end = float(t0) + gap
             t_est, vx, vx_ref = np.asarray(est["t"]), np.asarray(est["vx"]), np.asarray(ref["vx"])[keep]
