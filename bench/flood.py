@@ -47,18 +47,12 @@ sys.path.insert(0, str(REPO))
 
 from services.common import schema  # noqa: E402
 from services.common.logformat import MEASURED  # noqa: E402
+from vdse.pipeline.supervisor import proc_cpu  # noqa: E402
 
 STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 KEYS = ("sensors", "tire_force", "state", "mu")
 VID = "flood"
 TARGET_P99_MS = 20.0
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def proc_cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as fh:
-        f = fh.read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / CLK_TCK
 
 
 def proc_mem_mb(pid: int) -> dict:
@@ -262,14 +256,14 @@ def main() -> int:
                                       env={**os.environ, "PYTHONPATH": str(REPO)})
                 assert fl.stdout.readline().strip() == "ready"
                 time.sleep(1.0)               # the flood is established
-                cpu0 = {p.name: proc_cpu_s(p.popen.pid) for p in procs}
+                cpu0 = {p.name: proc_cpu(p.popen.pid) for p in procs}
                 w0 = time.monotonic()
                 run = "flood-" + uuid.uuid4().hex[:6]
                 runs.append(drive(run, args.duration))
                 wall += time.monotonic() - w0
                 for p in procs:
-                    cpu_s[p.name] += proc_cpu_s(p.popen.pid) - cpu0[p.name]
-                fl_cpu = proc_cpu_s(fl.pid)
+                    cpu_s[p.name] += proc_cpu(p.popen.pid) - cpu0[p.name]
+                fl_cpu = proc_cpu(fl.pid)
                 out, _ = fl.communicate("", timeout=30)
                 fl = None
                 flood = json.loads(out.strip().splitlines()[-1])

@@ -25,7 +25,7 @@ from services.common import schema
 from services.common.logformat import MEASURED
 from services.common.runner import StageRunner
 from services.common.transport import FakeTransport
-from vdse.pipeline.supervisor import ESTIMATOR_STAGES
+from vdse.pipeline.supervisor import ESTIMATOR_STAGES, proc_cpu  # noqa: F401 (re-exported for the benches)
 
 REPO = Path(__file__).resolve().parents[2]
 #: The estimator stages, in pipeline order.
@@ -62,16 +62,6 @@ def machine_share(a: dict, b: dict, wall: float) -> str:
     busy = sum(d[k] for k in ("user", "nice", "system", "irq", "softirq"))
     return (f"machine over the run: busy {busy / wall:.2f} cores, idle {(d['idle'] + d['iowait']) / wall:.2f}, "
             f"steal {d['steal'] / wall:.2f} (of {os.cpu_count()})")
-
-
-def proc_cpu(pid: int) -> float:
-    """utime+stime [s] of ``pid`` (/proc/<pid>/stat; NaN when it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            f = fh.read().rsplit(")", 1)[1].split()
-        return (int(f[11]) + int(f[12])) / CLK_TCK
-    except (OSError, IndexError, ValueError):
-        return float("nan")
 
 
 class ProcWatch:

@@ -1,6 +1,7 @@
 """Start the stages as separate processes (subprocess: never fork after zenoh.open) and stop them cleanly."""
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -16,6 +17,26 @@ MODULES = {"sensor_sim": "services.sensor_sim", "tire_force_rls": "services.tire
 ESTIMATOR_STAGES = ("tire_force_rls", "state_ckf", "mu_sp")
 
 
+def proc_cpu(pid: int) -> float:
+    """utime + stime [s] of ``pid``, from ``/proc/<pid>/stat``; NaN where it cannot be read (the process is
+    gone, or no ``/proc``: macOS, Windows).
+
+    Parameters
+    ----------
+    pid : int
+
+    Returns
+    -------
+    float
+    """
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            f = fh.read().rsplit(b")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 @dataclass
 class Proc:
     name: str
@@ -27,14 +48,10 @@ class Proc:
         return self.popen.poll() is None
 
     def cpu_seconds(self) -> float | None:
-        """CPU time [s] the process has used so far (user + system), from ``/proc``; None where there is
-        no ``/proc`` (macOS, Windows) or the process is gone."""
-        try:
-            with open(f"/proc/{self.popen.pid}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime, stime
-        except (OSError, IndexError, ValueError):
-            return None
+        """CPU time [s] the process has used so far (:func:`proc_cpu`); None where there is no ``/proc``
+        (macOS, Windows) or the process is gone."""
+        c = proc_cpu(self.popen.pid)
+        return None if math.isnan(c) else c
 
     def tail(self, n: int = 20) -> str:
         if self.log_path and self.log_path.exists():
