@@ -39,10 +39,10 @@ def test_the_slip_falls_with_mu_and_bends_beyond_the_linear_slip():
     assert slips[-2] > 1.8 * util / c0                            # at 0.9 of the 0.3 road's peak
 
 
-def _slips(config=None, mu=0.3, lo=0.28, hi=0.32, share=0.9, wheel_speed=15.0):
-    """The filter's explained slip and its sd after two braking samples on a 0.3 road (every wheel carrying
-    ``share`` of that road's peak), read from the state's u(k-1). a_X is kept low so that the floor the
-    measured acceleration sets (``mu_floor_margin``) stays below the road's mu."""
+def _model_inputs(config=None, mu=0.3, lo=0.28, hi=0.32, share=0.9, wheel_speed=15.0):
+    """The filter's u(k-1) after two braking samples on a 0.3 road (every wheel carrying ``share`` of that
+    road's peak), and the forces. a_X is kept low so that the floor the measured acceleration sets
+    (``mu_floor_margin``) stays below the road's mu."""
     core = state_ckf.make_state_filter("asrckf", config=config)
     st = core.initial_state()
     msg = {"t": 0.0, "ax": -1.0, "ay": 0.0, "yaw_rate": 0.0, "steer": 0.0, "recovering": 0.0}
@@ -56,7 +56,12 @@ def _slips(config=None, mu=0.3, lo=0.28, hi=0.32, share=0.9, wheel_speed=15.0):
     for i, w in enumerate(WHEELS):
         msg[f"fx_{w}"] = float(fx[i])
     st, _ = core.step(st, {**msg, "t": 0.02})
-    u = st[0]["u_prev"]
+    return st[0]["u_prev"], fx
+
+
+def _slips(config=None, mu=0.3, lo=0.28, hi=0.32, share=0.9, wheel_speed=15.0):
+    """The filter's explained slip, its sd, the loads and the forces of :func:`_model_inputs`."""
+    u, fx = _model_inputs(config, mu, lo, hi, share, wheel_speed)
     return np.array(u["small_slip"]), np.array(u["slip_sd"]), np.array(u["fz"]), fx
 
 
@@ -89,3 +94,20 @@ def test_below_low_speed_the_slip_fades_with_the_wheel_speed():
     lam_slow, sd_slow, _, _ = _slips(wheel_speed=0.5 * low)
     np.testing.assert_allclose(lam_slow, 0.5 * lam, rtol=1e-6)
     np.testing.assert_allclose(sd_slow, 0.5 * sd, rtol=1e-6)
+
+
+def test_a_force_the_lowest_road_carries_beyond_its_peak_leaves_the_slip_open_up_to_the_slip_controls_limit():
+    """At half of the 0.3 road's peak on [0.28, 0.32] no road of the interval carries the force beyond its
+    peak at a slip up to ``slip_control_limit`` (0.28 mu'_0(0.25 / 0.28) is 0.84 of the 0.3 road's peak): the
+    curve gives the slip, no range. At 90 % the lowest road carries it beyond its peak too: the slip lies
+    between the rising branch's on 0.28 and the limit, sd = (limit - that slip) / (2 x 1.645) ("Beyond the
+    road's peak")."""
+    below, _ = _model_inputs(share=0.5)
+    assert np.all(np.array(below["slip_range_sd"]) == 0.0)
+    beyond, fx = _model_inputs(share=0.9)
+    limit = state_ckf.StateFilterConfig().slip_control_limit
+    fz = np.array(beyond["fz"])
+    for i in range(4):
+        rising = pure_slip_of_utilization(REC, abs(fx[i]) / fz[i], 0.28)
+        assert beyond["slip_range_sd"][i] == pytest.approx((limit - rising) / (2 * state_ckf.Z90), rel=1e-9)
+        assert beyond["slip_range_sd"][i] > 0.05

@@ -265,21 +265,23 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # and when v_X's process noise stopped depending on mu, and when the wheel-speed row's slip correction
 # became the tire curve's inverse at the friction fed back, and when the gyro's offset became a state of
 # the filter, and (by <= 5e-11) when the tire's peak slip came from a golden-section search (2.4e-9 from
-# scipy's bounded search, which stops at its tolerance), and when the kinematic reference came (changes of the friction stage and the state filter, not of the gap logic:
+# scipy's bounded search, which stops at its tolerance), and when the kinematic reference came, and when
+# the state's v_X variance came to count the slip range of wheels that may be beyond the road's peak (read by
+# the friction stage; changes of the friction stage and the state filter, not of the gap logic:
 # test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
 STORED = {
-    ('vx', 500): 17.644242143401932,
-    ('vx', 1500): 11.072541695583144,
-    ('vx', 2600): 14.769191014285903,
-    ('vx', 3900): 8.295600750746495,
-    ('vy', 500): 0.006562188813828988,
-    ('vy', 1500): 0.05997320389221272,
-    ('vy', 2600): -0.02973335245938156,
-    ('vy', 3900): -0.0942298964295215,
-    ('mu_fl', 500): 0.49191198986561063,
-    ('mu_fl', 1500): 0.31340923932900466,
-    ('mu_fl', 2600): 0.7485506880161739,
-    ('mu_fl', 3900): 0.2824232241703084,
+    ('vx', 500): 17.644242257993234,
+    ('vx', 1500): 11.072541713475578,
+    ('vx', 2600): 14.769194363846317,
+    ('vx', 3900): 8.295600788599913,
+    ('vy', 500): 0.006561874349915194,
+    ('vy', 1500): 0.05997367772033499,
+    ('vy', 2600): -0.02950833787772566,
+    ('vy', 3900): -0.09423105522231114,
+    ('mu_fl', 500): 0.4946605792940645,
+    ('mu_fl', 1500): 0.31337382571585576,
+    ('mu_fl', 2600): 0.7564349138906051,
+    ('mu_fl', 3900): 0.28253273786827166,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

@@ -106,6 +106,39 @@ wheel out of z_4, so v_X followed it 0.6 m/s low for 9 s (abs_curve_low_mu_patch
 free-rolling wheels in z_4 that its gate turns away on every sample for ``reference_restart_time`` restart
 its speed from them (the bias kept), as the wheel gate's watchdog restarts v_X. ``wheel_drift_gate = 0`` turns it off.
 
+Beyond the road's peak (``slip_control_limit``). A force has two slips on the pure-slip curve: one on the
+rising branch, which :func:`explained_slip` takes, and one beyond the peak, where the force falls again
+(to 0.80 of the peak at 13 % slip on mu 0.07 for the paper car's tire; by the similarity principle the
+peak's slip scales with mu: 1.1 % there, 15.8 % on dry asphalt). A wheel stays beyond its peak only while a
+slip controller holds it there (unheld it spins up or locks, which the spin-up gate sees), so its slip is
+at most the deepest the car's ABS and TCS let a wheel reach, ``slip_control_limit`` (a vehicle-file constant
+the car maker states; 0.25, where the simulator's ABS releases a wheel whatever its deceleration; its TCS
+held 13 % on ice). Where the lowest road that the wheel's own friction interval allows carries its force
+beyond the peak too, at a slip up to that limit (|F_X| / F_z >= mu_lo mu'_0(``slip_control_limit`` / mu_lo)),
+the wheel's speed bounds v_X (from above while driving, from below while braking) and measures it only to
+the slip range up to the limit (``u.slip_range_sd``, a standard deviation of the slip). The estimate does
+not change for it (the gate and z_4 use the wheels as before); what v_X is said to know does:
+
+* While every wheel in z_4 is such a wheel, the state message's P_vx is at least the smaller of their common
+  slip range, (sum_i w_i |v_i| s_i)^2 (:func:`wheels_at_peak_variance`: one error of every wheel, which
+  z_4's per-sample rows would average away), and the kinematic reference's band
+  (:func:`reference_band_variance`: P_k and the band its drift gate lets a wheel stray from it).
+* A restart after a gap from such a wheel while the forces drive (:func:`restart_speed`) starts the
+  reference with the range in its standard deviation, sqrt(g^2 + (v_X s)^2), and the state message keeps
+  P_vx at least the smaller of (v_X s)^2 (a slip error: it grows with the speed) and that band until v_X is
+  measured again (a wheel in z_4 whose force no road of its interval carries beyond the peak, a wheel that
+  rolls freely, the car at rest). So does a restart by the watchdog (the reference is not restarted there).
+  The filter's own P_vx stays the wheel gate's g, with which the gate takes the wheels that agree with the
+  restart. While the forces brake the range is not added: ABS lets each wheel spin back up to the road in
+  every release, and the restart takes the second fastest of four braked wheels, a bound from below that
+  is near the road (with the range, the reference restarted in a mu-step ABS stop was wide for the rest of
+  the stop and its drift gate no longer kept the wheels that ABS held deep out of z_4: 26 -> 19 of 35 gap
+  cases on the SUV); TCS holds a wheel at a steady slip with no such release.
+
+Without it, a restart during TCS on ice took a wheel at 13 % slip for one at 0.3 %, and v_X was 1.1 m/s high
+while its standard deviation said 0.03 m/s (analysis/gap_confidence.py: 139 of the gap sweep's 150 misses
+stated a standard deviation under a third of their error).
+
 Bounded (``forward_only``, ``wheel_gate_timeout``). A gate can lock itself out: once the prior has
 drifted further from every wheel than the gate allows, no wheel enters, and the gate only opens again if
 P_vx grows faster than the drift. With the paper's fixed Q (the SRCKF baseline) it does not: at the end of
@@ -198,7 +231,7 @@ from services.common.logformat import per_wheel
 from services.common.params import GRAVITY, WHEELS, Z90, VehicleConfig, load_vehicle
 from services.common.srckf import (cubature_points_into, measurement_update, normalized_innovation_squared,
                                    time_update)
-from services.common.tire import TIRE, lateral_shape, pure_slip_of_utilization, sign, tire_record
+from services.common.tire import TIRE, lateral_shape, mu_x0, pure_slip_of_utilization, sign, tire_record
 from services.common.vehicle import VEHICLE, cg_speed, vehicle_record, vertical_load
 
 from .model import (ALPHA, GYRO_OFFSET, MODEL_INPUTS, N_STATES, body_accelerations, kinematic_slip_angles,
@@ -310,6 +343,10 @@ class StateFilterConfig:
     accel_bias_drift : float
         How fast the reference's bias (the accelerometer's offset and the road's grade, g sin theta)
         wanders, as a random walk [m/s^2 per sqrt(s)].
+    slip_control_limit : float
+        The deepest slip |lambda| the car's ABS and TCS let a wheel reach [-] (the car maker states it; module
+        docstring, "Beyond the road's peak"): a wheel whose force the lowest road carries beyond its peak
+        too has a slip up to this.
     reference_restart_time : float
         Wheels that roll freely and are in z_4, but that the reference's gate has turned away on every
         sample for this long, restart its speed from them [s] (module docstring, "Kinematic reference"; 0:
@@ -386,6 +423,7 @@ class StateFilterConfig:
     accel_offset_std: float = field(default=0.05, metadata=_pos)
     accel_bias_drift: float = field(default=0.01, metadata=_nonneg)
     reference_restart_time: float = field(default=0.25, metadata=_nonneg)
+    slip_control_limit: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": 1.0})
     forward_only: bool = True
     wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
@@ -431,6 +469,8 @@ STATE = np.dtype([
     ("ref", "f8", (2,)),               # the kinematic reference: speed [m/s] and the accelerometer's bias [m/s^2]
     ("ref_P", "f8", (2, 2)),           # its covariance
     ("ref_rejected", "f8"),            # [s] its gate has turned away every free-rolling wheel in z_4 this long
+    ("bound_slip_sd", "f8"),           # > 0: v_X restarted from a wheel that only bounds it, with this slip
+                                       # range (u.slip_range_sd) [-], not measured since
 ])
 
 #: Inputs: the sensors, the RLS forces (with their std and their ``recovering`` flag) and (optional) the friction
@@ -543,10 +583,15 @@ def explained_slip(par, inp, u, i, floor):
     utilization over the curve's peak (the road carries this wheel's force), so the slip falls with mu
     (at the peak it is the peak's slip, a lower bound of a slip beyond it), and the utilization at <= the
     interval's upper end times the peak (a force beyond what any plausible road carries is an RLS transient,
-    as when a wheel locks). Below ``low_speed`` of the wheel's own speed omega_i R both fade linearly to 0:
-    a brake held at or near rest carries its force without the rolling slip the curve describes. Without a
-    friction message (or ``mu_feedback = "off"``) mu_i = ``initial_mu`` and sd = 0. Sets ``u.small_slip[i]``
-    and ``u.slip_sd[i]``."""
+    as when a wheel locks). Where the lowest road of the wheel's own interval (mu_lo, held at >= the
+    utilization over the peak; not the car's acceleration ``floor``, which does not say which wheel's road
+    carries it) carries this force beyond its peak too, at a slip up to ``slip_control_limit``
+    (|F_X| / F_z >= mu_lo mu'_0(``slip_control_limit`` / mu_lo), Eq. 4's similarity), the slip may be anywhere
+    up to that limit (module docstring, "Beyond the road's peak"): ``u.slip_range_sd[i]`` =
+    (``slip_control_limit`` - lambda(mu_lo)) / (2 x 1.645), else 0. Below ``low_speed`` of the wheel's own
+    speed omega_i R all fade linearly to 0: a brake held at or near rest carries its force without the
+    rolling slip the curve describes. Without a friction message (or ``mu_feedback = "off"``) mu_i =
+    ``initial_mu`` and sd = 0. Sets ``u.small_slip[i]``, ``u.slip_sd[i]`` and ``u.slip_range_sd[i]``."""
     if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
         mc = lo = hi = par.initial_mu
     elif inp.has_mu_lo != 0.0 and inp.has_mu_hi != 0.0:
@@ -561,16 +606,24 @@ def explained_slip(par, inp, u, i, floor):
     util = min(util, hi * peak)     # beyond the highest road's peak: not the road's force (a transient)
     carried = max(floor, util / peak)
     mc = min(max(min(max(mc, par.mu_min), par.mu_max), carried), hi)
-    lo = min(max(min(max(lo, par.mu_min), par.mu_max), carried), hi)
+    own = min(max(min(max(lo, par.mu_min), par.mu_max), util / peak), hi)   # the lowest road of this wheel's data
+    lo = max(own, floor)
     roll = min(abs(u.omega[i]) * par.vehicle.wheel_radius / par.low_speed, 1.0) if par.low_speed > 0.0 else 1.0
     lam = pure_slip_of_utilization(par.tire, util, mc)
     u.small_slip[i] = sign(u.fx[i]) * lam * roll
+    most = pure_slip_of_utilization(par.tire, util, lo)
     if hi > lo:
         least = pure_slip_of_utilization(par.tire, util, hi)
-        most = pure_slip_of_utilization(par.tire, util, lo)
         u.slip_sd[i] = (most - least) / (2.0 * Z90) * roll
     else:
         u.slip_sd[i] = 0.0
+    if util > 0.0 and util >= own * abs(mu_x0(par.tire, par.slip_control_limit / own)):
+        # the lowest road carries this force beyond its peak too (at a slip up to the slip control's limit);
+        # the wheel's own: the car's acceleration (``floor``) does not say which wheel's road carries it
+        beyond = par.slip_control_limit - pure_slip_of_utilization(par.tire, util, own)
+        u.slip_range_sd[i] = max(beyond, 0.0) / (2.0 * Z90) * roll
+    else:
+        u.slip_range_sd[i] = 0.0
 
 
 @njit
@@ -663,6 +716,8 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
                 zc += v
                 nc += 1
                 gc = max(gc, wheel_gate_std(par, u, i))
+    if rest or n > 0:
+        st.bound_slip_sd = 0.0               # measured: by a wheel that rolls freely, or standing
     if rest or n > 0 or nc == 0:
         st.ref_rejected = 0.0
     else:
@@ -672,6 +727,7 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
             # reference_restart_time; it restarts from them (the bias kept), as the filter's gate does
             reference_start(par, st, zc / nc, gc, True, 0.0)
             st.ref_rejected = 0.0
+            st.bound_slip_sd = 0.0
             return
     if rest:
         z, n = 0.0, 1
@@ -724,6 +780,61 @@ def wheel_gate_std(par, u, i):
     own standard deviation on the road as known (:func:`explained_slip`), both times |v_i|."""
     v = abs(u.wheel_speed[i])
     return par.wheel_speed_noise_std + v * (par.wheel_gate_slip_gain * abs(u.small_slip[i]) + u.slip_sd[i])
+
+
+@njit
+def wheel_below_peak_in_z4(u):
+    """Whether a wheel in z_4 this sample is one whose force no road of the interval carries beyond its peak
+    (``u.slip_range_sd`` = 0): its speed measures v_X."""
+    if u.speed_row == 0.0:
+        return False
+    for i in range(4):
+        if u.speed_weights[i] > 0.0 and u.slip_range_sd[i] <= 0.0:
+            return True
+    return False
+
+
+@njit
+def wheels_at_peak_variance(u):
+    """While every wheel in z_4 may be beyond the road's peak (``u.slip_range_sd`` > 0), the variance of their
+    common slip error there, (sum_i w_i |v_i| slip_range_sd_i)^2 (one error of every wheel, not
+    independent ones: the car's slip control holds them all); 0 when a wheel in z_4 is below its peak or z_4
+    is not measured (module docstring, "Beyond the road's peak")."""
+    if u.speed_row == 0.0:
+        return 0.0
+    b = 0.0
+    for i in range(4):
+        if u.speed_weights[i] > 0.0:
+            if u.slip_range_sd[i] <= 0.0:
+                return 0.0
+            b += u.speed_weights[i] * abs(u.wheel_speed[i]) * u.slip_range_sd[i]
+    return b * b
+
+
+@njit
+def reference_band_variance(par, st):
+    """The variance of v_X about the truth while the wheels in z_4 tell it only to a slip range: the kinematic
+    reference's P_k and the band its drift gate (:func:`drifting`) lets a wheel stray from it,
+    b = max(``wheel_drift_gate``, ``wheel_gate_sigmas`` sqrt(P_k)), as a uniform spread, b^2 / 3; infinite
+    without a reference (``wheel_drift_gate = 0``)."""
+    if par.wheel_drift_gate <= 0.0:
+        return math.inf
+    p = st.ref_P[0, 0]
+    b = max(par.wheel_drift_gate, par.wheel_gate_sigmas * math.sqrt(max(p, 0.0)))
+    return p + b * b / 3.0
+
+
+@njit
+def raise_vx_variance(out, var):
+    """The state message's P_vx raised to ``var`` where it is below, the v_X row and column scaled with it (the
+    correlations kept)."""
+    if var <= out.cov[0]:
+        return
+    c = math.sqrt(var / max(out.cov[0], 1e-300))
+    out.cov[0] = var
+    for j in (1, 2):
+        out.cov[j] *= c
+        out.cov[3 * j] *= c
 
 
 @njit
@@ -806,9 +917,11 @@ def gate_watchdog(par, st, t, u, x, S):
     counted = np.ones(4, dtype=np.bool_)
     for i in range(4):
         counted[i] = u.wheel_drift[i] == 0.0
-    v, sd = restart_speed(par, u, counted)
+    v, sd, slip_range = restart_speed(par, u, counted)
     if math.isnan(v):
         return
+    if slip_range > 0.0:    # a wheel that only bounds v_X: the state message says so (write_outputs)
+        st.bound_slip_sd = max(st.bound_slip_sd, slip_range)
     x[0] = v
     for j in range(N_STATES):
         S[0, j] = 0.0
@@ -885,15 +998,22 @@ def write_outputs(par, st, t, u, inp, out):
             for m in range(N_STATES):
                 acc += S[i, m] * S[j, m]
             out.cov[3 * i + j] = acc
-    if u.ref_row != 0.0 and st.ref_P[0, 0] > out.cov[0]:
+    if u.ref_row != 0.0:
         # v_X from the kinematic reference alone: known no better than the reference. Its row, per sample,
         # takes the samples as independent, but the reference's error is one slow drift, so the filter's own
-        # P_vx shrinks below it; the v_X row and column are scaled up to P_k (the correlations kept)
-        c = math.sqrt(st.ref_P[0, 0] / max(out.cov[0], 1e-300))
-        out.cov[0] = st.ref_P[0, 0]
-        for j in (1, 2):
-            out.cov[j] *= c
-            out.cov[3 * j] *= c
+        # P_vx shrinks below it; the v_X row and column are scaled up to P_k
+        raise_vx_variance(out, st.ref_P[0, 0])
+    else:
+        # every wheel in z_4 may be beyond the road's peak: their speeds tell v_X only to the slip range the
+        # car's slip control allows, one error of them all that z_4's per-sample rows average away; v_X is
+        # known to the better of that and the reference's band (module docstring, "Beyond the road's peak")
+        peak_var = wheels_at_peak_variance(u)
+        band_var = reference_band_variance(par, st)
+        if st.bound_slip_sd > 0.0:       # restarted from such a wheel: a slip error that it keeps (its speed's)
+            e = x[0] * st.bound_slip_sd
+            raise_vx_variance(out, min(e * e, band_var))
+        elif peak_var > 0.0:
+            raise_vx_variance(out, min(peak_var, band_var))
 
 
 @njit
@@ -914,8 +1034,10 @@ def restart_speed(par, u, counted):
     (slip-corrected by the force each carries); while the forces brake, the second fastest of the
     ``counted`` wheels (a braked wheel never turns faster than the road under it; the second, so that one
     wheel's overshoot, e.g. when a locked wheel is released, does not count), else the second slowest (a
-    driven one never turns slower). Returns (v_X, sigma): sigma is that wheel's gate standard deviation
-    (:func:`wheel_gate_std`); (nan, 0) when fewer than two wheels are counted."""
+    driven one never turns slower). Returns (v_X, sigma, s): sigma is that wheel's gate standard deviation
+    (:func:`wheel_gate_std`: the wheel as a bound), s, while the forces drive, its slip range where its force
+    may be beyond the road's peak (``u.slip_range_sd``; 0 where not, and while braking: module docstring,
+    "Beyond the road's peak"); (nan, 0, 0) when fewer than two wheels are counted."""
     braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
     key = np.empty(4)
     n = 0
@@ -926,10 +1048,10 @@ def restart_speed(par, u, counted):
         else:                            # sorted to the end that is not picked
             key[i] = -math.inf if braking else math.inf
     if n < 2:
-        return math.nan, 0.0
+        return math.nan, 0.0, 0.0
     order = np.argsort(key)
     k = order[2] if braking else order[1]
-    return u.wheel_speed[k], wheel_gate_std(par, u, k)
+    return u.wheel_speed[k], wheel_gate_std(par, u, k), 0.0 if braking else u.slip_range_sd[k]
 
 
 @njit
@@ -955,7 +1077,7 @@ def recovery_bound(par, u, excess, x, S):
         v = u.wheel_speed[i]
         counted[i] = not (excess[i] > par.wheel_spin_gate
                           and v > steady + par.wheel_gate_sigmas * wheel_gate_std(par, u, i))
-    v, sd = restart_speed(par, u, counted)
+    v, sd, _ = restart_speed(par, u, counted)
     if math.isnan(v):
         return
     if v > x[0] + par.wheel_gate_sigmas * math.sqrt(vx_variance(S) + sd * sd):
@@ -985,8 +1107,9 @@ def filter_step(par, st, inp, out):
     S = np.zeros((N_STATES, N_STATES))
     if st.started == 0.0:
         vx_sd = par.initial_std[0]
+        slip_range = 0.0
         if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
-            x[0], vx_sd = restart_speed(par, u, np.ones(4, dtype=np.bool_))
+            x[0], vx_sd, slip_range = restart_speed(par, u, np.ones(4, dtype=np.bool_))
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
@@ -1004,12 +1127,17 @@ def filter_step(par, st, inp, out):
         for i in range(3):
             S[i, i] = par.initial_std[i]
         S[0, 0] = vx_sd
-        reference_start(par, st, x[0], vx_sd, gap, T)
+        # from a wheel whose speed only bounds v_X (beyond the road's peak, possibly, and driven): the reference
+        # knows no better, and the state message says so until v_X is measured (write_outputs); the filter's
+        # own P is the wheel gate's, with which the gate takes the wheels that agree with the restart
+        reference_start(par, st, x[0], math.hypot(vx_sd, x[0] * slip_range), gap, T)
+        st.bound_slip_sd = slip_range
         T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:     # restarted from outputs: the reference's bias from them (initial_state)
         x[:] = st.x
         S[:, :] = st.S
         reference_start(par, st, x[0], math.sqrt(vx_variance(S)), True, T)
+        st.bound_slip_sd = 0.0
         T = par.measurement_correlation_time
     else:
         reference_predict(par, st, st.z_prev[0], st.x[2], st.x[1], T)
@@ -1033,6 +1161,8 @@ def filter_step(par, st, inp, out):
         else:
             gate_watchdog(par, st, t, u, x, S)
         z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], vx_variance(S), T)
+        if wheel_below_peak_in_z4(u):
+            st.bound_slip_sd = 0.0      # v_X measured, not only bounded (module docstring, "Beyond the road's peak")
         if u.speed_row != 0.0:
             st.wheel_seen = t
             z[m] = z4

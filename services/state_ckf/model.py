@@ -44,6 +44,7 @@ MODEL_INPUTS = np.dtype([
     ("yaw_rate_meas", "f8"),      # measured yaw rate [rad/s] (the wheel-speed row's affine map)
     ("small_slip", "f8", (4,)),   # lambda_i, the slip F_X,i explains on the road as known (core.explained_slip) [-]
     ("slip_sd", "f8", (4,)),      # its standard deviation from the friction interval [-]
+    ("slip_range_sd", "f8", (4,)),  # > 0: the force may be beyond the road's peak; the sd of the slip up to the limit [-]
     ("wheel_speed", "f8", (4,)),  # omega_i R / (1 + lambda_i) mapped to the CG (core.wheel_cg_speed) [m/s]
     ("speed_row", "f8"),          # 1: the wheel-speed row z_4 is measured (weights below)
     ("speed_weights", "f8", (4,)),  # each wheel's weight in z_4 (they sum to 1)
