@@ -30,9 +30,8 @@ from vdse.estimator import Estimator  # noqa: E402
 Z_BOUND = 3.0       # |error| / std beyond which a consistent filter's sample is rare (0.3 %)
 
 
-def worst_z(est, truth_vx, t_end: float) -> tuple[float, float, float]:
-    """The largest |v_X - truth| from ``SETTLE`` s after ``t_end`` on, the ``vx_std`` stated with it, and
-    their ratio z.
+def settled_errors(est, truth_vx, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+    """|v_X - truth| and the ``vx_std`` stated with it at every sample from ``SETTLE`` s after ``t_end`` on.
 
     Parameters
     ----------
@@ -45,16 +44,26 @@ def worst_z(est, truth_vx, t_end: float) -> tuple[float, float, float]:
 
     Returns
     -------
-    (float, float, float)
-        The error [m/s], the standard deviation [m/s] and z.
+    (array, array)
+        The errors [m/s] and the standard deviations [m/s] (empty when the log ends before).
     """
-    t = np.asarray(est["t"])
-    err = np.abs(np.asarray(est["vx"]) - np.asarray(truth_vx))
-    std = np.asarray(est["vx_std"])
-    late = np.flatnonzero(t > t_end + SETTLE)
-    if not late.size:
+    late = np.asarray(est["t"]) > t_end + SETTLE
+    err = np.abs(np.asarray(est["vx"]) - np.asarray(truth_vx))[late]
+    return err, np.asarray(est["vx_std"])[late]
+
+
+def worst_z(est, truth_vx, t_end: float) -> tuple[float, float, float]:
+    """The largest error of :func:`settled_errors`, the ``vx_std`` stated with it, and their ratio z.
+
+    Returns
+    -------
+    (float, float, float)
+        The error [m/s], the standard deviation [m/s] and z (nan when the log ends before).
+    """
+    err, std = settled_errors(est, truth_vx, t_end)
+    if not err.size:
         return float("nan"), float("nan"), float("nan")
-    i = late[np.argmax(err[late])]
+    i = int(np.argmax(err))
     return float(err[i]), float(std[i]), float(err[i] / std[i]) if std[i] > 0.0 else float("inf")
 
 
