@@ -620,7 +620,8 @@ def explained_slip(par, inp, u, i, floor):
     if util > 0.0 and util >= own * abs(mu_x0(par.tire, par.slip_control_limit / own)):
         # the lowest road carries this force beyond its peak too (at a slip up to the slip control's limit);
         # the wheel's own: the car's acceleration (``floor``) does not say which wheel's road carries it
-        beyond = par.slip_control_limit - pure_slip_of_utilization(par.tire, util, own)
+        rising = most if lo == own else pure_slip_of_utilization(par.tire, util, own)
+        beyond = par.slip_control_limit - rising
         u.slip_range_sd[i] = max(beyond, 0.0) / (2.0 * Z90) * roll
     else:
         u.slip_range_sd[i] = 0.0
@@ -800,14 +801,11 @@ def wheels_at_peak_variance(u):
     common slip error there, (sum_i w_i |v_i| slip_range_sd_i)^2 (one error of every wheel, not
     independent ones: the car's slip control holds them all); 0 when a wheel in z_4 is below its peak or z_4
     is not measured (module docstring, "Beyond the road's peak")."""
-    if u.speed_row == 0.0:
+    if u.speed_row == 0.0 or wheel_below_peak_in_z4(u):
         return 0.0
     b = 0.0
     for i in range(4):
-        if u.speed_weights[i] > 0.0:
-            if u.slip_range_sd[i] <= 0.0:
-                return 0.0
-            b += u.speed_weights[i] * abs(u.wheel_speed[i]) * u.slip_range_sd[i]
+        b += u.speed_weights[i] * abs(u.wheel_speed[i]) * u.slip_range_sd[i]
     return b * b
 
 
@@ -1007,13 +1005,13 @@ def write_outputs(par, st, t, u, inp, out):
         # every wheel in z_4 may be beyond the road's peak: their speeds tell v_X only to the slip range the
         # car's slip control allows, one error of them all that z_4's per-sample rows average away; v_X is
         # known to the better of that and the reference's band (module docstring, "Beyond the road's peak")
-        peak_var = wheels_at_peak_variance(u)
-        band_var = reference_band_variance(par, st)
         if st.bound_slip_sd > 0.0:       # restarted from such a wheel: a slip error that it keeps (its speed's)
             e = x[0] * st.bound_slip_sd
-            raise_vx_variance(out, min(e * e, band_var))
-        elif peak_var > 0.0:
-            raise_vx_variance(out, min(peak_var, band_var))
+            raise_vx_variance(out, min(e * e, reference_band_variance(par, st)))
+        else:
+            peak_var = wheels_at_peak_variance(u)
+            if peak_var > 0.0:
+                raise_vx_variance(out, min(peak_var, reference_band_variance(par, st)))
 
 
 @njit
