@@ -346,3 +346,28 @@ def test_a_slip_error_that_does_not_average_keeps_the_interval_wide():
     assert lo30 <= 0.5 <= hi30
     assert half30 >= 0.8 * half3
     assert half30 > 2.0 * known
+
+
+def test_lower_end_is_the_likelihood_intervals_where_only_a_bound_informs():
+    """A posterior that only a lower bound shaped (flat above it, as the road carries what the tire transmits
+    and nothing tells more) has its 5 % quantile well above the bound, where the log-uniform prior puts it;
+    the likelihood interval's lower end (relative likelihood exp(-chi2_1(0.90)/2) = 0.258) is at the bound.
+    A normal posterior in ln mu gives the 5 % quantile's median x exp(-1.645 sd) either way."""
+    from services.mu_sp.core import (LIKELIHOOD_RATIO_90, interval_quantiles, likelihood_lower_end)
+    sp = SimilarityPrincipleFriction(load_vehicle())
+    par = sp.params[0]
+    lg = np.log(sp.grid)
+    cell = lg[1] - lg[0]
+    assert LIKELIHOOD_RATIO_90 == pytest.approx(0.2585, abs=1e-4)
+    j0 = 30                                            # the bound: zero likelihood below grid[j0]
+    p = np.where(np.arange(sp.grid.size) >= j0, 1.0, 0.0)
+    p /= p.sum()
+    q05 = interval_quantiles(par, p)[0]
+    lo = likelihood_lower_end(par, p)
+    assert sp.grid[j0 - 1] <= lo <= sp.grid[j0] and q05 > lo * math.exp(2.5 * cell), (lo, q05)   # 5 % of the 66 cells above
+    sd = 0.15
+    p = np.exp(-0.5 * ((lg - math.log(0.4)) / sd) ** 2)
+    p /= p.sum()
+    lo, q05 = likelihood_lower_end(par, p), interval_quantiles(par, p)[0]
+    assert lo == pytest.approx(0.4 * math.exp(-1.6449 * sd), rel=cell)
+    assert lo == pytest.approx(q05, rel=cell)

@@ -127,6 +127,17 @@ any estimator could do with what accuracy).
 Outputs per wheel: ``mu`` (the posterior median), ``mu_lo``/``mu_hi`` (its 5 % and 95 % quantiles widened by
 the systematic errors: a 90 % interval), ``mu_valid`` (1 when (mu_hi - mu_lo) / 2 <= ``valid_width`` x mu). With no information the
 interval is the configured prior [``prior_lo``, ``prior_hi``] and ``mu_valid`` is 0.
+
+The lower end is the lower of the posterior's 5 % quantile and the lower end of its 90 % likelihood
+interval (:func:`likelihood_lower_end`: the lowest mu whose likelihood, posterior / prior, is at least
+exp(-chi2_1(0.90) / 2) = 0.258 of the best; Wilks), but not below ``prior_lo``. Where the similarity relation
+tells mu the two agree (+-1.645 sd for a normal posterior). Where only the force bound informs, the
+likelihood is flat above the bound and the 5 % quantile is where the log-uniform prior puts it, 10-14 %
+above the bound at an ice road's 0.1. But a wheel that TCS or ABS holds at its peak sits on the bound, and
+the road's mu with it: the prior's shape above the bound is not evidence, so the interval reaches down to
+what the data allow (on ``tcs_ice_pull_away``, the SUV's worst seed covered 84.5 % of the samples, 100 %
+now). The upper end stays the prior's 95 % quantile there: nothing holds a tire far below its peak on
+purpose, and with no information the interval is the configured prior.
 """
 from __future__ import annotations
 
@@ -153,6 +164,9 @@ _pos = {"lo": 0.0, "lo_open": True}
 GRID_SIZE = 96
 #: Distance bins of each front wheel's track memory.
 TRACK_BINS = 16
+#: The relative likelihood at the ends of a 90 % likelihood interval, exp(-chi2_1(0.90) / 2) (Wilks: the
+#: mu whose log-likelihood is within 1.353 of the best; +-1.645 sigma for a normal one).
+LIKELIHOOD_RATIO_90 = math.exp(-0.5 * 2.705543454095404)
 
 
 @dataclass(frozen=True)
@@ -346,6 +360,29 @@ def interval_quantiles(par, p):
             break
         acc = nxt
     return res[0], res[1], res[2]
+
+
+@njit
+def likelihood_lower_end(par, p):
+    """The lowest mu whose relative likelihood is at least :data:`LIKELIHOOD_RATIO_90`: the lower end of the
+    posterior's 90 % likelihood interval (module docstring, "Outputs"). The likelihood is p / prior (per grid
+    cell; the prior is uniform in ln mu), interpolated in ln between the cells around the crossing."""
+    n = p.shape[0]
+    d = par.log_grid[1] - par.log_grid[0]
+    best = 0.0
+    for j in range(n):
+        best = max(best, p[j] / par.prior[j])
+    thr = LIKELIHOOD_RATIO_90 * best
+    for j in range(n):
+        lj = p[j] / par.prior[j]
+        if lj >= thr:
+            if j == 0:
+                return math.exp(par.log_grid[0] - 0.5 * d)
+            a = math.log(max(p[j - 1] / par.prior[j - 1], 1e-300))
+            b = math.log(lj)
+            frac = (math.log(thr) - a) / (b - a) if b > a else 1.0
+            return math.exp(par.log_grid[j - 1] + frac * d)
+    return math.exp(par.log_grid[n - 1] + 0.5 * d)
 
 
 @njit
@@ -649,6 +686,7 @@ def friction_step(par, st, inp, out):
             st.sys_info[i] += info
             st.sys_spread[i] += info * spread
         q05, q50, q95 = interval_quantiles(par, st.posterior[i])
+        q05 = min(q05, max(likelihood_lower_end(par, st.posterior[i]), par.prior_lo))   # module docstring
         if i < 2 and moving:
             track_record(par, st, i, q05, q50, q95)
         lo, med, hi = systematic_interval(par, q05, q50, q95, st.sys_spread[i], st.sys_info[i], bound)
