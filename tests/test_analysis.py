@@ -117,3 +117,25 @@ def test_at_the_combined_slip_limit_on_ice_the_plant_has_the_least_lateral_stiff
         assert abs(s["plant"]) < abs(s["filter_road_mu"]) < 0.2 * abs(s["filter_mu0"]), (car, s)
         pure = ls.stiffness(car, vfile, 0.0, 0.1, 3500.0)
         assert abs(pure["filter_road_mu"] / pure["plant"] - 1.0) < 0.1, (car, pure)
+
+
+def test_the_torque_gain_of_a_run_is_read_against_the_same_run_without_gain_errors(log):
+    """analysis/interval_calibration.py: the same seed simulated with ``torque_gain_error = 0`` differs from
+    the log in the torque columns only, and by the gains the sensor model drew for that seed (seed 0:
+    +0.16, -0.80, +0.54, +1.96 % at 1.5 % 1-sigma, services/sensor_sim/sensors.py's order of draws)."""
+    import dataclasses
+
+    from services.sensor_sim import core as sim
+    from services.sensor_sim.sensors import SensorParams
+
+    spec = importlib.util.spec_from_file_location("interval_calibration", ROOT / "analysis" / "interval_calibration.py")
+    ic = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ic)
+    sc = dataclasses.replace(sim.load_scenario("abs_split_mu_brake"), duration=6.0)
+    free = sim.run_plant(sc, rate_hz=100.0, seed=0, sensors=dataclasses.replace(SensorParams(), torque_gain_error=0.0)).log
+    drawn = np.random.Generator(np.random.PCG64(0)).normal(0.0, 1.0, 7)[3:] * SensorParams().torque_gain_error
+    g = ic.gain_error(log, free)
+    assert [g[w] for w in WHEELS] == pytest.approx(list(drawn), abs=2e-4)
+    for k in ("ax", "ay", "yaw_rate", "steer", *(f"omega_{w}" for w in WHEELS)):
+        assert np.array_equal(np.asarray(log[k]), np.asarray(free[k])), k
+    assert ic.gain_error(free, free) == {w: 0.0 for w in WHEELS}

@@ -643,7 +643,9 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                     "loads, the torque report's gain and the slip; each is one draw per run, so a 90 % interval "
                     "misses on about one run in ten (worst of 10 seeds: an exact interval passes all ten with "
                     "probability 0.35), and where the car's tire or the torque report differ from the model by "
-                    "more (a 2.4-sigma gain error on one wheel), the truth falls out of it.",
+                    "more (a 2.4-sigma gain error on one wheel), the truth falls out of it: "
+                    "analysis/interval_calibration.py replays the ABS-on-ice runs with the torque gains 0 (every "
+                    "other draw the same) and no wheel-run is then below 90 %.",
                     "A better tire fit (a larger model_std for a poorly fitted tire) and a calibrated torque "
                     "report."),
     "mu_recall": ("A valid sample needs a +-5 % interval; the errors of the tire model, the loads and the torque "
