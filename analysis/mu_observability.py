@@ -22,7 +22,10 @@ settings) on
   accurate).
 
 and prints, per case, the share of observable samples and the recall, precision and interval coverage (worst
-wheel and mean of the wheels, over the samples `vdse evaluate` counts). The shipped estimator reports
+wheel and mean of the wheels, over the samples `vdse evaluate` counts), and the worst time from a wheel's
+arrival on a lower road to its interval excluding the old mu, over the drops the detection target counts
+(to at most a third of the old mu, the wheel using more than half of the new one: `drop seen`, "never" when
+one is not seen before the next change). The shipped estimator reports
 ``vx_std`` of 0.05-0.1 m/s and force errors of 3-10 %; the rows with smaller errors say what input accuracy
 would reach the target (e.g. a ground-speed sensor, optical or GNSS-Doppler, and wheel-force or calibrated
 motor-torque measurement).
@@ -166,7 +169,9 @@ def recall_bound(log, vehicle, config, model_error: float, road_length: float) -
 
 
 def summarize(est, log, mu_cols, observable) -> dict:
-    """Worst wheel and wheel mean of recall, precision and interval coverage (vdse.metrics definitions)."""
+    """Worst wheel and wheel mean of recall, precision and interval coverage (vdse.metrics definitions), and
+    the drops `vdse evaluate`'s detection target counts (:func:`vdse.evaluation.detection_delays`): their
+    number, how many are never seen, and the worst delay [s] of those seen."""
     e = dict(est)
     e.update(mu_cols)
     m = vm.compute_metrics(e, log, observable=observable)["mu"]
@@ -175,7 +180,16 @@ def summarize(est, log, mu_cols, observable) -> dict:
                        ("width_observable", max)):
         vals = [m[w].get(key) for w in WHEELS if m[w].get(key) is not None]
         out[key] = {"worst": worst(vals) if vals else None, "mean": float(np.mean(vals)) if vals else None}
+    seen = [d["delay"] for _, d in ev.detection_delays({"mu": m})]
+    out["detection"] = {"drops": len(seen), "never_seen": sum(x is None for x in seen),
+                        "worst_seen": max((x for x in seen if x is not None), default=None)}
     return out
+
+
+def _delay(d):
+    if not d["drops"]:
+        return "     -"
+    return "never" if d["never_seen"] else f"{d['worst_seen']:5.2f}s"
 
 
 def _pct(v):
@@ -204,10 +218,12 @@ def main(argv=None) -> int:
     sf = [float(x) for x in a.force_std.split(",")]
     print(machine_line())
     print(f"seed {a.seed}, {a.rate:g} Hz, input errors Gauss-Markov with correlation time {a.error_time:g} s; "
-          "per case: observable share, recall, precision, interval coverage (worst wheel / wheel mean)")
+          "per case: observable share, recall, precision, interval coverage (worst wheel / wheel mean), the "
+          "worst time to see a counted drop of mu")
     figures = {}
     bounds = {}
-    hdr = f"{'scenario':24s} {'car':10s} {'inputs':32s} {'observable':>15s} {'recall':>15s} {'precision':>15s} {'coverage':>15s}"
+    hdr = (f"{'scenario':24s} {'car':10s} {'inputs':32s} {'observable':>15s} {'recall':>15s} {'precision':>15s} "
+           f"{'coverage':>15s} {'drop seen':>9s}")
     print(hdr)
     for name in scenarios:
         for car, vehicle_file in cars.items():
@@ -230,7 +246,8 @@ def main(argv=None) -> int:
                 figures.setdefault(name, {}).setdefault(car, {})[label] = s
                 cell = lambda k: f"{_pct(s[k]['worst'])} / {_pct(s[k]['mean'])}"  # noqa: E731
                 print(f"{name:24s} {car:10s} {label:32s} {cell('observable'):>15s} {cell('recall'):>15s} "
-                      f"{cell('precision'):>15s} {cell('interval_coverage'):>15s}", flush=True)
+                      f"{cell('precision'):>15s} {cell('interval_coverage'):>15s} "
+                      f"{_delay(s['detection']):>9s}", flush=True)
             if a.model_error:
                 for road in (base.road_length, np.inf):
                     for m in a.model_error:

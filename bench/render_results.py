@@ -149,10 +149,19 @@ def render_mu_observability(doc: dict) -> str:
             b1 = bound("errors 0.01, road 30 m")
             rows.append([sc, car, _pct(est.get("observable", {}).get("mean")),
                          _pct(est.get("recall", {}).get("mean")), _pct(best_rec),
-                         f"{_pct(b2[0])} / {_pct(b2[1])}", f"{_pct(b1[0])} / {_pct(b1[1])}"])
+                         f"{_pct(b2[0])} / {_pct(b2[1])}", f"{_pct(b1[0])} / {_pct(b1[1])}",
+                         _seen(est.get("detection")), _seen(cases.get("truth s_v 0.002 s_F 0.005 e 0.005", {}).get("detection"))])
     return (table(["scenario", "car", "observable", "recall, estimator", "recall, truth inputs, e 1/2 %",
-                   "bound e 2 % (worst / mean wheel)", "bound e 1 %"], rows)
-            + "\n\nRecall and observable share: mean over the wheels. " + provenance(doc))
+                   "bound e 2 % (worst / mean wheel)", "bound e 1 %", "drop seen, estimator",
+                   "drop seen, truth s_v 2 mm/s, s_F and e 1/2 %"], rows)
+            + "\n\nRecall and observable share: mean over the wheels. Drop seen: the worst delay over the drops "
+              "the detection target counts (- none). " + provenance(doc))
+
+
+def _seen(d: dict | None) -> str:
+    if not d or not d.get("drops"):
+        return "-"
+    return "never" if d["never_seen"] else _f(d["worst_seen"], 2, " s")
 
 
 def render_gap_sweep(doc: dict) -> str:

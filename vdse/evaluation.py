@@ -659,9 +659,14 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
     "mu_precision": ("Valid samples off by more than 5 %: the interval was narrower than the real error.",
                      "Larger stated errors."),
     "mu_valid_max": ("As for the precision.", "As for the precision."),
-    "mu_detection": ("The wheel was not excited enough right after the change to show it (a drop under a "
-                     "rolling wheel is seen only when it is braked or driven).", "Excitation (a braking or "
-                     "driving wheel)."),
+    "mu_detection": ("The wheel carries more than half of the new mu, but on the rising part of its curve, where "
+                     "the old road's and the new road's curves nearly coincide (the paper car leaving the 0.3 patch "
+                     "of tcs_ice_pull_away for ice: 77 % of the ice's 0.1 at 0.3 % slip). Fed the plant's truth "
+                     "(analysis/mu_observability.py, 'drop seen'), the stage sees that drop within 0.3 s only with "
+                     "the tire model and loads known to 0.5 %, the ground speed to 2 mm/s and the forces to 0.5 % "
+                     "(0.10 s); with the shipped 2 % model and load errors it is never seen.",
+                     "Those accuracies (a tire fitted on the car, load sensing, a ground-speed sensor, a per-wheel "
+                     "torque calibration), or excitation: a wheel braked or driven harder for a moment."),
     "sp_vs_ss": ("SS's premise (slope proportional to mu) gives narrower intervals in the linear region; when "
                  "they are valid there, they are not right.", "-"),
 }
