@@ -360,3 +360,31 @@ def test_split_accel_brake_locks_and_stays_finite(split_run):
     assert np.all(np.abs(sl) <= 1.0 + 1e-9)
     assert abs(split_run.internals["psi"][-1]) < 0.2            # no spin-out
     assert log["true_vx"][-1] < 0.2                             # came to rest
+
+
+def test_ecu_substeps_keep_the_ecu_at_its_period():
+    """The plant's sub-steps are the fewest of which the log's period and the ECU's are whole multiples."""
+    from services.sensor_sim.core import ecu_substeps
+
+    assert ecu_substeps(1 / 100, 10, 1e-3) == (10, 1)
+    assert ecu_substeps(1 / 300, 4, 1e-3) == (10, 3)
+    assert ecu_substeps(1 / 1000, 1, 1e-3) == (1, 1)
+    assert ecu_substeps(1 / 2000, 1, 1e-3) == (1, 2)
+    assert ecu_substeps(1 / 333, 4, 1e-3) == (4, 1)        # no common sub-step of >= 1/20 ms: every sub-step
+
+
+def test_the_same_run_at_any_log_rate_is_the_same_manoeuvre():
+    """The driver (100 Hz) and the ECU (1 ms) keep their own rates, so a split-mu ABS stop logged at 300 Hz or
+    1 kHz is the stop logged at 100 Hz: at 1 kHz to rounding (the same 1 ms sub-steps), at 300 Hz to what the
+    finer sub-steps change in the ABS cycles (0.43 deg of sideslip at most). With the driver at the log rate the
+    300 Hz stop reached 5.1 deg of sideslip and the 100 Hz one 1.8 (1 kHz: 2.1 deg apart)."""
+    from services.sensor_sim import core as sim
+
+    logs = {r: sim.simulate("abs_split_mu_brake", rate_hz=r, seed=0, clean_sensors=True) for r in (100.0, 300.0, 1000.0)}
+    t = np.arange(0.0, 8.5, 0.01)
+    ref = np.degrees(logs[100.0]["true_beta"][: len(t)])
+    for r, tol in ((1000.0, 1e-6), (300.0, 0.6)):
+        idx = np.round(t * r).astype(int)
+        beta = np.degrees(logs[r]["true_beta"][idx])
+        assert np.max(np.abs(beta - ref)) <= tol, (r, float(np.max(np.abs(beta - ref))))
+        assert np.max(np.abs(logs[r]["true_vx"][idx] - logs[100.0]["true_vx"][: len(t)])) <= max(tol, 0.1)

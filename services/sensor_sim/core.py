@@ -86,6 +86,38 @@ def _plant_car(car, vehicle) -> tuple[Car, VehicleConfig]:
     return c, VehicleConfig(vehicle=c.vehicle, tire=c.tire, source=c.source)
 
 
+#: The finest plant sub-step that keeps the ECU at its own period: 1/20 of it (beyond, at a log rate whose period
+#: and the ECU's share no such sub-step, the ECU runs at every sub-step, up to its period).
+ECU_SUBSTEPS_MAX = 20
+
+
+def ecu_substeps(dt: float, nsub: int, period: float) -> tuple[int, int]:
+    """Plant sub-steps per output interval dt, and sub-steps per ECU period, such that the ECU runs at its own
+    period whatever the log's rate: the fewest sub-steps (at least ``nsub``) of which both dt and the period
+    are whole multiples (300 Hz and a 1 ms ECU: 10 sub-steps of 1/3 ms, the ECU every 3).
+
+    Parameters
+    ----------
+    dt : float
+        The log's sample period [s].
+    nsub : int
+        The least number of sub-steps (the plant's and the ECU's step limits).
+    period : float
+        The ECU's control period [s].
+
+    Returns
+    -------
+    (int, int)
+        Sub-steps per output and per ECU period; (nsub, 1) where no sub-step of at least
+        period / :data:`ECU_SUBSTEPS_MAX` fits both (the ECU then runs at every sub-step).
+    """
+    for m in range(nsub, max(nsub, int(math.ceil(ECU_SUBSTEPS_MAX * dt / period))) + 1):
+        every = period * m / dt
+        if abs(every - round(every)) < 1e-6 * every and round(every) >= 1:
+            return m, int(round(every))
+    return nsub, 1
+
+
 def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bool = False, vehicle=None,
               substep_hz: float | None = None, sensors: SensorParams | None = None, car=None) -> SimResult:
     """Simulate ``scenario``; output every 1/rate_hz s from t = 0, plant sub-stepped at >= substep_hz.
@@ -132,9 +164,12 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     t_brake = max([sc.driver.max_brake_torque] + [abs(min(0.0, *o.torque)) for o in sc.overrides])
     h_max = min(1.0 / (substep_hz or pp.substep_hz), 2.0 * veh.wheel_inertia * pp.brake_omega / max(t_brake, 1e-9))
     use_ecu = sc.has_ecu
-    if use_ecu:                       # the ECU runs once per sub-step: sub-steps of at most its period
+    if use_ecu:                       # the ECU runs at its own period: sub-steps of at most that
         h_max = min(h_max, sc.ecu.period)
     nsub = max(1, int(math.ceil(dt / h_max - 1e-9)))
+    ecu_every = 1
+    if use_ecu:
+        nsub, ecu_every = ecu_substeps(dt, nsub, sc.ecu.period)
     h = dt / nsub
     n = int(math.floor(sc.duration * rate_hz + 1e-9)) + 1
     v0 = sc.initial_speed
@@ -193,17 +228,28 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     reproject(x)
     mu, s_w, d_w = road_mu(x)
     tcmd = np.zeros(4)
+    demand = np.zeros(4)
+    delta = 0.0
+    t_drv = 1.0 / sc.driver.control_rate     # the driver's commands: at its own rate, held in between
+    next_drv = 0                             # the index of its next update
+
+    def drive(t, slip):
+        """The driver's update at time t (the first output or sub-step at or after its tick)."""
+        nonlocal delta, demand, tcmd, next_drv
+        delta = driver.steering_wheel(t, x[0], x[1], x[2], x[3], t_drv) / veh.steering_ratio
+        if ecu is None:
+            tcmd = driver.torques(t, x[3], x[ODO], t_drv, slip=slip)
+        else:
+            demand = driver.torques(t, x[3], x[ODO], t_drv, slip=slip if legacy_tcs else None)
+        plant.set_steer(delta)
+        next_drv = int(math.floor(t / t_drv + 1e-9)) + 1
+
     for k in range(n):
         t = k * dt
-        # driver (zero-order hold over the output interval)
-        swa = driver.steering_wheel(t, x[0], x[1], x[2], x[3], dt)
-        delta = swa / veh.steering_ratio
-        if ecu is None:
-            tcmd = driver.torques(t, x[3], x[ODO], dt, slip=rec4["slip"][k - 1] if k else None)
-        else:
-            demand = driver.torques(t, x[3], x[ODO], dt, slip=rec4["slip"][k - 1] if (k and legacy_tcs) else None)
-            tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h)
-        plant.set_steer(delta)
+        if t >= next_drv * t_drv - 1e-9:
+            drive(t, rec4["slip"][k - 1] if k else None)
+        if ecu is not None and (k * nsub) % ecu_every == 0:
+            tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h * ecu_every)
         # truth at this instant
         aux = {}
         plant.deriv(x, tcmd, mu, out=aux)
@@ -238,8 +284,10 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
         if k == n - 1:
             break
         for j in range(nsub):
-            if ecu is not None and j > 0:
-                tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h)
+            if j > 0 and t + j * h >= next_drv * t_drv - 1e-9:
+                drive(t + j * h, rec4["slip"][k])
+            if ecu is not None and j > 0 and (k * nsub + j) % ecu_every == 0:
+                tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h * ecu_every)
             x = plant.step(x, tcmd, mu, h)
             if j == nsub - 1 or j % 10 == 9:      # exact projection at each output and every 10 sub-steps
                 reproject(x)

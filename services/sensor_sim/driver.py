@@ -3,7 +3,10 @@
 * :class:`ReferencePath` - the path as a dense table (0.05 m) of (X, Y, heading), with projection of
   world points to path coordinates (s along the path, d lateral, + left). Beyond the ends the path is
   extended straight. Also the road-coordinate frame for the friction map.
-* :class:`Driver` - the test driver, running at the log rate (zero-order hold to the plant):
+* :class:`Driver` - the test driver, updating its commands at its own ``control_rate`` (100 Hz: a driving robot's
+  loop), whatever the log's rate, a zero-order hold to the plant in between (the same run logged at 100 Hz
+  or 1 kHz is the same manoeuvre; at the log rate, a 300 Hz log's split-mu stop yawed to 5.1 deg of
+  sideslip where the 100 Hz one reached 1.8):
   - speed: PI control with feed-forward of the target's slope and of the driving resistances
     (rolling resistance, aero), F = m (dv*/dt + k_p e + k_i int e) + F_res, distributed to the wheels
     by a drive split and a (front-biased) brake split, per-wheel torque limits;
@@ -57,6 +60,7 @@ class DriverParams:
     steer_rate_max: float = field(default=10.0, metadata=_rng(0.1, 100.0))  # steering wheel [rad/s]
     steer_lag: float = field(default=0.08, metadata=_rng(0.0, 2.0))         # [s]
     tcs_slip: float = field(default=0.3, metadata=_rng(0.0, 1.0))           # traction control threshold (0: off)
+    control_rate: float = field(default=100.0, metadata=_rng(1.0, 10000.0))  # [Hz] command updates
 
 
 class ReferencePath:
