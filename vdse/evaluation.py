@@ -632,11 +632,12 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                 "The sensor-noise floor on R and the per-second Q keep the baseline bounded; see the run's log."),
     "feedback": ("What is left of the gyro's offset leans v_Y (v_Y' = a_Y - r v_X), and the more so the softer "
                  "the tires the filter believes: a low mu fed back, the true one as much as the own "
-                 "(analysis/yaw_rate_floor.py: with the offset known the feedback never hurts). On ice under "
+                 "(analysis/yaw_rate_floor.py: with the offset known the feedback hurts only on ice). On ice under "
                  "TCS the slip puts every tire at its combined-slip limit: the plant's tire has no lateral "
                  "stiffness left, the filter's with the road's mu little, and without feedback (mu_0 = 1) it "
                  "believes a tire 10x stiffer, which holds v_Y at a straight pull-away's 0 by luck "
-                 "(analysis/lateral_stiffness.py); the true mu hurts as much.",
+                 "(analysis/lateral_stiffness.py); the true mu hurts as much. On abs_curve_low_mu_patch's v_X "
+                 "(a few mm/s) the true mu costs the same as the own: the lateral model, not the friction.",
                  "A calibrated gyro (as for yaw_rate_rmse); the feedback by the interval (the default) already "
                  "keeps mu_0 while the data allow it."),
     "mu_coverage": ("The interval's width is set by the stated errors of the tire model, the combined slip, the "
