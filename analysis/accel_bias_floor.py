@@ -38,8 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vdse import evaluation as ev  # noqa: E402
-from vdse import metrics as vm  # noqa: E402
-from analysis.replays import add_replay_arguments, replay_jobs, run_jobs  # noqa: E402
+from analysis.replays import add_replay_arguments, replay_jobs, replay_metrics, run_jobs  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 VX_TARGET = 0.05                    # [m/s], vdse evaluate's vx_rmse bar
@@ -66,25 +65,10 @@ def accel_offset(log) -> float:
 
 
 def vx_rmse(log, vehicle_file, offset_known: bool = False) -> float:
-    """ASRCKF+SP's v_X RMSE [m/s] on ``log``, as `vdse evaluate` computes it.
-
-    Parameters
-    ----------
-    log : mapping of str to arrays
-        A simulated log with its truth columns.
-    vehicle_file : path or None
-        The car's vehicle file.
-    offset_known : bool
-        The accelerometer's offset is known (the log's a_X corrected by the caller): the kinematic reference
-        takes b = 0 for certain.
-
-    Returns
-    -------
-    float
-    """
+    """ASRCKF+SP's v_X RMSE [m/s] on ``log`` (:func:`analysis.replays.replay_metrics`); with
+    ``offset_known`` (the log's a_X corrected by the caller) the kinematic reference takes b = 0 for certain."""
     overrides = {"accel_offset_std": 0.0, "accel_bias_drift": 0.0} if offset_known else None
-    est = ev.run_method(log, METHOD, vehicle_file=vehicle_file, state_filter_overrides=overrides)
-    return vm.compute_metrics(est, log)["state"]["vx_rmse"]
+    return replay_metrics(log, vehicle_file, METHOD, overrides)["state"]["vx_rmse"]
 
 
 def one_run(job) -> dict:

@@ -40,9 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.common.params import WHEELS  # noqa: E402
 from services.sensor_sim import core as sim  # noqa: E402
 from services.sensor_sim.sensors import SensorParams  # noqa: E402
-from analysis.replays import add_replay_arguments, replay_jobs, run_jobs  # noqa: E402
+from analysis.replays import add_replay_arguments, replay_jobs, replay_metrics, run_jobs  # noqa: E402
 from vdse import evaluation as ev  # noqa: E402
-from vdse import metrics as vm  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 COVERAGE_TARGET = 0.90              # vdse evaluate's mu_coverage bar
@@ -52,21 +51,8 @@ TORQUE_MIN = 50.0                   # [N m]: samples whose torque tells the gain
 
 
 def coverage(log, vehicle_file) -> dict[str, float | None]:
-    """ASRCKF+SP's interval coverage per wheel on ``log``, as `vdse evaluate` counts it.
-
-    Parameters
-    ----------
-    log : mapping of str to arrays
-        A simulated log with its truth columns.
-    vehicle_file : path or None
-        The car's vehicle file.
-
-    Returns
-    -------
-    dict of str to float or None
-    """
-    est = ev.run_method(log, METHOD, vehicle_file=vehicle_file)
-    m = vm.compute_metrics(est, log)["mu"]
+    """ASRCKF+SP's interval coverage per wheel on ``log`` (:func:`analysis.replays.replay_metrics`)."""
+    m = replay_metrics(log, vehicle_file, METHOD)["mu"]
     return {w: m[w].get("interval_coverage") for w in WHEELS}
 
 

@@ -1,5 +1,6 @@
 """What the analysis scripts that replay the evaluation's logs share: their flags (scenarios, cars, rates,
-seeds, jobs, out), the list of jobs and the process pool that runs them."""
+seeds, jobs, out), the list of jobs, the process pool that runs them, and a replay's metrics as `vdse
+evaluate` computes them."""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +10,7 @@ from typing import Callable
 
 from services.common import cliargs
 from vdse import evaluation as ev
+from vdse import metrics as vm
 
 
 def add_replay_arguments(ap: argparse.ArgumentParser, scenarios: str = "evaluation") -> None:
@@ -47,6 +49,29 @@ def replay_jobs(a: argparse.Namespace) -> tuple[list[tuple], list[int]]:
     jobs = [(name, car, vfile, rate, seed) for name in ev.select_scenarios(a.scenarios)
             for car, vfile in ev.select_cars(a.cars).items() for rate in rates for seed in seeds]
     return jobs, seeds
+
+
+def replay_metrics(log, vehicle_file, method: str = "ASRCKF+SP", state_filter_overrides: dict | None = None) -> dict:
+    """``method`` replayed on ``log`` and its metrics, as `vdse evaluate` computes them
+    (:func:`vdse.metrics.compute_metrics`: ``"state"``, ``"mu"``).
+
+    Parameters
+    ----------
+    log : mapping of str to arrays
+        A simulated log with its truth columns.
+    vehicle_file : path or None
+        The car's vehicle file.
+    method : str
+        A method of ``vdse.evaluation.METHODS``.
+    state_filter_overrides : dict or None
+        ``[state_filter]`` constants replaced for this replay.
+
+    Returns
+    -------
+    dict
+    """
+    est = ev.run_method(log, method, vehicle_file=vehicle_file, state_filter_overrides=state_filter_overrides)
+    return vm.compute_metrics(est, log)
 
 
 def run_jobs(one_run: Callable[[tuple], dict], jobs: list[tuple], n_jobs: int,

@@ -42,8 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vdse import evaluation as ev  # noqa: E402
-from vdse import metrics as vm  # noqa: E402
-from analysis.replays import add_replay_arguments, replay_jobs, run_jobs  # noqa: E402
+from analysis.replays import add_replay_arguments, replay_jobs, replay_metrics, run_jobs  # noqa: E402
 from vdse.benchinfo import machine_line, write_analysis  # noqa: E402
 
 GYRO_NOISE = math.radians(0.3)      # the target: the simulated gyro's white noise, RMS [rad/s]
@@ -69,27 +68,11 @@ def gyro_offset(log) -> float:
 
 
 def state_rmse(log, vehicle_file, method: str = METHOD, offset_known: bool = False) -> tuple[float, float]:
-    """``method``'s yaw-rate RMSE [rad/s] and beta RMSE [deg] on ``log``, as `vdse evaluate` computes them.
-
-    Parameters
-    ----------
-    log : mapping of str to arrays
-        A simulated log with its truth columns.
-    vehicle_file : path or None
-        The car's vehicle file.
-    method : str
-        A method of ``vdse.evaluation.METHODS``.
-    offset_known : bool
-        The gyro's offset is known (the log's yaw rate corrected by the caller): the filter takes the gyro
-        for r, with no offset state (``yaw_rate_offset_std = 0``).
-
-    Returns
-    -------
-    (float, float)
-    """
-    est = ev.run_method(log, method, vehicle_file=vehicle_file,
-                        state_filter_overrides={"yaw_rate_offset_std": 0.0} if offset_known else None)
-    st = vm.compute_metrics(est, log)["state"]
+    """``method``'s yaw-rate RMSE [rad/s] and beta RMSE [deg] on ``log`` (:func:`analysis.replays.replay_metrics`);
+    with ``offset_known`` (the log's yaw rate corrected by the caller) the filter takes the gyro for r, with no
+    offset state (``yaw_rate_offset_std = 0``)."""
+    overrides = {"yaw_rate_offset_std": 0.0} if offset_known else None
+    st = replay_metrics(log, vehicle_file, method, overrides)["state"]
     return st["yaw_rate_rmse"], st["beta_rmse_deg"]
 
 
