@@ -233,23 +233,24 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
     t_drv = 1.0 / sc.driver.control_rate     # the driver's commands: at its own rate, held in between
     next_drv = 0                             # the index of its next update
 
-    def drive(t, slip):
-        """The driver's update at time t (the first output or sub-step at or after its tick)."""
+    def control(t, i, slip):
+        """The controllers before plant sub-step i (time t), each on its own tick: the driver at the first
+        output or sub-step at or after its tick, the ECU at every ``ecu_every``-th sub-step."""
         nonlocal delta, demand, tcmd, next_drv
-        delta = driver.steering_wheel(t, x[0], x[1], x[2], x[3], t_drv) / veh.steering_ratio
-        if ecu is None:
-            tcmd = driver.torques(t, x[3], x[ODO], t_drv, slip=slip)
-        else:
-            demand = driver.torques(t, x[3], x[ODO], t_drv, slip=slip if legacy_tcs else None)
-        plant.set_steer(delta)
-        next_drv = int(math.floor(t / t_drv + 1e-9)) + 1
+        if t >= next_drv * t_drv - 1e-9:
+            delta = driver.steering_wheel(t, x[0], x[1], x[2], x[3], t_drv) / veh.steering_ratio
+            if ecu is None:
+                tcmd = driver.torques(t, x[3], x[ODO], t_drv, slip=slip)
+            else:
+                demand = driver.torques(t, x[3], x[ODO], t_drv, slip=slip if legacy_tcs else None)
+            plant.set_steer(delta)
+            next_drv = int(math.floor(t / t_drv + 1e-9)) + 1
+        if ecu is not None and i % ecu_every == 0:
+            tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h * ecu_every)
 
     for k in range(n):
         t = k * dt
-        if t >= next_drv * t_drv - 1e-9:
-            drive(t, rec4["slip"][k - 1] if k else None)
-        if ecu is not None and (k * nsub) % ecu_every == 0:
-            tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h * ecu_every)
+        control(t, k * nsub, rec4["slip"][k - 1] if k else None)
         # truth at this instant
         aux = {}
         plant.deriv(x, tcmd, mu, out=aux)
@@ -284,10 +285,8 @@ def run_plant(scenario, rate_hz: float = 100.0, seed: int = 0, clean_sensors: bo
         if k == n - 1:
             break
         for j in range(nsub):
-            if j > 0 and t + j * h >= next_drv * t_drv - 1e-9:
-                drive(t + j * h, rec4["slip"][k])
-            if ecu is not None and j > 0 and (k * nsub + j) % ecu_every == 0:
-                tcmd = ecu.step(x[OMEGA], plant.ax_hold, demand, h * ecu_every)
+            if j > 0:
+                control(t + j * h, k * nsub + j, rec4["slip"][k])
             x = plant.step(x, tcmd, mu, h)
             if j == nsub - 1 or j % 10 == 9:      # exact projection at each output and every 10 sub-steps
                 reproject(x)
