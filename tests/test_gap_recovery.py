@@ -223,6 +223,28 @@ def test_a_restart_is_not_pulled_up_by_released_wheels_overshooting_the_road(t0,
     assert vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, t0 + gap) <= TOL
 
 
+def test_a_short_gap_under_tcs_on_ice_is_bridged():
+    """Under TCS on ice all four wheels slip ~12 %, and a restart from a wheel starts the kinematic reference
+    ~1 m/s above the car (nothing corrects it until a wheel rolls freely). The reference carried across a
+    0.8 s gap by the accelerometer (``gap_bridge_jerk``) keeps it on the car: 2 s after the gap v_X is within
+    0.05 m/s of the run without the gap; without the bridge it is 0.8 m/s off (the paper car, seed 0)."""
+    vf = ev.shipped_cars()["paper_car"]
+    log = ev.simulate_cached("tcs_ice_pull_away", seed=0, rate_hz=100.0, car="paper_car")
+    reference = Estimator(vehicle_file=vf).replay(log)
+    gapped, keep = with_gap(log, 9.0, 0.8)
+    errors = {}
+    for jerk in (None, 0.0):
+        est = Estimator(vehicle_file=vf)
+        if jerk is not None:
+            est.ckf = state_ckf.make_state_filter(
+                "asrckf", est.vehicle, dataclasses.replace(est.ckf.config, gap_bridge_jerk=jerk))
+            est.reset()
+        out = est.replay(gapped)
+        errors[jerk] = vx_error_after(np.asarray(out["t"]), np.asarray(out["vx"]), keep, reference, 9.8)
+    assert errors[None] <= TOL
+    assert errors[0.0] > 0.3
+
+
 def test_the_friction_stage_forgets_its_track_after_a_gap():
     """The rear wheels' track memory of the fronts is cleared by a gap (where the car went is not known)."""
     core = mu_sp.make_friction_estimator("sp")

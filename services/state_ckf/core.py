@@ -40,6 +40,17 @@ docs/evaluation.md are measured):
   gate moves up to it (:func:`recovery_bound`; not to a wheel that spun up beyond the body since the restart
   and beyond the wheels that did not: a released wheel overshoots the road): in an ABS stop on four wheels
   the restart wheel slips too, and its speed is only a lower bound.
+* A bridge across a short gap (``gap_bridge_jerk``, :func:`bridge_restart`): the kinematic reference
+  (below) is carried over the gap by the mean of the last a_X before it and the first after it, with the
+  variance of what a_X may have done meanwhile (a random walk of ``gap_bridge_jerk``^2 pinned at both
+  ends: q^2 T^3 / 12; 2 m/s^2 per sqrt(s), a driver's change of pedal over a second). Where that states a
+  smaller standard deviation than the restart wheel's (with its slip range, while it may be beyond the
+  road's peak) and agrees with that wheel as a bound, v_X and the reference restart from the bridge (the
+  bias kept); the wheels then enter z_4 as their gates allow. Under TCS on ice (all four wheels at ~12 %
+  slip) a restart from the wheel starts the reference ~1 m/s above the car, and only a wheel that rolls
+  freely corrects it; the bridge keeps the reference on the car. Past a second or so the bridge is the
+  less sure (T^3), and a clock that jumps states a gap it cannot bridge; after a restart from outputs
+  there is no a_X before the gap, and no bridge. docs/reliability.md, section 7, measures it.
 
 The outputs are flagged ``recovering`` for ``recovery_time`` (1 s; how fast v_X is back is measured in
 docs/reliability.md, section 7), and while the forces say they are (the RLS settles for 0.1 s after its own
@@ -377,6 +388,10 @@ class StateFilterConfig:
         A longer step (or one back in time) restarts the filter [s] (at most :data:`MAX_GAP_TIME`).
     recovery_time : float
         Outputs are flagged ``recovering`` this long after a restart [s].
+    gap_bridge_jerk : float
+        How fast the car's acceleration may change while no sample comes, as a random walk
+        [m/s^2 per sqrt(s)]: the kinematic reference carried across a gap (:func:`reference_bridge`)
+        is that uncertain (0: no bridge, every restart from the wheels).
     """
 
     q_fixed: tuple[float, float, float] = (1e-2, 1e-2, 1e-4)
@@ -435,6 +450,7 @@ class StateFilterConfig:
     max_step: float = field(default=0.02, metadata=_pos)
     gap_time: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": MAX_GAP_TIME})
     recovery_time: float = field(default=1.0, metadata=_nonneg)
+    gap_bridge_jerk: float = field(default=2.0, metadata=_nonneg)
 
 
 
@@ -670,6 +686,39 @@ def reference_start(par, st, v, v_sd, keep_bias, T):
     st.ref_P[0, 0] = v_sd * v_sd
     st.ref_P[0, 1] = 0.0
     st.ref_P[1, 0] = 0.0
+
+
+@njit
+def reference_bridge(par, st, ax_before, ax_after, r, vy, T):
+    """The kinematic reference carried across a gap of T s (ours): v_k + (a - b + r v_Y) T with a the mean of
+    the last a_X before the gap and the first after it (the trapezoid), and its variance: P_k's own over T,
+    both ends' accelerometer noise, sigma_a^2 T^2 / 2, and what a_X did meanwhile that the trapezoid misses,
+    a random walk of density ``gap_bridge_jerk``^2 pinned at both ends (a Brownian bridge, whose integral
+    has variance q^2 T^3 / 12). Returns (v, variance, covariance with b); the reference is not changed."""
+    P = st.ref_P
+    v = st.ref[0] + (0.5 * (ax_before + ax_after) - st.ref[1] + r * vy) * T
+    q = par.gap_bridge_jerk
+    var = (P[0, 0] - 2.0 * T * P[0, 1] + T * T * P[1, 1] + 0.5 * (par.accel_noise_std * T) ** 2
+           + q * q * T ** 3 / 12.0)
+    return v, var, P[0, 1] - T * P[1, 1]
+
+
+@njit
+def bridge_restart(par, st, ax, braking, v_w, sd_w, T):
+    """Whether a restart after a gap takes the bridged reference (:func:`reference_bridge`) instead of the
+    wheel (module docstring, "A bridge across a short gap"): where it states a smaller standard deviation than
+    the wheel's ``sd_w`` and agrees with the wheel as a bound (a braked wheel is not faster than the road, a
+    driven one not slower: within ``wheel_gate_sigmas`` of both). Returns (taken, v, variance, covariance
+    with b)."""
+    if (par.gap_bridge_jerk <= 0.0 or par.wheel_drift_gate <= 0.0 or st.has_inputs == 0.0 or not T > 0.0
+            or math.isnan(v_w)):      # (no a_X before the gap after a restart from outputs)
+        return False, math.nan, 0.0, 0.0
+    v, var, cov = reference_bridge(par, st, st.z_prev[0], ax, st.x[2], st.x[1], T)
+    if not (var < sd_w * sd_w):
+        return False, v, var, cov
+    margin = par.wheel_gate_sigmas * math.sqrt(var + sd_w * sd_w)
+    agrees = v >= v_w - margin if braking else v <= v_w + margin
+    return agrees, v, var, cov
 
 
 @njit
@@ -1106,8 +1155,14 @@ def filter_step(par, st, inp, out):
     if st.started == 0.0:
         vx_sd = par.initial_std[0]
         slip_range = 0.0
+        bridged = False
         if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
             x[0], vx_sd, slip_range = restart_speed(par, u, np.ones(4, dtype=np.bool_))
+            braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+            bridged, v_b, var_b, cov_b = bridge_restart(par, st, inp.ax, braking, x[0],
+                                                        math.hypot(vx_sd, x[0] * slip_range), T)
+            if bridged:   # or from the reference carried across the gap, where that is surer
+                x[0], vx_sd, slip_range = v_b, math.sqrt(var_b), 0.0
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
@@ -1128,7 +1183,14 @@ def filter_step(par, st, inp, out):
         # from a wheel whose speed only bounds v_X (beyond the road's peak, possibly, and driven): the reference
         # knows no better, and the state message says so until v_X is measured (write_outputs); the filter's
         # own P is the wheel gate's, with which the gate takes the wheels that agree with the restart
-        reference_start(par, st, x[0], math.hypot(vx_sd, x[0] * slip_range), gap, T)
+        if bridged:
+            st.ref[0] = x[0]
+            st.ref_P[0, 0] = var_b
+            st.ref_P[0, 1] = cov_b
+            st.ref_P[1, 0] = cov_b
+            st.ref_P[1, 1] += par.accel_bias_drift * par.accel_bias_drift * T
+        else:
+            reference_start(par, st, x[0], math.hypot(vx_sd, x[0] * slip_range), gap, T)
         st.bound_slip_sd = slip_range
         T = par.measurement_correlation_time
     elif st.has_inputs == 0.0:     # restarted from outputs: the reference's bias from them (initial_state)
