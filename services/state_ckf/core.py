@@ -390,7 +390,7 @@ class StateFilterConfig:
         Outputs are flagged ``recovering`` this long after a restart [s].
     gap_bridge_jerk : float
         How fast the car's acceleration may change while no sample comes, as a random walk
-        [m/s^2 per sqrt(s)]: the kinematic reference carried across a gap (:func:`reference_bridge`)
+        [m/s^2 per sqrt(s)]: the kinematic reference carried across a gap (:func:`bridge_restart`)
         is that uncertain (0: no bridge, every restart from the wheels).
     """
 
@@ -689,36 +689,48 @@ def reference_start(par, st, v, v_sd, keep_bias, T):
 
 
 @njit
-def reference_bridge(par, st, ax_before, ax_after, r, vy, T):
-    """The kinematic reference carried across a gap of T s (ours): v_k + (a - b + r v_Y) T with a the mean of
-    the last a_X before the gap and the first after it (the trapezoid), and its variance: P_k's own over T,
-    both ends' accelerometer noise, sigma_a^2 T^2 / 2, and what a_X did meanwhile that the trapezoid misses,
-    a random walk of density ``gap_bridge_jerk``^2 pinned at both ends (a Brownian bridge, whose integral
-    has variance q^2 T^3 / 12). Returns (v, variance, covariance with b); the reference is not changed."""
+def reference_propagated(par, st, ax, r, vy, noise_var, T):
+    """The kinematic reference after T s, not written back: v_k + (a_X - b + r v_Y) T, its covariance with
+    ``noise_var`` [(m/s)^2] added to P_k for what the accelerometer's a_X does not tell, and b's random walk
+    of density ``accel_bias_drift``^2. Returns (v, P_00, P_01, P_11)."""
     P = st.ref_P
-    v = st.ref[0] + (0.5 * (ax_before + ax_after) - st.ref[1] + r * vy) * T
-    q = par.gap_bridge_jerk
-    var = (P[0, 0] - 2.0 * T * P[0, 1] + T * T * P[1, 1] + 0.5 * (par.accel_noise_std * T) ** 2
-           + q * q * T ** 3 / 12.0)
-    return v, var, P[0, 1] - T * P[1, 1]
+    v = st.ref[0] + (ax - st.ref[1] + r * vy) * T
+    p00 = P[0, 0] - 2.0 * T * P[0, 1] + T * T * P[1, 1] + noise_var
+    return v, p00, P[0, 1] - T * P[1, 1], P[1, 1] + par.accel_bias_drift * par.accel_bias_drift * T
+
+
+@njit
+def reference_set(st, v, p00, p01, p11):
+    """The kinematic reference := speed v with the covariance [[p00, p01], [p01, p11]]."""
+    st.ref[0] = v
+    st.ref_P[0, 0] = p00
+    st.ref_P[0, 1] = p01
+    st.ref_P[1, 0] = p01
+    st.ref_P[1, 1] = p11
 
 
 @njit
 def bridge_restart(par, st, ax, braking, v_w, sd_w, T):
-    """Whether a restart after a gap takes the bridged reference (:func:`reference_bridge`) instead of the
-    wheel (module docstring, "A bridge across a short gap"): where it states a smaller standard deviation than
-    the wheel's ``sd_w`` and agrees with the wheel as a bound (a braked wheel is not faster than the road, a
-    driven one not slower: within ``wheel_gate_sigmas`` of both). Returns (taken, v, variance, covariance
-    with b)."""
+    """Whether a restart after a gap of T s takes the kinematic reference carried across it (module
+    docstring, "A bridge across a short gap"), and that reference: v_k + (a - b + r v_Y) T with a the mean
+    of the last a_X before the gap and the first after it (the trapezoid), P_k grown by both ends'
+    accelerometer noise, sigma_a^2 T^2 / 2, and by what a_X did meanwhile that the trapezoid misses, a
+    random walk of density ``gap_bridge_jerk``^2 pinned at both ends (a Brownian bridge, whose integral has
+    variance q^2 T^3 / 12). Taken where it states a smaller standard deviation than the wheel's ``sd_w``
+    and agrees with the wheel as a bound (a braked wheel is not faster than the road, a driven one not
+    slower: within ``wheel_gate_sigmas`` of both). Returns (taken, v, P_00, P_01, P_11)."""
     if (par.gap_bridge_jerk <= 0.0 or par.wheel_drift_gate <= 0.0 or st.has_inputs == 0.0 or not T > 0.0
             or math.isnan(v_w)):      # (no a_X before the gap after a restart from outputs)
-        return False, math.nan, 0.0, 0.0
-    v, var, cov = reference_bridge(par, st, st.z_prev[0], ax, st.x[2], st.x[1], T)
-    if not (var < sd_w * sd_w):
-        return False, v, var, cov
-    margin = par.wheel_gate_sigmas * math.sqrt(var + sd_w * sd_w)
-    agrees = v >= v_w - margin if braking else v <= v_w + margin
-    return agrees, v, var, cov
+        return False, math.nan, 0.0, 0.0, 0.0
+    q = par.gap_bridge_jerk
+    v, p00, p01, p11 = reference_propagated(
+        par, st, 0.5 * (st.z_prev[0] + ax), st.x[2], st.x[1],
+        0.5 * (par.accel_noise_std * T) ** 2 + q * q * T ** 3 / 12.0, T)
+    taken = p00 < sd_w * sd_w
+    if taken:
+        margin = par.wheel_gate_sigmas * math.sqrt(p00 + sd_w * sd_w)
+        taken = v >= v_w - margin if braking else v <= v_w + margin
+    return taken, v, p00, p01, p11
 
 
 @njit
@@ -727,14 +739,8 @@ def reference_predict(par, st, ax, r, vy, T):
     walk of density ``accel_bias_drift``^2; the accelerometer's noise integrated as white."""
     if T <= 0.0:
         return
-    st.ref[0] += (ax - st.ref[1] + r * vy) * T
-    P = st.ref_P
-    p00 = P[0, 0] - 2.0 * T * P[0, 1] + T * T * P[1, 1] + (par.accel_noise_std * T) ** 2
-    p01 = P[0, 1] - T * P[1, 1]
-    P[0, 0] = p00
-    P[0, 1] = p01
-    P[1, 0] = p01
-    P[1, 1] += par.accel_bias_drift * par.accel_bias_drift * T
+    v, p00, p01, p11 = reference_propagated(par, st, ax, r, vy, (par.accel_noise_std * T) ** 2, T)
+    reference_set(st, v, p00, p01, p11)
 
 
 @njit
@@ -1076,6 +1082,12 @@ def start_slip_angles(par, u, x, S):
 
 
 @njit
+def forces_brake(u):
+    """True while the RLS forces of the four wheels add up to braking."""
+    return u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+
+
+@njit
 def restart_speed(par, u, counted):
     """v_X of a restart after a gap (module docstring): the wheel speeds mapped to the CG as z_4 maps them
     (slip-corrected by the force each carries); while the forces brake, the second fastest of the
@@ -1085,7 +1097,7 @@ def restart_speed(par, u, counted):
     (:func:`wheel_gate_std`: the wheel as a bound), s, while the forces drive, its slip range where its force
     may be beyond the road's peak (``u.slip_range_sd``; 0 where not, and while braking: module docstring,
     "Beyond the road's peak"); (nan, 0, 0) when fewer than two wheels are counted."""
-    braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
+    braking = forces_brake(u)
     key = np.empty(4)
     n = 0
     for i in range(4):
@@ -1113,7 +1125,7 @@ def recovery_bound(par, u, excess, x, S):
     right after the restart comes back to the road's speed, not beyond the wheels that stayed on it.
     (The mirror bound, no faster than the slowest driven wheel, is not used: after a wheel spun, the RLS
     force lags and calls a wheel driven that already brakes.)"""
-    if not u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0:
+    if not forces_brake(u):
         return
     steady = -math.inf                 # the fastest wheel that did not spin up since the restart
     for i in range(4):
@@ -1158,11 +1170,10 @@ def filter_step(par, st, inp, out):
         bridged = False
         if gap:         # from the wheel that bounds v_X, as sure of it as the wheel gate is of that wheel
             x[0], vx_sd, slip_range = restart_speed(par, u, np.ones(4, dtype=np.bool_))
-            braking = u.fx[0] + u.fx[1] + u.fx[2] + u.fx[3] < 0.0
-            bridged, v_b, var_b, cov_b = bridge_restart(par, st, inp.ax, braking, x[0],
-                                                        math.hypot(vx_sd, x[0] * slip_range), T)
+            bridged, v_b, p00, p01, p11 = bridge_restart(par, st, inp.ax, forces_brake(u), x[0],
+                                                         math.hypot(vx_sd, x[0] * slip_range), T)
             if bridged:   # or from the reference carried across the gap, where that is surer
-                x[0], vx_sd, slip_range = v_b, math.sqrt(var_b), 0.0
+                x[0], vx_sd, slip_range = v_b, math.sqrt(p00), 0.0
         else:
             x[0] = (u.omega[0] + u.omega[1] + u.omega[2] + u.omega[3]) / 4.0 * par.vehicle.wheel_radius
         # the gyro offset: kept across a gap (the sensor's, not the filter's), with its standard deviation
@@ -1184,11 +1195,7 @@ def filter_step(par, st, inp, out):
         # knows no better, and the state message says so until v_X is measured (write_outputs); the filter's
         # own P is the wheel gate's, with which the gate takes the wheels that agree with the restart
         if bridged:
-            st.ref[0] = x[0]
-            st.ref_P[0, 0] = var_b
-            st.ref_P[0, 1] = cov_b
-            st.ref_P[1, 0] = cov_b
-            st.ref_P[1, 1] += par.accel_bias_drift * par.accel_bias_drift * T
+            reference_set(st, v_b, p00, p01, p11)
         else:
             reference_start(par, st, x[0], math.hypot(vx_sd, x[0] * slip_range), gap, T)
         st.bound_slip_sd = slip_range
