@@ -15,26 +15,30 @@ from vdse.estimator import Estimator
 RULES_OFF = {"forward_only": False, "wheel_gate_timeout": 0.0}
 
 
-def _replay(log, car, flt, rules, reference=True):
+def _replay(log, car, flt, rules, reference=True, rls=None):
     off = None if rules else dict(RULES_OFF, **({} if reference else {"wheel_drift_gate": 0.0}))
-    return Estimator(vehicle_file=ev.shipped_cars()[car], state_filter=flt, state_filter_overrides=off).replay(log)
+    return Estimator(vehicle_file=ev.shipped_cars()[car], state_filter=flt, state_filter_overrides=off,
+                     rls_overrides=rls).replay(log)
 
 
 def _vx_rmse(est, log):
     return float(np.sqrt(np.mean((np.asarray(est["vx"]) - np.asarray(log["true_vx"])) ** 2)))
 
 
-@pytest.mark.parametrize("scenario, car, rate, runaway", [
-    # the held brake at standstill reverses the car without the rules: v_X at -19 m/s by the log's end, its
-    # RMSE beyond the 1 m/s bar (1.3 m/s; 44 m/s before the gyro-offset state's z_6 row slowed the run-away)
-    ("abs_split_mu_brake", "paper_car", 1000.0, 1.0),
-    ("tcs_ice_pull_away", "suv", 100.0, 1.5),            # 3 m/s above the wheels once they roll freely
+@pytest.mark.parametrize("scenario, car, rate, runaway, rls", [
+    # a brake torque held at standstill and read as force (the RLS's hold off, as a tire-force stage of
+    # another make may do) reverses the car without the rules: v_X at -19 m/s by the log's end, its RMSE
+    # beyond the 1 m/s bar (1.3 m/s; 44 m/s before the gyro-offset state's z_6 row slowed the run-away)
+    ("abs_split_mu_brake", "paper_car", 1000.0, 1.0, {"brake_hold_speed": 0.0}),
+    # 1.4 m/s above the wheels once they roll freely (3 m/s with the old low-speed growth of Q_vx, which
+    # opened the wheel gate as the wheels spun up); RMSE 0.92 m/s, against 0.10 with the rules
+    ("tcs_ice_pull_away", "suv", 100.0, 0.5, None),
 ])
-def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway):
+def test_the_paper_constant_srckf_stays_bounded(scenario, car, rate, runaway, rls):
     log = ev.simulate_cached(scenario, 0, rate, None, None, car)
-    bounded = _vx_rmse(_replay(log, car, "srckf", True), log)
-    reference_only = _vx_rmse(_replay(log, car, "srckf", False), log)
-    unbounded = _vx_rmse(_replay(log, car, "srckf", False, reference=False), log)
+    bounded = _vx_rmse(_replay(log, car, "srckf", True, rls=rls), log)
+    reference_only = _vx_rmse(_replay(log, car, "srckf", False, rls=rls), log)
+    unbounded = _vx_rmse(_replay(log, car, "srckf", False, reference=False, rls=rls), log)
     assert bounded <= 1.0, bounded              # vdse evaluate's "bounded": v_X RMSE <= 1 m/s
     assert reference_only <= 1.0, reference_only
     assert unbounded > runaway, unbounded       # without them the gate locks itself out

@@ -86,14 +86,17 @@ def test_without_friction_the_correction_is_the_reference_road_and_exact():
     assert np.all(sd == 0.0)
 
 
-def test_below_low_speed_the_slip_fades_with_the_wheel_speed():
-    """A brake held at (near) rest carries its force without the rolling slip: at half of ``low_speed`` of
-    the wheel's own speed the correction and its sd are half those of a rolling wheel with the same force."""
+def test_the_slip_does_not_fade_at_low_speed():
+    """The slip a force explains is the force's, at any wheel speed: a brake held at (near) rest carries its
+    force without the rolling slip, but the RLS then reports the body's share of the force, not the brake's
+    command (services/tire_force_rls/core.py, "Locked wheels"), so the correction no longer fades with the
+    wheel's speed below ``low_speed`` as it did."""
     low = state_ckf.StateFilterConfig().low_speed
     lam, sd, _, _ = _slips()
     lam_slow, sd_slow, _, _ = _slips(wheel_speed=0.5 * low)
-    np.testing.assert_allclose(lam_slow, 0.5 * lam, rtol=1e-6)
-    np.testing.assert_allclose(sd_slow, 0.5 * sd, rtol=1e-6)
+    np.testing.assert_allclose(lam_slow, lam, rtol=1e-12)
+    np.testing.assert_allclose(sd_slow, sd, rtol=1e-12)
+    assert np.all(np.abs(lam) > 0.0)
 
 
 def test_a_force_the_lowest_road_carries_beyond_its_peak_leaves_the_slip_open_up_to_the_slip_controls_limit():

@@ -292,20 +292,23 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # the friction stage), and when the interval's lower end came to be the lower of the posterior's 5 % quantile
 # and its likelihood interval's (read by the state filter; mu_fl by <= 1.8e-4, v_X by <= 2.5e-7; changes of
 # the friction stage and the state filter, not of the gap logic:
-# test_without_gaps_the_gap_logic_changes_nothing holds bit for bit).
+# test_without_gaps_the_gap_logic_changes_nothing holds bit for bit), and when a braked wheel held near rest
+# came to carry the body's force and a wheel seen to lock to stay out of z_4 until it turns with the road again
+# (v_X at 2600 by 9e-6: a wheel locked at speed is now also held, its share of the body's force no longer
+# clipped to braking and its fx_std saying it is a guess; again changes outside the gap logic).
 STORED = {
     ('vx', 500): 17.644242256535925,
     ('vx', 1500): 11.07254171359888,
-    ('vx', 2600): 14.769190737471872,
-    ('vx', 3900): 8.29560078793146,
+    ('vx', 2600): 14.769199755104893,
+    ('vx', 3900): 8.295600781804781,
     ('vy', 500): 0.006561864421774982,
     ('vy', 1500): 0.059973687577633106,
-    ('vy', 2600): -0.029507551734214106,
-    ('vy', 3900): -0.09423104551542794,
+    ('vy', 2600): -0.02950240312625832,
+    ('vy', 3900): -0.09423091026361866,
     ('mu_fl', 500): 0.4946604472157897,
     ('mu_fl', 1500): 0.3133738242315181,
-    ('mu_fl', 2600): 0.7565684730774254,
-    ('mu_fl', 3900): 0.28253273789001865,
+    ('mu_fl', 2600): 0.7565680854681034,
+    ('mu_fl', 3900): 0.28253279313765806,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,

@@ -192,7 +192,8 @@ def test_compiled_filter_step_equals_oracle(kind):
         if u["speed_row"]:
             u2 = new_record(MODEL_INPUTS)
             u2[0] = u
-            z4, r4 = ckf_core.wheel_speed_measurement(par, u2[0], new[0]["wheel_excess"], x_p[0],
+            z4, r4 = ckf_core.wheel_speed_measurement(par, u2[0], new[0]["wheel_excess"],
+                                                      new[0]["wheel_slide"], x_p[0],
                                                       float((S_p @ S_p.T)[0, 0]), T)
             z.append(z4)
             R.append(r4)
@@ -331,12 +332,14 @@ def test_adaptive_noise_bounded_positive_definite():
 
 
 def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
-    """split_accel_brake stops with the brake torque held: the RLS then reads T = F_X R as a braking force.
-    With the low-speed terms (defaults) v_X stays at the wheel speeds (0); without them (low_speed = 0) and
-    without the forward bound Eq. 16 integrates that 'force' to about -1 m/s; the forward bound alone
-    (braking forces do not reverse the car) holds v_X at about 0 too."""
+    """split_accel_brake stops with the brake torque held. Read by Eq. 10, that torque is a braking force
+    T / R at rest; the RLS holds such a wheel (``brake_hold_speed``: the body's m a_x shared instead), so
+    v_X stays at 0 with the defaults, and so it does without the filter's low-speed terms and forward bound.
+    Without the hold and without both, Eq. 16 integrates the 'force' to about -1 m/s; the old defence
+    against it, Q_vx grown at low speed (``low_speed_q_vx``), or the forward bound alone (braking forces do
+    not reverse the car), holds v_X at about 0 too."""
     from services.sensor_sim import core as sim
-    from services.tire_force_rls.core import make_tire_force_estimator
+    from services.tire_force_rls.core import RLSConfig, make_tire_force_estimator
     from services.common.logformat import MEASURED
     scn = dataclasses.replace(sim.load_scenario("split_accel_brake"), duration=7.0)
     log = sim.simulate(scn, rate_hz=100, seed=0)
@@ -344,8 +347,8 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
     stop = (log["t"] >= 6.0) & (log["t"] <= 7.0)
     assert np.all(np.abs(log["true_vx"][stop]) < 0.11)
 
-    def worst_at_stop(cfg):
-        rls = make_tire_force_estimator(veh)
+    def worst_at_stop(cfg, rls_cfg=RLSConfig()):
+        rls = make_tire_force_estimator(veh, rls_cfg)
         ckf = ASRCKFStateFilter(veh, cfg)
         rs, cs, err = rls.initial_state(), ckf.initial_state(), []
         for k in range(len(log["t"])):
@@ -356,9 +359,12 @@ def test_brake_held_at_standstill_does_not_drive_vx_below_zero():
                 err.append(abs(out["vx"] - log["true_vx"][k]))
         return max(err)
 
+    no_hold = RLSConfig(brake_hold_speed=0.0)
     assert worst_at_stop(StateFilterConfig()) < 0.2
-    assert worst_at_stop(StateFilterConfig(low_speed=0.0, forward_only=False)) > 0.5
-    assert worst_at_stop(StateFilterConfig(low_speed=0.0)) < 0.2
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0, forward_only=False)) < 0.2
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0, forward_only=False), no_hold) > 0.5
+    assert worst_at_stop(StateFilterConfig(low_speed_q_vx=1.0, forward_only=False), no_hold) < 0.2
+    assert worst_at_stop(StateFilterConfig(low_speed=0.0), no_hold) < 0.2
 
 
 def test_relaxation_gain_is_a_share_of_the_step():
@@ -400,23 +406,25 @@ def test_normalized_innovation_squared_is_the_quadratic_form():
 
 
 def test_a_pull_away_on_ice_keeps_the_spinning_wheels_out(tmp_path):
-    """tcs_ice_pull_away: all four wheels spin up together at t ~ 0.8-1 s with the car at walking pace, inside
-    the wide low-speed gate. The spin-up gate (wheel speed change against the measured a_X) keeps them out of
-    z_4, on its own (the kinematic reference off) and with the reference; without both (``wheel_spin_gate`` =
-    10^6 m/s, ``wheel_drift_gate`` = 0) v_X follows them. Measured (seeds 0-2, 100 Hz and 1 kHz):
-    0.33-0.34 m/s worst error after 1.5 s with the gate, 1.13-1.45 m/s without; the bounds leave room for
-    rounding and tire-model differences, not for the failure."""
+    """tcs_ice_pull_away: all four wheels spin up together at t ~ 0.8-1 s with the car at walking pace. With
+    the wheel gate wide at low speed (``low_speed_q_vx`` = 1, the old default: Q_vx grown there) they were
+    inside it; the spin-up gate (wheel speed change against the measured a_X) keeps them out of z_4, on its
+    own (the kinematic reference off), and without it (``wheel_spin_gate`` = 10^6 m/s) v_X follows them.
+    With the shipped defaults (no low-speed growth, the kinematic reference on) v_X stays closer still.
+    Measured (seeds 0-2, 100 Hz and 1 kHz): 0.33-0.34 m/s worst error after 1.5 s with the spin gate alone,
+    1.13-1.40 m/s without it, 0.13-0.15 with the defaults; the bounds leave room for rounding and tire-model
+    differences, not for the failure."""
     from vdse import evaluation as ev
     from vdse.estimator import Estimator
 
     log = ev.simulate_cached("tcs_ice_pull_away", seed=0, rate_hz=100.0, duration=4.0)
     gate_only = tmp_path / "spin_gate_only.toml"              # the kinematic reference off: the spin gate alone
-    gate_only.write_text("[state_filter]\nwheel_drift_gate = 0.0\n")
+    gate_only.write_text("[state_filter]\nwheel_drift_gate = 0.0\nlow_speed_q_vx = 1.0\n")
     off = tmp_path / "no_gate.toml"
-    off.write_text("[state_filter]\nwheel_spin_gate = 1e6\nwheel_drift_gate = 0.0\n")
+    off.write_text("[state_filter]\nwheel_spin_gate = 1e6\nwheel_drift_gate = 0.0\nlow_speed_q_vx = 1.0\n")
     after = log["t"] > 1.5
     err_gate = np.abs(Estimator(vehicle_file=gate_only).replay(log)["vx"] - log["true_vx"])[after].max()
     err_none = np.abs(Estimator(vehicle_file=off).replay(log)["vx"] - log["true_vx"])[after].max()
     err_both = np.abs(Estimator().replay(log)["vx"] - log["true_vx"])[after].max()
     assert err_gate < 0.5 < 1.0 < err_none, (err_gate, err_none)
-    assert err_both < 0.5, err_both
+    assert err_both < 0.25, err_both

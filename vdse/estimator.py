@@ -205,14 +205,20 @@ class Estimator:
         Overrides the state filter's ``mu_feedback`` ("upper", "estimate" or "off").
     state_filter_overrides : mapping, optional
         Further ``StateFilterConfig`` fields to override (e.g. ``{"yaw_rate_offset_std": 0.0}``).
+    rls_overrides : mapping, optional
+        ``RLSConfig`` fields to override (e.g. ``{"brake_hold_speed": 0.0}``).
     """
 
     def __init__(self, vehicle: VehicleConfig | None = None, state_filter: str = "asrckf", mu_method: str = "sp",
                  vehicle_file: str | Path | None = None, mu_feedback: str | None = None,
-                 state_filter_overrides: Mapping[str, object] | None = None):
+                 state_filter_overrides: Mapping[str, object] | None = None,
+                 rls_overrides: Mapping[str, object] | None = None):
         import dataclasses
         self.vehicle = vehicle or load_vehicle(vehicle_file)
-        self.rls = rls.make_tire_force_estimator(self.vehicle, load_stage_config(rls.RLSConfig, "rls", vehicle_file))
+        rls_cfg = load_stage_config(rls.RLSConfig, "rls", vehicle_file)
+        if rls_overrides:
+            rls_cfg = dataclasses.replace(rls_cfg, **rls_overrides)
+        self.rls = rls.make_tire_force_estimator(self.vehicle, rls_cfg)
         ckf_cfg = load_stage_config(state_ckf.StateFilterConfig, "state_filter", vehicle_file)
         overrides = dict(state_filter_overrides or {})
         if mu_feedback is not None:

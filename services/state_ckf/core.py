@@ -80,13 +80,20 @@ make them independent). It fails where every wheel slips more than its force
 explains at once (ABS or TCS on all four wheels, or all four on ice at the friction limit): then no wheel
 enters, and the kinematic reference (below) takes z_4's place until a wheel rolls freely again.
 
-Spin-up (``wheel_spin_gate``, ``wheel_spin_time``). Below ``low_speed`` the gate is wide (Q_vx grows there),
-and at a pull-away on ice every wheel spins up together (+2 m/s in 0.1 s with the car at 0.1 m/s): the gate
+Spin-up (``wheel_spin_gate``, ``wheel_spin_time``, ``wheel_slide_time``). Below ``low_speed`` the gate was
+wide (Q_vx grew there: "low speed" below), and at a pull-away on ice every wheel spins up together (+2 m/s in 0.1 s with the car at 0.1 m/s): the gate
 let them in, v_X followed them to 1.5 m/s and never came back (tcs_ice_pull_away). A wheel's evidence
 against itself: its speed change against the measured a_X. e_i <- (e_i + dv_i - a_X T) exp(-T/tau), tau =
 ``wheel_spin_time`` (0.25 s), a high-pass of the wheel's speed beyond the body's; a wheel whose e_i exceeds
 ``wheel_spin_gate`` (0.5 m/s, i.e. 2 m/s^2 beyond a_X held for tau) in the direction of its force (ahead
-while driving, behind while braking: spinning or locking) stays out of z_4. Per-sample noise does not
+while driving, behind while braking: spinning or locking) stays out of z_4. A wheel that the gate saw lock or spin up stays out until it turns
+with the road again (``st.wheel_slide``, :func:`wheel_slide_update`): the gate's high-pass forgets a slip that
+holds (in 0.1 s at the end of a split-mu stop, where ABS hands over below walking speed and every wheel
+locks while the car still moves at 1.2 m/s, the right rear wheel at 0.8 m/s came back in and took v_X 0.4 m/s
+below the car with 0.05 m/s of confidence), while its offset from the kinematic reference (below) keeps it:
+the latch is cleared once that offset is back within ``wheel_drift_gate`` of what it was before the slide (its
+offset when the gate fired, less e_i), or after ``wheel_slide_time`` (1 s: ABS releases a locked wheel, and
+a car stops from walking speed, well within it; a gate misled by a grade holds the wheel no longer). Per-sample noise does not
 accumulate in e_i (0.02 m/s at the shipped sensors); a grade adds g sin(theta) tau to it against the force
 when driving uphill or braking downhill, and with it beyond the gate (a grade steeper than 20 %) when
 driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught by
@@ -181,11 +188,16 @@ covariance tripled while the error halved). Their process noise is ``slip_angle_
 error); a start (and a restart) sets them to the kinematic angles with ``initial_slip_angle_std``. With
 ``relaxation_length = 0`` they follow the kinematic angle and F_y is the paper's.
 
-Extension: low speed and standstill (``low_speed``). Below it the model's v_X rate is wrong (a brake
-torque held while the car stops reads as a braking force: the RLS sees T = F_X R with the wheel at rest, so
-Eq. 16 drove v_X to -1.6 m/s at standstill) and the lateral model is singular (slip angles of Eq. 7 divide
-by the speed). Below ``low_speed`` of the prior v_X: Q_vx grows linearly to ``low_speed_q_vx`` at
-standstill, so the wheel speeds hold v_X; a row z_5: v_Y = 0 is measured with a standard deviation of
+Extension: low speed and standstill (``low_speed``). Below it the lateral model is singular (slip angles of
+Eq. 7 divide by the speed). Its v_X rate used to be wrong as well (a brake torque held while the car stops
+read as a braking force: the RLS saw T = F_X R with the wheel at rest, so Eq. 16 drove v_X to -1.6 m/s at
+standstill), and Q_vx grew below ``low_speed`` to ``low_speed_q_vx`` at standstill so that the wheel speeds
+held v_X. The RLS now gives a braked wheel held near rest the body's share of m a_x (services/tire_force_rls/
+core.py, "Locked wheels"), so Eq. 16 at rest is the accelerometer's and ``low_speed_q_vx`` is 0 by default:
+with it, the end of a split-mu ABS stop (every wheel locked below 1.5 m/s, then the body rocking on its
+tires at up to 0.4 m/s) followed the locked wheels, and abs_split_mu_brake's v_X RMSE was 0.063 m/s on the
+paper car (0.040 without it; the share of the last 1.5 s of the stop in it: 0.033). Below ``low_speed`` of
+the prior v_X: a row z_5: v_Y = 0 is measured with a standard deviation of
 ``rest_vy_std`` / (1 - |v_X|/low_speed), which holds v_Y at 0 at rest and fades out towards ``low_speed``
 (no step when the car leaves that regime); beta is atan2(v_Y, max(|v_X|, low_speed)), 0 at rest and
 continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
@@ -341,6 +353,9 @@ class StateFilterConfig:
         a_X by more than this over the last ``wheel_spin_time`` [m/s] (module docstring, "spin-up").
     wheel_spin_time : float
         The time constant of that comparison [s].
+    wheel_slide_time : float
+        A wheel that the spin-up gate saw lock or spin up stays out of z_4 until its offset from the kinematic
+        reference is back to what it was, at most this long [s] (module docstring, "spin-up"; 0: not at all).
     wheel_drift_gate : float
         A wheel stays out of z_4 while its speed runs ahead of (driving) or behind (braking) the kinematic
         reference by more than this, or more than ``wheel_gate_sigmas`` of the reference's and the wheel's
@@ -371,7 +386,8 @@ class StateFilterConfig:
     low_speed : float
         Below this prior |v_X| [m/s] the low-speed terms apply (0: off, the paper).
     low_speed_q_vx : float
-        Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``).
+        Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``; 0 by default
+        since the RLS holds a braked wheel at rest: module docstring, "low speed").
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
     rest_yaw_rate_std : float
@@ -433,6 +449,7 @@ class StateFilterConfig:
     wheel_gate_slip_gain: float = field(default=0.2, metadata=_nonneg)
     wheel_spin_gate: float = field(default=0.5, metadata=_pos)
     wheel_spin_time: float = field(default=0.25, metadata=_pos)
+    wheel_slide_time: float = field(default=1.0, metadata=_nonneg)
     wheel_drift_gate: float = field(default=0.15, metadata=_nonneg)
     free_rolling_utilization: float = field(default=0.05, metadata=_nonneg)
     accel_offset_std: float = field(default=0.05, metadata=_pos)
@@ -442,7 +459,7 @@ class StateFilterConfig:
     forward_only: bool = True
     wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
-    low_speed_q_vx: float = field(default=1.0, metadata=_nonneg)
+    low_speed_q_vx: float = field(default=0.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     rest_yaw_rate_std: float = field(default=0.002, metadata=_pos)
     yaw_rate_offset_std: float = field(default=math.radians(0.3), metadata=_nonneg)
@@ -482,6 +499,9 @@ STATE = np.dtype([
     ("check", SELF_CHECK),        # the self-checks of the vehicle file (selfcheck.py)
     ("wheel_speed_prev", "f8", (4,)),  # each wheel's slip-corrected CG speed of the previous sample [m/s]
     ("wheel_excess", "f8", (4,)),      # its change beyond the integrated a_X, fading with wheel_spin_time [m/s]
+    ("wheel_slide", "f8", (4,)),       # -1: locked, +1: spun up (the spin-up gate fired), until it rolls again
+    ("wheel_slide_offset", "f8", (4,)),  # its slip-corrected speed less the reference's before it slid [m/s]
+    ("wheel_slide_since", "f8", (4,)),   # [s] when the latch was set
     ("ref", "f8", (2,)),               # the kinematic reference: speed [m/s] and the accelerometer's bias [m/s^2]
     ("ref_P", "f8", (2, 2)),           # its covariance
     ("ref_rejected", "f8"),            # [s] its gate has turned away every free-rolling wheel in z_4 this long
@@ -604,9 +624,9 @@ def explained_slip(par, inp, u, i, floor):
     carries it) carries this force beyond its peak too, at a slip up to ``slip_control_limit``
     (|F_X| / F_z >= mu_lo mu'_0(``slip_control_limit`` / mu_lo), Eq. 4's similarity), the slip may be anywhere
     up to that limit (module docstring, "Beyond the road's peak"): ``u.slip_range_sd[i]`` =
-    (``slip_control_limit`` - lambda(mu_lo)) / (2 x 1.645), else 0. Below ``low_speed`` of the wheel's own
-    speed omega_i R all fade linearly to 0: a brake held at or near rest carries its force without the
-    rolling slip the curve describes. Without a friction message (or ``mu_feedback = "off"``) mu_i =
+    (``slip_control_limit`` - lambda(mu_lo)) / (2 x 1.645), else 0. (A brake that holds its wheel near rest
+    carries its force without the rolling slip the curve describes; the RLS gives such a wheel the body's
+    share of the force, not the commanded torque's: services/tire_force_rls/core.py, "Locked wheels".) Without a friction message (or ``mu_feedback = "off"``) mu_i =
     ``initial_mu`` and sd = 0. Sets ``u.small_slip[i]``, ``u.slip_sd[i]`` and ``u.slip_range_sd[i]``."""
     if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
         mc = lo = hi = par.initial_mu
@@ -624,13 +644,12 @@ def explained_slip(par, inp, u, i, floor):
     mc = min(max(min(max(mc, par.mu_min), par.mu_max), carried), hi)
     own = min(max(min(max(lo, par.mu_min), par.mu_max), util / peak), hi)   # the lowest road of this wheel's data
     lo = max(own, floor)
-    roll = min(abs(u.omega[i]) * par.vehicle.wheel_radius / par.low_speed, 1.0) if par.low_speed > 0.0 else 1.0
     lam = pure_slip_of_utilization(par.tire, util, mc)
-    u.small_slip[i] = sign(u.fx[i]) * lam * roll
+    u.small_slip[i] = sign(u.fx[i]) * lam
     most = pure_slip_of_utilization(par.tire, util, lo)
     if hi > lo:
         least = pure_slip_of_utilization(par.tire, util, hi)
-        u.slip_sd[i] = (most - least) / (2.0 * Z90) * roll
+        u.slip_sd[i] = (most - least) / (2.0 * Z90)
     else:
         u.slip_sd[i] = 0.0
     if util > 0.0 and util >= own * abs(mu_x0(par.tire, par.slip_control_limit / own)):
@@ -638,7 +657,7 @@ def explained_slip(par, inp, u, i, floor):
         # the wheel's own: the car's acceleration (``floor``) does not say which wheel's road carries it
         rising = most if lo == own else pure_slip_of_utilization(par.tire, util, own)
         beyond = par.slip_control_limit - rising
-        u.slip_range_sd[i] = max(beyond, 0.0) / (2.0 * Z90) * roll
+        u.slip_range_sd[i] = max(beyond, 0.0) / (2.0 * Z90)
     else:
         u.slip_range_sd[i] = 0.0
 
@@ -663,6 +682,34 @@ def wheel_excess_update(par, st, u, ax, T, restart):
         else:
             st.wheel_excess[i] = (st.wheel_excess[i] + (v - st.wheel_speed_prev[i]) - ax * T) * fade
         st.wheel_speed_prev[i] = v
+
+
+@njit
+def wheel_slide_update(par, st, u, excess, t, restart):
+    """Each wheel's slide latch (module docstring, "spin-up"): set when the spin-up gate fires in the direction
+    of the wheel's force (e_i < -``wheel_spin_gate`` braking: locking; > it driving: spinning up), with the
+    wheel's offset from the kinematic reference before it (its offset now less e_i, the change that the gate
+    saw); cleared once that offset is back within ``wheel_drift_gate`` of it (the wheel turns with the road
+    again, as far as the accelerometer integrated tells), after ``wheel_slide_time`` (a slide that lasts is
+    a slip controller's steady slip, which the drift gate and the slip range judge, or a gate misled by a
+    grade), and at a (re)start. Off without a reference (``wheel_drift_gate = 0``)."""
+    for i in range(4):
+        if restart or par.wheel_drift_gate <= 0.0 or par.wheel_slide_time <= 0.0:
+            st.wheel_slide[i] = 0.0
+            continue
+        d = u.wheel_speed[i] - st.ref[0]
+        if st.wheel_slide[i] != 0.0:
+            if (st.wheel_slide[i] * (d - st.wheel_slide_offset[i]) <= par.wheel_drift_gate
+                    or t - st.wheel_slide_since[i] > par.wheel_slide_time):
+                st.wheel_slide[i] = 0.0
+        elif excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0:
+            st.wheel_slide[i] = -1.0
+            st.wheel_slide_offset[i] = d - excess[i]
+            st.wheel_slide_since[i] = t
+        elif excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0:
+            st.wheel_slide[i] = 1.0
+            st.wheel_slide_offset[i] = d - excess[i]
+            st.wheel_slide_since[i] = t
 
 
 @njit
@@ -891,7 +938,7 @@ def raise_vx_variance(out, var):
 
 
 @njit
-def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
+def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
     the prior, weighted by 1/sigma_i^2. Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
     (nan, nan) when no wheel agrees."""
@@ -903,7 +950,7 @@ def wheel_speed_measurement(par, u, excess, vx_prior, var_vx_prior, T):
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
         u.speed_weights[i] = 0.0
         spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
-            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0) or u.wheel_drift[i] != 0.0
+            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0) or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w
@@ -969,7 +1016,7 @@ def gate_watchdog(par, st, t, u, x, S):
         return
     counted = np.ones(4, dtype=np.bool_)
     for i in range(4):
-        counted[i] = u.wheel_drift[i] == 0.0
+        counted[i] = u.wheel_drift[i] == 0.0 and st.wheel_slide[i] == 0.0
     v, sd, slip_range = restart_speed(par, u, counted)
     if math.isnan(v):
         return
@@ -1222,12 +1269,13 @@ def filter_step(par, st, inp, out):
     u.ref_var = st.ref_P[0, 0]
     for i in range(4):
         u.wheel_drift[i] = 1.0 if drifting(par, st, u, i) else 0.0
+    wheel_slide_update(par, st, u, st.wheel_excess, t, st.started == 0.0)
     if par.wheel_speed_measurement != 0.0:
         if st.started == 0.0:
             st.wheel_seen = t
         else:
             gate_watchdog(par, st, t, u, x, S)
-        z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, x[0], vx_variance(S), T)
+        z4, r4 = wheel_speed_measurement(par, u, st.wheel_excess, st.wheel_slide, x[0], vx_variance(S), T)
         if wheel_below_peak_in_z4(u):
             st.bound_slip_sd = 0.0      # v_X measured, not only bounded (module docstring, "Beyond the road's peak")
         if u.speed_row != 0.0:

@@ -54,6 +54,16 @@ holds it: the torque it transmits is no longer the reported torque, so Eq. 10 wo
 commanded brake torque into tire force. For such wheels the force is taken from the body instead: the
 IMU's m a_x minus the forces of the rolling wheels, shared among the locked wheels in proportion to F_z,
 and the RLS of that wheel restarts from there.
+
+A braked wheel that turns slower than ``brake_hold_speed`` (|omega| R, 1 m/s) is held the same way, whatever
+the other wheels do: a friction brake's torque is its command only while the wheel slides against the pads;
+near rest the pads stick and the brake transmits what the tire pushes back, up to the command (the
+simulator's brake fades as tanh(omega / 3 rad/s)). So at the end of a stop, where ABS lets every wheel lock
+below a walking speed, and at rest on the brake, where the car rocks on its tires' compliance, Eq. 10 would
+read the whole commanded torque as tire force (3.8 kN on each front wheel of the paper car at rest, a
+deceleration of 8 m/s^2 that the state filter's Eq. 17 then integrated). With every wheel held, the forces
+are m a_x shared by F_z, of either sign (the tires push the body back as it rocks). The sum is the body's;
+the share is a guess, and ``fx_std`` says so: each held wheel's is raised by its whole force.
 """
 from __future__ import annotations
 
@@ -89,6 +99,9 @@ class RLSConfig:
         A braked wheel is locked when its omega R is below this share of the fastest wheel's.
     lock_speed : float
         ... and the fastest wheel's omega R is above this [m/s].
+    brake_hold_speed : float
+        A braked wheel turning slower than this (|omega| R) is held by its brake, whatever the others do: its
+        torque is not the reported one (module docstring, "Locked wheels"; 0: off) [m/s].
     gap_time : float
         A step longer than this [s] (or not positive) is a gap: the RLS, the differentiator and the torque
         lag restart from the current sample.
@@ -106,6 +119,7 @@ class RLSConfig:
     torque_lag: float = field(default=0.015, metadata={"lo": 0.0, "hi": 1.0})
     lock_ratio: float = field(default=0.3, metadata={"lo": 0.0, "hi": 1.0})
     lock_speed: float = field(default=2.0, metadata={"lo": 0.0})
+    brake_hold_speed: float = field(default=1.0, metadata={"lo": 0.0})
     gap_time: float = field(default=0.1, metadata={"lo": 0.0, "lo_open": True})
     recovery_time: float = field(default=0.1, metadata={"lo": 0.0})
     noise_time: float = field(default=0.2, metadata={"lo": 0.0, "lo_open": True})
@@ -166,18 +180,23 @@ def rls_update(theta, P, y, psi, forgetting):
 
 
 @njit
-def locked_wheel_forces(par, omega, torque, fz, ax, theta):
-    """Replace the force of locked, braked wheels by the body's share (module docstring), in theta (4,)."""
+def locked_wheel_forces(par, omega, torque, fz, ax, theta, held):
+    """Replace the force of locked, braked wheels and of braked wheels held near rest by the body's share
+    (module docstring, "Locked wheels"), in theta (4,); ``held`` (4,) is set to 1 for the latter."""
     Rw = par.vehicle.wheel_radius
     v_ref = omega[0] * Rw
     for i in range(1, 4):
         v_ref = max(v_ref, omega[i] * Rw)
     locked = np.zeros(4, dtype=np.bool_)
     n_locked = 0
+    n_held = 0
     for i in range(4):
-        locked[i] = omega[i] * Rw < par.lock_ratio * v_ref and torque[i] < 0.0 and v_ref > par.lock_speed
+        held[i] = 1.0 if torque[i] < 0.0 and abs(omega[i]) * Rw < par.brake_hold_speed else 0.0
+        n_held += 1 if held[i] != 0.0 else 0
+        locked[i] = held[i] != 0.0 or (omega[i] * Rw < par.lock_ratio * v_ref and torque[i] < 0.0
+                                       and v_ref > par.lock_speed)
         n_locked += 1 if locked[i] else 0
-    if n_locked == 0 or n_locked == 4:
+    if n_locked == 0 or (n_locked == 4 and n_held == 0):
         return
     rest_sum = 0.0
     fz_sum = 0.0
@@ -186,10 +205,12 @@ def locked_wheel_forces(par, omega, torque, fz, ax, theta):
             fz_sum += fz[i]
         else:
             rest_sum += theta[i]
-    rest = min(par.vehicle.mass * ax - rest_sum, 0.0)
+    rest = par.vehicle.mass * ax - rest_sum
+    if n_held == 0:         # sliding on locked wheels at speed: they brake
+        rest = min(rest, 0.0)
     for i in range(4):
         if locked[i]:
-            theta[i] = rest * (fz[i] / fz_sum)
+            theta[i] = rest * (fz[i] / max(fz_sum, 1.0))
 
 
 @njit
@@ -222,11 +243,12 @@ def rls_step(par, st, inp, out):
         st.omega_prev[i] = omega
         st.domega[i] = domega
         st.torque_act[i] = torque
-    locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx)
+    held = np.zeros(4)
+    locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx, held)
     for i in range(4):
         st.theta[i] = out.fx[i]
         sd = math.sqrt(st.P[i] * st.residual_var[i] / (1.0 + lam))
-        out.fx_std[i] = sd + par.force_std_floor * abs(out.fx[i])
+        out.fx_std[i] = sd + (par.force_std_floor + held[i]) * abs(out.fx[i])
     out.recovering = 1.0 if inp.t < st.recover_until else 0.0
     st.started = 1.0
     st.t_prev = inp.t
