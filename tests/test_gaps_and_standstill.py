@@ -83,3 +83,22 @@ def test_standstill_holds_vy_and_beta_and_leaves_without_a_transient():
     assert moving.sum() > 100 and np.all(est["low_speed"][moving] == 0.0)
     beta_err = np.degrees(np.abs(est["beta"][moving] - log["true_beta"][moving]))
     assert np.percentile(beta_err, 99) < 1.0, np.percentile(beta_err, 99)
+
+
+def test_at_rest_the_yaw_rate_follows_the_gyro_where_eq18_is_singular():
+    """abs_split_mu_brake, paper car: at the end of the split-mu stop the car pivots about its locked wheels
+    and then rocks on its tires at rest (the true yaw rate up to 0.49 rad/s). Eq. 18's yaw moment comes from
+    slip angles that are singular there; with ``low_speed_q_r`` the filter's r follows the gyro (error within
+    2x the gyro's own, 0.010 against 0.0053 rad/s when this was written), without it its model holds r back
+    (0.022)."""
+    from services.sensor_sim import core as sim
+    log = sim.simulate(sim.load_scenario("abs_split_mu_brake"), rate_hz=100, seed=0)
+    late = np.asarray(log["t"]) > 8.8
+    gyro = np.sqrt(np.mean((np.asarray(log["yaw_rate"]) - log["true_yaw_rate"])[late] ** 2))
+
+    def rms(**kw):
+        est = Estimator(state_filter_overrides=kw).replay(log)
+        return float(np.sqrt(np.mean((np.asarray(est["yaw_rate"]) - log["true_yaw_rate"])[late] ** 2)))
+
+    assert rms() < 2.0 * gyro
+    assert rms(low_speed_q_r=0.0) > 3.0 * gyro

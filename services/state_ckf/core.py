@@ -196,7 +196,12 @@ held v_X. The RLS now gives a braked wheel held near rest the body's share of m 
 core.py, "Locked wheels"), so Eq. 16 at rest is the accelerometer's and ``low_speed_q_vx`` is 0 by default:
 with it, the end of a split-mu ABS stop (every wheel locked below 1.5 m/s, then the body rocking on its
 tires at up to 0.4 m/s) followed the locked wheels, and abs_split_mu_brake's v_X RMSE was 0.063 m/s on the
-paper car (0.040 without it; the share of the last 1.5 s of the stop in it: 0.033). Below ``low_speed`` of
+paper car (0.040 without it; the share of the last 1.5 s of the stop in it: 0.033). The yaw rate's rate,
+Eq. 18's yaw moment, comes from those singular slip angles: below ``low_speed`` Q_r grows linearly to
+``low_speed_q_r`` = 1 (rad/s)^2/s at rest (sqrt(q 0.1 s) = 0.3 rad/s: the yaw rate may change by 18 deg/s in
+0.1 s, as the body does when it pivots about its locked wheels at the end of a split-mu stop and then rocks
+on its tires at rest, 0.5 rad/s at 2 Hz in the simulator), so r follows the gyro there (abs_split_mu_brake,
+paper car, after 8.8 s: 0.010 rad/s RMSE against the gyro's own 0.005, 0.022 without). Below ``low_speed`` of
 the prior v_X: a row z_5: v_Y = 0 is measured with a standard deviation of
 ``rest_vy_std`` / (1 - |v_X|/low_speed), which holds v_Y at 0 at rest and fades out towards ``low_speed``
 (no step when the car leaves that regime); beta is atan2(v_Y, max(|v_X|, low_speed)), 0 at rest and
@@ -388,6 +393,9 @@ class StateFilterConfig:
     low_speed_q_vx : float
         Density added to q_vx at standstill [(m/s)^2/s] (linear in speed up to ``low_speed``; 0 by default
         since the RLS holds a braked wheel at rest: module docstring, "low speed").
+    low_speed_q_r : float
+        Density added to q_r at standstill [(rad/s)^2/s] (linear in speed up to ``low_speed``): Eq. 18's yaw
+        moment comes from slip angles that are singular there (module docstring, "low speed").
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
     rest_yaw_rate_std : float
@@ -460,6 +468,7 @@ class StateFilterConfig:
     wheel_gate_timeout: float = field(default=1.0, metadata=_nonneg)
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=0.0, metadata=_nonneg)
+    low_speed_q_r: float = field(default=1.0, metadata=_nonneg)
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     rest_yaw_rate_std: float = field(default=0.002, metadata=_pos)
     yaw_rate_offset_std: float = field(default=math.radians(0.3), metadata=_nonneg)
@@ -525,7 +534,8 @@ INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 @njit
 def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
     """Q(k-1) for a step of T s, diagonal: T x the density of Eq. 21 (adaptive) or ``q_fixed``, bounded by
-    Eq. 35, plus the low-speed term on v_X (``low_speed``, ``low_speed_q_vx``; ``vx_prior`` = the prior); the
+    Eq. 35, plus the low-speed terms on v_X and r (``low_speed``, ``low_speed_q_vx``, ``low_speed_q_r``;
+    ``vx_prior`` = the prior); the
     relaxed slip angles T x ``slip_angle_q``; the gyro offset T x ``yaw_rate_offset_drift``^2 (0 without an
     offset state, ``yaw_rate_offset_std = 0``)."""
     for i in range(3):
@@ -535,8 +545,8 @@ def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
             v = (par.c_q[3 * i] * abs(z_prev[0]) + par.c_q[3 * i + 1] * abs(z_prev[1])
                  + par.c_q[3 * i + 2] * abs(z_prev[2]))
             q = min(max((v + par.d_q[i]) / (par.kappa[i] * mu_max + par.rho[i]), par.q_min[i]), par.q_max[i])
-        if i == 0 and par.low_speed > 0.0:
-            q += par.low_speed_q_vx * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
+        if par.low_speed > 0.0 and i != 1:
+            q += (par.low_speed_q_vx if i == 0 else par.low_speed_q_r) * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
         Q[i] = q * T
     for i in range(ALPHA, ALPHA + 4):
         Q[i] = par.slip_angle_q * T
