@@ -81,24 +81,25 @@ explains at once (ABS or TCS on all four wheels, or all four on ice at the frict
 enters, and the kinematic reference (below) takes z_4's place until a wheel rolls freely again.
 
 Spin-up (``wheel_spin_gate``, ``wheel_spin_time``, ``wheel_slide_time``). Below ``low_speed`` the gate was
-wide (Q_vx grew there: "low speed" below), and at a pull-away on ice every wheel spins up together (+2 m/s in 0.1 s with the car at 0.1 m/s): the gate
-let them in, v_X followed them to 1.5 m/s and never came back (tcs_ice_pull_away). A wheel's evidence
-against itself: its speed change against the measured a_X. e_i <- (e_i + dv_i - a_X T) exp(-T/tau), tau =
-``wheel_spin_time`` (0.25 s), a high-pass of the wheel's speed beyond the body's; a wheel whose e_i exceeds
-``wheel_spin_gate`` (0.5 m/s, i.e. 2 m/s^2 beyond a_X held for tau) in the direction of its force (ahead
-while driving, behind while braking: spinning or locking) stays out of z_4. A wheel that the gate saw lock or spin up stays out until it turns
-with the road again (``st.wheel_slide``, :func:`wheel_slide_update`): the gate's high-pass forgets a slip that
-holds (in 0.1 s at the end of a split-mu stop, where ABS hands over below walking speed and every wheel
-locks while the car still moves at 1.2 m/s, the right rear wheel at 0.8 m/s came back in and took v_X 0.4 m/s
-below the car with 0.05 m/s of confidence), while its offset from the kinematic reference (below) keeps it:
-the latch is cleared once that offset is back within ``wheel_drift_gate`` of what it was before the slide (its
-offset when the gate fired, less e_i), or after ``wheel_slide_time`` (1 s: ABS releases a locked wheel, and
-a car stops from walking speed, well within it; a gate misled by a grade holds the wheel no longer). Per-sample noise does not
+wide (Q_vx grew there: "low speed" below), and at a pull-away on ice every wheel spins up together (+2 m/s in
+0.1 s with the car at 0.1 m/s): the gate let them in, v_X followed them to 1.5 m/s and never came back
+(tcs_ice_pull_away). A wheel's evidence against itself: its speed change against the measured a_X. e_i <- (e_i
++ dv_i - a_X T) exp(-T/tau), tau = ``wheel_spin_time`` (0.25 s), a high-pass of the wheel's speed beyond the
+body's; a wheel whose e_i exceeds ``wheel_spin_gate`` (0.5 m/s, i.e. 2 m/s^2 beyond a_X held for tau) in the
+direction of its force (ahead while driving, behind while braking: spinning or locking) stays out of z_4
+(:func:`spin_gate`). A wheel that the gate saw lock or spin up stays out until it turns with the road again
+(``st.wheel_slide``, :func:`wheel_slide_update`): the gate's high-pass forgets a slip that holds (in 0.1 s at
+the end of a split-mu stop, where ABS hands over below walking speed and every wheel locks while the car still
+moves at 1.2 m/s, the right rear wheel at 0.8 m/s came back in and took v_X 0.4 m/s below the car with 0.05
+m/s of confidence), while its offset from the kinematic reference (below) keeps it: the latch is cleared once
+that offset is back within ``wheel_drift_gate`` of what it was before the slide (its offset when the gate
+fired, less e_i), or after ``wheel_slide_time`` (1 s: ABS releases a locked wheel, and a car stops from
+walking speed, well within it; a gate misled by a grade holds the wheel no longer). Per-sample noise does not
 accumulate in e_i (0.02 m/s at the shipped sensors); a grade adds g sin(theta) tau to it against the force
-when driving uphill or braking downhill, and with it beyond the gate (a grade steeper than 20 %) when
-driving downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught by
-it: all four wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the
-body does, agree with each other, and once the prior has followed them nothing in the wheel speeds tells.
+when driving uphill or braking downhill, and with it beyond the gate (a grade steeper than 20 %) when driving
+downhill or braking uphill, where the wheels then stay out and v_X follows Eq. 17. Not caught by it: all four
+wheels at a *steady* slip (TCS holding 12 % on ice for seconds): their speeds then change as the body does,
+agree with each other, and once the prior has followed them nothing in the wheel speeds tells.
 
 Kinematic reference (``wheel_drift_gate``, ``free_rolling_utilization``, ``accel_offset_std``,
 ``accel_bias_drift``, ``reference_restart_time``). What does tell is the accelerometer, on a path of its own: v_k' = a_X - b + r v_Y,
@@ -538,6 +539,8 @@ def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
     ``vx_prior`` = the prior); the
     relaxed slip angles T x ``slip_angle_q``; the gyro offset T x ``yaw_rate_offset_drift``^2 (0 without an
     offset state, ``yaw_rate_offset_std = 0``)."""
+    fade = max(0.0, 1.0 - abs(vx_prior) / par.low_speed) if par.low_speed > 0.0 else 0.0
+    low = (par.low_speed_q_vx * fade, 0.0, par.low_speed_q_r * fade)     # v_X, v_Y, r
     for i in range(3):
         if par.adaptive_noise == 0.0:
             q = par.q_fixed[i]
@@ -545,9 +548,7 @@ def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
             v = (par.c_q[3 * i] * abs(z_prev[0]) + par.c_q[3 * i + 1] * abs(z_prev[1])
                  + par.c_q[3 * i + 2] * abs(z_prev[2]))
             q = min(max((v + par.d_q[i]) / (par.kappa[i] * mu_max + par.rho[i]), par.q_min[i]), par.q_max[i])
-        if par.low_speed > 0.0 and i != 1:
-            q += (par.low_speed_q_vx if i == 0 else par.low_speed_q_r) * max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
-        Q[i] = q * T
+        Q[i] = (q + low[i]) * T
     for i in range(ALPHA, ALPHA + 4):
         Q[i] = par.slip_angle_q * T
     drift = par.yaw_rate_offset_drift if par.yaw_rate_offset_std > 0.0 else 0.0    # 0: no offset state
@@ -636,8 +637,9 @@ def explained_slip(par, inp, u, i, floor):
     up to that limit (module docstring, "Beyond the road's peak"): ``u.slip_range_sd[i]`` =
     (``slip_control_limit`` - lambda(mu_lo)) / (2 x 1.645), else 0. (A brake that holds its wheel near rest
     carries its force without the rolling slip the curve describes; the RLS gives such a wheel the body's
-    share of the force, not the commanded torque's: services/tire_force_rls/core.py, "Locked wheels".) Without a friction message (or ``mu_feedback = "off"``) mu_i =
-    ``initial_mu`` and sd = 0. Sets ``u.small_slip[i]``, ``u.slip_sd[i]`` and ``u.slip_range_sd[i]``."""
+    share of the force, not the commanded torque's: services/tire_force_rls/core.py, "Locked wheels".) Without
+    a friction message (or ``mu_feedback = "off"``) mu_i = ``initial_mu`` and sd = 0. Sets
+    ``u.small_slip[i]``, ``u.slip_sd[i]`` and ``u.slip_range_sd[i]``."""
     if par.mu_feedback == FEEDBACK_OFF or inp.has_mu == 0.0:
         mc = lo = hi = par.initial_mu
     elif inp.has_mu_lo != 0.0 and inp.has_mu_hi != 0.0:
@@ -695,6 +697,18 @@ def wheel_excess_update(par, st, u, ax, T, restart):
 
 
 @njit
+def spin_gate(par, u, excess, i):
+    """The spin-up gate on wheel i (module docstring, "spin-up"): -1 when its e_i is beyond
+    -``wheel_spin_gate`` while it brakes (locking), +1 beyond +``wheel_spin_gate`` while it drives (spinning
+    up), else 0."""
+    if excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0:
+        return -1.0
+    if excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0:
+        return 1.0
+    return 0.0
+
+
+@njit
 def wheel_slide_update(par, st, u, excess, t, restart):
     """Each wheel's slide latch (module docstring, "spin-up"): set when the spin-up gate fires in the direction
     of the wheel's force (e_i < -``wheel_spin_gate`` braking: locking; > it driving: spinning up), with the
@@ -712,14 +726,12 @@ def wheel_slide_update(par, st, u, excess, t, restart):
             if (st.wheel_slide[i] * (d - st.wheel_slide_offset[i]) <= par.wheel_drift_gate
                     or t - st.wheel_slide_since[i] > par.wheel_slide_time):
                 st.wheel_slide[i] = 0.0
-        elif excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0:
-            st.wheel_slide[i] = -1.0
-            st.wheel_slide_offset[i] = d - excess[i]
-            st.wheel_slide_since[i] = t
-        elif excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0:
-            st.wheel_slide[i] = 1.0
-            st.wheel_slide_offset[i] = d - excess[i]
-            st.wheel_slide_since[i] = t
+        else:
+            fired = spin_gate(par, u, excess, i)
+            if fired != 0.0:
+                st.wheel_slide[i] = fired
+                st.wheel_slide_offset[i] = d - excess[i]
+                st.wheel_slide_since[i] = t
 
 
 @njit
@@ -959,8 +971,7 @@ def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
         u.speed_weights[i] = 0.0
-        spinning = (excess[i] > par.wheel_spin_gate and u.fx[i] > 0.0) or \
-            (excess[i] < -par.wheel_spin_gate and u.fx[i] < 0.0) or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
+        spinning = spin_gate(par, u, excess, i) != 0.0 or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
             w = 1.0 / (sd * sd)
             u.speed_weights[i] = w

@@ -180,9 +180,16 @@ def rls_update(theta, P, y, psi, forgetting):
 
 
 @njit
-def locked_wheel_forces(par, omega, torque, fz, ax, theta, held):
-    """Replace the force of locked, braked wheels and of braked wheels held near rest by the body's share
-    (module docstring, "Locked wheels"), in theta (4,); ``held`` (4,) is set to 1 for the latter."""
+def brake_holds(par, omega, torque):
+    """Whether a wheel at omega [rad/s] under torque [N m] is braked and turns slower than
+    ``brake_hold_speed``: its brake holds it (module docstring, "Locked wheels")."""
+    return torque < 0.0 and abs(omega) * par.vehicle.wheel_radius < par.brake_hold_speed
+
+
+@njit
+def locked_wheel_forces(par, omega, torque, fz, ax, theta):
+    """Replace the force of locked, braked wheels and of braked wheels held near rest (:func:`brake_holds`) by
+    the body's share (module docstring, "Locked wheels"), in theta (4,)."""
     Rw = par.vehicle.wheel_radius
     v_ref = omega[0] * Rw
     for i in range(1, 4):
@@ -191,10 +198,9 @@ def locked_wheel_forces(par, omega, torque, fz, ax, theta, held):
     n_locked = 0
     n_held = 0
     for i in range(4):
-        held[i] = 1.0 if torque[i] < 0.0 and abs(omega[i]) * Rw < par.brake_hold_speed else 0.0
-        n_held += 1 if held[i] != 0.0 else 0
-        locked[i] = held[i] != 0.0 or (omega[i] * Rw < par.lock_ratio * v_ref and torque[i] < 0.0
-                                       and v_ref > par.lock_speed)
+        held = brake_holds(par, omega[i], torque[i])
+        n_held += 1 if held else 0
+        locked[i] = held or (omega[i] * Rw < par.lock_ratio * v_ref and torque[i] < 0.0 and v_ref > par.lock_speed)
         n_locked += 1 if locked[i] else 0
     if n_locked == 0 or (n_locked == 4 and n_held == 0):
         return
@@ -243,12 +249,12 @@ def rls_step(par, st, inp, out):
         st.omega_prev[i] = omega
         st.domega[i] = domega
         st.torque_act[i] = torque
-    held = np.zeros(4)
-    locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx, held)
+    locked_wheel_forces(par, inp.omega, inp.torque, out.fz, inp.ax, out.fx)
     for i in range(4):
         st.theta[i] = out.fx[i]
         sd = math.sqrt(st.P[i] * st.residual_var[i] / (1.0 + lam))
-        out.fx_std[i] = sd + (par.force_std_floor + held[i]) * abs(out.fx[i])
+        guess = 1.0 if brake_holds(par, inp.omega[i], inp.torque[i]) else 0.0    # the body's share: a guess
+        out.fx_std[i] = sd + (par.force_std_floor + guess) * abs(out.fx[i])
     out.recovering = 1.0 if inp.t < st.recover_until else 0.0
     st.started = 1.0
     st.t_prev = inp.t
