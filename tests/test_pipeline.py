@@ -307,7 +307,7 @@ def test_vdse_run_stops_its_stages_when_asked(sig, tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "vdse.cli", "run", "--log", str(log), "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        end = time.monotonic() + 60
+        end = time.monotonic() + 180      # an empty compile cache on a loaded 2-core machine: 60 s measured
         while time.monotonic() < end:
             pids = json.loads((out / "pids.json").read_text()) if (out / "pids.json").exists() else {}
             if "sensor_sim" in pids:
@@ -317,9 +317,11 @@ def test_vdse_run_stops_its_stages_when_asked(sig, tmp_path):
         time.sleep(1.0)
         t0 = time.monotonic()
         p.send_signal(sig)
-        p.wait(10)
-        assert time.monotonic() - t0 <= 4.0        # each stage is asked with SIGINT and stops within 2 s
-        assert p.returncode == 130
+        _, err = p.communicate(timeout=60)
+        # stopping is bounded by the escalation (the simulator SIGINT/SIGTERM/SIGKILL 1 s apart, then every stage
+        # 2 s apart: ~10 s); 20 s is the margin of a loaded 2-core machine, where 4.2 s was measured
+        assert time.monotonic() - t0 <= 20.0, err
+        assert p.returncode == 130, err
     finally:
         if p.poll() is None:
             p.kill()

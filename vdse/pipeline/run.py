@@ -368,6 +368,9 @@ def run(args) -> int:
                 from .status import collect
                 stats = collect(session, vid, 0.5 if interrupted else 2.0).get(vid, {})   # interrupted: be quick
                 _write_json(out / "stats.json", stats)
+                # the stages have given all they will: stop them before the outputs are written (which may
+                # take seconds, a first run compiling the metrics' kernels), so a Ctrl-C stops them at once
+                supervisor.stop_all(procs)
                 rc = write_outputs(out, rec, n, gaps, args, stats=stats, label=label,
                                    elapsed=time.monotonic() - t_start, interrupted=interrupted, planned=total)
             finally:
