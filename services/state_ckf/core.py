@@ -207,7 +207,15 @@ the prior v_X: a row z_5: v_Y = 0 is measured with a standard deviation of
 ``rest_vy_std`` / (1 - |v_X|/low_speed), which holds v_Y at 0 at rest and fades out towards ``low_speed``
 (no step when the car leaves that regime); beta is atan2(v_Y, max(|v_X|, low_speed)), 0 at rest and
 continuous at ``low_speed``; the outputs carry ``low_speed`` = 1 (slips and slip angles are not estimates
-there: the friction stage ignores them).
+there: the friction stage ignores them). Below ``low_speed`` a wheel's speed measures its rim, and the rim
+runs ahead of the body or behind it by the rate at which the tire's carcass deflection changes
+(omega R - v = u' + |v| u / sigma in a single-contact-point tire): as the car stops, the deflection a hard stop
+stored is released, and in the simulator the wheels turned up to 0.4 m/s faster than the body in the last
+0.3 s of a split-mu ABS stop, while z_4's standard deviation was the sensor's (|v_X error| / vx_std up to
+7-9 there). The wheel's own evidence of it is its speed change beyond what a_X explains, e_i (spin-up,
+above): beyond the gate's noise band, ``wheel_gate_sigmas`` x ``wheel_speed_noise_std``, it is added to the
+wheel's sigma_i in z_4, with the weight 1 - |v_X|/low_speed (none at ``low_speed``, all of it at rest), so
+a wheel whose rim moved against the body says so in R_4 and in the stated P_vx (``low_speed_rim_motion``).
 
 Extension: gyro offset (``yaw_rate_offset_std``, ``yaw_rate_offset_drift``). A MEMS gyro reads
 r + b_r, b_r a turn-on offset of a few tenths of a deg/s that wanders slowly; Eq. 18 takes the reading for r.
@@ -397,6 +405,10 @@ class StateFilterConfig:
     low_speed_q_r : float
         Density added to q_r at standstill [(rad/s)^2/s] (linear in speed up to ``low_speed``): Eq. 18's yaw
         moment comes from slip angles that are singular there (module docstring, "low speed").
+    low_speed_rim_motion : bool
+        Below ``low_speed`` a wheel's speed change beyond a_X, past the gate's noise band, is added to its
+        sigma_i in z_4, faded in to rest: the rim moving against the body as the tire unwinds at a stop
+        (module docstring, "low speed").
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
     rest_yaw_rate_std : float
@@ -470,6 +482,7 @@ class StateFilterConfig:
     low_speed: float = field(default=1.5, metadata=_nonneg)
     low_speed_q_vx: float = field(default=0.0, metadata=_nonneg)
     low_speed_q_r: float = field(default=1.0, metadata=_nonneg)
+    low_speed_rim_motion: bool = True
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     rest_yaw_rate_std: float = field(default=0.002, metadata=_pos)
     yaw_rate_offset_std: float = field(default=math.radians(0.3), metadata=_nonneg)
@@ -962,14 +975,20 @@ def raise_vx_variance(out, var):
 @njit
 def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
-    the prior, weighted by 1/sigma_i^2. Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
+    the prior, weighted by 1/sigma_i^2 (below ``low_speed`` sigma_i counts the wheel's speed change beyond a_X,
+    ``excess``, past its noise band). Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
     (nan, nan) when no wheel agrees."""
     z = 0.0
     wsum = 0.0
     sd_min = math.inf
+    fade = 0.0
+    if par.low_speed > 0.0 and par.low_speed_rim_motion != 0.0:
+        fade = max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
     for i in range(4):
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
+        # below low_speed: the rim moving against the body (the carcass unwinding at a stop, module docstring)
+        sd += fade * max(abs(excess[i]) - par.wheel_gate_sigmas * par.wheel_speed_noise_std, 0.0)
         u.speed_weights[i] = 0.0
         spinning = spin_gate(par, u, excess, i) != 0.0 or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
