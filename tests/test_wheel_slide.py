@@ -114,15 +114,22 @@ def test_at_the_end_of_a_hard_stop_vx_std_counts_the_tires_unwinding():
     ahead of the body while the deflection the stop stored in the tire is released (services/state_ckf/core.py,
     "low speed"); a wheel whose speed changed by more than a_X and its noise explain counts that change in its
     standard deviation. Where the outputs say ``low_speed``, |v_X error| / vx_std stays under 4.5 (SUV) and 6.5
-    (paper car), and the error under 0.17 m/s: without the term, 7.1 and 9.1, 0.197 and 0.188 m/s."""
+    (paper car), and the error under 0.17 m/s: without the term (``low_speed_rim_motion = false``), 7.1 and
+    9.1, 0.197 and 0.188 m/s."""
     from services.sensor_sim import core as sim
     from vdse import evaluation as ev
     from vdse.estimator import Estimator
-    for car, z_bar in (("suv", 4.5), ("paper_car", 6.5)):
-        log = sim.simulate(sim.load_scenario("abs_split_mu_brake"), rate_hz=100, seed=0, car=car)
-        est = Estimator(vehicle_file=ev.shipped_cars()[car]).replay(log)
+
+    def worst(log, car, **overrides):
+        est = Estimator(vehicle_file=ev.shipped_cars()[car], state_filter_overrides=overrides).replay(log)
         err = np.abs(np.asarray(est["vx"]) - log["true_vx"])
         low = np.asarray(est["low_speed"]) > 0.5
         assert low.sum() > 20, car
-        assert np.max(err[low] / np.asarray(est["vx_std"])[low]) < z_bar, car
-        assert np.max(err[low]) < 0.17, car
+        return np.max(err[low] / np.asarray(est["vx_std"])[low]), np.max(err[low])
+
+    for car, z_bar in (("suv", 4.5), ("paper_car", 6.5)):
+        log = sim.simulate(sim.load_scenario("abs_split_mu_brake"), rate_hz=100, seed=0, car=car)
+        z, err = worst(log, car)
+        assert z < z_bar and err < 0.17, (car, z, err)
+        z_off, err_off = worst(log, car, low_speed_rim_motion=False)
+        assert z_off > z_bar and err_off > 0.17, (car, z_off, err_off)
