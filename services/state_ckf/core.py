@@ -546,13 +546,27 @@ INPUT_RECORD, OUTPUT_RECORD = INPUTS.dtype, OUTPUTS.dtype
 
 # ---------------------------------------------------------------------------------------------- noise
 @njit
+def low_speed_fade(par, vx):
+    """The low-speed terms' weight at speed vx: 1 - |vx| / ``low_speed`` below it (1 at rest), 0 from it on
+    and with ``low_speed = 0`` (module docstring, "low speed")."""
+    return max(0.0, 1.0 - abs(vx) / par.low_speed) if par.low_speed > 0.0 else 0.0
+
+
+@njit
+def speed_noise_band(par):
+    """``wheel_gate_sigmas`` x ``wheel_speed_noise_std`` [m/s]: a wheel speed within it of another is the same
+    speed as far as the sensor tells."""
+    return par.wheel_gate_sigmas * par.wheel_speed_noise_std
+
+
+@njit
 def process_noise(par, z_prev, mu_max, vx_prior, T, Q):
     """Q(k-1) for a step of T s, diagonal: T x the density of Eq. 21 (adaptive) or ``q_fixed``, bounded by
     Eq. 35, plus the low-speed terms on v_X and r (``low_speed``, ``low_speed_q_vx``, ``low_speed_q_r``;
     ``vx_prior`` = the prior); the
     relaxed slip angles T x ``slip_angle_q``; the gyro offset T x ``yaw_rate_offset_drift``^2 (0 without an
     offset state, ``yaw_rate_offset_std = 0``)."""
-    fade = max(0.0, 1.0 - abs(vx_prior) / par.low_speed) if par.low_speed > 0.0 else 0.0
+    fade = low_speed_fade(par, vx_prior)
     low = (par.low_speed_q_vx * fade, 0.0, par.low_speed_q_r * fade)     # v_X, v_Y, r
     for i in range(3):
         if par.adaptive_noise == 0.0:
@@ -843,7 +857,7 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
     rest = abs(vx_prior) < par.low_speed and abs(ax - st.ref[1]) <= par.wheel_gate_sigmas * par.accel_noise_std
     for i in range(4):
         v = u.wheel_speed[i]
-        if abs(v) > par.wheel_gate_sigmas * par.wheel_speed_noise_std:
+        if abs(v) > speed_noise_band(par):
             rest = False
         free = abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
         if free and u.speed_weights[i] > 0.0:
@@ -981,14 +995,13 @@ def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     z = 0.0
     wsum = 0.0
     sd_min = math.inf
-    fade = 0.0
-    if par.low_speed > 0.0 and par.low_speed_rim_motion != 0.0:
-        fade = max(0.0, 1.0 - abs(vx_prior) / par.low_speed)
+    fade = low_speed_fade(par, vx_prior) if par.low_speed_rim_motion != 0.0 else 0.0
+    band = speed_noise_band(par)
     for i in range(4):
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
         # below low_speed: the rim moving against the body (the carcass unwinding at a stop, module docstring)
-        sd += fade * max(abs(excess[i]) - par.wheel_gate_sigmas * par.wheel_speed_noise_std, 0.0)
+        sd += fade * max(abs(excess[i]) - band, 0.0)
         u.speed_weights[i] = 0.0
         spinning = spin_gate(par, u, excess, i) != 0.0 or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
@@ -1040,7 +1053,7 @@ def forward_bound(par, u, x):
     """v_X >= -m, m = ``wheel_gate_sigmas`` x ``wheel_speed_noise_std``, while no wheel turns backwards
     faster than m (module docstring, "bounded"): braking forces stop a car, they do not reverse it."""
     veh = par.vehicle
-    m = par.wheel_gate_sigmas * par.wheel_speed_noise_std
+    m = speed_noise_band(par)
     for i in range(4):
         if cg_speed(veh, i, u.omega[i] * veh.wheel_radius, u.cos_d, u.sin_d, u.yaw_rate_meas) < -m:
             return
@@ -1330,8 +1343,8 @@ def filter_step(par, st, inp, out):
             z[m] = u.ref_speed
             R[m] = per_sample_variance(par, u.ref_var, 0.0, T)
             m += 1
-    if par.low_speed > 0.0 and abs(x[0]) < par.low_speed:
-        fade = 1.0 - abs(x[0]) / par.low_speed
+    fade = low_speed_fade(par, x[0])
+    if fade > 0.0:
         sd = par.rest_vy_std / fade
         z[m] = 0.0
         R[m] = per_sample_variance(par, sd * sd, 0.0, T)
