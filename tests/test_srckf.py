@@ -409,8 +409,9 @@ def test_a_pull_away_on_ice_keeps_the_spinning_wheels_out(tmp_path):
     """tcs_ice_pull_away: all four wheels spin up together at t ~ 0.8-1 s with the car at walking pace. With
     the wheel gate wide at low speed (``low_speed_q_vx`` = 1, the old default: Q_vx grown there) they were
     inside it; the spin-up gate (wheel speed change against the measured a_X) keeps them out of z_4, on its
-    own (the kinematic reference off), and without it (``wheel_spin_gate`` = 10^6 m/s; and the low-speed
-    sigma term off, ``low_speed_rim_motion = false``, which keeps them out too) v_X follows them.
+    own (the kinematic reference off), and without it (``wheel_spin_gate`` = 10^6 m/s; and the two sigma terms
+    of the same e_i off, ``low_speed_rim_motion = false`` and ``slip_excess_std = false``, which keep them out
+    too) v_X follows them.
     With the shipped defaults (no low-speed growth, the kinematic reference on) v_X stays closer still.
     Measured (seeds 0-2, 100 Hz and 1 kHz): 0.33-0.34 m/s worst error after 1.5 s with the spin gate alone,
     1.13-1.40 m/s without it, 0.13-0.15 with the defaults; the bounds leave room for rounding and tire-model
@@ -423,7 +424,7 @@ def test_a_pull_away_on_ice_keeps_the_spinning_wheels_out(tmp_path):
     gate_only.write_text("[state_filter]\nwheel_drift_gate = 0.0\nlow_speed_q_vx = 1.0\n")
     off = tmp_path / "no_gate.toml"
     off.write_text("[state_filter]\nwheel_spin_gate = 1e6\nwheel_drift_gate = 0.0\nlow_speed_q_vx = 1.0\n"
-                   "low_speed_rim_motion = false\n")
+                   "low_speed_rim_motion = false\nslip_excess_std = false\n")
     after = log["t"] > 1.5
     err_gate = np.abs(Estimator(vehicle_file=gate_only).replay(log)["vx"] - log["true_vx"])[after].max()
     err_none = np.abs(Estimator(vehicle_file=off).replay(log)["vx"] - log["true_vx"])[after].max()

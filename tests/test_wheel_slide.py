@@ -32,7 +32,7 @@ def _slide(par, st, u, t, ref, wheels, excess):
 
 
 def test_a_locked_wheel_stays_out_until_its_offset_from_the_reference_is_back():
-    par, st, u = _records()
+    par, st, u = _records(slip_excess_std=False)     # the latch alone (the dip's sigma term: the next test)
     # t = 0: the right rear wheel drops 0.9 m/s behind the body in a step (the gate's e_i = -0.9)
     assert list(_slide(par, st, u, 0.0, 10.0, [10.0, 10.0, 10.0, 9.1], [0, 0, 0, -0.9])) == [0, 0, 0, -1]
     # its offset before the slide: -0.9 - (-0.9) = 0
@@ -49,6 +49,34 @@ def test_a_locked_wheel_stays_out_until_its_offset_from_the_reference_is_back():
     assert u["speed_weights"][3] > 0.0 and z4_off < 8.99
     # back within wheel_drift_gate (0.15 m/s) of the reference, as before the slide: released
     assert _slide(par, st, u, 0.4, 8.7, [8.7, 8.7, 8.7, 8.6], [0, 0, 0, 0.3])[3] == 0
+
+
+def test_a_wheel_dipping_behind_its_force_weighs_less_in_z4_and_one_coming_back_does_not():
+    """``slip_excess_std``: above ``low_speed`` a braked wheel whose speed fell behind what a_X explains (e_i < 0,
+    an ABS dip) gets that excess beyond the noise band (3 x 0.03 m/s) in its sigma_i; one coming back from its
+    dip (e_i > 0 while braking) and a driven one that fell behind (against its force) keep theirs; with every
+    wheel dipping, R_4 says so; below ``low_speed`` the term fades out (the rim-motion term takes over)."""
+    par, st, u = _records()
+    u["wheel_speed"][:] = [9.0, 9.0, 8.8, 9.05]
+    excess = np.array([0.0, 0.0, -0.2, 0.2])
+    ckf.wheel_speed_measurement(par, u, excess, np.zeros(4), 9.0, 1.0, 0.01)
+    w = u["speed_weights"].copy()
+    assert w[2] < 0.2 * w[0]                               # sigma 0.03 + ... + (0.2 - 0.09): ~ (0.14 / 0.03)^2 less
+    assert abs(w[3] - w[0]) < 1e-12 and w[0] > 0.0         # coming back: unchanged
+    off = _records(slip_excess_std=False)[0]
+    ckf.wheel_speed_measurement(off, u, excess, np.zeros(4), 9.0, 1.0, 0.01)
+    assert np.allclose(u["speed_weights"], 0.25)           # the term off: the same weight for all four
+    _, r_none = ckf.wheel_speed_measurement(par, u, np.zeros(4), np.zeros(4), 9.0, 1.0, 0.01)
+    _, r_all = ckf.wheel_speed_measurement(par, u, np.full(4, -0.2), np.zeros(4), 9.0, 1.0, 0.01)
+    assert r_all > 10.0 * r_none                           # all four dip: z_4 is as unsure as the best of them
+    u["fx"][:] = 1500.0                                    # driving: behind the body is against the force
+    ckf.wheel_speed_measurement(par, u, np.array([0.0, 0.0, -0.2, 0.0]), np.zeros(4), 9.0, 1.0, 0.01)
+    assert abs(u["speed_weights"][2] - u["speed_weights"][0]) < 1e-12
+    u["fx"][:] = -1500.0                                   # at rest the rim-motion term alone, both directions
+    u["wheel_speed"][:] = 0.0
+    _, r_rest = ckf.wheel_speed_measurement(par, u, np.full(4, -0.2), np.zeros(4), 0.0, 1.0, 0.01)
+    _, r_rest_up = ckf.wheel_speed_measurement(par, u, np.full(4, 0.2), np.zeros(4), 0.0, 1.0, 0.01)
+    assert r_rest == r_rest_up                             # (the dip's term, one-sided, would tell them apart)
 
 
 def test_a_slide_is_held_at_most_wheel_slide_time():
@@ -133,3 +161,25 @@ def test_at_the_end_of_a_hard_stop_vx_std_counts_the_tires_unwinding():
         assert z < z_bar and err < 0.17, (car, z, err)
         z_off, err_off = worst(log, car, low_speed_rim_motion=False)
         assert z_off > z_bar and err_off > 0.17, (car, z_off, err_off)
+
+
+def test_four_wheel_abs_at_a_few_m_s_keeps_vx_above_the_wheels_dips():
+    """mu_step_braking, paper car, 100 Hz, seed 0: at 4-7 m/s on 0.3 ABS works all four wheels, and in each dip
+    they fall together 0.2-0.3 m/s behind the car, inside the gates. With the dip's excess in each wheel's sigma
+    (``slip_excess_std``, services/state_ckf/core.py, "Slip the force does not explain") the v_X RMSE over the
+    run is under 0.045 m/s and the largest error in 7-8 s under 0.22 m/s; without it 0.0505 and 0.281 (when
+    this was written; the bounds 0.048 and 0.25 leave room for rounding, not for the failure)."""
+    from services.sensor_sim import core as sim
+    from vdse.estimator import Estimator
+    log = sim.simulate(sim.load_scenario("mu_step_braking"), rate_hz=100, seed=0)
+    t = np.asarray(log["t"])
+    window = (t >= 7.0) & (t < 8.0)
+
+    def errors(**kw):
+        e = np.asarray(Estimator(state_filter_overrides=kw).replay(log)["vx"]) - log["true_vx"]
+        return float(np.sqrt(np.mean(e ** 2))), float(np.max(np.abs(e[window])))
+
+    rmse, worst = errors()
+    assert rmse < 0.045 and worst < 0.22, (rmse, worst)
+    rmse_off, worst_off = errors(slip_excess_std=False)
+    assert rmse_off > 0.048 and worst_off > 0.25, (rmse_off, worst_off)

@@ -217,6 +217,19 @@ above): beyond the gate's noise band, ``wheel_gate_sigmas`` x ``wheel_speed_nois
 wheel's sigma_i in z_4, with the weight 1 - |v_X|/low_speed (none at ``low_speed``, all of it at rest), so
 a wheel whose rim moved against the body says so in R_4 and in the stated P_vx (``low_speed_rim_motion``).
 
+Slip the force does not explain (``slip_excess_std``). Above ``low_speed`` the same e_i tells an ABS dip: a
+braked wheel that ABS lets fall into deep slip and releases again drops behind the body faster than a_X
+and its force's explained slip say, then returns to the road. In four-wheel ABS at a few m/s (the end of
+``mu_step_braking`` on 0.3), all four wheels dipped together 0.2-0.3 m/s (5 %) below the car, inside both
+gates (the spin-up gate is 0.5 m/s; the kinematic reference's band had grown over 5 s with no wheel rolling
+freely), and z_4, their mean, took v_X 0.1-0.28 m/s low for a second, the same on every seed. So e_i in the
+direction of the wheel's force (behind the body while braking, ahead of it while driving), past the noise
+band, is added to the wheel's sigma_i in z_4, faded out towards rest (where ``low_speed_rim_motion`` counts
+both directions, with the complementary weight): a dipping wheel weighs less and, when all dip, R_4 and P_vx
+say so, while a wheel coming back from its dip (e_i against its force) keeps its weight, since it is the
+one nearest the road. (Both directions at every speed was tried, and took that weight from the returning
+wheels: docs/decisions.md.) No new constant.
+
 Extension: gyro offset (``yaw_rate_offset_std``, ``yaw_rate_offset_drift``). A MEMS gyro reads
 r + b_r, b_r a turn-on offset of a few tenths of a deg/s that wanders slowly; Eq. 18 takes the reading for r.
 The filter then passes b_r through to its yaw rate, and through the lateral model into the sideslip: with
@@ -409,6 +422,11 @@ class StateFilterConfig:
         Below ``low_speed`` a wheel's speed change beyond a_X, past the gate's noise band, is added to its
         sigma_i in z_4, faded in to rest: the rim moving against the body as the tire unwinds at a stop
         (module docstring, "low speed").
+    slip_excess_std : bool
+        A wheel's speed change beyond a_X in the direction of its force (behind the body while braking, ahead
+        of it while driving), past the gate's noise band, is added to its sigma_i in z_4 above ``low_speed``
+        (faded out towards rest, where ``low_speed_rim_motion`` counts both directions): slip that the force
+        it carries does not explain, as in an ABS dip (module docstring, "Slip the force does not explain").
     rest_vy_std : float
         sigma of the z_5 row (v_Y = 0) at standstill [m/s].
     rest_yaw_rate_std : float
@@ -483,6 +501,7 @@ class StateFilterConfig:
     low_speed_q_vx: float = field(default=0.0, metadata=_nonneg)
     low_speed_q_r: float = field(default=1.0, metadata=_nonneg)
     low_speed_rim_motion: bool = True
+    slip_excess_std: bool = True
     rest_vy_std: float = field(default=0.02, metadata=_pos)
     rest_yaw_rate_std: float = field(default=0.002, metadata=_pos)
     yaw_rate_offset_std: float = field(default=math.radians(0.3), metadata=_nonneg)
@@ -989,8 +1008,9 @@ def raise_vx_variance(out, var):
 @njit
 def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
-    the prior, weighted by 1/sigma_i^2 (below ``low_speed`` sigma_i counts the wheel's speed change beyond a_X,
-    ``excess``, past its noise band). Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
+    the prior, weighted by 1/sigma_i^2 (sigma_i counts the wheel's speed change beyond a_X, ``excess``, past
+    its noise band: below ``low_speed`` in either direction, above it in the direction of its force; module
+    docstring, "low speed" and "Slip the force does not explain"). Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
     (nan, nan) when no wheel agrees."""
     z = 0.0
     wsum = 0.0
@@ -1002,6 +1022,8 @@ def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
         # below low_speed: the rim moving against the body (the carcass unwinding at a stop, module docstring)
         sd += fade * max(abs(excess[i]) - band, 0.0)
+        if par.slip_excess_std != 0.0:  # above it: slip its force does not explain (an ABS dip, module docstring)
+            sd += (1.0 - low_speed_fade(par, vx_prior)) * max(sign(u.fx[i]) * excess[i] - band, 0.0)
         u.speed_weights[i] = 0.0
         spinning = spin_gate(par, u, excess, i) != 0.0 or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
