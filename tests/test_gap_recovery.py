@@ -223,6 +223,27 @@ def test_a_restart_is_not_pulled_up_by_released_wheels_overshooting_the_road(t0,
     assert vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, t0 + gap) <= TOL
 
 
+def test_a_wheel_that_rolls_freely_is_not_held_out_by_a_wrong_reference():
+    """abs_curve_low_mu_patch, SUV, seed 0, a 2 s gap at 7 s in the ABS stop on the low patch: the restart's
+    wheel, released by ABS just then, overshoots the road, so the filter and the kinematic reference restart
+    0.85 m/s above the car. The rear wheels, their brakes released, roll freely at the car's speed; the drift
+    gate held them out as "behind the reference while braking" (-30 N), and the watchdog had no wheel to
+    restart from, for 5 s. With ``drift_gate_exempts_free_rolling`` (services/state_ckf/core.py, "Kinematic
+    reference") v_X is within 0.05 m/s of the run without the gap 2 s after it (0.002 when this was written);
+    without it 0.80 m/s off."""
+    vf = ev.shipped_cars()["suv"]
+    log = ev.simulate_cached("abs_curve_low_mu_patch", seed=0, rate_hz=100.0, car="suv")
+    gapped, keep = with_gap(log, 7.0, 2.0)
+    errors = {}
+    for exempt in (True, False):
+        overrides = {"drift_gate_exempts_free_rolling": exempt}
+        reference = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(log)
+        est = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(gapped)
+        errors[exempt] = vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, 9.0)
+    assert errors[True] <= TOL, errors
+    assert errors[False] > 0.5, errors
+
+
 def test_a_short_gap_under_tcs_on_ice_is_bridged():
     """Under TCS on ice all four wheels slip ~12 %, and a restart from a wheel starts the kinematic reference
     ~1 m/s above the car (nothing corrects it until a wheel rolls freely). The reference carried across a

@@ -123,7 +123,14 @@ gate can: restarted after a gap from a braked wheel (:func:`restart_speed`), it 
 sure to 0.06 m/s, turned away the wheels once they rolled freely, and its drift gate then kept every driven
 wheel out of z_4, so v_X followed it 0.6 m/s low for 9 s (abs_curve_low_mu_patch, a 0.8 s gap at 10 s). So
 free-rolling wheels in z_4 that its gate turns away on every sample for ``reference_restart_time`` restart
-its speed from them (the bias kept), as the wheel gate's watchdog restarts v_X. ``wheel_drift_gate = 0`` turns it off.
+its speed from them (the bias kept), as the wheel gate's watchdog restarts v_X. The drift gate never holds out
+a wheel that rolls freely (``drift_gate_exempts_free_rolling``): with no force to hold a slip, its speed is the
+road's, and a reference it disagrees with is what is wrong. Without that, a reference restarted after a 2 s gap in
+the ABS stop of abs_curve_low_mu_patch (SUV) from a front wheel that ABS had just released, and that
+overshot the road (a released wheel spins back up under its tire's force, which lags the slip by the
+relaxation length), was 0.85 m/s above the car; the rear wheels, their brakes released, rolled freely at the
+car's speed, but were behind the reference while (barely) braking, so "drifting", and out of z_4 and of the
+watchdog's restart for 5 s, and v_X followed the reference. ``wheel_drift_gate = 0`` turns the reference off.
 
 Beyond the road's peak (``slip_control_limit``). A force has two slips on the pure-slip curve: one on the
 rising branch, which :func:`explained_slip` takes, and one beyond the peak, where the force falls again
@@ -391,6 +398,10 @@ class StateFilterConfig:
     free_rolling_utilization : float
         A wheel that transmits at most this |F_x| / F_z rolls freely: its speed teaches the kinematic
         reference [-].
+    drift_gate_exempts_free_rolling : bool
+        A wheel that rolls freely is never held out of z_4 (nor of the watchdog's restart) by the kinematic
+        reference's drift gate: it carries no force to hold a slip with (module docstring, "Kinematic
+        reference").
     accel_offset_std : float
         The accelerometer's turn-on offset, 1-sigma [m/s^2]: the reference's bias at the start.
     accel_bias_drift : float
@@ -491,6 +502,7 @@ class StateFilterConfig:
     wheel_slide_time: float = field(default=1.0, metadata=_nonneg)
     wheel_drift_gate: float = field(default=0.15, metadata=_nonneg)
     free_rolling_utilization: float = field(default=0.05, metadata=_nonneg)
+    drift_gate_exempts_free_rolling: bool = True
     accel_offset_std: float = field(default=0.05, metadata=_pos)
     accel_bias_drift: float = field(default=0.01, metadata=_nonneg)
     reference_restart_time: float = field(default=0.25, metadata=_nonneg)
@@ -878,7 +890,7 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
         v = u.wheel_speed[i]
         if abs(v) > speed_noise_band(par):
             rest = False
-        free = abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
+        free = rolls_freely(par, u, i)
         if free and u.speed_weights[i] > 0.0:
             if within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
                 z += v
@@ -933,10 +945,20 @@ def reference_correct(st, h0, h1, z, R):
 
 
 @njit
+def rolls_freely(par, u, i):
+    """Whether wheel i transmits at most ``free_rolling_utilization`` of its load in force (|F_x| / F_z)."""
+    return abs(u.fx[i]) <= par.free_rolling_utilization * max(u.fz[i], 1.0)
+
+
+@njit
 def drifting(par, st, u, i):
     """Whether wheel i's slip-corrected speed runs ahead of (driving) or behind (braking) the kinematic
-    reference by more than ``wheel_drift_gate`` and ``wheel_gate_sigmas`` of their standard deviations."""
+    reference by more than ``wheel_drift_gate`` and ``wheel_gate_sigmas`` of their standard deviations; never
+    for a wheel that rolls freely where ``drift_gate_exempts_free_rolling`` (module docstring, "Kinematic
+    reference")."""
     if par.wheel_drift_gate <= 0.0:
+        return False
+    if par.drift_gate_exempts_free_rolling != 0.0 and rolls_freely(par, u, i):
         return False
     d = u.wheel_speed[i] - st.ref[0]
     if abs(d) <= par.wheel_drift_gate or within_gate(par, u, i, st.ref[0], st.ref_P[0, 0]):
