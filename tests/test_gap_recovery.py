@@ -244,6 +244,27 @@ def test_a_wheel_that_rolls_freely_is_not_held_out_by_a_wrong_reference():
     assert errors[False] > 0.5, errors
 
 
+def test_braked_wheels_ahead_of_the_reference_raise_it():
+    """abs_curve_low_mu_patch, paper car, seed 0, a 0.8 s gap at 9 s in the ABS stop: the restart's braked wheel
+    is in a dip, and the kinematic reference restarts 0.7 m/s below the car, sure to 0.1 m/s; when the car
+    drives again its driven wheels run ahead of it ("drifting") and v_X follows it 0.79 m/s low. A braked wheel
+    does not turn faster than the road but for a release's overshoot, so braked wheels ahead of it for
+    ``reference_restart_time`` raise it to the second fastest (``braked_wheels_raise_reference``,
+    services/state_ckf/core.py, "Kinematic reference"): 2 s after the gap v_X is within 0.05 m/s of the run
+    without it (0.002 when this was written); without the rule 0.79 m/s off."""
+    vf = ev.shipped_cars()["paper_car"]
+    log = ev.simulate_cached("abs_curve_low_mu_patch", seed=0, rate_hz=100.0, car="paper_car")
+    gapped, keep = with_gap(log, 9.0, 0.8)
+    errors = {}
+    for rule in (True, False):
+        overrides = {"braked_wheels_raise_reference": rule}
+        reference = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(log)
+        est = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(gapped)
+        errors[rule] = vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, 9.8)
+    assert errors[True] <= TOL, errors
+    assert errors[False] > 0.5, errors
+
+
 def test_a_short_gap_under_tcs_on_ice_is_bridged():
     """Under TCS on ice all four wheels slip ~12 %, and a restart from a wheel starts the kinematic reference
     ~1 m/s above the car (nothing corrects it until a wheel rolls freely). The reference carried across a

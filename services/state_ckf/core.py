@@ -130,7 +130,16 @@ the ABS stop of abs_curve_low_mu_patch (SUV) from a front wheel that ABS had jus
 overshot the road (a released wheel spins back up under its tire's force, which lags the slip by the
 relaxation length), was 0.85 m/s above the car; the rear wheels, their brakes released, rolled freely at the
 car's speed, but were behind the reference while (barely) braking, so "drifting", and out of z_4 and of the
-watchdog's restart for 5 s, and v_X followed the reference. ``wheel_drift_gate = 0`` turns the reference off.
+watchdog's restart for 5 s, and v_X followed the reference. The mirror of that: a reference restarted
+below the car (from the second fastest braked wheel, in a dip) is told by the braked wheels themselves,
+since a braked wheel does not turn faster than the road but for a release's overshoot, which lasts tens of
+milliseconds: while the forces brake above ``low_speed`` and no wheel rolls freely, some braked wheel ahead of it beyond its
+band on every sample for ``reference_restart_time`` restarts it at the second fastest braked wheel, where
+that is above it (``braked_wheels_raise_reference``). Without it, after a 0.8 s gap at 9 s in the ABS stop
+of abs_curve_low_mu_patch (paper car) the reference restarted 0.7 m/s low and sure to 0.1 m/s; when the car
+drove again, the driven wheels were ahead of it, so "drifting", and v_X followed it 0.79 m/s low for 1 s. The
+other direction is not evidence: ABS may hold every wheel at a deep slip for seconds, all of them behind the
+car. ``wheel_drift_gate = 0`` turns the reference off.
 
 Beyond the road's peak (``slip_control_limit``). A force has two slips on the pure-slip curve: one on the
 rising branch, which :func:`explained_slip` takes, and one beyond the peak, where the force falls again
@@ -402,6 +411,11 @@ class StateFilterConfig:
         A wheel that rolls freely is never held out of z_4 (nor of the watchdog's restart) by the kinematic
         reference's drift gate: it carries no force to hold a slip with (module docstring, "Kinematic
         reference").
+    braked_wheels_raise_reference : bool
+        A braked wheel (not rolling freely) that runs ahead of the kinematic reference beyond its band on every
+        sample for ``reference_restart_time`` says the reference is low (a braked wheel does not turn faster
+        than the road, but for a release's overshoot, which does not last): it restarts at the second fastest
+        braked wheel where that is above it (module docstring, "Kinematic reference").
     accel_offset_std : float
         The accelerometer's turn-on offset, 1-sigma [m/s^2]: the reference's bias at the start.
     accel_bias_drift : float
@@ -414,7 +428,8 @@ class StateFilterConfig:
     reference_restart_time : float
         Wheels that roll freely and are in z_4, but that the reference's gate has turned away on every
         sample for this long, restart its speed from them [s] (module docstring, "Kinematic reference"; 0:
-        never). As long as the spin-up's memory (``wheel_spin_time``): a wheel's transient is over by then.
+        never); so does a braked wheel ahead of it for this long (``braked_wheels_raise_reference``). As
+        long as the spin-up's memory (``wheel_spin_time``): a wheel's transient is over by then.
     forward_only : bool
         v_X is not below minus the gate's margin while no wheel turns backwards (module docstring,
         "bounded").
@@ -503,6 +518,7 @@ class StateFilterConfig:
     wheel_drift_gate: float = field(default=0.15, metadata=_nonneg)
     free_rolling_utilization: float = field(default=0.05, metadata=_nonneg)
     drift_gate_exempts_free_rolling: bool = True
+    braked_wheels_raise_reference: bool = True
     accel_offset_std: float = field(default=0.05, metadata=_pos)
     accel_bias_drift: float = field(default=0.01, metadata=_nonneg)
     reference_restart_time: float = field(default=0.25, metadata=_nonneg)
@@ -559,6 +575,7 @@ STATE = np.dtype([
     ("ref", "f8", (2,)),               # the kinematic reference: speed [m/s] and the accelerometer's bias [m/s^2]
     ("ref_P", "f8", (2, 2)),           # its covariance
     ("ref_rejected", "f8"),            # [s] its gate has turned away every free-rolling wheel in z_4 this long
+    ("ref_behind", "f8"),              # [s] a braked wheel has run ahead of it beyond its band this long
     ("bound_slip_sd", "f8"),           # > 0: v_X restarted from a wheel that only bounds it, with this slip
                                        # range (u.slip_range_sd) [-], not measured since
 ])
@@ -813,6 +830,7 @@ def reference_start(par, st, v, v_sd, keep_bias, T):
     st.ref_P[0, 0] = v_sd * v_sd
     st.ref_P[0, 1] = 0.0
     st.ref_P[1, 0] = 0.0
+    st.ref_behind = 0.0
 
 
 @njit
@@ -899,6 +917,11 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
                 zc += v
                 nc += 1
                 gc = max(gc, wheel_gate_std(par, u, i))
+    if (par.braked_wheels_raise_reference != 0.0 and not rest and n == 0 and forces_brake(u)
+            and abs(vx_prior) >= par.low_speed):
+        reference_below_braked(par, st, u, step)
+    else:
+        st.ref_behind = 0.0
     if rest or n > 0:
         st.bound_slip_sd = 0.0               # measured: by a wheel that rolls freely, or standing
     if rest or n > 0 or nc == 0:
@@ -921,6 +944,32 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
     if n == 0:
         return
     reference_correct(st, 1.0, 0.0, z / n, per_sample_variance(par, sd * sd, 0.5 * sd, T))
+
+
+@njit
+def reference_below_braked(par, st, u, step):
+    """While the forces brake, the prior v_X is at least ``low_speed`` (below it the rims move against the body
+    as the tires unwind: module docstring, "low speed") and no wheel rolls freely in the reference's gate: a
+    braked wheel (not rolling
+    freely) ahead of the reference by more than ``wheel_drift_gate`` and its gate on every sample for
+    ``reference_restart_time`` restarts it at the second fastest braked wheel (:func:`restart_speed`, a
+    bound from below near the road), where that is above it, the bias kept (module docstring, "Kinematic
+    reference")."""
+    ahead = False
+    for i in range(4):
+        if u.fx[i] < 0.0 and not rolls_freely(par, u, i):
+            if (u.wheel_speed[i] - st.ref[0] > par.wheel_drift_gate
+                    and not within_gate(par, u, i, st.ref[0], st.ref_P[0, 0])):
+                ahead = True
+    st.ref_behind = st.ref_behind + step if ahead else 0.0
+    if par.reference_restart_time <= 0.0 or st.ref_behind <= par.reference_restart_time:
+        return
+    counted = np.empty(4, dtype=np.bool_)
+    for i in range(4):
+        counted[i] = u.fx[i] < 0.0
+    v, sd, _ = restart_speed(par, u, counted)
+    if not math.isnan(v) and v > st.ref[0]:
+        reference_start(par, st, v, sd, True, 0.0)
 
 
 @njit
