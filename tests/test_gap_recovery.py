@@ -223,6 +223,22 @@ def test_a_restart_is_not_pulled_up_by_released_wheels_overshooting_the_road(t0,
     assert vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, t0 + gap) <= TOL
 
 
+def gap_error_with_and_without(scenario, car, t0, gap, flag):
+    """:func:`vx_error_after` of a gap of ``gap`` s at ``t0`` in seed 0 of ``scenario`` on ``car`` (100 Hz, its
+    vehicle file), with the state filter's bool ``flag`` on (key True) and off (False), each against the run
+    without the gap with the same setting."""
+    vf = ev.shipped_cars()[car]
+    log = ev.simulate_cached(scenario, seed=0, rate_hz=100.0, car=car)
+    gapped, keep = with_gap(log, t0, gap)
+    errors = {}
+    for on in (True, False):
+        overrides = {flag: on}
+        reference = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(log)
+        est = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(gapped)
+        errors[on] = vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, t0 + gap)
+    return errors
+
+
 def test_a_wheel_that_rolls_freely_is_not_held_out_by_a_wrong_reference():
     """abs_curve_low_mu_patch, SUV, seed 0, a 2 s gap at 7 s in the ABS stop on the low patch: the restart's
     wheel, released by ABS just then, overshoots the road, so the filter and the kinematic reference restart
@@ -231,15 +247,7 @@ def test_a_wheel_that_rolls_freely_is_not_held_out_by_a_wrong_reference():
     restart from, for 5 s. With ``drift_gate_exempts_free_rolling`` (services/state_ckf/core.py, "Kinematic
     reference") v_X is within 0.05 m/s of the run without the gap 2 s after it (0.002 when this was written);
     without it 0.80 m/s off."""
-    vf = ev.shipped_cars()["suv"]
-    log = ev.simulate_cached("abs_curve_low_mu_patch", seed=0, rate_hz=100.0, car="suv")
-    gapped, keep = with_gap(log, 7.0, 2.0)
-    errors = {}
-    for exempt in (True, False):
-        overrides = {"drift_gate_exempts_free_rolling": exempt}
-        reference = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(log)
-        est = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(gapped)
-        errors[exempt] = vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, 9.0)
+    errors = gap_error_with_and_without("abs_curve_low_mu_patch", "suv", 7.0, 2.0, "drift_gate_exempts_free_rolling")
     assert errors[True] <= TOL, errors
     assert errors[False] > 0.5, errors
 
@@ -252,15 +260,8 @@ def test_braked_wheels_ahead_of_the_reference_raise_it():
     ``reference_restart_time`` raise it to the second fastest (``braked_wheels_raise_reference``,
     services/state_ckf/core.py, "Kinematic reference"): 2 s after the gap v_X is within 0.05 m/s of the run
     without it (0.002 when this was written); without the rule 0.79 m/s off."""
-    vf = ev.shipped_cars()["paper_car"]
-    log = ev.simulate_cached("abs_curve_low_mu_patch", seed=0, rate_hz=100.0, car="paper_car")
-    gapped, keep = with_gap(log, 9.0, 0.8)
-    errors = {}
-    for rule in (True, False):
-        overrides = {"braked_wheels_raise_reference": rule}
-        reference = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(log)
-        est = Estimator(vehicle_file=vf, state_filter_overrides=overrides).replay(gapped)
-        errors[rule] = vx_error_after(np.asarray(est["t"]), np.asarray(est["vx"]), keep, reference, 9.8)
+    errors = gap_error_with_and_without("abs_curve_low_mu_patch", "paper_car", 9.0, 0.8,
+                                        "braked_wheels_raise_reference")
     assert errors[True] <= TOL, errors
     assert errors[False] > 0.5, errors
 

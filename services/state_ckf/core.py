@@ -130,16 +130,17 @@ the ABS stop of abs_curve_low_mu_patch (SUV) from a front wheel that ABS had jus
 overshot the road (a released wheel spins back up under its tire's force, which lags the slip by the
 relaxation length), was 0.85 m/s above the car; the rear wheels, their brakes released, rolled freely at the
 car's speed, but were behind the reference while (barely) braking, so "drifting", and out of z_4 and of the
-watchdog's restart for 5 s, and v_X followed the reference. The mirror of that: a reference restarted
-below the car (from the second fastest braked wheel, in a dip) is told by the braked wheels themselves,
-since a braked wheel does not turn faster than the road but for a release's overshoot, which lasts tens of
-milliseconds: while the forces brake above ``low_speed`` and no wheel rolls freely, some braked wheel ahead of it beyond its
-band on every sample for ``reference_restart_time`` restarts it at the second fastest braked wheel, where
-that is above it (``braked_wheels_raise_reference``). Without it, after a 0.8 s gap at 9 s in the ABS stop
-of abs_curve_low_mu_patch (paper car) the reference restarted 0.7 m/s low and sure to 0.1 m/s; when the car
-drove again, the driven wheels were ahead of it, so "drifting", and v_X followed it 0.79 m/s low for 1 s. The
-other direction is not evidence: ABS may hold every wheel at a deep slip for seconds, all of them behind the
-car. ``wheel_drift_gate = 0`` turns the reference off.
+watchdog's restart for 5 s, and v_X followed the reference. The mirror of that: a reference restarted below
+the car (from the second fastest braked wheel, in a dip) is told by the braked wheels themselves, since a
+braked wheel does not turn faster than the road but for a release's overshoot, which lasts tens of
+milliseconds: while the forces brake above ``low_speed`` and no wheel rolls freely, some braked wheel ahead of
+it beyond its band on every sample for ``reference_restart_time`` restarts it at the second fastest braked
+wheel, where that is above it (``braked_wheels_raise_reference``). Without it, after a 0.8 s gap at 9 s in the
+ABS stop of abs_curve_low_mu_patch (paper car) the reference restarted 0.7 m/s low and sure to 0.1 m/s; when
+the car drove again, the driven wheels were ahead of it, so "drifting", and v_X followed it 0.79 m/s low for 1
+s. The other direction is not evidence: ABS may hold every wheel at a deep slip for seconds, all of them
+behind the car.
+``wheel_drift_gate = 0`` turns the reference off.
 
 Beyond the road's peak (``slip_control_limit``). A force has two slips on the pure-slip curve: one on the
 rising branch, which :func:`explained_slip` takes, and one beyond the peak, where the force falls again
@@ -1081,8 +1082,8 @@ def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     """z_4 and its per-sample variance (module docstring): the wheels whose slip-corrected speed agrees with
     the prior, weighted by 1/sigma_i^2 (sigma_i counts the wheel's speed change beyond a_X, ``excess``, past
     its noise band: below ``low_speed`` in either direction, above it in the direction of its force; module
-    docstring, "low speed" and "Slip the force does not explain"). Sets ``u.speed_weights`` and ``u.speed_row``; returns (z_4, R_4), or
-    (nan, nan) when no wheel agrees."""
+    docstring, "low speed" and "Slip the force does not explain"). Sets ``u.speed_weights`` and
+    ``u.speed_row``; returns (z_4, R_4), or (nan, nan) when no wheel agrees."""
     z = 0.0
     wsum = 0.0
     sd_min = math.inf
