@@ -918,8 +918,8 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
                 zc += v
                 nc += 1
                 gc = max(gc, wheel_gate_std(par, u, i))
-    if (par.braked_wheels_raise_reference != 0.0 and not rest and n == 0 and forces_brake(u)
-            and abs(vx_prior) >= par.low_speed):
+    if (par.braked_wheels_raise_reference != 0.0 and n == 0 and forces_brake(u)
+            and abs(vx_prior) >= par.low_speed):        # (standing needs the prior below low_speed)
         reference_below_braked(par, st, u, step)
     else:
         st.ref_behind = 0.0
@@ -951,24 +951,21 @@ def reference_update(par, st, u, ax, vx_prior, T, step):
 def reference_below_braked(par, st, u, step):
     """While the forces brake, the prior v_X is at least ``low_speed`` (below it the rims move against the body
     as the tires unwind: module docstring, "low speed") and no wheel rolls freely in the reference's gate: a
-    braked wheel (not rolling
-    freely) ahead of the reference by more than ``wheel_drift_gate`` and its gate on every sample for
-    ``reference_restart_time`` restarts it at the second fastest braked wheel (:func:`restart_speed`, a
-    bound from below near the road), where that is above it, the bias kept (module docstring, "Kinematic
-    reference")."""
+    braked wheel (not rolling freely) ahead of the reference by more than ``wheel_drift_gate`` and its gate on
+    every sample for ``reference_restart_time`` restarts it at the second fastest braked wheel
+    (:func:`restart_speed`, a bound from below near the road), where that is above it, the bias kept (module
+    docstring, "Kinematic reference")."""
     ahead = False
+    braked = np.empty(4, dtype=np.bool_)
     for i in range(4):
-        if u.fx[i] < 0.0 and not rolls_freely(par, u, i):
-            if (u.wheel_speed[i] - st.ref[0] > par.wheel_drift_gate
-                    and not within_gate(par, u, i, st.ref[0], st.ref_P[0, 0])):
-                ahead = True
+        braked[i] = u.fx[i] < 0.0
+        if (braked[i] and not rolls_freely(par, u, i) and u.wheel_speed[i] - st.ref[0] > par.wheel_drift_gate
+                and not within_gate(par, u, i, st.ref[0], st.ref_P[0, 0])):
+            ahead = True
     st.ref_behind = st.ref_behind + step if ahead else 0.0
     if par.reference_restart_time <= 0.0 or st.ref_behind <= par.reference_restart_time:
         return
-    counted = np.empty(4, dtype=np.bool_)
-    for i in range(4):
-        counted[i] = u.fx[i] < 0.0
-    v, sd, _ = restart_speed(par, u, counted)
+    v, sd, _ = restart_speed(par, u, braked)
     if not math.isnan(v) and v > st.ref[0]:
         reference_start(par, st, v, sd, True, 0.0)
 
@@ -1087,15 +1084,18 @@ def wheel_speed_measurement(par, u, excess, slide, vx_prior, var_vx_prior, T):
     z = 0.0
     wsum = 0.0
     sd_min = math.inf
-    fade = low_speed_fade(par, vx_prior) if par.low_speed_rim_motion != 0.0 else 0.0
+    slow = low_speed_fade(par, vx_prior)
+    fade = slow if par.low_speed_rim_motion != 0.0 else 0.0
     band = speed_noise_band(par)
     for i in range(4):
         v = u.wheel_speed[i]
         sd = par.wheel_speed_noise_std + abs(v) * (par.wheel_slip_std_gain * abs(u.small_slip[i]) + u.slip_sd[i])
-        # below low_speed: the rim moving against the body (the carcass unwinding at a stop, module docstring)
+        # the wheel's speed change beyond a_X past the noise band: towards rest in either direction (the rim
+        # moving against the body as the carcass unwinds), towards low_speed and above in its force's
+        # direction only (slip its force does not explain, an ABS dip): module docstring
         sd += fade * max(abs(excess[i]) - band, 0.0)
-        if par.slip_excess_std != 0.0:  # above it: slip its force does not explain (an ABS dip, module docstring)
-            sd += (1.0 - low_speed_fade(par, vx_prior)) * max(sign(u.fx[i]) * excess[i] - band, 0.0)
+        if par.slip_excess_std != 0.0:
+            sd += (1.0 - slow) * max(sign(u.fx[i]) * excess[i] - band, 0.0)
         u.speed_weights[i] = 0.0
         spinning = spin_gate(par, u, excess, i) != 0.0 or u.wheel_drift[i] != 0.0 or slide[i] != 0.0
         if not spinning and within_gate(par, u, i, vx_prior, var_vx_prior):
