@@ -1,4 +1,4 @@
-"""The simulated cars (services/sensor_sim/cars.py), the SUV and its estimator file, the tire rig."""
+"""The simulated cars (services/sensor_sim/cars.py), the SUV, the held-out sedan and their estimator files, the tire rig."""
 from __future__ import annotations
 
 import dataclasses
@@ -38,29 +38,51 @@ def test_suv_is_a_different_car():
     # its own tire: peak slip and shape differ from the paper car's
     fz = suv.tire.nominal_load
 
-    def peak(tire, fz, lateral):
-        f = (lambda x: -abs(tire.forces(0.0, x, fz, 1.0)[1])) if lateral else (lambda x: -tire.forces(x, 0.0, fz, 1.0)[0])
-        x = minimize_scalar(f, bounds=(1e-4, 1.0), method="bounded").x
-        return x, -f(x) / fz, -f(1.0 if not lateral else 0.5) / -f(x)
-
     ts, tp = PlantTire(suv.tire, suv.plant_tire), PlantTire(paper.tire, paper.plant_tire)
-    s_suv, mu_suv, slide_suv = peak(ts, fz, False)
-    s_pap, _, slide_pap = peak(tp, 2000.0, False)
+    s_suv, mu_suv, slide_suv = _peak(ts, fz, False)
+    s_pap, _, slide_pap = _peak(tp, 2000.0, False)
     assert s_suv == pytest.approx(0.10, abs=0.003) and s_pap == pytest.approx(0.158, abs=0.003)
     assert mu_suv == pytest.approx(0.95, abs=0.005) and slide_suv < slide_pap - 0.1
-    a_suv, _, _ = peak(ts, fz, True)
-    a_pap, _, _ = peak(tp, 2000.0, True)
+    a_suv, _, _ = _peak(ts, fz, True)
+    a_pap, _, _ = _peak(tp, 2000.0, True)
     assert a_suv == pytest.approx(0.127, abs=0.003) and a_pap > a_suv + 0.02
 
 
-def test_suv_estimator_tire_is_what_the_documented_commands_make(tmp_path, capsys):
-    """The committed services/common/vehicles/suv.toml is reproduced by the commands in its header."""
-    csv, sheet, out = tmp_path / "suv_tire.csv", tmp_path / "suv_datasheet.toml", tmp_path / "suv.toml"
-    assert rig_main(["--car", "suv", "--out", str(csv), "--datasheet", str(sheet), "--noise", "20", "--seed", "1"]) == 0
-    assert vdse_main(["fit-tire", "--input", str(csv), "--vehicle", str(sheet), "--nominal-load", "5000",
+def _peak(tire, fz, lateral):
+    """A plant tire's peak (slip or slip angle, mu) and its force at slip 1 (slip angle 0.5) over the peak."""
+    f = (lambda x: -abs(tire.forces(0.0, x, fz, 1.0)[1])) if lateral else (lambda x: -tire.forces(x, 0.0, fz, 1.0)[0])
+    x = minimize_scalar(f, bounds=(1e-4, 1.0), method="bounded").x
+    return x, -f(x) / fz, -f(1.0 if not lateral else 0.5) / -f(x)
+
+
+def test_the_held_out_sedan_is_a_third_car():
+    """The sedan (the held-out car, docs/evaluation.md) is neither of the other two: between them in size, its
+    own tire (peak slip 0.117, 6.4 deg, 0.675 of the peak at slip 1: the steepest fall of the three)."""
+    cars = {n: load_car(n) for n in ("paper_car", "suv", "sedan")}
+    v = cars["sedan"].vehicle
+    assert cars["paper_car"].vehicle.mass < v.mass < cars["suv"].vehicle.mass
+    assert cars["sedan"].torque_scale == pytest.approx(v.mass * v.wheel_radius / (812.0 * 0.29), rel=0.02)
+    tires = {n: PlantTire(c.tire, c.plant_tire) for n, c in cars.items()}
+    loads = {"paper_car": 2000.0, "suv": 5000.0, "sedan": 3500.0}
+    lon = {n: _peak(tires[n], loads[n], False) for n in cars}
+    lat = {n: _peak(tires[n], loads[n], True) for n in cars}
+    assert lon["sedan"][0] == pytest.approx(0.117, abs=0.003) and lon["sedan"][1] == pytest.approx(1.02, abs=0.01)
+    assert lon["sedan"][2] < min(lon["suv"][2], lon["paper_car"][2]) - 0.04
+    assert lat["sedan"][0] == pytest.approx(0.111, abs=0.003)
+    assert all(abs(lat["sedan"][0] - lat[n][0]) > 0.01 for n in ("paper_car", "suv"))
+
+
+@pytest.mark.parametrize("car, nominal_load", [("suv", "5000"), ("sedan", "3500")])
+def test_fitted_estimator_tire_is_what_the_documented_commands_make(tmp_path, capsys, car, nominal_load):
+    """The committed services/common/vehicles/<car>.toml is reproduced by the commands in its header."""
+    csv, sheet, out = tmp_path / f"{car}_tire.csv", tmp_path / f"{car}_datasheet.toml", tmp_path / f"{car}.toml"
+    assert rig_main(["--car", car, "--out", str(csv), "--datasheet", str(sheet), "--noise", "20", "--seed", "1"]) == 0
+    assert vdse_main(["fit-tire", "--input", str(csv), "--vehicle", str(sheet), "--nominal-load", nominal_load,
                       "--theta", "peaks", "--out", str(out)]) == 0
-    made, shipped = load_vehicle(out), load_vehicle(load_car("suv").estimator_vehicle_file)
-    assert made.vehicle == shipped.vehicle == load_car("suv").vehicle
+    made, shipped = load_vehicle(out), load_vehicle(load_car(car).estimator_vehicle_file)
+    assert made.vehicle == shipped.vehicle == load_car(car).vehicle
+    header = load_car(car).estimator_vehicle_file.read_text().splitlines()[:6]
+    assert any(f"--nominal-load {nominal_load} --theta peaks" in line for line in header)
     # the same curves: the fit converges to its tolerance, and along the objective's flat directions the
     # coefficients move with the last bits of the Magic Formula's rounding (another CPU, another libm), so
     # the curves are compared, to 1e-4 of the peak force, not the coefficients

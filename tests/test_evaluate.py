@@ -109,6 +109,6 @@ def test_scenario_and_car_selection():
     assert ev.select_scenarios("serpentine,lane_change") == ["serpentine", "lane_change"]
     with pytest.raises(ConfigError):
         ev.select_scenarios("no_such_scenario")
-    assert set(ev.select_cars("all")) >= {"paper_car", "suv"}
+    assert set(ev.select_cars("all")) >= {"paper_car", "suv", "sedan"}
     with pytest.raises(ConfigError, match="unknown car"):
         ev.select_cars("tractor")
