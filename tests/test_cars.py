@@ -1,4 +1,4 @@
-"""The simulated cars (services/sensor_sim/cars.py), the SUV, the held-out sedan and their estimator files, the tire rig."""
+"""The simulated cars (services/sensor_sim/cars.py), the SUV and the held-out sedan, their estimator files, the rig."""
 from __future__ import annotations
 
 import dataclasses
