@@ -100,8 +100,15 @@ def render_evaluation_targets(doc: dict) -> str:
                      str(n_miss), str(n_na), worst])
     total_p = sum(1 for t in targets if t["passed"] is True)
     total_m = sum(1 for t in targets if t["passed"] is False)
+    cars: dict[str, list[int]] = {}
+    for t in targets:
+        c = cars.setdefault(t["where"].split(" / ")[1], [0, 0])
+        if t["passed"] is not None:
+            c[0 if t["passed"] else 1] += 1
+    per_car = ", ".join(f"{car} {p} / {m}" for car, (p, m) in cars.items())
     head = (f"{doc['figures'].get('header', '')}\n\n**{total_p} pass, {total_m} miss, "
-            f"{len(targets) - total_p - total_m} n/a** (each target per scenario, car and rate, worst seed).\n\n")
+            f"{len(targets) - total_p - total_m} n/a** (each target per scenario, car and rate, worst seed); "
+            f"per car, pass / miss: {per_car}.\n\n")
     return head + table(["target", "bar", "pass", "miss", "n/a", "worst miss"], rows) + "\n\n" + provenance(doc)
 
 
