@@ -139,3 +139,38 @@ def test_the_torque_gain_of_a_run_is_read_against_the_same_run_without_gain_erro
     for k in ("ax", "ay", "yaw_rate", "steer", *(f"omega_{w}" for w in WHEELS)):
         assert np.array_equal(np.asarray(log[k]), np.asarray(free[k])), k
     assert ic.gain_error(free, free) == {w: 0.0 for w in WHEELS}
+
+
+def _module(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "analysis" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_jittered_indices_keep_the_first_sample_and_their_step_bounds():
+    jr = _module("jittered_rate")
+    idx = jr.jittered_indices(20000, 1, 9, 1000)
+    steps = np.diff(idx)
+    assert idx[0] == 0 and idx[-1] < 20000 and steps.min() == 1 and steps.max() == 9
+    assert abs(steps.mean() - 5.0) < 0.1                                  # 200 Hz on average
+    assert np.array_equal(idx, jr.jittered_indices(20000, 1, 9, 1000))    # seeded: the same draw
+    assert not np.array_equal(idx, jr.jittered_indices(20000, 1, 9, 1001))
+
+
+def test_a_log_with_jittered_steps_is_estimated_as_well_as_a_uniform_one(tmp_path):
+    """analysis/jittered_rate.py's claim on one case: the filter takes each step's own dt, so 1 kHz samples kept
+    at steps of 1-9 ms (the step changing by up to 9x from one sample to the next) give v_X and beta about as
+    well as the uniform 1 kHz and 100 Hz logs (split_accel_brake, paper car, 6 s, seed 0: v_X 0.0085 against
+    0.0079 and 0.0091 m/s). The same samples relabelled at their mean step, as a filter that took a fixed step
+    would see them, give 0.0206 m/s: the v_X bound is the one that catches it."""
+    jr = _module("jittered_rate")
+    fast = ev.simulate_cached("split_accel_brake", seed=0, rate_hz=1000.0, duration=6.0, cache_dir=tmp_path)
+    slow = ev.simulate_cached("split_accel_brake", seed=0, rate_hz=100.0, duration=6.0, cache_dir=tmp_path)
+    jit = jr.jittered_log(fast, 1, 9, jr.JITTER_SEED)
+    assert set(jit) == set(fast) and len(jit["t"]) < len(fast["t"]) / 4
+    vfile = ev.shipped_cars()["paper_car"]
+    st = {name: jr.replay_metrics(lg, vfile)["state"] for name, lg in (("jit", jit), ("1k", fast), ("100", slow))}
+    for key in ("vx_rmse", "beta_rmse_deg"):
+        worse = max(st["1k"][key], st["100"][key])
+        assert st["jit"][key] <= 1.5 * worse, (key, st)
