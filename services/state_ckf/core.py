@@ -7,6 +7,17 @@ at k; mu_max in Eq. 21 is the mean of the four wheels' friction as the filter us
 feedback"). Q and R are clipped to [min, max] per diagonal entry: the bounds of Eq. 35 that keep both
 positive definite and bounded (Sec. 3.3).
 
+The steering angle over the step (``steer_hold``). A driver turns the wheel continuously, and the sample
+k is at hand when the step from k-1 is predicted, so the prediction takes the road-wheel angle linearly
+between delta(k-1) and delta(k) (its value at each sub-step's middle: a first-order hold), not delta(k-1)
+held over the step (Table 2's zero-order hold, ``steer_hold = "zero_order"``), which lags the steering by
+half a step: 5 ms at 100 Hz. With the simulator's driver updating at 1 kHz (a steering that is nearly
+continuous) and the log kept every 10 ms, serpentine's beta RMSE was 0.040 deg with the zero-order hold,
+0.024 with the first-order one, 0.020 on the 1 kHz log; on the evaluation's logs, whose driver holds its
+command for 10 ms (docs/sensor_sim.md), 0.025 -> 0.021 deg at 100 Hz and nothing worse on any scenario.
+The other inputs stay u(k-1): the forces are the RLS's (a filter with a memory of its own), and their
+midpoint changed no figure.
+
 Tuning in physical units, the same at any sample rate. The paper's Q and R are per step at a rate it
 does not give. Here the process noise is a spectral density [(m/s)^2/s, (rad/s)^2/s]: Q(k) = q T for a step
 of T seconds (Eq. 21 and its Eq. 35 bounds give q). A measurement's error has a variance sigma^2 (Eq. 22,
@@ -188,8 +199,8 @@ flagged ``recovering`` for ``recovery_time``). In the adaptive filter neither ac
 (tests/test_bounded.py); the restart acts where all four wheels slip for longer than the timeout (TCS on
 ice), where v_X is not observed anyway.
 
-``wheel_speed_measurement = false``, ``wheel_drift_gate = 0``, ``low_speed = 0``, ``yaw_rate_offset_std = 0``
-and the tire's ``relaxation_length = 0`` give the paper's filter exactly.
+``wheel_speed_measurement = false``, ``wheel_drift_gate = 0``, ``low_speed = 0``, ``yaw_rate_offset_std = 0``,
+``steer_hold = "zero_order"`` and the tire's ``relaxation_length = 0`` give the paper's filter exactly.
 
 Extension: tire lateral relaxation (the tire's ``relaxation_length`` sigma_alpha, [tire] of the vehicle file;
 0.45 m for the paper car). A tire
@@ -474,6 +485,9 @@ class StateFilterConfig:
         How fast the car's acceleration may change while no sample comes, as a random walk
         [m/s^2 per sqrt(s)]: the kinematic reference carried across a gap (:func:`bridge_restart`)
         is that uncertain (0: no bridge, every restart from the wheels).
+    steer_hold : str
+        The road-wheel angle over a predicted step: "first_order" (linear from delta(k-1) to delta(k)) or
+        "zero_order" (delta(k-1), Table 2) (module docstring).
     """
 
     q_fixed: tuple[float, float, float] = (1e-2, 1e-2, 1e-4)
@@ -539,6 +553,7 @@ class StateFilterConfig:
     gap_time: float = field(default=0.25, metadata={"lo": 0.0, "lo_open": True, "hi": MAX_GAP_TIME})
     recovery_time: float = field(default=1.0, metadata=_nonneg)
     gap_bridge_jerk: float = field(default=2.0, metadata=_nonneg)
+    steer_hold: str = field(default="first_order", metadata={"choices": ("first_order", "zero_order")})
 
 
 
@@ -547,6 +562,7 @@ PARAMS = config_dtype(StateFilterConfig, extra=(("vehicle", VEHICLE), ("tire", T
 FEEDBACK_INTERVAL = choice_index(StateFilterConfig, "mu_feedback", "interval")
 FEEDBACK_UPPER = choice_index(StateFilterConfig, "mu_feedback", "upper")
 FEEDBACK_OFF = choice_index(StateFilterConfig, "mu_feedback", "off")
+STEER_FIRST_ORDER = choice_index(StateFilterConfig, "steer_hold", "first_order")
 
 #: The most rows a measurement has: a_X, a_Y, r, z_4 (wheel speeds), z_5 (v_Y at rest), z_6 (r at rest).
 MAX_ROWS = 6
@@ -1182,7 +1198,8 @@ def gate_watchdog(par, st, t, u, x, S):
 @njit
 def predict(par, st, t, x, S):
     """Table 2, steps 2-7: the prior (x, S) at t from the state at t_prev with u(k-1) and Q(k-1), in
-    sub-steps of at most ``max_step``."""
+    sub-steps of at most ``max_step``; the steering angle at each sub-step's middle between delta(k-1) and
+    delta(k) (``steer_hold``, module docstring)."""
     u = st.u_prev
     T = t - st.t_prev
     n = max(1, int(math.ceil(T / par.max_step - 1e-9)))
@@ -1194,7 +1211,12 @@ def predict(par, st, t, x, S):
     Xp = np.empty((2 * N_STATES, N_STATES))
     x[:] = st.x
     S[:, :] = st.S
-    for _ in range(n):
+    d0 = u.steer
+    d1 = st.u.steer if par.steer_hold == STEER_FIRST_ORDER else d0    # u(k) is at hand (module docstring)
+    for j in range(n):
+        u.steer = d0 + (j + 0.5) / n * (d1 - d0)          # at the sub-step's middle
+        u.cos_d = math.cos(u.steer)
+        u.sin_d = math.sin(u.steer)
         cubature_points_into(x, S, X)
         process_model(par, u, X, Xp)
         time_update(Xp, sqrt_q, x, S)
