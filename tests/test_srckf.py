@@ -179,6 +179,8 @@ def test_compiled_filter_step_equals_oracle(kind):
         u_prev = new_record(MODEL_INPUTS)
         u_prev[0] = s["u_prev"]
         u_prev[0]["dt"] = T
+        steer = 0.5 * (s["u_prev"]["steer"] + cur["steer"])  # steer_hold "first_order": at the step's middle
+        u_prev[0]["steer"], u_prev[0]["cos_d"], u_prev[0]["sin_d"] = steer, np.cos(steer), np.sin(steer)
         Q = np.empty(N_STATES)
         ckf_core.process_noise(par, s["z_prev"], float(np.mean(s["u_prev"]["mu"])), float(x0[0]), T, Q)
         x_p, S_p = srckf.predict(x0, S0, f, np.diag(np.sqrt(Q)), u_prev[0], xi)
