@@ -342,20 +342,22 @@ def test_without_gaps_the_gap_logic_changes_nothing(log, reference):
 # (v_X at 2600 by 9e-6: a wheel locked at speed is now also held, its share of the body's force no longer
 # clipped to braking and its fx_std saying it is a guess; again changes outside the gap logic), and when a
 # wheel's speed change beyond a_X in its force's direction came to count in its sigma in z_4
-# (``slip_excess_std``: v_X at 1500 by 1.5e-4, mu_fl at 2600 by -0.011; outside the gap logic too).
+# (``slip_excess_std``: v_X at 1500 by 1.5e-4, mu_fl at 2600 by -0.011; outside the gap logic too), and when the
+# prediction came to take the steering angle at the step's middle (``steer_hold``: v_Y at 2600 by -2.2e-4, v_X
+# by <= 9e-7; the prediction, not the gap logic).
 STORED = {
-    ('vx', 500): 17.644242256535925,
-    ('vx', 1500): 11.072541726700155,
-    ('vx', 2600): 14.769353409998192,
-    ('vx', 3900): 8.295599865946485,
-    ('vy', 500): 0.006561864421774982,
-    ('vy', 1500): 0.05997402768494747,
-    ('vy', 2600): -0.029387857037311005,
-    ('vy', 3900): -0.09420265982623875,
-    ('mu_fl', 500): 0.4946604472157897,
-    ('mu_fl', 1500): 0.3133738271164177,
-    ('mu_fl', 2600): 0.7456674149027958,
-    ('mu_fl', 3900): 0.28253250205501035,
+    ('vx', 500): 17.644242211661467,
+    ('vx', 1500): 11.07254251426001,
+    ('vx', 2600): 14.769352511430762,
+    ('vx', 3900): 8.295600031769569,
+    ('vy', 500): 0.006553588599105954,
+    ('vy', 1500): 0.05995973355030719,
+    ('vy', 2600): -0.02960930674661724,
+    ('vy', 3900): -0.09418677273993596,
+    ('mu_fl', 500): 0.4946604471960984,
+    ('mu_fl', 1500): 0.31337385376955207,
+    ('mu_fl', 2600): 0.7456764002841553,
+    ('mu_fl', 3900): 0.2825326117460029,
     ('fx_fl', 500): 28.019400059827387,
     ('fx_fl', 1500): 18.24888519460808,
     ('fx_fl', 2600): -838.9516806593367,
