@@ -665,9 +665,14 @@ MISS_NOTES: dict[str, tuple[str, str]] = {
                      "of tcs_ice_pull_away for ice: 77 % of the ice's 0.1 at 0.3 % slip). Fed the plant's truth "
                      "(analysis/mu_observability.py, 'drop seen'), the stage sees that drop within 0.3 s only with "
                      "the tire model and loads known to 0.5 %, the ground speed to 2 mm/s and the forces to 0.5 % "
-                     "(0.10 s); with the shipped 2 % model and load errors it is never seen.",
+                     "(0.10 s); with the shipped 2 % model and load errors it is never seen. The held-out sedan's "
+                     "front wheels on mu_step_braking (0.46 s) are another case: its ABS dips each to 17 % slip for "
+                     "60 ms on the new road and then holds it in the linear region, and in the dip the RLS force "
+                     "lags and rings, so the force gate keeps it out; fed the truth with 5 % errors the stage sees "
+                     "it in 0.03 s (docs/evaluation.md, 'The held-out car').",
                      "Those accuracies (a tire fitted on the car, load sensing, a ground-speed sensor, a per-wheel "
-                     "torque calibration), or excitation: a wheel braked or driven harder for a moment."),
+                     "torque calibration), or excitation: a wheel braked or driven harder for a moment; for the "
+                     "sedan, a force estimate that follows a 60 ms dip."),
     "sp_vs_ss": ("SS's premise (slope proportional to mu) gives narrower intervals in the linear region; when "
                  "they are valid there, they are not right.", "-"),
 }
